@@ -1,0 +1,637 @@
+//! The facility file: its types, defaults and validation.
+//!
+//! The keys are a contract (`design.md`); this module owns their meaning and their defaults,
+//! and validates a parsed file as a whole before anything uses it, with errors that name the
+//! key (`anchors[2].position`, `tracking.dims`). Parsing takes text, never a path: reading the
+//! file is the binaries' business. Unknown keys are rejected so a typo (`proces_noise`) is an
+//! error rather than a silently ignored setting.
+
+use std::collections::HashSet;
+
+use belfry_proto::{AnchorId, GatewayId};
+use serde::{Deserialize, Serialize};
+
+use crate::sim::SimulationSpec;
+use crate::{Dims, Vector3};
+
+/// Ranging technology of an anchor.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Ranging {
+    /// Ultrasonic time of arrival (RF pulse as time zero).
+    Ultrasonic,
+    /// IEEE 802.15.4a chirp spread spectrum two-way ranging.
+    Css,
+    /// Ultra-wideband two-way ranging.
+    Uwb,
+}
+
+impl Ranging {
+    /// Whether CSS scale correction applies to this technology by default.
+    #[must_use]
+    pub fn scale_corrected_by_default(self) -> bool {
+        matches!(self, Ranging::Css)
+    }
+}
+
+/// Which double-sided two-way ranging formula turns a `twr` frame into a time of flight.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TwrFormula {
+    /// `(Tr1*Tr2 - Tp1*Tp2) / (Tr1 + Tr2 + Tp1 + Tp2)`: exact for any reply delays and, to
+    /// first order, under clock drift. The default (see `ranging`).
+    #[default]
+    Asymmetric,
+    /// `(Tr1 - Tp1 + Tr2 - Tp2) / 4`: the classic symmetric formula; its drift error grows
+    /// with the difference of the two reply delays.
+    Symmetric,
+}
+
+/// One anchor (beacon) of the facility.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AnchorConfig {
+    /// The anchor's id, as frames name it.
+    pub id: AnchorId,
+    /// Position in the facility frame, metres.
+    pub position: [f64; 3],
+    /// Ranging technology.
+    pub ranging: Ranging,
+    /// Range variance of this anchor's measurements, m^2; default `tracking.range_variance`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub range_variance: Option<f64>,
+    /// Worst-case range error for the geometry bound, metres; default one ultrasonic
+    /// wavelength (`c / 25 kHz`) for ultrasonic anchors, `3 * sqrt(range_variance)` otherwise.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub range_error_m: Option<f64>,
+    /// Air temperature at this anchor when frames carry none, degrees Celsius (default 20).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub temperature_c: Option<f64>,
+    /// Ultrasonic carrier frequency, Hz (default 25 kHz); sets the default range error.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frequency_hz: Option<f64>,
+    /// Two-way ranging formula for `twr` frames (default asymmetric).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub twr_formula: Option<TwrFormula>,
+    /// Override of `tracking.scale_correction` for this anchor.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scale_correction: Option<bool>,
+}
+
+impl AnchorConfig {
+    /// Position as a vector.
+    #[must_use]
+    pub fn position(&self) -> Vector3<f64> {
+        Vector3::from(self.position)
+    }
+
+    /// Speed of sound at this anchor's configured temperature.
+    #[must_use]
+    pub fn default_temperature_c(&self) -> f64 {
+        self.temperature_c
+            .unwrap_or(crate::ranging::DEFAULT_TEMPERATURE_C)
+    }
+
+    /// The range variance this anchor's measurements enter the filter with, m^2.
+    #[must_use]
+    pub fn range_variance_m2(&self, tracking: &TrackingConfig) -> f64 {
+        self.range_variance.unwrap_or(tracking.range_variance)
+    }
+
+    /// The worst-case range error used by the geometry bound, metres.
+    #[must_use]
+    pub fn range_error_m(&self, tracking: &TrackingConfig) -> f64 {
+        if let Some(e) = self.range_error_m {
+            return e;
+        }
+        match self.ranging {
+            Ranging::Ultrasonic => crate::ranging::ultrasonic_wavelength_m(
+                self.default_temperature_c(),
+                self.frequency_hz
+                    .unwrap_or(crate::ranging::DEFAULT_ULTRASONIC_FREQUENCY_HZ),
+            ),
+            Ranging::Css | Ranging::Uwb => 3.0 * self.range_variance_m2(tracking).sqrt(),
+        }
+    }
+
+    /// Whether CSS scale correction applies to this anchor's ranges.
+    #[must_use]
+    pub fn scale_corrected(&self, tracking: &TrackingConfig) -> bool {
+        self.scale_correction.unwrap_or(
+            tracking.scale_correction && self.ranging.scale_corrected_by_default(),
+        )
+    }
+}
+
+/// Motion model of the tracking filter.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Model {
+    /// Random walk plus odometry input.
+    #[default]
+    Position,
+    /// Constant velocity (velocity in the state), for tags without odometry.
+    ConstantVelocity,
+}
+
+/// How a tracker obtains its first state.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Init {
+    /// Start at `initial_position` with `initial_variance`; the first epoch updates it directly.
+    #[default]
+    Fixed,
+    /// Start from the first epoch a snapshot solver can solve.
+    Snapshot,
+}
+
+/// NLOS handling method.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NlosMethod {
+    /// Take every range as it comes.
+    None,
+    /// Window test against the previously used range; replace outliers by the estimated range.
+    #[default]
+    Etoa,
+}
+
+/// `[tracking.nlos]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct NlosConfig {
+    /// Detection method.
+    pub method: NlosMethod,
+    /// Fastest a tag can move, m/s: sets the ETOA window when there is no odometry speed.
+    pub max_speed_mps: f64,
+    /// The factor `k` of the ETOA window (4 in the published method).
+    pub window_factor: f64,
+    /// Extra half-width of the window for range noise, metres; default
+    /// `3 * sqrt(range variance)` of the anchor (a window that shrinks to zero for a tag at
+    /// rest would reject every noisy range).
+    pub noise_margin_m: Option<f64>,
+    /// A replaced range enters the filter with its variance multiplied by this (it carries no
+    /// new information about the position; it only keeps the geometry).
+    pub replaced_variance_factor: f64,
+    /// A tag whose ranges have all been rejected or replaced for this long is degraded, s.
+    pub degraded_after_s: f64,
+}
+
+impl Default for NlosConfig {
+    fn default() -> Self {
+        Self {
+            method: NlosMethod::Etoa,
+            max_speed_mps: 0.5,
+            window_factor: 4.0,
+            noise_margin_m: None,
+            replaced_variance_factor: 4.0,
+            degraded_after_s: 2.0,
+        }
+    }
+}
+
+/// `[tracking.gate]`: optional chi-square innovation gate.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GateConfig {
+    /// Whether the gate is on.
+    pub enabled: bool,
+    /// Threshold on the normalised innovation squared of one range (chi-square, 1 dof);
+    /// 9.0 is a 3-sigma gate (0.27 % false rejections for Gaussian noise).
+    pub threshold: f64,
+}
+
+impl Default for GateConfig {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            threshold: 9.0,
+        }
+    }
+}
+
+/// `[tracking]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrackingConfig {
+    /// Motion model.
+    pub model: Model,
+    /// 2: x,y at `tag_height_m`; 3: x,y,z.
+    pub dims: u8,
+    /// Tag height for `dims = 2`, metres.
+    pub tag_height_m: f64,
+    /// Process noise q: S = q * dt * I, m^2/s (for the constant-velocity model, the velocity
+    /// random-walk intensity, m^2/s^3).
+    pub process_noise: f64,
+    /// Default range variance (the diagonal of Q), m^2.
+    pub range_variance: f64,
+    /// Starting position for `init = "fixed"`, metres (2 or 3 coordinates).
+    pub initial_position: Vec<f64>,
+    /// P0 = initial_variance * I, m^2.
+    pub initial_variance: f64,
+    /// How the first state is obtained.
+    pub init: Init,
+    /// CSS scale correction for CSS anchors.
+    pub scale_correction: bool,
+    /// Ranges of one tag within this many seconds form one epoch.
+    pub epoch_window_s: f64,
+    /// Frames may arrive out of order by up to this many seconds; older ones are dropped.
+    pub reorder_window_s: f64,
+    /// Without any accepted range for this long the tag is reported lost, s.
+    pub lost_after_s: f64,
+    /// NLOS handling.
+    pub nlos: NlosConfig,
+    /// Innovation gate.
+    pub gate: GateConfig,
+}
+
+impl Default for TrackingConfig {
+    fn default() -> Self {
+        Self {
+            model: Model::Position,
+            dims: 2,
+            tag_height_m: 0.0,
+            process_noise: 0.01,
+            range_variance: 0.8547,
+            initial_position: vec![0.0, 0.0],
+            initial_variance: 1.0,
+            init: Init::Fixed,
+            scale_correction: true,
+            epoch_window_s: 0.05,
+            reorder_window_s: 0.2,
+            lost_after_s: 10.0,
+            nlos: NlosConfig::default(),
+            gate: GateConfig::default(),
+        }
+    }
+}
+
+impl TrackingConfig {
+    /// The estimated dimensions.
+    #[must_use]
+    pub fn dims(&self) -> Dims {
+        if self.dims == 3 {
+            Dims::Three
+        } else {
+            Dims::Two {
+                tag_height_m: self.tag_height_m,
+            }
+        }
+    }
+
+    /// The initial position as a 3-vector (z = `tag_height_m` when 2-D or not given).
+    #[must_use]
+    pub fn initial_position(&self) -> Vector3<f64> {
+        let p = &self.initial_position;
+        Vector3::new(
+            p.first().copied().unwrap_or(0.0),
+            p.get(1).copied().unwrap_or(0.0),
+            if self.dims == 3 {
+                p.get(2).copied().unwrap_or(self.tag_height_m)
+            } else {
+                self.tag_height_m
+            },
+        )
+    }
+}
+
+/// `[server]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ServerConfig {
+    /// HTTP listen address.
+    pub http_listen: String,
+    /// UDP ingest listen address.
+    pub udp_listen: String,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        Self {
+            http_listen: "127.0.0.1:8080".into(),
+            udp_listen: "127.0.0.1:7700".into(),
+        }
+    }
+}
+
+/// `[storage]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct StorageConfig {
+    /// SQLite file, created and migrated at start-up.
+    pub path: String,
+    /// Also store raw frames, for re-processing.
+    pub store_frames: bool,
+    /// Delete positions and frames older than this many days (none: keep forever).
+    pub retention_days: Option<f64>,
+}
+
+impl Default for StorageConfig {
+    fn default() -> Self {
+        Self {
+            path: "belfry.db".into(),
+            store_frames: false,
+            retention_days: None,
+        }
+    }
+}
+
+/// `[[gateways]]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GatewayConfig {
+    /// Gateway id, as datagrams name it.
+    pub id: GatewayId,
+    /// HMAC-SHA256 key, hex.
+    pub key_hex: String,
+}
+
+/// `[auth]`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AuthConfig {
+    /// Bearer tokens allowed to read.
+    pub read_tokens: Vec<String>,
+    /// Bearer tokens allowed to read and change.
+    pub admin_tokens: Vec<String>,
+}
+
+/// The whole facility file.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Facility {
+    /// The anchors.
+    #[serde(default)]
+    pub anchors: Vec<AnchorConfig>,
+    /// Tracking settings.
+    #[serde(default)]
+    pub tracking: TrackingConfig,
+    /// Listen addresses.
+    #[serde(default)]
+    pub server: ServerConfig,
+    /// Storage.
+    #[serde(default)]
+    pub storage: StorageConfig,
+    /// Gateways and their keys.
+    #[serde(default)]
+    pub gateways: Vec<GatewayConfig>,
+    /// API tokens; absent: the API is open.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub auth: Option<AuthConfig>,
+    /// A simulated facility's tags and noise (scenario files); ignored by the tracker.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub simulation: Option<SimulationSpec>,
+}
+
+/// What is wrong with a facility file.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ConfigError {
+    /// The text is not valid TOML of the expected shape.
+    #[error("{0}")]
+    Parse(String),
+    /// A key has an invalid value.
+    #[error("`{key}`: {reason}")]
+    Invalid {
+        /// The key, e.g. `anchors[2].position`.
+        key: String,
+        /// Why it is refused.
+        reason: String,
+    },
+}
+
+fn invalid(key: impl Into<String>, reason: impl Into<String>) -> ConfigError {
+    ConfigError::Invalid {
+        key: key.into(),
+        reason: reason.into(),
+    }
+}
+
+fn positive(key: &str, v: f64) -> Result<(), ConfigError> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err(invalid(key, format!("must be a positive number, is {v}")))
+    }
+}
+
+fn non_negative(key: &str, v: f64) -> Result<(), ConfigError> {
+    if v.is_finite() && v >= 0.0 {
+        Ok(())
+    } else {
+        Err(invalid(key, format!("must be zero or positive, is {v}")))
+    }
+}
+
+impl Facility {
+    /// Parses and validates a facility file.
+    ///
+    /// # Errors
+    /// [`ConfigError::Parse`] with TOML's location for syntax and type errors,
+    /// [`ConfigError::Invalid`] naming the key for values that fail validation.
+    pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
+        let f: Facility = toml::from_str(text).map_err(|e| ConfigError::Parse(e.to_string()))?;
+        f.validate()?;
+        Ok(f)
+    }
+
+    /// Checks every value; called by [`Facility::from_toml`], and by whoever builds a
+    /// `Facility` in code or changes one (the anchors API).
+    ///
+    /// # Errors
+    /// [`ConfigError::Invalid`] naming the first bad key.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let mut ids = HashSet::new();
+        for (i, a) in self.anchors.iter().enumerate() {
+            validate_anchor(a, &format!("anchors[{i}]"))?;
+            if !ids.insert(a.id.as_str()) {
+                return Err(invalid(
+                    format!("anchors[{i}].id"),
+                    format!("duplicate anchor id {:?}", a.id.as_str()),
+                ));
+            }
+        }
+        let t = &self.tracking;
+        if t.dims != 2 && t.dims != 3 {
+            return Err(invalid("tracking.dims", format!("must be 2 or 3, is {}", t.dims)));
+        }
+        if !t.tag_height_m.is_finite() {
+            return Err(invalid("tracking.tag_height_m", "must be a finite number"));
+        }
+        non_negative("tracking.process_noise", t.process_noise)?;
+        positive("tracking.range_variance", t.range_variance)?;
+        positive("tracking.initial_variance", t.initial_variance)?;
+        let n = usize::from(t.dims);
+        if t.initial_position.len() != n && t.initial_position.len() != 3 {
+            return Err(invalid(
+                "tracking.initial_position",
+                format!("needs {n} coordinates, has {}", t.initial_position.len()),
+            ));
+        }
+        if t.initial_position.iter().any(|v| !v.is_finite()) {
+            return Err(invalid("tracking.initial_position", "must be finite numbers"));
+        }
+        non_negative("tracking.epoch_window_s", t.epoch_window_s)?;
+        non_negative("tracking.reorder_window_s", t.reorder_window_s)?;
+        positive("tracking.lost_after_s", t.lost_after_s)?;
+        non_negative("tracking.nlos.max_speed_mps", t.nlos.max_speed_mps)?;
+        positive("tracking.nlos.window_factor", t.nlos.window_factor)?;
+        if let Some(m) = t.nlos.noise_margin_m {
+            non_negative("tracking.nlos.noise_margin_m", m)?;
+        }
+        if !(t.nlos.replaced_variance_factor.is_finite() && t.nlos.replaced_variance_factor >= 1.0)
+        {
+            return Err(invalid("tracking.nlos.replaced_variance_factor", "must be at least 1"));
+        }
+        positive("tracking.nlos.degraded_after_s", t.nlos.degraded_after_s)?;
+        positive("tracking.gate.threshold", t.gate.threshold)?;
+        if self.storage.path.is_empty() {
+            return Err(invalid("storage.path", "must not be empty"));
+        }
+        if let Some(d) = self.storage.retention_days {
+            positive("storage.retention_days", d)?;
+        }
+        let mut gw = HashSet::new();
+        for (i, g) in self.gateways.iter().enumerate() {
+            let key = &g.key_hex;
+            if key.len() < 32 || key.len() % 2 != 0 || !key.bytes().all(|b| b.is_ascii_hexdigit())
+            {
+                return Err(invalid(
+                    format!("gateways[{i}].key_hex"),
+                    "must be an even number of hex digits, at least 32 (16 bytes)",
+                ));
+            }
+            if !gw.insert(g.id.as_str()) {
+                return Err(invalid(format!("gateways[{i}].id"), "duplicate gateway id"));
+            }
+        }
+        if let Some(auth) = &self.auth {
+            for (name, list) in [("read_tokens", &auth.read_tokens), ("admin_tokens", &auth.admin_tokens)] {
+                if let Some(i) = list.iter().position(|t| t.len() < 8) {
+                    return Err(invalid(format!("auth.{name}[{i}]"), "tokens need at least 8 characters"));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The anchor with this id.
+    #[must_use]
+    pub fn anchor(&self, id: &str) -> Option<&AnchorConfig> {
+        self.anchors.iter().find(|a| a.id.as_str() == id)
+    }
+}
+
+/// Validates one anchor; `key` is its prefix (`anchors[2]`).
+///
+/// # Errors
+/// [`ConfigError::Invalid`] naming the bad key.
+pub fn validate_anchor(a: &AnchorConfig, key: &str) -> Result<(), ConfigError> {
+    if a.position.iter().any(|v| !v.is_finite() || v.abs() > 1e6) {
+        return Err(invalid(
+            format!("{key}.position"),
+            "must be three finite coordinates in metres",
+        ));
+    }
+    if let Some(v) = a.range_variance {
+        positive(&format!("{key}.range_variance"), v)?;
+    }
+    if let Some(v) = a.range_error_m {
+        positive(&format!("{key}.range_error_m"), v)?;
+    }
+    if let Some(v) = a.temperature_c {
+        if !(-60.0..=90.0).contains(&v) {
+            return Err(invalid(format!("{key}.temperature_c"), "must be within -60..90"));
+        }
+    }
+    if let Some(v) = a.frequency_hz {
+        positive(&format!("{key}.frequency_hz"), v)?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const DESIGN_EXAMPLE: &str = r#"
+[[anchors]]
+id = "A1"
+position = [4.5, 4.5, 0.0]
+ranging = "css"
+
+[tracking]
+model = "position"
+dims = 2
+tag_height_m = 0.0
+process_noise = 0.01
+range_variance = 0.8547
+initial_position = [0.0, 0.0]
+initial_variance = 1.0
+init = "fixed"
+scale_correction = true
+
+[tracking.nlos]
+method = "etoa"
+max_speed_mps = 0.5
+window_factor = 4.0
+
+[server]
+http_listen = "127.0.0.1:8080"
+udp_listen = "127.0.0.1:7700"
+
+[storage]
+path = "belfry.db"
+
+[[gateways]]
+id = "G1"
+key_hex = "00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff"
+
+[auth]
+read_tokens = ["readtoken1"]
+admin_tokens = ["admintoken1"]
+"#;
+
+    #[test]
+    fn parses_the_design_example() {
+        let f = Facility::from_toml(DESIGN_EXAMPLE).unwrap();
+        assert_eq!(f.anchors.len(), 1);
+        assert_eq!(f.anchors[0].ranging, Ranging::Css);
+        assert!(f.anchors[0].scale_corrected(&f.tracking));
+        assert_eq!(f.tracking.dims(), Dims::Two { tag_height_m: 0.0 });
+        assert_eq!(f.gateways[0].id.as_str(), "G1");
+        assert_eq!(f.auth.unwrap().admin_tokens, vec!["admintoken1".to_string()]);
+    }
+
+    #[test]
+    fn defaults_follow_the_design() {
+        let f = Facility::from_toml("").unwrap();
+        let t = &f.tracking;
+        assert_eq!((t.dims, t.process_noise, t.range_variance), (2, 0.01, 0.8547));
+        assert_eq!(t.epoch_window_s, 0.05);
+        assert_eq!(t.nlos.window_factor, 4.0);
+        assert!(f.auth.is_none());
+    }
+
+    #[test]
+    fn errors_name_the_key() {
+        let bad = [
+            ("[tracking]\ndims = 4", "tracking.dims"),
+            ("[tracking]\nrange_variance = -1.0", "tracking.range_variance"),
+            ("[[anchors]]\nid='A'\nposition=[0,0,0]\nranging='css'\n[[anchors]]\nid='A'\nposition=[1,0,0]\nranging='css'", "anchors[1].id"),
+            ("[[anchors]]\nid='A'\nposition=[0,nan,0]\nranging='css'", "anchors[0].position"),
+            ("[[gateways]]\nid='G'\nkey_hex='xyz'", "gateways[0].key_hex"),
+            ("[tracking]\ninitial_position=[1.0]", "tracking.initial_position"),
+        ];
+        for (text, key) in bad {
+            match Facility::from_toml(text) {
+                Err(ConfigError::Invalid { key: k, .. }) => assert_eq!(k, key, "{text}"),
+                other => panic!("{text}: {other:?}"),
+            }
+        }
+        let e = Facility::from_toml("[tracking]\nproces_noise = 1.0").unwrap_err();
+        assert!(e.to_string().contains("proces_noise"), "{e}");
+        let e = Facility::from_toml("[[anchors]]\nid='A'\nposition=[0,0,0]\nranging='sonar'")
+            .unwrap_err();
+        assert!(e.to_string().contains("sonar"), "{e}");
+    }
+}

@@ -1,0 +1,47 @@
+//! belfry-core: the positioning mathematics of Belfry, sans-IO.
+//!
+//! Nothing in this crate touches a socket, a file, a clock or an async runtime: time comes in
+//! as frame timestamps, configuration as parsed text, and results go out as plain data. That
+//! makes every module deterministic, so the server, `belfryd replay`, the benchmarks and the
+//! tests run the very same code and can never disagree.
+//!
+//! - [`ranging`]: a frame to a distance (speed of sound, SDS-TWR).
+//! - [`solve`]: snapshot solvers (direct inverse, linear least squares, Gauss-Newton/LM).
+//! - [`geometry`]: error bound, sensitivity, GDOP and the Cramer-Rao bound of a layout.
+//! - [`filter`]: the EKF models, CSS scale correction, ETOA and the innovation gate.
+//! - [`tracker`]: the per-tag state machine from frames to estimates.
+//! - [`config`]: the facility file's types and validation.
+//! - [`sim`]: seeded scenarios with ground truth.
+
+pub mod config;
+pub mod filter;
+pub mod geometry;
+pub mod ranging;
+pub mod sim;
+pub mod solve;
+pub mod tracker;
+
+pub use nalgebra::{Vector2, Vector3};
+
+/// How many coordinates of the tag are estimated.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Dims {
+    /// x and y; the tag is at a known height `z`, metres.
+    Two {
+        /// The tag's fixed height in the facility frame, metres.
+        tag_height_m: f64,
+    },
+    /// x, y and z.
+    Three,
+}
+
+impl Dims {
+    /// Number of estimated coordinates (2 or 3).
+    #[must_use]
+    pub fn count(self) -> usize {
+        match self {
+            Dims::Two { .. } => 2,
+            Dims::Three => 3,
+        }
+    }
+}

@@ -1,0 +1,14 @@
+//! belfry-proto: the wire format shared by every Belfry binary.
+//!
+//! This crate owns the *shape* of the data that crosses process boundaries: validated ids
+//! ([`ids`]), timestamps ([`time`]) and measurement frames with their fixed JSON form
+//! ([`frame`]). It has no I/O beyond reading lines from a caller-supplied reader, no async
+//! runtime and no linear algebra, so every binary (server, gateway, client) can depend on it
+//! without pulling in the others' stacks.
+
+pub mod frame;
+pub mod ids;
+pub mod time;
+
+pub use frame::{Body, Frame, FrameError, Odometry};
+pub use ids::{AnchorId, GatewayId, IdError, TagId};

@@ -1,0 +1,23 @@
+//! Offline tools of `belfryd`: `solve`, `plan`, `replay`, `simulate`. Each reads files and
+//! standard input, runs the same `belfry-core` code the server runs, and writes plain text.
+
+use std::path::Path;
+
+use anyhow::Context;
+use belfry_core::config::Facility;
+
+pub mod plan;
+pub mod replay;
+pub mod simulate;
+pub mod solve;
+
+/// Reads and validates a facility (or scenario) file.
+///
+/// # Errors
+/// The file cannot be read, or it is not a valid facility file; the message names the file
+/// and the key.
+pub fn load_facility(path: &Path) -> anyhow::Result<Facility> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read {}", path.display()))?;
+    Facility::from_toml(&text).with_context(|| format!("invalid facility file {}", path.display()))
+}

@@ -1,0 +1,7 @@
+//! End-to-end tests over the real binaries: one test binary (faster to build on two cores),
+//! one module per tool or subsystem.
+
+mod common;
+mod replay;
+mod simulate;
+mod solve_plan;
