@@ -1,1 +1,136 @@
-fn main() {}
+//! Criterion benchmarks of the filter and the tracker (`cargo bench -p belfry-core --bench core`).
+//! Results and the machine they ran on: `docs/performance.md`.
+
+use std::hint::black_box;
+use std::sync::Arc;
+
+use belfry_core::Vector3;
+use belfry_core::config::{Facility, NlosMethod};
+use belfry_core::filter::{Ekf, EpochInput, EpochRange, FilterParams, RangeOutcome};
+use belfry_core::tracker::{Layout, TrackerSet};
+use belfry_proto::Frame;
+use criterion::{Criterion, criterion_group, criterion_main};
+
+fn params(nlos: NlosMethod, gate: Option<f64>) -> FilterParams {
+    FilterParams {
+        process_noise: 0.01,
+        nlos,
+        window_factor: 4.0,
+        max_speed_mps: 0.5,
+        noise_margin_m: None,
+        replaced_variance_factor: 4.0,
+        gate_threshold: gate,
+    }
+}
+
+fn epoch_2d(c: &mut Criterion) {
+    let anchors = [
+        Vector3::new(0.0, 0.0, 0.0),
+        Vector3::new(9.0, 0.0, 0.0),
+        Vector3::new(9.0, 9.0, 0.0),
+        Vector3::new(0.0, 9.0, 0.0),
+    ];
+    let truth = Vector3::new(3.0, 4.0, 0.0);
+    let ranges: Vec<EpochRange> = anchors
+        .iter()
+        .map(|a| EpochRange {
+            anchor: *a,
+            range_m: (truth - a).norm() * 1.18,
+            variance_m2: 0.85,
+            scale_corrected: true,
+            previous: Some(((truth - a).norm(), -0.1)),
+        })
+        .collect();
+    let input = EpochInput {
+        t: 0.0,
+        dt_s: Some(0.1),
+        odometry_m: Vector3::new(0.01, 0.0, 0.0),
+        odometry_speed_mps: Some(0.1),
+    };
+    let mut out = [RangeOutcome::default(); 4];
+    let mut g = c.benchmark_group("epoch_2d_4_ranges");
+    for (name, p) in [
+        ("plain", params(NlosMethod::None, None)),
+        ("scale_etoa_gate", params(NlosMethod::Etoa, Some(9.0))),
+    ] {
+        let base = Ekf::<2>::new(2, 0.0, Vector3::new(3.1, 3.9, 0.0), 0.5);
+        g.bench_function(name, |b| {
+            b.iter(|| {
+                let mut ekf = base.clone();
+                black_box(ekf.epoch(&p, black_box(&input), black_box(&ranges), &mut out));
+                black_box(ekf.x)
+            });
+        });
+    }
+    g.finish();
+}
+
+fn tracker_frames(c: &mut Criterion) {
+    let facility = Facility::from_toml(
+        r#"
+[[anchors]]
+id = "A1"
+position = [0.0, 0.0, 0.0]
+ranging = "css"
+[[anchors]]
+id = "A2"
+position = [9.0, 0.0, 0.0]
+ranging = "css"
+[[anchors]]
+id = "A3"
+position = [9.0, 9.0, 0.0]
+ranging = "css"
+[[anchors]]
+id = "A4"
+position = [0.0, 9.0, 0.0]
+ranging = "css"
+[tracking]
+initial_position = [4.5, 4.5]
+"#,
+    )
+    .expect("facility");
+    let layout = Arc::new(Layout::new(&facility));
+    let lines: Vec<String> = (0..1000)
+        .flat_map(|i| {
+            let t = 1.7e9 + f64::from(i) * 0.1;
+            let p = Vector3::new(4.5 + (f64::from(i) * 0.01).sin(), 4.5, 0.0);
+            facility
+                .anchors
+                .iter()
+                .map(move |a| {
+                    format!(
+                        r#"{{"type":"range","t":{t},"tag":"T1","anchor":"{}","distance_m":{}}}"#,
+                        a.id,
+                        (p - a.position()).norm()
+                    )
+                })
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    let mut g = c.benchmark_group("tracker");
+    g.throughput(criterion::Throughput::Elements(lines.len() as u64));
+    g.bench_function("parse_and_track_4000_frames", |b| {
+        b.iter(|| {
+            let mut set = TrackerSet::new(Arc::clone(&layout));
+            let mut out = Vec::new();
+            for l in &lines {
+                let f = Frame::from_json(l).expect("frame");
+                set.push(f, &mut out);
+                out.clear();
+            }
+            set.flush(&mut out);
+            black_box(out.len())
+        });
+    });
+    g.bench_function("parse_only_4000_frames", |b| {
+        b.iter(|| {
+            for l in &lines {
+                black_box(Frame::from_json(l).expect("frame"));
+            }
+        });
+    });
+    g.finish();
+}
+
+criterion_group!(benches, epoch_2d, tracker_frames);
+criterion_main!(benches);

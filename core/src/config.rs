@@ -15,7 +15,7 @@ use crate::sim::SimulationSpec;
 use crate::{Dims, Vector3};
 
 /// Ranging technology of an anchor.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Ranging {
     /// Ultrasonic time of arrival (RF pulse as time zero).

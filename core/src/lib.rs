@@ -12,7 +12,9 @@
 //! - [`tracker`]: the per-tag state machine from frames to estimates.
 //! - [`config`]: the facility file's types and validation.
 //! - [`sim`]: seeded scenarios with ground truth.
+//! - [`accuracy`]: errors against ground truth.
 
+pub mod accuracy;
 pub mod config;
 pub mod filter;
 pub mod geometry;

@@ -1,1 +1,1010 @@
-//! placeholder
+//! The per-tag tracking state machine: frames in, estimates out.
+//!
+//! A [`Tracker`] owns everything about one tag between frames: the reorder buffer, the open
+//! epoch, the odometry accumulated since the last epoch, the ETOA memory of each anchor's last
+//! used range, the filter and the tag's status. It is deterministic and clock-free: time is
+//! the frames' `t`, plus an explicit [`Tracker::advance_to`] the server calls from its own
+//! wall-clock timer so that the last epoch of a tag that falls silent is still processed.
+//! The same code runs in `belfryd replay`, the server and the tests.
+//!
+//! **Order.** Frames are buffered and released in `t` order once the newest `t` seen is
+//! `reorder_window_s` past them; a frame older than the last one released is late: dropped
+//! and counted. **Epochs.** Released ranges within `epoch_window_s` of the first range of the
+//! open epoch join it (a repeated anchor replaces its earlier range); the first released frame
+//! beyond the window closes it. Odometry up to the epoch's `t` enters its prediction.
+//! **Status.** `ok` when the epoch used a measured range; `dead_reckoning` when it used none
+//! (all replaced or gated) but one was used within `nlos.degraded_after_s`; `degraded`
+//! after that, and `lost` after `lost_after_s`. A degraded tag is re-acquired from a snapshot
+//! fix of its raw ranges as soon as they agree with each other again.
+
+use std::collections::{HashMap, VecDeque};
+use std::sync::Arc;
+
+use belfry_proto::{AnchorId, Body, Frame, Odometry, TagId};
+use serde::{Deserialize, Serialize};
+
+use crate::config::{AnchorConfig, Facility, Init, Model, TrackingConfig};
+use crate::filter::{Ekf, EpochInput, EpochRange, EpochSummary, Fate, FilterParams, RangeOutcome};
+use crate::ranging;
+use crate::solve::{self, Side};
+use crate::{Dims, Vector3};
+
+/// Most ranges one epoch holds; more anchors than this in one epoch are counted and ignored.
+pub const MAX_EPOCH_RANGES: usize = 32;
+
+/// The compiled facility a tracker works against: anchors by id and the tracking settings.
+/// Shared by all trackers behind an `Arc`; replaced as a whole when the anchors change.
+#[derive(Debug, Clone)]
+pub struct Layout {
+    /// `[tracking]`.
+    pub tracking: TrackingConfig,
+    /// The filter parameters derived from it.
+    pub params: FilterParams,
+    anchors: Vec<AnchorEntry>,
+    by_id: HashMap<AnchorId, usize>,
+    max_range_variance_m2: f64,
+}
+
+#[derive(Debug, Clone)]
+struct AnchorEntry {
+    config: AnchorConfig,
+    position: Vector3<f64>,
+    variance_m2: f64,
+    scale_corrected: bool,
+}
+
+impl Layout {
+    /// Compiles a (validated) facility.
+    #[must_use]
+    pub fn new(facility: &Facility) -> Self {
+        let t = &facility.tracking;
+        let anchors: Vec<AnchorEntry> = facility
+            .anchors
+            .iter()
+            .map(|a| AnchorEntry {
+                position: a.position(),
+                variance_m2: a.range_variance_m2(t),
+                scale_corrected: a.scale_corrected(t),
+                config: a.clone(),
+            })
+            .collect();
+        let by_id = anchors
+            .iter()
+            .enumerate()
+            .map(|(i, a)| (a.config.id.clone(), i))
+            .collect();
+        let max_range_variance_m2 = anchors
+            .iter()
+            .map(|a| a.variance_m2)
+            .fold(t.range_variance, f64::max);
+        Self {
+            tracking: t.clone(),
+            params: FilterParams::from_config(t),
+            anchors,
+            by_id,
+            max_range_variance_m2,
+        }
+    }
+
+    /// The index of an anchor id.
+    #[must_use]
+    pub fn anchor_index(&self, id: &str) -> Option<usize> {
+        self.by_id.get(id).copied()
+    }
+
+    /// Number of anchors.
+    #[must_use]
+    pub fn anchor_count(&self) -> usize {
+        self.anchors.len()
+    }
+
+    /// The configuration of anchor `i`.
+    #[must_use]
+    pub fn anchor(&self, i: usize) -> &AnchorConfig {
+        &self.anchors[i].config
+    }
+}
+
+/// A tag's tracking status.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Status {
+    /// The estimate used at least one measured range.
+    Ok,
+    /// No measured range was usable this epoch; the estimate coasts on odometry/prediction.
+    DeadReckoning,
+    /// No measured range was usable for `nlos.degraded_after_s`.
+    Degraded,
+    /// No measured range was usable for `lost_after_s`.
+    Lost,
+}
+
+/// One range of an estimate and what became of it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RangeReport {
+    /// The anchor.
+    pub anchor: AnchorId,
+    /// The measured range, metres.
+    pub measured_m: f64,
+    /// The value that entered the filter (scale-corrected or replaced), metres.
+    pub used_m: f64,
+    /// Used, replaced as NLOS, or refused by the gate.
+    pub fate: Fate,
+}
+
+/// One position estimate of one tag.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Estimate {
+    /// The tag.
+    pub tag: TagId,
+    /// The epoch's time, Unix seconds.
+    pub t: f64,
+    /// Position, metres (z = the configured tag height in 2-D).
+    pub x: f64,
+    /// Position, metres.
+    pub y: f64,
+    /// Position, metres.
+    pub z: f64,
+    /// Position covariance, upper triangle `[xx, xy, xz, yy, yz, zz]`, m^2.
+    pub cov: [f64; 6],
+    /// Velocity (constant-velocity model), m/s.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub velocity: Option<[f64; 3]>,
+    /// Tracking status.
+    pub status: Status,
+    /// The CSS scale factor applied this epoch.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scale_factor: Option<f64>,
+    /// Whether this estimate is a (re-)acquisition from a snapshot fix.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub snapshot: bool,
+    /// The epoch's ranges.
+    pub ranges: Vec<RangeReport>,
+}
+
+impl Estimate {
+    /// The position as a vector.
+    #[must_use]
+    pub fn position(&self) -> Vector3<f64> {
+        Vector3::new(self.x, self.y, self.z)
+    }
+}
+
+/// Counters of what a tracker did with its input.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct TrackerStats {
+    /// Frames accepted into the reorder buffer.
+    pub frames: u64,
+    /// Frames older than the last released one.
+    pub late: u64,
+    /// Ranging frames for an anchor not in the layout.
+    pub unknown_anchor: u64,
+    /// Ranging frames whose timings give no range (or do not fit the anchor's technology).
+    pub bad_range: u64,
+    /// Ranges beyond [`MAX_EPOCH_RANGES`] in one epoch.
+    pub overflow: u64,
+    /// Epochs processed into an estimate.
+    pub epochs: u64,
+    /// Epochs that could not start a track (snapshot init without a solvable epoch).
+    pub unsolved: u64,
+    /// Re-acquisitions from a snapshot fix.
+    pub reacquired: u64,
+    /// Ranges replaced by ETOA.
+    pub replaced: u64,
+    /// Ranges refused by the gate.
+    pub gated: u64,
+}
+
+impl TrackerStats {
+    fn add(&mut self, o: &TrackerStats) {
+        self.frames += o.frames;
+        self.late += o.late;
+        self.unknown_anchor += o.unknown_anchor;
+        self.bad_range += o.bad_range;
+        self.overflow += o.overflow;
+        self.epochs += o.epochs;
+        self.unsolved += o.unsolved;
+        self.reacquired += o.reacquired;
+        self.replaced += o.replaced;
+        self.gated += o.gated;
+    }
+}
+
+/// The filter in one of its four shapes.
+#[derive(Debug, Clone)]
+enum AnyEkf {
+    P2(Ekf<2>),
+    P3(Ekf<3>),
+    Cv2(Ekf<4>),
+    Cv3(Ekf<6>),
+}
+
+macro_rules! with_ekf {
+    ($e:expr, $f:ident => $body:expr) => {
+        match $e {
+            AnyEkf::P2($f) => $body,
+            AnyEkf::P3($f) => $body,
+            AnyEkf::Cv2($f) => $body,
+            AnyEkf::Cv3($f) => $body,
+        }
+    };
+}
+
+impl AnyEkf {
+    fn new(t: &TrackingConfig, position: Vector3<f64>, variance: f64) -> Self {
+        let h = t.tag_height_m;
+        match (t.model, t.dims()) {
+            (Model::Position, Dims::Two { .. }) => Self::P2(Ekf::new(2, h, position, variance)),
+            (Model::Position, Dims::Three) => Self::P3(Ekf::new(3, h, position, variance)),
+            (Model::ConstantVelocity, Dims::Two { .. }) => {
+                Self::Cv2(Ekf::new(2, h, position, variance))
+            }
+            (Model::ConstantVelocity, Dims::Three) => {
+                Self::Cv3(Ekf::new(3, h, position, variance))
+            }
+        }
+    }
+}
+
+/// The epoch being collected.
+#[derive(Debug, Clone)]
+struct OpenEpoch {
+    t0: f64,
+    /// (anchor index, measured range).
+    ranges: Vec<(usize, f64)>,
+}
+
+/// Odometry accumulated for one prediction.
+#[derive(Debug, Clone, Copy, Default)]
+struct OdoAccum {
+    displacement_m: Vector3<f64>,
+    /// Largest speed seen over the interval.
+    speed_mps: Option<f64>,
+}
+
+impl OdoAccum {
+    fn add(&mut self, d: Vector3<f64>, speed: Option<f64>) {
+        self.displacement_m += d;
+        if let Some(s) = speed {
+            self.speed_mps = Some(self.speed_mps.map_or(s, |m| m.max(s)));
+        }
+    }
+}
+
+/// The tracker of one tag.
+#[derive(Debug, Clone)]
+pub struct Tracker {
+    tag: TagId,
+    layout: Arc<Layout>,
+    filter: Option<AnyEkf>,
+    buffer: VecDeque<Frame>,
+    max_t_seen: f64,
+    released_t: f64,
+    open: Option<OpenEpoch>,
+    odo_current: OdoAccum,
+    odo_next: OdoAccum,
+    last_odom_t: Option<f64>,
+    last_epoch_t: Option<f64>,
+    /// Per anchor index: the range last used and its time (ETOA memory).
+    previous: Vec<Option<(f64, f64)>>,
+    last_measured_t: Option<f64>,
+    status: Status,
+    stats: TrackerStats,
+    // Scratch buffers, kept to avoid allocating per epoch.
+    scratch_ranges: Vec<EpochRange>,
+    scratch_out: Vec<RangeOutcome>,
+}
+
+impl Tracker {
+    /// A tracker for `tag` against `layout`.
+    #[must_use]
+    pub fn new(tag: TagId, layout: Arc<Layout>) -> Self {
+        let n = layout.anchor_count();
+        Self {
+            tag,
+            layout,
+            filter: None,
+            buffer: VecDeque::new(),
+            max_t_seen: f64::NEG_INFINITY,
+            released_t: f64::NEG_INFINITY,
+            open: None,
+            odo_current: OdoAccum::default(),
+            odo_next: OdoAccum::default(),
+            last_odom_t: None,
+            last_epoch_t: None,
+            previous: vec![None; n],
+            last_measured_t: None,
+            status: Status::Ok,
+            stats: TrackerStats::default(),
+            scratch_ranges: Vec::with_capacity(8),
+            scratch_out: Vec::with_capacity(8),
+        }
+    }
+
+    /// The tag.
+    #[must_use]
+    pub fn tag(&self) -> &TagId {
+        &self.tag
+    }
+
+    /// What this tracker has counted.
+    #[must_use]
+    pub fn stats(&self) -> &TrackerStats {
+        &self.stats
+    }
+
+    /// The status of the last estimate.
+    #[must_use]
+    pub fn status(&self) -> Status {
+        self.status
+    }
+
+    /// Switches to a new layout (anchors changed); ETOA memory follows the anchors by id and
+    /// an open epoch is re-mapped, dropping ranges of removed anchors.
+    pub fn set_layout(&mut self, layout: Arc<Layout>) {
+        let old = std::mem::replace(&mut self.layout, layout);
+        let mut previous = vec![None; self.layout.anchor_count()];
+        for (i, p) in self.previous.iter().enumerate() {
+            if let Some(j) = self.layout.anchor_index(old.anchor(i).id.as_str()) {
+                // A moved anchor's old range says nothing about the new geometry.
+                if self.layout.anchors[j].position == old.anchors[i].position {
+                    previous[j] = *p;
+                }
+            }
+        }
+        self.previous = previous;
+        if let Some(open) = &mut self.open {
+            open.ranges = open
+                .ranges
+                .iter()
+                .filter_map(|&(i, r)| {
+                    self.layout
+                        .anchor_index(old.anchor(i).id.as_str())
+                        .map(|j| (j, r))
+                })
+                .collect();
+        }
+    }
+
+    /// Takes one frame of this tag; estimates of the epochs it closes are appended to `out`.
+    pub fn push(&mut self, frame: Frame, out: &mut Vec<Estimate>) {
+        if !(frame.t >= self.released_t) {
+            self.stats.late += 1;
+            return;
+        }
+        self.stats.frames += 1;
+        if frame.t > self.max_t_seen {
+            self.max_t_seen = frame.t;
+        }
+        // Insert in t order; frames nearly always arrive in order, so search from the back.
+        let pos = self
+            .buffer
+            .iter()
+            .rposition(|f| f.t <= frame.t)
+            .map_or(0, |p| p + 1);
+        self.buffer.insert(pos, frame);
+        self.release(self.max_t_seen - self.layout.tracking.reorder_window_s, out);
+    }
+
+    /// Declares that time `t` has come (from the server's clock, on the frames' time base):
+    /// releases buffered frames and closes an open epoch whose windows have passed.
+    pub fn advance_to(&mut self, t: f64, out: &mut Vec<Estimate>) {
+        let watermark = t - self.layout.tracking.reorder_window_s;
+        self.release(watermark, out);
+        if let Some(open) = &self.open {
+            if watermark > open.t0 + self.layout.tracking.epoch_window_s {
+                self.close_epoch(out);
+            }
+        }
+    }
+
+    /// Releases everything buffered and closes the open epoch (end of input).
+    pub fn flush(&mut self, out: &mut Vec<Estimate>) {
+        self.release(f64::INFINITY, out);
+        if self.open.is_some() {
+            self.close_epoch(out);
+        }
+    }
+
+    fn release(&mut self, watermark: f64, out: &mut Vec<Estimate>) {
+        while self.buffer.front().is_some_and(|f| f.t <= watermark) {
+            if let Some(f) = self.buffer.pop_front() {
+                self.released_t = f.t;
+                self.handle(f, out);
+            }
+        }
+    }
+
+    fn handle(&mut self, frame: Frame, out: &mut Vec<Estimate>) {
+        let window = self.layout.tracking.epoch_window_s;
+        if let Some(open) = &self.open {
+            if frame.t > open.t0 + window {
+                self.close_epoch(out);
+            }
+        }
+        match &frame.body {
+            Body::Odom(odo) => {
+                let (d, speed) = self.odometry(frame.t, odo);
+                match &self.open {
+                    Some(open) if frame.t > open.t0 => self.odo_next.add(d, speed),
+                    _ => self.odo_current.add(d, speed),
+                }
+            }
+            body => {
+                let Some(anchor) = frame.anchor() else { return };
+                let Some(idx) = self.layout.anchor_index(anchor.as_str()) else {
+                    self.stats.unknown_anchor += 1;
+                    return;
+                };
+                let range_m = match ranging::range_m(body, &self.layout.anchors[idx].config) {
+                    Ok(r) if r.is_finite() => r,
+                    _ => {
+                        self.stats.bad_range += 1;
+                        return;
+                    }
+                };
+                let open = self.open.get_or_insert_with(|| OpenEpoch {
+                    t0: frame.t,
+                    ranges: Vec::with_capacity(8),
+                });
+                if let Some(slot) = open.ranges.iter_mut().find(|(i, _)| *i == idx) {
+                    slot.1 = range_m;
+                } else if open.ranges.len() < MAX_EPOCH_RANGES {
+                    open.ranges.push((idx, range_m));
+                } else {
+                    self.stats.overflow += 1;
+                }
+            }
+        }
+    }
+
+    /// Displacement and speed of one odometry frame.
+    fn odometry(&mut self, t: f64, odo: &Odometry) -> (Vector3<f64>, Option<f64>) {
+        let dt = self.last_odom_t.map(|p| t - p).filter(|dt| *dt > 0.0);
+        self.last_odom_t = Some(t);
+        match *odo {
+            Odometry::Displacement { dx_m, dy_m, dz_m } => {
+                let d = Vector3::new(dx_m, dy_m, dz_m.unwrap_or(0.0));
+                (d, dt.map(|dt| d.norm() / dt))
+            }
+            Odometry::Velocity {
+                speed_mps,
+                heading_rad,
+            } => {
+                // The first velocity frame only starts the clock: there is no interval yet.
+                let dist = speed_mps * dt.unwrap_or(0.0);
+                let d = Vector3::new(dist * heading_rad.cos(), dist * heading_rad.sin(), 0.0);
+                (d, Some(speed_mps.abs()))
+            }
+        }
+    }
+
+    fn close_epoch(&mut self, out: &mut Vec<Estimate>) {
+        let Some(open) = self.open.take() else { return };
+        let odo = std::mem::take(&mut self.odo_current);
+        self.odo_current = std::mem::take(&mut self.odo_next);
+        let layout = Arc::clone(&self.layout);
+        let t = &layout.tracking;
+
+        if self.filter.is_none() {
+            match t.init {
+                Init::Fixed => {
+                    self.filter = Some(AnyEkf::new(t, t.initial_position(), t.initial_variance));
+                    // First epoch: update the initial state directly, no prediction.
+                    self.run_filter_epoch(&layout, &open, None, OdoAccum::default(), out);
+                }
+                Init::Snapshot => {
+                    if !self.snapshot_fix(&layout, &open, out) {
+                        self.stats.unsolved += 1;
+                    }
+                }
+            }
+            return;
+        }
+
+        let degraded = self
+            .last_measured_t
+            .is_some_and(|m| open.t0 - m >= t.nlos.degraded_after_s);
+        if degraded && self.snapshot_fix(&layout, &open, out) {
+            self.stats.reacquired += 1;
+            return;
+        }
+        let dt = self.last_epoch_t.map(|p| (open.t0 - p).max(0.0));
+        self.run_filter_epoch(&layout, &open, dt, odo, out);
+    }
+
+    /// Starts or restarts the track from a snapshot solve of the epoch's raw ranges; `false`
+    /// when they are too few or do not agree (residual beyond 3 sigma).
+    fn snapshot_fix(&mut self, layout: &Layout, open: &OpenEpoch, out: &mut Vec<Estimate>) -> bool {
+        let t = &layout.tracking;
+        let dims = t.dims();
+        if open.ranges.len() <= dims.count() {
+            return false;
+        }
+        let anchors: Vec<Vector3<f64>> = open
+            .ranges
+            .iter()
+            .map(|&(i, _)| layout.anchors[i].position)
+            .collect();
+        let ranges: Vec<f64> = open.ranges.iter().map(|&(_, r)| r).collect();
+        let weights: Vec<f64> = open
+            .ranges
+            .iter()
+            .map(|&(i, _)| 1.0 / layout.anchors[i].variance_m2)
+            .collect();
+        let Ok(fit) = solve::snapshot(&anchors, &ranges, Some(&weights), dims, Side::Below) else {
+            return false;
+        };
+        let sigma = open
+            .ranges
+            .iter()
+            .map(|&(i, _)| layout.anchors[i].variance_m2.sqrt())
+            .fold(0.0, f64::max);
+        if !fit.converged || fit.rms_residual_m > 3.0 * sigma + 1e-3 {
+            return false;
+        }
+        let p = fit.position;
+        // Start with the initial variance, but never tighter than the ranges' own noise.
+        let variance = t.initial_variance.max(layout.max_range_variance_m2);
+        self.filter = Some(AnyEkf::new(t, p, variance));
+        for prev in &mut self.previous {
+            *prev = None;
+        }
+        let mut reports = Vec::with_capacity(open.ranges.len());
+        for &(i, r) in &open.ranges {
+            self.previous[i] = Some((r, open.t0));
+            reports.push(RangeReport {
+                anchor: layout.anchors[i].config.id.clone(),
+                measured_m: r,
+                used_m: r,
+                fate: Fate::Used,
+            });
+        }
+        self.last_measured_t = Some(open.t0);
+        self.last_epoch_t = Some(open.t0);
+        self.status = Status::Ok;
+        self.stats.epochs += 1;
+        let mut est = self.estimate(open.t0, None, reports);
+        est.snapshot = true;
+        out.push(est);
+        true
+    }
+
+    fn run_filter_epoch(
+        &mut self,
+        layout: &Layout,
+        open: &OpenEpoch,
+        dt_s: Option<f64>,
+        odo: OdoAccum,
+        out: &mut Vec<Estimate>,
+    ) {
+        let mut ranges = std::mem::take(&mut self.scratch_ranges);
+        let mut outcomes = std::mem::take(&mut self.scratch_out);
+        ranges.clear();
+        for &(i, r) in &open.ranges {
+            let a = &layout.anchors[i];
+            ranges.push(EpochRange {
+                anchor: a.position,
+                range_m: r,
+                variance_m2: a.variance_m2,
+                scale_corrected: a.scale_corrected,
+                previous: self.previous[i],
+            });
+        }
+        outcomes.clear();
+        outcomes.resize(ranges.len(), RangeOutcome::default());
+        let input = EpochInput {
+            t: open.t0,
+            dt_s,
+            odometry_m: odo.displacement_m,
+            odometry_speed_mps: odo.speed_mps,
+        };
+        let summary: EpochSummary = match self.filter.as_mut() {
+            Some(f) => with_ekf!(f, ekf => ekf.epoch(&layout.params, &input, &ranges, &mut outcomes)),
+            None => return,
+        };
+        let mut reports = Vec::with_capacity(ranges.len());
+        for (&(i, r), o) in open.ranges.iter().zip(&outcomes) {
+            if o.fate != Fate::Gated {
+                self.previous[i] = Some((o.used_m, open.t0));
+            }
+            reports.push(RangeReport {
+                anchor: layout.anchors[i].config.id.clone(),
+                measured_m: r,
+                used_m: o.used_m,
+                fate: o.fate,
+            });
+        }
+        self.stats.epochs += 1;
+        self.stats.replaced += summary.replaced as u64;
+        self.stats.gated += summary.gated as u64;
+        if summary.used > 0 {
+            self.last_measured_t = Some(open.t0);
+        }
+        let t = &layout.tracking;
+        let since = self.last_measured_t.map_or(f64::INFINITY, |m| open.t0 - m);
+        self.status = if summary.used > 0 {
+            Status::Ok
+        } else if since < t.nlos.degraded_after_s {
+            Status::DeadReckoning
+        } else if since < t.lost_after_s {
+            Status::Degraded
+        } else {
+            Status::Lost
+        };
+        self.last_epoch_t = Some(open.t0);
+        out.push(self.estimate(open.t0, summary.scale_factor, reports));
+        self.scratch_ranges = ranges;
+        self.scratch_out = outcomes;
+    }
+
+    fn estimate(&self, t: f64, scale_factor: Option<f64>, ranges: Vec<RangeReport>) -> Estimate {
+        let (p, c, v) = match &self.filter {
+            Some(f) => with_ekf!(f, ekf => (ekf.position(), ekf.position_covariance(), ekf.velocity())),
+            None => (Vector3::zeros(), nalgebra::Matrix3::zeros(), None),
+        };
+        Estimate {
+            tag: self.tag.clone(),
+            t,
+            x: p.x,
+            y: p.y,
+            z: p.z,
+            cov: [c[(0, 0)], c[(0, 1)], c[(0, 2)], c[(1, 1)], c[(1, 2)], c[(2, 2)]],
+            velocity: v.map(|v| [v.x, v.y, v.z]),
+            status: self.status,
+            scale_factor,
+            snapshot: false,
+            ranges,
+        }
+    }
+}
+
+/// Trackers of many tags against one layout: what `belfryd replay` and each server pipeline
+/// worker own.
+#[derive(Debug)]
+pub struct TrackerSet {
+    layout: Arc<Layout>,
+    trackers: HashMap<TagId, Tracker>,
+}
+
+impl TrackerSet {
+    /// An empty set against `layout`.
+    #[must_use]
+    pub fn new(layout: Arc<Layout>) -> Self {
+        Self {
+            layout,
+            trackers: HashMap::new(),
+        }
+    }
+
+    /// Routes a frame to its tag's tracker (creating it on first sight).
+    pub fn push(&mut self, frame: Frame, out: &mut Vec<Estimate>) {
+        if let Some(tr) = self.trackers.get_mut(frame.tag.as_str()) {
+            tr.push(frame, out);
+        } else {
+            let tag = frame.tag.clone();
+            let mut tr = Tracker::new(tag.clone(), Arc::clone(&self.layout));
+            tr.push(frame, out);
+            self.trackers.insert(tag, tr);
+        }
+    }
+
+    /// [`Tracker::advance_to`] for every tag.
+    pub fn advance_to(&mut self, t: f64, out: &mut Vec<Estimate>) {
+        for tr in self.trackers.values_mut() {
+            tr.advance_to(t, out);
+        }
+    }
+
+    /// [`Tracker::flush`] for every tag, in tag order (deterministic output).
+    pub fn flush(&mut self, out: &mut Vec<Estimate>) {
+        let mut tags: Vec<&TagId> = self.trackers.keys().collect();
+        tags.sort();
+        let tags: Vec<TagId> = tags.into_iter().cloned().collect();
+        for tag in tags {
+            if let Some(tr) = self.trackers.get_mut(&tag) {
+                tr.flush(out);
+            }
+        }
+    }
+
+    /// Replaces the layout of every tracker.
+    pub fn set_layout(&mut self, layout: Arc<Layout>) {
+        for tr in self.trackers.values_mut() {
+            tr.set_layout(Arc::clone(&layout));
+        }
+        self.layout = layout;
+    }
+
+    /// The trackers.
+    pub fn trackers(&self) -> impl Iterator<Item = &Tracker> {
+        self.trackers.values()
+    }
+
+    /// The sum of every tracker's counters.
+    #[must_use]
+    pub fn stats(&self) -> TrackerStats {
+        let mut s = TrackerStats::default();
+        for tr in self.trackers.values() {
+            s.add(&tr.stats);
+        }
+        s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use approx::assert_relative_eq;
+    use belfry_proto::AnchorId;
+
+    const T0: f64 = 1_767_225_600.0;
+
+    fn facility(extra: &str) -> Facility {
+        let text = format!(
+            r#"
+[[anchors]]
+id = "A1"
+position = [0.0, 0.0, 0.0]
+ranging = "css"
+[[anchors]]
+id = "A2"
+position = [9.0, 0.0, 0.0]
+ranging = "css"
+[[anchors]]
+id = "A3"
+position = [9.0, 9.0, 0.0]
+ranging = "css"
+[[anchors]]
+id = "A4"
+position = [0.0, 9.0, 0.0]
+ranging = "css"
+{extra}
+"#
+        );
+        Facility::from_toml(&text).unwrap()
+    }
+
+    fn tracker(f: &Facility) -> Tracker {
+        Tracker::new(TagId::new("T1").unwrap(), Arc::new(Layout::new(f)))
+    }
+
+    fn range(t: f64, anchor: &str, d: f64) -> Frame {
+        Frame {
+            t,
+            tag: TagId::new("T1").unwrap(),
+            gateway: None,
+            body: Body::Range {
+                anchor: AnchorId::new(anchor).unwrap(),
+                distance_m: d,
+            },
+        }
+    }
+
+    fn odom(t: f64, dx: f64, dy: f64) -> Frame {
+        Frame {
+            t,
+            tag: TagId::new("T1").unwrap(),
+            gateway: None,
+            body: Body::Odom(Odometry::Displacement {
+                dx_m: dx,
+                dy_m: dy,
+                dz_m: None,
+            }),
+        }
+    }
+
+    fn epoch_frames(t: f64, ranges: &[f64]) -> Vec<Frame> {
+        ["A1", "A2", "A3", "A4"]
+            .iter()
+            .zip(ranges)
+            .enumerate()
+            .map(|(i, (a, d))| range(t + 0.001 * i as f64, a, *d))
+            .collect()
+    }
+
+    fn run(tr: &mut Tracker, frames: Vec<Frame>) -> Vec<Estimate> {
+        let mut out = Vec::new();
+        for f in frames {
+            tr.push(f, &mut out);
+        }
+        tr.flush(&mut out);
+        out
+    }
+
+    /// The tracker's epochs, dt and odometry bookkeeping against the independent Python
+    /// reference of the filter (`tests/fixtures/ekf_steps.json`, its first three steps: the
+    /// first a direct update of the fixed initial state, then predictions with odometry).
+    #[test]
+    fn follows_the_python_reference_through_frames() {
+        let fx: serde_json::Value =
+            serde_json::from_str(include_str!("../tests/fixtures/ekf_steps.json")).unwrap();
+        let f = facility(
+            "[tracking]\ninitial_position = [1.0, 1.0]\ninitial_variance = 1.0\nprocess_noise = 0.01\nrange_variance = 0.8547\n[tracking.nlos]\nmethod = \"none\"",
+        );
+        let mut tr = tracker(&f);
+        let mut frames = Vec::new();
+        let mut t = T0;
+        let steps = fx["steps"].as_array().unwrap();
+        for step in &steps[..3] {
+            if let Some(dt) = step["dt"].as_f64() {
+                // The odometry arrives in two halves within the interval.
+                let (dx, dy) = (step["odometry"][0].as_f64().unwrap(), step["odometry"][1].as_f64().unwrap());
+                frames.push(odom(t + dt * 0.3, dx * 0.5, dy * 0.5));
+                frames.push(odom(t + dt * 0.6, dx * 0.5, dy * 0.5));
+                t += dt;
+            }
+            let ys: Vec<f64> = step["ranges"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+            frames.extend(epoch_frames(t, &ys));
+        }
+        let out = run(&mut tr, frames);
+        assert_eq!(out.len(), 3);
+        for (est, step) in out.iter().zip(steps) {
+            assert_relative_eq!(est.x, step["x"][0].as_f64().unwrap(), epsilon = 1e-9);
+            assert_relative_eq!(est.y, step["x"][1].as_f64().unwrap(), epsilon = 1e-9);
+            assert_relative_eq!(est.cov[0], step["p"][0][0].as_f64().unwrap(), epsilon = 1e-9);
+            assert_relative_eq!(est.cov[1], step["p"][0][1].as_f64().unwrap(), epsilon = 1e-9);
+            assert_eq!(est.status, Status::Ok);
+            assert_eq!(est.ranges.len(), 4);
+        }
+    }
+
+    fn true_ranges(p: Vector3<f64>) -> Vec<f64> {
+        [[0.0, 0.0], [9.0, 0.0], [9.0, 9.0], [0.0, 9.0]]
+            .iter()
+            .map(|a| (p - Vector3::new(a[0], a[1], 0.0)).norm())
+            .collect()
+    }
+
+    #[test]
+    fn reordering_within_the_window_changes_nothing_and_late_frames_are_dropped() {
+        let f = facility("[tracking]\ninitial_position = [4.0, 4.0]\nreorder_window_s = 0.5");
+        let mut frames = Vec::new();
+        for k in 0..20 {
+            let p = Vector3::new(4.0 + 0.05 * f64::from(k), 4.0, 0.0);
+            frames.extend(epoch_frames(T0 + 0.1 * f64::from(k), &true_ranges(p)));
+        }
+        let in_order = run(&mut tracker(&f), frames.clone());
+        // Swap neighbours a few frames apart (all within 0.5 s).
+        let mut shuffled = frames.clone();
+        for i in (0..shuffled.len() - 5).step_by(7) {
+            shuffled.swap(i, i + 5);
+        }
+        assert_ne!(shuffled, frames);
+        let reordered = run(&mut tracker(&f), shuffled);
+        assert_eq!(in_order, reordered);
+        assert_eq!(in_order.len(), 20);
+
+        // A frame older than what was already released is late.
+        let mut tr = tracker(&f);
+        let mut out = Vec::new();
+        for fr in frames.iter().cloned() {
+            tr.push(fr, &mut out);
+        }
+        tr.push(range(T0, "A1", 5.0), &mut out);
+        assert_eq!(tr.stats().late, 1);
+    }
+
+    #[test]
+    fn epoch_window_groups_ranges() {
+        let f = facility("[tracking]\ninitial_position = [4.5, 4.5]\nepoch_window_s = 0.05\nreorder_window_s = 0.0");
+        let r = true_ranges(Vector3::new(4.5, 4.5, 0.0));
+        // 0.00, 0.03: one epoch; 0.09: a new one (0.09 - 0.03 < 0.05 but 0.09 - 0.00 > 0.05).
+        let frames = vec![
+            range(T0, "A1", r[0]),
+            range(T0 + 0.03, "A2", r[1]),
+            range(T0 + 0.09, "A3", r[2]),
+        ];
+        let out = run(&mut tracker(&f), frames);
+        assert_eq!(out.len(), 2);
+        assert_eq!(out[0].ranges.len(), 2);
+        assert_eq!(out[1].ranges.len(), 1);
+        assert_relative_eq!(out[1].t, T0 + 0.09);
+    }
+
+    #[test]
+    fn bad_input_is_counted_not_fatal() {
+        let f = facility("[tracking]\ninitial_position = [4.5, 4.5]\nreorder_window_s = 0.0");
+        let mut tr = tracker(&f);
+        let mut frames = epoch_frames(T0, &true_ranges(Vector3::new(4.5, 4.5, 0.0)));
+        frames.push(range(T0 + 0.01, "NOPE", 3.0));
+        frames.push(Frame {
+            body: Body::Toa {
+                anchor: AnchorId::new("A1").unwrap(),
+                tof_s: 0.01,
+                temp_c: None,
+            },
+            ..range(T0 + 0.02, "A1", 0.0)
+        });
+        let out = run(&mut tr, frames);
+        assert_eq!(out.len(), 1);
+        assert_eq!(out[0].ranges.len(), 4);
+        assert_eq!(tr.stats().unknown_anchor, 1);
+        assert_eq!(tr.stats().bad_range, 1);
+    }
+
+    #[test]
+    fn advance_to_closes_the_last_epoch_of_a_silent_tag() {
+        let f = facility("[tracking]\ninitial_position = [4.5, 4.5]\nreorder_window_s = 0.2");
+        let mut tr = tracker(&f);
+        let mut out = Vec::new();
+        for fr in epoch_frames(T0, &true_ranges(Vector3::new(4.5, 4.5, 0.0))) {
+            tr.push(fr, &mut out);
+        }
+        assert!(out.is_empty(), "still inside the reorder window");
+        tr.advance_to(T0 + 0.1, &mut out);
+        assert!(out.is_empty(), "reorder window not yet passed");
+        tr.advance_to(T0 + 0.3, &mut out);
+        assert_eq!(out.len(), 1);
+    }
+
+    #[test]
+    fn snapshot_init_starts_at_the_fix() {
+        let f = facility("[tracking]\ninit = \"snapshot\"\nreorder_window_s = 0.0\n[tracking.nlos]\nmethod = \"none\"");
+        let truth = Vector3::new(2.0, 7.0, 0.0);
+        let r = true_ranges(truth);
+        let mut tr = tracker(&f);
+        // Two ranges: not solvable in 2-D; nothing comes out, counted.
+        let mut frames = vec![range(T0, "A1", r[0]), range(T0 + 0.001, "A2", r[1])];
+        frames.extend(epoch_frames(T0 + 0.5, &r));
+        let out = run(&mut tr, frames);
+        assert_eq!(tr.stats().unsolved, 1);
+        assert_eq!(out.len(), 1);
+        assert!(out[0].snapshot);
+        assert!((out[0].position() - truth).norm() < 1e-6);
+    }
+
+    /// ETOA replaces ranges that jump; when every range stays "NLOS" (the tag was carried
+    /// away) the status walks ok -> dead_reckoning -> degraded, and the tag is re-acquired
+    /// from a snapshot fix of its consistent raw ranges.
+    #[test]
+    fn degraded_then_reacquired() {
+        let f = facility(
+            "[tracking]\ninitial_position = [2.0, 2.0]\nreorder_window_s = 0.0\nrange_variance = 0.0001\nscale_correction = false\n[tracking.nlos]\nmethod = \"etoa\"\nmax_speed_mps = 0.5\ndegraded_after_s = 0.95",
+        );
+        let mut tr = tracker(&f);
+        let a = Vector3::new(2.0, 2.0, 0.0);
+        let b = Vector3::new(6.0, 6.0, 0.0);
+        let mut frames = Vec::new();
+        for k in 0..10 {
+            frames.extend(epoch_frames(T0 + 0.1 * f64::from(k), &true_ranges(a)));
+        }
+        for k in 10..40 {
+            frames.extend(epoch_frames(T0 + 0.1 * f64::from(k), &true_ranges(b)));
+        }
+        let out = run(&mut tr, frames);
+        assert_eq!(out[5].status, Status::Ok);
+        assert_eq!(out[10].status, Status::DeadReckoning);
+        assert!(out[10].ranges.iter().all(|r| r.fate == Fate::ReplacedNlos));
+        assert!((out[10].position() - a).norm() < 0.01, "coasts at the old place");
+        // Degraded after 1 s without a measured range: the epoch at 1.9 s re-acquires.
+        let re = out.iter().position(|e| e.snapshot).expect("re-acquired");
+        assert_relative_eq!(out[re].t, T0 + 1.9, epsilon = 1e-9);
+        assert!((out[re].position() - b).norm() < 1e-6);
+        assert_eq!(tr.stats().reacquired, 1);
+        let last = out.last().unwrap();
+        assert_eq!(last.status, Status::Ok);
+        assert!((last.position() - b).norm() < 0.01);
+    }
+
+    #[test]
+    fn layout_change_applies_to_a_running_tracker() {
+        let f = facility("[tracking]\ninitial_position = [4.5, 4.5]\nreorder_window_s = 0.0");
+        let mut tr = tracker(&f);
+        let r = true_ranges(Vector3::new(4.5, 4.5, 0.0));
+        let mut out = Vec::new();
+        for fr in epoch_frames(T0, &r) {
+            tr.push(fr, &mut out);
+        }
+        let mut g = f.clone();
+        g.anchors.retain(|a| a.id.as_str() != "A4");
+        tr.set_layout(Arc::new(Layout::new(&g)));
+        for fr in epoch_frames(T0 + 0.1, &r) {
+            tr.push(fr, &mut out);
+        }
+        tr.flush(&mut out);
+        assert_eq!(out.len(), 2);
+        assert_eq!(out[1].ranges.len(), 3);
+        assert_eq!(tr.stats().unknown_anchor, 1);
+    }
+}

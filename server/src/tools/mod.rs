@@ -6,6 +6,7 @@ use std::path::Path;
 use anyhow::Context;
 use belfry_core::config::Facility;
 
+pub mod accuracy;
 pub mod plan;
 pub mod replay;
 pub mod simulate;

@@ -1,1 +1,181 @@
-//! placeholder
+//! `belfryd replay`: runs recorded frames through the same tracker code as the server.
+//!
+//! Reads a facility file and a JSONL file of frames, writes one JSON object per estimate to
+//! stdout, and with `--truth` prints an accuracy summary (per tag, against a CSV with columns
+//! `t,x,y,z` and optionally `tag`) to stderr. Bad lines are counted, the first few reported on
+//! stderr, and skipped: a recording with a corrupt line still replays.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{BufRead, BufReader, BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{Context, bail};
+use belfry_core::Vector3;
+use belfry_core::accuracy::{ErrorSummary, TruthTrack};
+use belfry_core::tracker::{Estimate, Layout, TrackerSet};
+use belfry_proto::frame::FrameReader;
+
+/// How many bad lines are reported individually before only counting.
+const REPORTED_BAD_LINES: usize = 10;
+
+/// `belfryd replay` arguments.
+#[derive(clap::Args, Debug)]
+pub struct ReplayArgs {
+    /// Facility file (anchors and tracking settings).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Frames, one JSON object per line ("-" for standard input).
+    #[arg(long)]
+    pub input: PathBuf,
+    /// Ground truth CSV (`t,x,y,z[,tag]`): print an accuracy summary to stderr.
+    #[arg(long)]
+    pub truth: Option<PathBuf>,
+    /// Write the accuracy summary as JSON to this file as well.
+    #[arg(long, requires = "truth")]
+    pub summary_json: Option<PathBuf>,
+    /// Do not write estimates (only the summary): for benchmarks of the tracker alone.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// What a replay did.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub struct ReplayCounts {
+    /// Frames parsed.
+    pub frames: u64,
+    /// Lines that were not valid frames.
+    pub bad_lines: u64,
+    /// Estimates written.
+    pub estimates: u64,
+}
+
+/// Runs the replay, writing estimates to `out` and the report to `report`.
+///
+/// # Errors
+/// Unreadable files, an invalid facility file, an unreadable truth file, or a write error.
+pub fn run(args: &ReplayArgs, out: impl Write, mut report: impl Write) -> anyhow::Result<ReplayCounts> {
+    let facility = super::load_facility(&args.config)?;
+    let layout = Arc::new(Layout::new(&facility));
+    let input: Box<dyn BufRead> = if args.input.as_os_str() == "-" {
+        Box::new(BufReader::with_capacity(1 << 20, std::io::stdin().lock()))
+    } else {
+        let f = File::open(&args.input)
+            .with_context(|| format!("cannot open {}", args.input.display()))?;
+        Box::new(BufReader::with_capacity(1 << 20, f))
+    };
+    let truth = match &args.truth {
+        Some(p) => Some(read_truth(p)?),
+        None => None,
+    };
+
+    let mut out = BufWriter::with_capacity(1 << 20, out);
+    let mut set = TrackerSet::new(layout);
+    let mut batch: Vec<Estimate> = Vec::with_capacity(64);
+    let mut counts = ReplayCounts::default();
+    let mut errors: BTreeMap<String, Vec<f64>> = BTreeMap::new();
+    let mut emit = |batch: &mut Vec<Estimate>, out: &mut BufWriter<_>, counts: &mut ReplayCounts| -> anyhow::Result<()> {
+        for est in batch.drain(..) {
+            counts.estimates += 1;
+            if let Some(truth) = &truth {
+                if let Some(track) = truth.get(est.tag.as_str()).or_else(|| truth.get("")) {
+                    if let Some(p) = track.at(est.t) {
+                        errors
+                            .entry(est.tag.as_str().to_owned())
+                            .or_default()
+                            .push((est.position() - p).norm());
+                    }
+                }
+            }
+            if !args.quiet {
+                serde_json::to_writer(&mut *out, &est)?;
+                out.write_all(b"\n")?;
+            }
+        }
+        Ok(())
+    };
+    for item in FrameReader::new(input) {
+        match item {
+            Ok(frame) => {
+                counts.frames += 1;
+                set.push(frame, &mut batch);
+                if !batch.is_empty() {
+                    emit(&mut batch, &mut out, &mut counts)?;
+                }
+            }
+            Err(e @ belfry_proto::FrameError::Io { .. }) => return Err(e.into()),
+            Err(e) => {
+                counts.bad_lines += 1;
+                if counts.bad_lines <= REPORTED_BAD_LINES as u64 {
+                    writeln!(report, "skipped {e}")?;
+                }
+            }
+        }
+    }
+    set.flush(&mut batch);
+    emit(&mut batch, &mut out, &mut counts)?;
+    out.flush()?;
+
+    let stats = set.stats();
+    writeln!(
+        report,
+        "replay: {} frames, {} bad lines, {} estimates; late {}, unknown anchor {}, bad range {}, replaced (NLOS) {}, gated {}, re-acquired {}",
+        counts.frames, counts.bad_lines, counts.estimates, stats.late, stats.unknown_anchor,
+        stats.bad_range, stats.replaced, stats.gated, stats.reacquired
+    )?;
+    if truth.is_some() {
+        let mut json = BTreeMap::new();
+        for (tag, errs) in &errors {
+            if let Some(s) = ErrorSummary::of(errs) {
+                writeln!(
+                    report,
+                    "accuracy {tag}: n {} mean {:.3} m, rmse {:.3} m, p95 {:.3} m, max {:.3} m",
+                    s.n, s.mean_m, s.rmse_m, s.p95_m, s.max_m
+                )?;
+                json.insert(tag.clone(), s);
+            }
+        }
+        if errors.is_empty() {
+            writeln!(report, "accuracy: no estimate falls within the truth's time span")?;
+        }
+        if let Some(path) = &args.summary_json {
+            std::fs::write(path, serde_json::to_string_pretty(&json)?)
+                .with_context(|| format!("cannot write {}", path.display()))?;
+        }
+    }
+    Ok(counts)
+}
+
+/// Reads a truth CSV with a header naming `t`, `x`, `y`, `z` and optionally `tag`; without a
+/// `tag` column the track is stored under "" and applies to every tag.
+///
+/// # Errors
+/// Unreadable file, missing columns, or a row that is not numbers (naming the row).
+pub fn read_truth(path: &Path) -> anyhow::Result<BTreeMap<String, TruthTrack>> {
+    let mut rdr = csv::Reader::from_path(path)
+        .with_context(|| format!("cannot read truth file {}", path.display()))?;
+    let headers = rdr.headers()?.clone();
+    let col = |name: &str| headers.iter().position(|h| h.trim() == name);
+    let (Some(ct), Some(cx), Some(cy), Some(cz)) = (col("t"), col("x"), col("y"), col("z")) else {
+        bail!("{}: the header must name columns t, x, y and z", path.display());
+    };
+    let ctag = col("tag");
+    let mut tracks: BTreeMap<String, Vec<(f64, Vector3<f64>)>> = BTreeMap::new();
+    for (i, rec) in rdr.records().enumerate() {
+        let rec = rec.with_context(|| format!("{}: row {}", path.display(), i + 2))?;
+        let num = |c: usize| -> anyhow::Result<f64> {
+            let v: f64 = rec
+                .get(c)
+                .unwrap_or("")
+                .trim()
+                .parse()
+                .with_context(|| format!("{}: row {}: column {} is not a number", path.display(), i + 2, c + 1))?;
+            Ok(v)
+        };
+        let tag = ctag.and_then(|c| rec.get(c)).unwrap_or("").trim().to_owned();
+        let sample = (num(ct)?, Vector3::new(num(cx)?, num(cy)?, num(cz)?));
+        tracks.entry(tag).or_default().push(sample);
+    }
+    Ok(tracks.into_iter().map(|(k, v)| (k, TruthTrack::new(v))).collect())
+}
