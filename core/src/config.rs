@@ -461,10 +461,11 @@ impl Facility {
         positive("tracking.range_variance", t.range_variance)?;
         positive("tracking.initial_variance", t.initial_variance)?;
         let n = usize::from(t.dims);
-        if t.initial_position.len() != n && t.initial_position.len() != 3 {
+        // Two coordinates are enough in 3-D too: z then defaults to `tag_height_m`.
+        if !(2..=3).contains(&t.initial_position.len()) {
             return Err(invalid(
                 "tracking.initial_position",
-                format!("needs {n} coordinates, has {}", t.initial_position.len()),
+                format!("needs 2 or {n} coordinates, has {}", t.initial_position.len()),
             ));
         }
         if t.initial_position.iter().any(|v| !v.is_finite()) {
@@ -538,10 +539,10 @@ pub fn validate_anchor(a: &AnchorConfig, key: &str) -> Result<(), ConfigError> {
     if let Some(v) = a.range_error_m {
         positive(&format!("{key}.range_error_m"), v)?;
     }
-    if let Some(v) = a.temperature_c {
-        if !(-60.0..=90.0).contains(&v) {
-            return Err(invalid(format!("{key}.temperature_c"), "must be within -60..90"));
-        }
+    if let Some(v) = a.temperature_c
+        && !(-60.0..=90.0).contains(&v)
+    {
+        return Err(invalid(format!("{key}.temperature_c"), "must be within -60..90"));
     }
     if let Some(v) = a.frequency_hz {
         positive(&format!("{key}.frequency_hz"), v)?;

@@ -315,37 +315,38 @@ impl<const N: usize> Ekf<N> {
         for (i, r) in ranges.iter().enumerate() {
             let (h_pred, hrow) = self.range_and_jacobian(&x_pred, &r.anchor);
             let mut y = r.range_m;
-            if r.scale_corrected {
-                if let Some(s) = scale_factor {
-                    y *= s;
-                }
+            if r.scale_corrected
+                && let Some(s) = scale_factor
+            {
+                y *= s;
             }
             let mut variance = r.variance_m2;
             let mut fate = Fate::Used;
-            if params.nlos == NlosMethod::Etoa {
-                if let Some((prev_m, prev_t)) = r.previous {
-                    let speed = input.odometry_speed_mps.unwrap_or(params.max_speed_mps);
-                    let margin = params
-                        .noise_margin_m
-                        .unwrap_or_else(|| 3.0 * r.variance_m2.sqrt());
-                    let dz = r.anchor.z - pos_pred.z;
-                    let (lo, hi) = etoa_window(prev_m, dz, params.window_factor * speed * (input.t - prev_t).max(0.0));
-                    if y < lo - margin || y > hi + margin {
-                        // ETOA: the range to the dead-reckoned position (the prediction, which
-                        // already includes the odometry).
-                        y = h_pred;
-                        variance *= params.replaced_variance_factor;
-                        fate = Fate::ReplacedNlos;
-                    }
+            if params.nlos == NlosMethod::Etoa
+                && let Some((prev_m, prev_t)) = r.previous
+            {
+                let speed = input.odometry_speed_mps.unwrap_or(params.max_speed_mps);
+                let margin = params
+                    .noise_margin_m
+                    .unwrap_or_else(|| 3.0 * r.variance_m2.sqrt());
+                let dz = r.anchor.z - pos_pred.z;
+                let reach = params.window_factor * speed * (input.t - prev_t).max(0.0);
+                let (lo, hi) = etoa_window(prev_m, dz, reach);
+                if y < lo - margin || y > hi + margin {
+                    // ETOA: the range to the dead-reckoned position (the prediction, which
+                    // already includes the odometry).
+                    y = h_pred;
+                    variance *= params.replaced_variance_factor;
+                    fate = Fate::ReplacedNlos;
                 }
             }
             let e_pred = y - h_pred;
-            if fate == Fate::Used {
-                if let Some(threshold) = params.gate_threshold {
-                    let s = hrow.dot(&(p_pred * hrow)) + variance;
-                    if e_pred * e_pred / s > threshold {
-                        fate = Fate::Gated;
-                    }
+            if fate == Fate::Used
+                && let Some(threshold) = params.gate_threshold
+            {
+                let s = hrow.dot(&(p_pred * hrow)) + variance;
+                if e_pred * e_pred / s > threshold {
+                    fate = Fate::Gated;
                 }
             }
             out[i] = RangeOutcome {

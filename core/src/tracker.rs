@@ -368,7 +368,8 @@ impl Tracker {
 
     /// Takes one frame of this tag; estimates of the epochs it closes are appended to `out`.
     pub fn push(&mut self, frame: Frame, out: &mut Vec<Estimate>) {
-        if !(frame.t >= self.released_t) {
+        // Also refuses a NaN time (the parser already does; a caller building frames may not).
+        if frame.t.is_nan() || frame.t < self.released_t {
             self.stats.late += 1;
             return;
         }
@@ -391,10 +392,10 @@ impl Tracker {
     pub fn advance_to(&mut self, t: f64, out: &mut Vec<Estimate>) {
         let watermark = t - self.layout.tracking.reorder_window_s;
         self.release(watermark, out);
-        if let Some(open) = &self.open {
-            if watermark > open.t0 + self.layout.tracking.epoch_window_s {
-                self.close_epoch(out);
-            }
+        if let Some(open) = &self.open
+            && watermark > open.t0 + self.layout.tracking.epoch_window_s
+        {
+            self.close_epoch(out);
         }
     }
 
@@ -417,10 +418,10 @@ impl Tracker {
 
     fn handle(&mut self, frame: Frame, out: &mut Vec<Estimate>) {
         let window = self.layout.tracking.epoch_window_s;
-        if let Some(open) = &self.open {
-            if frame.t > open.t0 + window {
-                self.close_epoch(out);
-            }
+        if let Some(open) = &self.open
+            && frame.t > open.t0 + window
+        {
+            self.close_epoch(out);
         }
         match &frame.body {
             Body::Odom(odo) => {

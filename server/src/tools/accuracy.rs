@@ -188,33 +188,33 @@ fn group_epochs(facility: &Facility, frames: &[Frame]) -> Vec<SnapEpoch> {
     done
 }
 
-/// Standard deviation of (measured - true) range per technology, bias removed, over ranges
-/// within 3 standard deviations of the median (which leaves out NLOS excess).
+/// Range noise sigma per technology, measured from the simulated frames against the truth: a
+/// proportional bias `r = (1 + b) d` is fitted by least squares and removed, then the standard
+/// deviation of the residuals within 3 robust sigmas of their median (which leaves out NLOS
+/// excess) is taken.
 fn measured_sigmas(facility: &Facility, frames: &[Frame], tracks: &BTreeMap<String, TruthTrack>) -> BTreeMap<Ranging, f64> {
-    let mut errs: BTreeMap<Ranging, Vec<f64>> = BTreeMap::new();
+    let mut pairs: BTreeMap<Ranging, Vec<(f64, f64)>> = BTreeMap::new();
     for f in frames {
         let Some(a) = f.anchor() else { continue };
         let Some(anchor) = facility.anchor(a.as_str()) else { continue };
         let Ok(r) = ranging::range_m(&f.body, anchor) else { continue };
         let Some(p) = tracks.get(f.tag.as_str()).and_then(|t| t.at(f.t)) else { continue };
-        let d = (p - anchor.position()).norm();
-        // CSS bias is proportional: measure the relative error and scale back by the distance.
-        errs.entry(anchor.ranging).or_default().push((r - d, d));
+        pairs.entry(anchor.ranging).or_default().push((r, (p - anchor.position()).norm()));
     }
-    errs.into_iter()
+    pairs
+        .into_iter()
         .filter_map(|(k, v)| {
-            let mut e: Vec<f64> = v.iter().map(|(e, _)| *e).collect();
-            if e.len() < 2 {
+            if v.len() < 3 {
                 return None;
             }
+            let gain = v.iter().map(|(r, d)| r * d).sum::<f64>() / v.iter().map(|(_, d)| d * d).sum::<f64>().max(1e-12);
+            let mut e: Vec<f64> = v.iter().map(|(r, d)| r - gain * d).collect();
             e.sort_by(f64::total_cmp);
             let med = e[e.len() / 2];
-            let mad = {
-                let mut dev: Vec<f64> = e.iter().map(|x| (x - med).abs()).collect();
-                dev.sort_by(f64::total_cmp);
-                dev[dev.len() / 2] * 1.4826
-            };
-            let keep: Vec<f64> = e.into_iter().filter(|x| (x - med).abs() <= 3.0 * mad.max(1e-9)).collect();
+            let mut dev: Vec<f64> = e.iter().map(|x| (x - med).abs()).collect();
+            dev.sort_by(f64::total_cmp);
+            let robust = dev[dev.len() / 2] * 1.4826;
+            let keep: Vec<f64> = e.into_iter().filter(|x| (x - med).abs() <= 3.0 * robust.max(1e-9)).collect();
             #[allow(clippy::cast_precision_loss)]
             let n = keep.len() as f64;
             let mean = keep.iter().sum::<f64>() / n;

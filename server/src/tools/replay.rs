@@ -78,15 +78,16 @@ pub fn run(args: &ReplayArgs, out: impl Write, mut report: impl Write) -> anyhow
     let mut emit = |batch: &mut Vec<Estimate>, out: &mut BufWriter<_>, counts: &mut ReplayCounts| -> anyhow::Result<()> {
         for est in batch.drain(..) {
             counts.estimates += 1;
-            if let Some(truth) = &truth {
-                if let Some(track) = truth.get(est.tag.as_str()).or_else(|| truth.get("")) {
-                    if let Some(p) = track.at(est.t) {
-                        errors
-                            .entry(est.tag.as_str().to_owned())
-                            .or_default()
-                            .push((est.position() - p).norm());
-                    }
-                }
+            if let Some(p) = truth.as_ref().and_then(|truth| {
+                truth
+                    .get(est.tag.as_str())
+                    .or_else(|| truth.get(""))
+                    .and_then(|track| track.at(est.t))
+            }) {
+                errors
+                    .entry(est.tag.as_str().to_owned())
+                    .or_default()
+                    .push((est.position() - p).norm());
             }
             if !args.quiet {
                 serde_json::to_writer(&mut *out, &est)?;
