@@ -505,6 +505,12 @@ impl Facility {
                 return Err(invalid(format!("gateways[{i}].id"), "duplicate gateway id"));
             }
         }
+        if let Some(sim) = &self.simulation {
+            sim.validate(self).map_err(|e| match e {
+                crate::sim::SimError::Invalid { key, reason } => ConfigError::Invalid { key, reason },
+                other => invalid("simulation", other.to_string()),
+            })?;
+        }
         if let Some(auth) = &self.auth {
             for (name, list) in [("read_tokens", &auth.read_tokens), ("admin_tokens", &auth.admin_tokens)] {
                 if let Some(i) = list.iter().position(|t| t.len() < 8) {
