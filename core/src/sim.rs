@@ -2569,9 +2569,11 @@ odometry = {odometry}
         ];
         for (from, to, key) in cases {
             assert!(MIXED.contains(from), "{from}");
-            let f = facility(&MIXED.replacen(from, to, 1));
-            match Simulator::new(&f, None) {
-                Err(SimError::Invalid { key: k, .. }) => assert_eq!(&k, key, "{to}"),
+            // Loading the facility file validates its [simulation] table too.
+            match Facility::from_toml(&MIXED.replacen(from, to, 1)) {
+                Err(crate::config::ConfigError::Invalid { key: k, .. }) => {
+                    assert_eq!(&k, key, "{to}");
+                }
                 other => panic!("{to}: {other:?}"),
             }
         }
@@ -2618,17 +2620,19 @@ odometry = {odometry}
             ),
         ];
         for (text, key) in appended {
-            let f = facility(&format!("{MIXED}\n{text}\n"));
-            match Simulator::new(&f, None) {
-                Err(SimError::Invalid { key: k, .. }) => assert_eq!(&k, key, "{text}"),
+            match Facility::from_toml(&format!("{MIXED}\n{text}\n")) {
+                Err(crate::config::ConfigError::Invalid { key: k, .. }) => {
+                    assert_eq!(&k, key, "{text}");
+                }
                 other => panic!("{text}: {other:?}"),
             }
         }
         // Stagger beyond the epoch window.
-        let f = facility(&MIXED.replacen("temperature_c = 27.0", "anchor_stagger_s = 0.02", 1));
-        assert!(
-            matches!(Simulator::new(&f, None), Err(SimError::Invalid { key, .. }) if key == "simulation.anchor_stagger_s")
-        );
+        let text = MIXED.replacen("temperature_c = 27.0", "anchor_stagger_s = 0.02", 1);
+        assert!(matches!(
+            Facility::from_toml(&text),
+            Err(crate::config::ConfigError::Invalid { key, .. }) if key == "simulation.anchor_stagger_s"
+        ));
         // Unknown keys are parse errors that name the key, also inside paths and odometry.
         for (from, to, word) in [
             ("pause_s = 2.0", "pause = 2.0", "pause"),
