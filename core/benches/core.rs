@@ -44,7 +44,7 @@ fn epoch_2d(c: &mut Criterion) {
     let input = EpochInput {
         t: 0.0,
         dt_s: Some(0.1),
-        odometry_m: Vector3::new(0.01, 0.0, 0.0),
+        odometry_m: Some(Vector3::new(0.01, 0.0, 0.0)),
         odometry_speed_mps: Some(0.1),
     };
     let mut out = [RangeOutcome::default(); 4];

@@ -94,6 +94,10 @@ pub struct RangeOutcome {
     pub used_m: f64,
     /// The innovation `y - h(x_pred)` it produced (0 for a replaced range), metres.
     pub innovation_m: f64,
+    /// The variance it entered with, m^2.
+    pub variance_m2: f64,
+    /// Its normalised innovation squared `e^2 / (H P H^T + r)` against the prediction.
+    pub nis: f64,
 }
 
 impl Default for RangeOutcome {
@@ -102,6 +106,8 @@ impl Default for RangeOutcome {
             fate: Fate::Used,
             used_m: 0.0,
             innovation_m: 0.0,
+            variance_m2: 0.0,
+            nis: 0.0,
         }
     }
 }
@@ -114,9 +120,10 @@ pub struct EpochInput {
     /// Time since the previous epoch, seconds; `None`: no prediction (the first epoch of a
     /// fixed-init filter updates the initial state directly).
     pub dt_s: Option<f64>,
-    /// The tag's odometry displacement since the previous epoch, metres.
-    pub odometry_m: Vector3<f64>,
-    /// The tag's speed from odometry over the interval, if it reported odometry, m/s.
+    /// The tag's odometry displacement since the previous epoch, metres; `None` when it
+    /// reported no odometry over the interval.
+    pub odometry_m: Option<Vector3<f64>>,
+    /// The tag's speed from odometry over the interval, if known, m/s (ETOA's V).
     pub odometry_speed_mps: Option<f64>,
 }
 
@@ -217,32 +224,49 @@ impl<const N: usize> Ekf<N> {
         *self = Self::new(self.d, self.tag_height_m, position, variance);
     }
 
-    /// Prediction over `dt_s` with odometry displacement `odometry_m` and process noise `q`:
-    /// position model `x += dx`, `P += q dt I`; constant velocity `x = F x + dx`,
-    /// `P = F P F^T + Q` with the white-acceleration `Q` (`q dt^3/3`, `q dt^2/2`, `q dt`).
-    pub fn predict(&mut self, dt_s: f64, odometry_m: &Vector3<f64>, q: f64) {
+    /// Prediction over `dt_s` with the tag's odometry displacement `odometry_m` (if it reported
+    /// any) and process noise `q`: position model `x += dx`, `P += q dt I`; constant velocity
+    /// without odometry `x = F x`, `P = F P F^T + Q` with the white-acceleration `Q`
+    /// (`q dt^3/3`, `q dt^2/2`, `q dt`). A constant-velocity tag that does report odometry is
+    /// moved by its odometry instead of its velocity (integrating both would count the motion
+    /// twice), its velocity set to `dx / dt`, and its position variance grown by `q dt`.
+    pub fn predict(&mut self, dt_s: f64, odometry_m: Option<&Vector3<f64>>, q: f64) {
         let d = self.d;
         let dt = dt_s.max(0.0);
-        for i in 0..d {
-            self.x[i] += odometry_m[i];
+        if let Some(dx) = odometry_m {
+            for i in 0..d {
+                self.x[i] += dx[i];
+            }
         }
-        if self.has_velocity() {
-            let mut f = SMatrix::<f64, N, N>::identity();
-            for i in 0..d {
-                f[(i, d + i)] = dt;
-                self.x[i] += dt * self.x[d + i];
+        match (self.has_velocity(), odometry_m) {
+            (true, None) => {
+                let mut f = SMatrix::<f64, N, N>::identity();
+                for i in 0..d {
+                    f[(i, d + i)] = dt;
+                    self.x[i] += dt * self.x[d + i];
+                }
+                self.p = f * self.p * f.transpose();
+                let (q11, q12, q22) = (q * dt.powi(3) / 3.0, q * dt * dt / 2.0, q * dt);
+                for i in 0..d {
+                    self.p[(i, i)] += q11;
+                    self.p[(i, d + i)] += q12;
+                    self.p[(d + i, i)] += q12;
+                    self.p[(d + i, d + i)] += q22;
+                }
             }
-            self.p = f * self.p * f.transpose();
-            let (q11, q12, q22) = (q * dt.powi(3) / 3.0, q * dt * dt / 2.0, q * dt);
-            for i in 0..d {
-                self.p[(i, i)] += q11;
-                self.p[(i, d + i)] += q12;
-                self.p[(d + i, i)] += q12;
-                self.p[(d + i, d + i)] += q22;
+            (true, Some(dx)) => {
+                for i in 0..d {
+                    if dt > 0.0 {
+                        self.x[d + i] = dx[i] / dt;
+                    }
+                    self.p[(i, i)] += q * dt;
+                    self.p[(d + i, d + i)] += q * dt;
+                }
             }
-        } else {
-            for i in 0..d {
-                self.p[(i, i)] += q * dt;
+            (false, _) => {
+                for i in 0..d {
+                    self.p[(i, i)] += q * dt;
+                }
             }
         }
     }
@@ -286,7 +310,7 @@ impl<const N: usize> Ekf<N> {
         out: &mut [RangeOutcome],
     ) -> EpochSummary {
         if let Some(dt) = input.dt_s {
-            self.predict(dt, &input.odometry_m, params.process_noise);
+            self.predict(dt, input.odometry_m.as_ref(), params.process_noise);
         }
         let x_pred = self.x;
         let p_pred = self.p;
@@ -312,6 +336,10 @@ impl<const N: usize> Ekf<N> {
             replaced: 0,
             gated: 0,
         };
+        // Pass 1: correct, test the ETOA window, and compute each range's normalised
+        // innovation squared against the prediction.
+        let mut gate_candidates = 0;
+        let mut measured = 0;
         for (i, r) in ranges.iter().enumerate() {
             let (h_pred, hrow) = self.range_and_jacobian(&x_pred, &r.anchor);
             let mut y = r.range_m;
@@ -341,20 +369,41 @@ impl<const N: usize> Ekf<N> {
                 }
             }
             let e_pred = y - h_pred;
-            if fate == Fate::Used
-                && let Some(threshold) = params.gate_threshold
-            {
-                let s = hrow.dot(&(p_pred * hrow)) + variance;
-                if e_pred * e_pred / s > threshold {
-                    fate = Fate::Gated;
+            let nis = e_pred * e_pred / (hrow.dot(&(p_pred * hrow)) + variance);
+            if fate == Fate::Used {
+                measured += 1;
+                if params.gate_threshold.is_some_and(|g| nis > g) {
+                    gate_candidates += 1;
                 }
             }
             out[i] = RangeOutcome {
                 fate,
                 used_m: y,
                 innovation_m: e_pred,
+                variance_m2: variance,
+                nis,
             };
-            match fate {
+        }
+        // Pass 2: when the ranges over-determine the position (more than d + 1 of them) and
+        // most of them disagree with the prediction, the prediction is the likely culprit (a
+        // tag that moved faster than the model allows): refusing them would lock the filter
+        // out of the very ranges that could pull it back, so the gate stands aside. With no
+        // such redundancy (three beacons in 2-D, two of them blocked) the ranges cannot
+        // outvote the prediction and the gate refuses every outlier.
+        let outvoted = measured > self.d + 1 && gate_candidates * 2 > measured;
+        if let Some(threshold) = params.gate_threshold
+            && !outvoted
+        {
+            for o in out[..ranges.len()].iter_mut() {
+                if o.fate == Fate::Used && o.nis > threshold {
+                    o.fate = Fate::Gated;
+                }
+            }
+        }
+        // Pass 3: sequential scalar updates, linearised at the prediction:
+        // e = y - h(x_pred) - H (x - x_pred).
+        for (r, o) in ranges.iter().zip(out.iter()) {
+            match o.fate {
                 Fate::Used => summary.used += 1,
                 Fate::ReplacedNlos => summary.replaced += 1,
                 Fate::Gated => {
@@ -362,9 +411,9 @@ impl<const N: usize> Ekf<N> {
                     continue;
                 }
             }
-            // Linearised at the prediction: e = y - h(x_pred) - H (x - x_pred).
-            let e = e_pred - hrow.dot(&(self.x - x_pred));
-            self.update_scalar(&hrow, e, variance);
+            let (_, hrow) = self.range_and_jacobian(&x_pred, &r.anchor);
+            let e = o.innovation_m - hrow.dot(&(self.x - x_pred));
+            self.update_scalar(&hrow, e, o.variance_m2);
         }
         summary
     }
@@ -464,7 +513,7 @@ mod tests {
         let p0 = DMatrix::from_fn(2, 2, |i, j| ekf.p[(i, j)]);
         let (xb, pb) = batch_update(&[4.0, 3.5], &p0, &anchors, &ys, 0.8547);
         let mut out = [RangeOutcome::default(); 4];
-        let input = EpochInput { t: 0.0, dt_s: None, odometry_m: Vector3::zeros(), odometry_speed_mps: None };
+        let input = EpochInput { t: 0.0, dt_s: None, odometry_m: None, odometry_speed_mps: None };
         ekf.epoch(&params(), &input, &ranges_of(&anchors, &ys, 0.8547, false), &mut out);
         assert_relative_eq!(ekf.x[0], xb[0], epsilon = 1e-12);
         assert_relative_eq!(ekf.x[1], xb[1], epsilon = 1e-12);
@@ -478,7 +527,7 @@ mod tests {
     #[test]
     fn prediction_by_hand() {
         let mut ekf = Ekf::<2>::new(2, 0.0, Vector3::new(1.0, 2.0, 0.0), 1.0);
-        ekf.predict(0.5, &Vector3::new(0.2, -0.1, 0.0), 0.01);
+        ekf.predict(0.5, Some(&Vector3::new(0.2, -0.1, 0.0)), 0.01);
         assert_relative_eq!(ekf.x[0], 1.2);
         assert_relative_eq!(ekf.x[1], 1.9);
         assert_relative_eq!(ekf.p[(0, 0)], 1.005);
@@ -487,7 +536,7 @@ mod tests {
         // F P F^T = [[1 + 4, 2], [2, 1]]; Q = [[0.5*8/3, 0.5*4/2], [1, 0.5*2]].
         let mut cv = Ekf::<4>::new(2, 0.0, Vector3::new(0.0, 0.0, 0.0), 1.0);
         cv.x[2] = 0.3; // vx
-        cv.predict(2.0, &Vector3::zeros(), 0.5);
+        cv.predict(2.0, None, 0.5);
         assert_relative_eq!(cv.x[0], 0.6);
         assert_relative_eq!(cv.p[(0, 0)], 5.0 + 4.0 / 3.0);
         assert_relative_eq!(cv.p[(0, 2)], 2.0 + 1.0);
@@ -505,7 +554,7 @@ mod tests {
         let ys = [h * 1.18; 4];
         let mut ekf = Ekf::<2>::new(2, 0.0, Vector3::new(4.5, 4.5, 0.0), 1.0);
         let mut out = [RangeOutcome::default(); 4];
-        let input = EpochInput { t: 0.0, dt_s: None, odometry_m: Vector3::zeros(), odometry_speed_mps: None };
+        let input = EpochInput { t: 0.0, dt_s: None, odometry_m: None, odometry_speed_mps: None };
         let s = ekf.epoch(&params(), &input, &ranges_of(&anchors, &ys, 0.85, true), &mut out);
         assert_relative_eq!(s.scale_factor.unwrap(), 1.0 / 1.18, epsilon = 1e-12);
         for o in out {
@@ -545,7 +594,7 @@ mod tests {
         p.nlos = NlosMethod::Etoa;
         let mut ekf = Ekf::<2>::new(2, 0.0, truth, 0.01);
         let mut out = [RangeOutcome::default(); 4];
-        let input = EpochInput { t: 0.0, dt_s: Some(0.1), odometry_m: Vector3::zeros(), odometry_speed_mps: None };
+        let input = EpochInput { t: 0.0, dt_s: Some(0.1), odometry_m: None, odometry_speed_mps: None };
         let s = ekf.epoch(&p, &input, &ranges, &mut out);
         assert_eq!((s.used, s.replaced), (3, 1));
         assert_eq!(out[1].fate, Fate::ReplacedNlos);
@@ -567,11 +616,45 @@ mod tests {
         p.gate_threshold = Some(9.0);
         let mut ekf = Ekf::<2>::new(2, 0.0, truth, 0.01);
         let mut out = [RangeOutcome::default(); 4];
-        let input = EpochInput { t: 0.0, dt_s: Some(0.1), odometry_m: Vector3::zeros(), odometry_speed_mps: None };
+        let input = EpochInput { t: 0.0, dt_s: Some(0.1), odometry_m: None, odometry_speed_mps: None };
         let s = ekf.epoch(&p, &input, &ranges_of(&anchors, &ys, 0.01, false), &mut out);
         assert_eq!(s.gated, 1);
         assert_eq!(out[2].fate, Fate::Gated);
         assert!((ekf.position() - truth).norm() < 1e-6);
+    }
+
+    #[test]
+    fn gate_stands_aside_when_redundant_ranges_outvote_the_prediction() {
+        // Six anchors, the prediction 2 m off the truth: most ranges disagree with it, so the
+        // gate must not lock the filter out; the update pulls the estimate towards the truth.
+        let anchors = [
+            Vector3::new(0.0, 0.0, 0.0),
+            Vector3::new(9.0, 0.0, 0.0),
+            Vector3::new(9.0, 9.0, 0.0),
+            Vector3::new(0.0, 9.0, 0.0),
+            Vector3::new(4.5, 0.0, 0.0),
+            Vector3::new(4.5, 9.0, 0.0),
+        ];
+        let truth = Vector3::new(3.0, 4.0, 0.0);
+        let ys: Vec<f64> = anchors.iter().map(|a| (truth - a).norm()).collect();
+        let mut p = params();
+        p.gate_threshold = Some(9.0);
+        let mut ekf = Ekf::<2>::new(2, 0.0, Vector3::new(5.0, 4.0, 0.0), 0.01);
+        let mut out = [RangeOutcome::default(); 6];
+        let input = EpochInput { t: 0.0, dt_s: None, odometry_m: None, odometry_speed_mps: None };
+        let s = ekf.epoch(&p, &input, &ranges_of(&anchors, &ys, 0.01, false), &mut out);
+        assert!(out.iter().filter(|o| o.nis > 9.0).count() > 3);
+        assert_eq!(s.gated, 0);
+        assert!((ekf.position() - truth).norm() < 1.0);
+        // Three anchors, two outliers: no redundancy, both are refused.
+        let mut ys3: Vec<f64> = anchors[..3].iter().map(|a| (truth - a).norm()).collect();
+        ys3[0] += 1.0;
+        ys3[1] += 1.5;
+        let mut ekf = Ekf::<2>::new(2, 0.0, truth, 0.01);
+        let mut out = [RangeOutcome::default(); 3];
+        let s = ekf.epoch(&p, &input, &ranges_of(&anchors[..3], &ys3, 0.01, false), &mut out);
+        assert_eq!(s.gated, 2);
+        assert_eq!(out[2].fate, Fate::Used);
     }
 
     /// The filter against `core/tests/fixtures/ekf_steps.json`, written by an independent
@@ -597,7 +680,7 @@ mod tests {
             let input = EpochInput {
                 t: 0.0,
                 dt_s: step["dt"].as_f64(),
-                odometry_m: Vector3::new(num(&step["odometry"][0]), num(&step["odometry"][1]), 0.0),
+                odometry_m: Some(Vector3::new(num(&step["odometry"][0]), num(&step["odometry"][1]), 0.0)),
                 odometry_speed_mps: None,
             };
             let scale = step["scale"].as_bool().unwrap();
@@ -629,7 +712,7 @@ mod tests {
                 for (dt, dx, dy, noise) in steps {
                     let truth = ekf.position();
                     let ys: Vec<f64> = anchors.iter().zip(&noise).map(|(a, n)| ((truth - a).norm() + n).max(0.0)).collect();
-                    let input = EpochInput { t: 0.0, dt_s: Some(dt), odometry_m: Vector3::new(dx, dy, 0.0), odometry_speed_mps: None };
+                    let input = EpochInput { t: 0.0, dt_s: Some(dt), odometry_m: Some(Vector3::new(dx, dy, 0.0)), odometry_speed_mps: None };
                     ekf.epoch(&params(), &input, &ranges_of(&anchors, &ys, var, true), &mut out);
                     prop_assert!(ekf.x.iter().all(|v| v.is_finite()));
                     let asym = (ekf.p - ekf.p.transpose()).abs().max();

@@ -257,6 +257,8 @@ struct OpenEpoch {
 /// Odometry accumulated for one prediction.
 #[derive(Debug, Clone, Copy, Default)]
 struct OdoAccum {
+    /// Whether any odometry frame contributed.
+    reported: bool,
     displacement_m: Vector3<f64>,
     /// Largest speed seen over the interval.
     speed_mps: Option<f64>,
@@ -264,6 +266,7 @@ struct OdoAccum {
 
 impl OdoAccum {
     fn add(&mut self, d: Vector3<f64>, speed: Option<f64>) {
+        self.reported = true;
         self.displacement_m += d;
         if let Some(s) = speed {
             self.speed_mps = Some(self.speed_mps.map_or(s, |m| m.max(s)));
@@ -597,7 +600,7 @@ impl Tracker {
         let input = EpochInput {
             t: open.t0,
             dt_s,
-            odometry_m: odo.displacement_m,
+            odometry_m: odo.reported.then_some(odo.displacement_m),
             odometry_speed_mps: odo.speed_mps,
         };
         let summary: EpochSummary = match self.filter.as_mut() {
