@@ -117,9 +117,8 @@ impl AnchorConfig {
     /// Whether CSS scale correction applies to this anchor's ranges.
     #[must_use]
     pub fn scale_corrected(&self, tracking: &TrackingConfig) -> bool {
-        self.scale_correction.unwrap_or(
-            tracking.scale_correction && self.ranging.scale_corrected_by_default(),
-        )
+        self.scale_correction
+            .unwrap_or(tracking.scale_correction && self.ranging.scale_corrected_by_default())
     }
 }
 
@@ -452,7 +451,10 @@ impl Facility {
         }
         let t = &self.tracking;
         if t.dims != 2 && t.dims != 3 {
-            return Err(invalid("tracking.dims", format!("must be 2 or 3, is {}", t.dims)));
+            return Err(invalid(
+                "tracking.dims",
+                format!("must be 2 or 3, is {}", t.dims),
+            ));
         }
         if !t.tag_height_m.is_finite() {
             return Err(invalid("tracking.tag_height_m", "must be a finite number"));
@@ -465,11 +467,17 @@ impl Facility {
         if !(2..=3).contains(&t.initial_position.len()) {
             return Err(invalid(
                 "tracking.initial_position",
-                format!("needs 2 or {n} coordinates, has {}", t.initial_position.len()),
+                format!(
+                    "needs 2 or {n} coordinates, has {}",
+                    t.initial_position.len()
+                ),
             ));
         }
         if t.initial_position.iter().any(|v| !v.is_finite()) {
-            return Err(invalid("tracking.initial_position", "must be finite numbers"));
+            return Err(invalid(
+                "tracking.initial_position",
+                "must be finite numbers",
+            ));
         }
         non_negative("tracking.epoch_window_s", t.epoch_window_s)?;
         non_negative("tracking.reorder_window_s", t.reorder_window_s)?;
@@ -481,7 +489,10 @@ impl Facility {
         }
         if !(t.nlos.replaced_variance_factor.is_finite() && t.nlos.replaced_variance_factor >= 1.0)
         {
-            return Err(invalid("tracking.nlos.replaced_variance_factor", "must be at least 1"));
+            return Err(invalid(
+                "tracking.nlos.replaced_variance_factor",
+                "must be at least 1",
+            ));
         }
         positive("tracking.nlos.degraded_after_s", t.nlos.degraded_after_s)?;
         positive("tracking.gate.threshold", t.gate.threshold)?;
@@ -494,8 +505,7 @@ impl Facility {
         let mut gw = HashSet::new();
         for (i, g) in self.gateways.iter().enumerate() {
             let key = &g.key_hex;
-            if key.len() < 32 || key.len() % 2 != 0 || !key.bytes().all(|b| b.is_ascii_hexdigit())
-            {
+            if key.len() < 32 || key.len() % 2 != 0 || !key.bytes().all(|b| b.is_ascii_hexdigit()) {
                 return Err(invalid(
                     format!("gateways[{i}].key_hex"),
                     "must be an even number of hex digits, at least 32 (16 bytes)",
@@ -507,14 +517,22 @@ impl Facility {
         }
         if let Some(sim) = &self.simulation {
             sim.validate(self).map_err(|e| match e {
-                crate::sim::SimError::Invalid { key, reason } => ConfigError::Invalid { key, reason },
+                crate::sim::SimError::Invalid { key, reason } => {
+                    ConfigError::Invalid { key, reason }
+                }
                 other => invalid("simulation", other.to_string()),
             })?;
         }
         if let Some(auth) = &self.auth {
-            for (name, list) in [("read_tokens", &auth.read_tokens), ("admin_tokens", &auth.admin_tokens)] {
+            for (name, list) in [
+                ("read_tokens", &auth.read_tokens),
+                ("admin_tokens", &auth.admin_tokens),
+            ] {
                 if let Some(i) = list.iter().position(|t| t.len() < 8) {
-                    return Err(invalid(format!("auth.{name}[{i}]"), "tokens need at least 8 characters"));
+                    return Err(invalid(
+                        format!("auth.{name}[{i}]"),
+                        "tokens need at least 8 characters",
+                    ));
                 }
             }
         }
@@ -548,7 +566,10 @@ pub fn validate_anchor(a: &AnchorConfig, key: &str) -> Result<(), ConfigError> {
     if let Some(v) = a.temperature_c
         && !(-60.0..=90.0).contains(&v)
     {
-        return Err(invalid(format!("{key}.temperature_c"), "must be within -60..90"));
+        return Err(invalid(
+            format!("{key}.temperature_c"),
+            "must be within -60..90",
+        ));
     }
     if let Some(v) = a.frequency_hz {
         positive(&format!("{key}.frequency_hz"), v)?;
@@ -606,14 +627,20 @@ admin_tokens = ["admintoken1"]
         assert!(f.anchors[0].scale_corrected(&f.tracking));
         assert_eq!(f.tracking.dims(), Dims::Two { tag_height_m: 0.0 });
         assert_eq!(f.gateways[0].id.as_str(), "G1");
-        assert_eq!(f.auth.unwrap().admin_tokens, vec!["admintoken1".to_string()]);
+        assert_eq!(
+            f.auth.unwrap().admin_tokens,
+            vec!["admintoken1".to_string()]
+        );
     }
 
     #[test]
     fn defaults_follow_the_design() {
         let f = Facility::from_toml("").unwrap();
         let t = &f.tracking;
-        assert_eq!((t.dims, t.process_noise, t.range_variance), (2, 0.01, 0.8547));
+        assert_eq!(
+            (t.dims, t.process_noise, t.range_variance),
+            (2, 0.01, 0.8547)
+        );
         assert_eq!(t.epoch_window_s, 0.05);
         assert_eq!(t.nlos.window_factor, 4.0);
         assert!(f.auth.is_none());
@@ -623,11 +650,23 @@ admin_tokens = ["admintoken1"]
     fn errors_name_the_key() {
         let bad = [
             ("[tracking]\ndims = 4", "tracking.dims"),
-            ("[tracking]\nrange_variance = -1.0", "tracking.range_variance"),
-            ("[[anchors]]\nid='A'\nposition=[0,0,0]\nranging='css'\n[[anchors]]\nid='A'\nposition=[1,0,0]\nranging='css'", "anchors[1].id"),
-            ("[[anchors]]\nid='A'\nposition=[0,nan,0]\nranging='css'", "anchors[0].position"),
+            (
+                "[tracking]\nrange_variance = -1.0",
+                "tracking.range_variance",
+            ),
+            (
+                "[[anchors]]\nid='A'\nposition=[0,0,0]\nranging='css'\n[[anchors]]\nid='A'\nposition=[1,0,0]\nranging='css'",
+                "anchors[1].id",
+            ),
+            (
+                "[[anchors]]\nid='A'\nposition=[0,nan,0]\nranging='css'",
+                "anchors[0].position",
+            ),
             ("[[gateways]]\nid='G'\nkey_hex='xyz'", "gateways[0].key_hex"),
-            ("[tracking]\ninitial_position=[1.0]", "tracking.initial_position"),
+            (
+                "[tracking]\ninitial_position=[1.0]",
+                "tracking.initial_position",
+            ),
         ];
         for (text, key) in bad {
             match Facility::from_toml(text) {

@@ -273,7 +273,11 @@ impl<const N: usize> Ekf<N> {
 
     /// The predicted range to `anchor` from state `x` and its Jacobian row (`H^T`).
     #[must_use]
-    pub fn range_and_jacobian(&self, x: &SVector<f64, N>, anchor: &Vector3<f64>) -> (f64, SVector<f64, N>) {
+    pub fn range_and_jacobian(
+        &self,
+        x: &SVector<f64, N>,
+        anchor: &Vector3<f64>,
+    ) -> (f64, SVector<f64, N>) {
         let diff = position_of::<N>(x, self.d, self.tag_height_m) - anchor;
         let r = diff.norm();
         let mut h = SVector::<f64, N>::zeros();
@@ -426,7 +430,10 @@ pub fn etoa_window(prev_m: f64, dz_m: f64, reach_m: f64) -> (f64, f64) {
     let horizontal = (prev_m * prev_m - dz_m * dz_m).max(0.0).sqrt();
     let lo = (horizontal - reach_m).max(0.0);
     let hi = horizontal + reach_m;
-    ((lo * lo + dz_m * dz_m).sqrt(), (hi * hi + dz_m * dz_m).sqrt())
+    (
+        (lo * lo + dz_m * dz_m).sqrt(),
+        (hi * hi + dz_m * dz_m).sqrt(),
+    )
 }
 
 fn position_of<const N: usize>(x: &SVector<f64, N>, d: usize, tag_height_m: f64) -> Vector3<f64> {
@@ -480,7 +487,13 @@ mod tests {
 
     /// The spec's batch EKF update, written with dynamic matrices and an explicit inverse:
     /// an independent computation to compare the sequential Joseph updates against.
-    fn batch_update(x: &[f64], p: &DMatrix<f64>, anchors: &[Vector3<f64>], y: &[f64], r: f64) -> (DVector<f64>, DMatrix<f64>) {
+    fn batch_update(
+        x: &[f64],
+        p: &DMatrix<f64>,
+        anchors: &[Vector3<f64>],
+        y: &[f64],
+        r: f64,
+    ) -> (DVector<f64>, DMatrix<f64>) {
         let n = x.len();
         let m = anchors.len();
         let xv = DVector::from_column_slice(x);
@@ -513,8 +526,18 @@ mod tests {
         let p0 = DMatrix::from_fn(2, 2, |i, j| ekf.p[(i, j)]);
         let (xb, pb) = batch_update(&[4.0, 3.5], &p0, &anchors, &ys, 0.8547);
         let mut out = [RangeOutcome::default(); 4];
-        let input = EpochInput { t: 0.0, dt_s: None, odometry_m: None, odometry_speed_mps: None };
-        ekf.epoch(&params(), &input, &ranges_of(&anchors, &ys, 0.8547, false), &mut out);
+        let input = EpochInput {
+            t: 0.0,
+            dt_s: None,
+            odometry_m: None,
+            odometry_speed_mps: None,
+        };
+        ekf.epoch(
+            &params(),
+            &input,
+            &ranges_of(&anchors, &ys, 0.8547, false),
+            &mut out,
+        );
         assert_relative_eq!(ekf.x[0], xb[0], epsilon = 1e-12);
         assert_relative_eq!(ekf.x[1], xb[1], epsilon = 1e-12);
         for i in 0..2 {
@@ -554,8 +577,18 @@ mod tests {
         let ys = [h * 1.18; 4];
         let mut ekf = Ekf::<2>::new(2, 0.0, Vector3::new(4.5, 4.5, 0.0), 1.0);
         let mut out = [RangeOutcome::default(); 4];
-        let input = EpochInput { t: 0.0, dt_s: None, odometry_m: None, odometry_speed_mps: None };
-        let s = ekf.epoch(&params(), &input, &ranges_of(&anchors, &ys, 0.85, true), &mut out);
+        let input = EpochInput {
+            t: 0.0,
+            dt_s: None,
+            odometry_m: None,
+            odometry_speed_mps: None,
+        };
+        let s = ekf.epoch(
+            &params(),
+            &input,
+            &ranges_of(&anchors, &ys, 0.85, true),
+            &mut out,
+        );
         assert_relative_eq!(s.scale_factor.unwrap(), 1.0 / 1.18, epsilon = 1e-12);
         for o in out {
             assert_relative_eq!(o.used_m, h, epsilon = 1e-12);
@@ -565,7 +598,12 @@ mod tests {
         // Without the correction the same ranges pull the estimate nowhere (symmetry) but the
         // innovation is the full 18 %.
         let mut plain = Ekf::<2>::new(2, 0.0, Vector3::new(4.5, 4.5, 0.0), 1.0);
-        plain.epoch(&params(), &input, &ranges_of(&anchors, &ys, 0.85, false), &mut out);
+        plain.epoch(
+            &params(),
+            &input,
+            &ranges_of(&anchors, &ys, 0.85, false),
+            &mut out,
+        );
         assert_relative_eq!(out[0].innovation_m, h * 0.18, epsilon = 1e-12);
     }
 
@@ -594,7 +632,12 @@ mod tests {
         p.nlos = NlosMethod::Etoa;
         let mut ekf = Ekf::<2>::new(2, 0.0, truth, 0.01);
         let mut out = [RangeOutcome::default(); 4];
-        let input = EpochInput { t: 0.0, dt_s: Some(0.1), odometry_m: None, odometry_speed_mps: None };
+        let input = EpochInput {
+            t: 0.0,
+            dt_s: Some(0.1),
+            odometry_m: None,
+            odometry_speed_mps: None,
+        };
         let s = ekf.epoch(&p, &input, &ranges, &mut out);
         assert_eq!((s.used, s.replaced), (3, 1));
         assert_eq!(out[1].fate, Fate::ReplacedNlos);
@@ -616,7 +659,12 @@ mod tests {
         p.gate_threshold = Some(9.0);
         let mut ekf = Ekf::<2>::new(2, 0.0, truth, 0.01);
         let mut out = [RangeOutcome::default(); 4];
-        let input = EpochInput { t: 0.0, dt_s: Some(0.1), odometry_m: None, odometry_speed_mps: None };
+        let input = EpochInput {
+            t: 0.0,
+            dt_s: Some(0.1),
+            odometry_m: None,
+            odometry_speed_mps: None,
+        };
         let s = ekf.epoch(&p, &input, &ranges_of(&anchors, &ys, 0.01, false), &mut out);
         assert_eq!(s.gated, 1);
         assert_eq!(out[2].fate, Fate::Gated);
@@ -641,7 +689,12 @@ mod tests {
         p.gate_threshold = Some(9.0);
         let mut ekf = Ekf::<2>::new(2, 0.0, Vector3::new(5.0, 4.0, 0.0), 0.01);
         let mut out = [RangeOutcome::default(); 6];
-        let input = EpochInput { t: 0.0, dt_s: None, odometry_m: None, odometry_speed_mps: None };
+        let input = EpochInput {
+            t: 0.0,
+            dt_s: None,
+            odometry_m: None,
+            odometry_speed_mps: None,
+        };
         let s = ekf.epoch(&p, &input, &ranges_of(&anchors, &ys, 0.01, false), &mut out);
         assert!(out.iter().filter(|o| o.nis > 9.0).count() > 3);
         assert_eq!(s.gated, 0);
@@ -652,7 +705,12 @@ mod tests {
         ys3[1] += 1.5;
         let mut ekf = Ekf::<2>::new(2, 0.0, truth, 0.01);
         let mut out = [RangeOutcome::default(); 3];
-        let s = ekf.epoch(&p, &input, &ranges_of(&anchors[..3], &ys3, 0.01, false), &mut out);
+        let s = ekf.epoch(
+            &p,
+            &input,
+            &ranges_of(&anchors[..3], &ys3, 0.01, false),
+            &mut out,
+        );
         assert_eq!(s.gated, 2);
         assert_eq!(out[2].fate, Fate::Used);
     }
@@ -673,14 +731,23 @@ mod tests {
         let mut p = params();
         p.process_noise = num(&fx["q"]);
         let r = num(&fx["r"]);
-        let mut ekf = Ekf::<2>::new(2, 0.0, Vector3::new(num(&fx["x0"][0]), num(&fx["x0"][1]), 0.0), 1.0);
+        let mut ekf = Ekf::<2>::new(
+            2,
+            0.0,
+            Vector3::new(num(&fx["x0"][0]), num(&fx["x0"][1]), 0.0),
+            1.0,
+        );
         let mut out = [RangeOutcome::default(); 4];
         for step in fx["steps"].as_array().unwrap() {
             let ys: Vec<f64> = step["ranges"].as_array().unwrap().iter().map(num).collect();
             let input = EpochInput {
                 t: 0.0,
                 dt_s: step["dt"].as_f64(),
-                odometry_m: Some(Vector3::new(num(&step["odometry"][0]), num(&step["odometry"][1]), 0.0)),
+                odometry_m: Some(Vector3::new(
+                    num(&step["odometry"][0]),
+                    num(&step["odometry"][1]),
+                    0.0,
+                )),
                 odometry_speed_mps: None,
             };
             let scale = step["scale"].as_bool().unwrap();

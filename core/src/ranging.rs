@@ -63,14 +63,24 @@ pub fn toa_range_m(tof_s: f64, temp_c: f64) -> f64 {
 
 /// Symmetric double-sided TWR time of flight: `(Tr_a - Tp_b + Tr_b - Tp_a) / 4`.
 #[must_use]
-pub fn sds_twr_symmetric_tof_s(round_a_s: f64, reply_a_s: f64, round_b_s: f64, reply_b_s: f64) -> f64 {
+pub fn sds_twr_symmetric_tof_s(
+    round_a_s: f64,
+    reply_a_s: f64,
+    round_b_s: f64,
+    reply_b_s: f64,
+) -> f64 {
     (round_a_s - reply_b_s + round_b_s - reply_a_s) / 4.0
 }
 
 /// Asymmetric double-sided TWR time of flight:
 /// `(Tr_a*Tr_b - Tp_a*Tp_b) / (Tr_a + Tr_b + Tp_a + Tp_b)`.
 #[must_use]
-pub fn sds_twr_asymmetric_tof_s(round_a_s: f64, reply_a_s: f64, round_b_s: f64, reply_b_s: f64) -> f64 {
+pub fn sds_twr_asymmetric_tof_s(
+    round_a_s: f64,
+    reply_a_s: f64,
+    round_b_s: f64,
+    reply_b_s: f64,
+) -> f64 {
     let den = round_a_s + round_b_s + reply_a_s + reply_b_s;
     if den <= 0.0 {
         return 0.0;
@@ -93,7 +103,10 @@ pub fn range_m(body: &Body, anchor: &AnchorConfig) -> Result<f64, RangingError> 
                     ranging: anchor.ranging,
                 });
             }
-            Ok(toa_range_m(tof_s, temp_c.unwrap_or(anchor.default_temperature_c())))
+            Ok(toa_range_m(
+                tof_s,
+                temp_c.unwrap_or(anchor.default_temperature_c()),
+            ))
         }
         Body::Twr {
             round_a_s,
@@ -129,7 +142,13 @@ pub fn range_m(body: &Body, anchor: &AnchorConfig) -> Result<f64, RangingError> 
 /// and `reply_b_s` (node B), and clock rate errors `drift_a`, `drift_b` (e.g. `20e-6`): what
 /// each node's clock reads. Used by the simulator and the tests.
 #[must_use]
-pub fn twr_timings(tof_s: f64, reply_a_s: f64, reply_b_s: f64, drift_a: f64, drift_b: f64) -> [f64; 4] {
+pub fn twr_timings(
+    tof_s: f64,
+    reply_a_s: f64,
+    reply_b_s: f64,
+    drift_a: f64,
+    drift_b: f64,
+) -> [f64; 4] {
     let ka = 1.0 + drift_a;
     let kb = 1.0 + drift_b;
     [
@@ -153,7 +172,11 @@ mod tests {
         // 8.12 ms at 21 C: (331.5 + 12.747) * 0.00812 = 2.795285... m
         assert_relative_eq!(toa_range_m(0.00812, 21.0), 2.795_285_64, epsilon = 1e-9);
         // One wavelength at 25 kHz and 20 C: 343.64 / 25000 = 1.37456 cm.
-        assert_relative_eq!(ultrasonic_wavelength_m(20.0, 25_000.0), 0.013_745_6, epsilon = 1e-12);
+        assert_relative_eq!(
+            ultrasonic_wavelength_m(20.0, 25_000.0),
+            0.013_745_6,
+            epsilon = 1e-12
+        );
     }
 
     #[test]
@@ -163,8 +186,16 @@ mod tests {
         let [ra, pa, rb, pb] = twr_timings(10e-9, 200e-6, 300e-6, 0.0, 0.0);
         assert_relative_eq!(ra, 300.02e-6, epsilon = 1e-15);
         assert_relative_eq!(rb, 200.02e-6, epsilon = 1e-15);
-        assert_relative_eq!(sds_twr_symmetric_tof_s(ra, pa, rb, pb), 10e-9, epsilon = 1e-18);
-        assert_relative_eq!(sds_twr_asymmetric_tof_s(ra, pa, rb, pb), 10e-9, epsilon = 1e-18);
+        assert_relative_eq!(
+            sds_twr_symmetric_tof_s(ra, pa, rb, pb),
+            10e-9,
+            epsilon = 1e-18
+        );
+        assert_relative_eq!(
+            sds_twr_asymmetric_tof_s(ra, pa, rb, pb),
+            10e-9,
+            epsilon = 1e-18
+        );
     }
 
     #[test]
@@ -184,18 +215,25 @@ mod tests {
 
     #[test]
     fn frames_to_ranges() {
-        let mut anchor: AnchorConfig = toml::from_str(
-            "id='U1'\nposition=[0,0,2]\nranging='ultrasonic'\ntemperature_c=10.0",
-        )
-        .unwrap();
+        let mut anchor: AnchorConfig =
+            toml::from_str("id='U1'\nposition=[0,0,2]\nranging='ultrasonic'\ntemperature_c=10.0")
+                .unwrap();
         let toa = |temp_c| Body::Toa {
             anchor: anchor.id.clone(),
             tof_s: 0.01,
             temp_c,
         };
         // Frame temperature first, then the anchor's.
-        assert_relative_eq!(range_m(&toa(Some(30.0)), &anchor).unwrap(), 3.497_1, epsilon = 1e-12);
-        assert_relative_eq!(range_m(&toa(None), &anchor).unwrap(), 3.375_7, epsilon = 1e-12);
+        assert_relative_eq!(
+            range_m(&toa(Some(30.0)), &anchor).unwrap(),
+            3.497_1,
+            epsilon = 1e-12
+        );
+        assert_relative_eq!(
+            range_m(&toa(None), &anchor).unwrap(),
+            3.375_7,
+            epsilon = 1e-12
+        );
         let twr = Body::Twr {
             anchor: anchor.id.clone(),
             round_a_s: 1e-4,
@@ -203,9 +241,15 @@ mod tests {
             round_b_s: 1e-4,
             reply_b_s: 2e-4,
         };
-        assert!(matches!(range_m(&twr, &anchor), Err(RangingError::Mismatch { .. })));
+        assert!(matches!(
+            range_m(&twr, &anchor),
+            Err(RangingError::Mismatch { .. })
+        ));
         anchor.ranging = Ranging::Css;
-        assert!(matches!(range_m(&twr, &anchor), Err(RangingError::NegativeTof { .. })));
+        assert!(matches!(
+            range_m(&twr, &anchor),
+            Err(RangingError::NegativeTof { .. })
+        ));
         let [ra, pa, rb, pb] = twr_timings(4.5 / SPEED_OF_LIGHT_MPS, 1e-4, 1e-4, 0.0, 0.0);
         let ok = Body::Twr {
             anchor: anchor.id.clone(),

@@ -239,9 +239,7 @@ impl AnyEkf {
             (Model::ConstantVelocity, Dims::Two { .. }) => {
                 Self::Cv2(Ekf::new(2, h, position, variance))
             }
-            (Model::ConstantVelocity, Dims::Three) => {
-                Self::Cv3(Ekf::new(3, h, position, variance))
-            }
+            (Model::ConstantVelocity, Dims::Three) => Self::Cv3(Ekf::new(3, h, position, variance)),
         }
     }
 }
@@ -604,7 +602,9 @@ impl Tracker {
             odometry_speed_mps: odo.speed_mps,
         };
         let summary: EpochSummary = match self.filter.as_mut() {
-            Some(f) => with_ekf!(f, ekf => ekf.epoch(&layout.params, &input, &ranges, &mut outcomes)),
+            Some(f) => {
+                with_ekf!(f, ekf => ekf.epoch(&layout.params, &input, &ranges, &mut outcomes))
+            }
             None => return,
         };
         let mut reports = Vec::with_capacity(ranges.len());
@@ -644,7 +644,9 @@ impl Tracker {
 
     fn estimate(&self, t: f64, scale_factor: Option<f64>, ranges: Vec<RangeReport>) -> Estimate {
         let (p, c, v) = match &self.filter {
-            Some(f) => with_ekf!(f, ekf => (ekf.position(), ekf.position_covariance(), ekf.velocity())),
+            Some(f) => {
+                with_ekf!(f, ekf => (ekf.position(), ekf.position_covariance(), ekf.velocity()))
+            }
             None => (Vector3::zeros(), nalgebra::Matrix3::zeros(), None),
         };
         Estimate {
@@ -653,7 +655,14 @@ impl Tracker {
             x: p.x,
             y: p.y,
             z: p.z,
-            cov: [c[(0, 0)], c[(0, 1)], c[(0, 2)], c[(1, 1)], c[(1, 2)], c[(2, 2)]],
+            cov: [
+                c[(0, 0)],
+                c[(0, 1)],
+                c[(0, 2)],
+                c[(1, 1)],
+                c[(1, 2)],
+                c[(2, 2)],
+            ],
             velocity: v.map(|v| [v.x, v.y, v.z]),
             status: self.status,
             scale_factor,
@@ -833,12 +842,20 @@ ranging = "css"
         for step in &steps[..3] {
             if let Some(dt) = step["dt"].as_f64() {
                 // The odometry arrives in two halves within the interval.
-                let (dx, dy) = (step["odometry"][0].as_f64().unwrap(), step["odometry"][1].as_f64().unwrap());
+                let (dx, dy) = (
+                    step["odometry"][0].as_f64().unwrap(),
+                    step["odometry"][1].as_f64().unwrap(),
+                );
                 frames.push(odom(t + dt * 0.3, dx * 0.5, dy * 0.5));
                 frames.push(odom(t + dt * 0.6, dx * 0.5, dy * 0.5));
                 t += dt;
             }
-            let ys: Vec<f64> = step["ranges"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+            let ys: Vec<f64> = step["ranges"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap())
+                .collect();
             frames.extend(epoch_frames(t, &ys));
         }
         let out = run(&mut tr, frames);
@@ -846,8 +863,16 @@ ranging = "css"
         for (est, step) in out.iter().zip(steps) {
             assert_relative_eq!(est.x, step["x"][0].as_f64().unwrap(), epsilon = 1e-9);
             assert_relative_eq!(est.y, step["x"][1].as_f64().unwrap(), epsilon = 1e-9);
-            assert_relative_eq!(est.cov[0], step["p"][0][0].as_f64().unwrap(), epsilon = 1e-9);
-            assert_relative_eq!(est.cov[1], step["p"][0][1].as_f64().unwrap(), epsilon = 1e-9);
+            assert_relative_eq!(
+                est.cov[0],
+                step["p"][0][0].as_f64().unwrap(),
+                epsilon = 1e-9
+            );
+            assert_relative_eq!(
+                est.cov[1],
+                step["p"][0][1].as_f64().unwrap(),
+                epsilon = 1e-9
+            );
             assert_eq!(est.status, Status::Ok);
             assert_eq!(est.ranges.len(), 4);
         }
@@ -891,7 +916,9 @@ ranging = "css"
 
     #[test]
     fn epoch_window_groups_ranges() {
-        let f = facility("[tracking]\ninitial_position = [4.5, 4.5]\nepoch_window_s = 0.05\nreorder_window_s = 0.0");
+        let f = facility(
+            "[tracking]\ninitial_position = [4.5, 4.5]\nepoch_window_s = 0.05\nreorder_window_s = 0.0",
+        );
         let r = true_ranges(Vector3::new(4.5, 4.5, 0.0));
         // 0.00, 0.03: one epoch; 0.09: a new one (0.09 - 0.03 < 0.05 but 0.09 - 0.00 > 0.05).
         let frames = vec![
@@ -944,7 +971,9 @@ ranging = "css"
 
     #[test]
     fn snapshot_init_starts_at_the_fix() {
-        let f = facility("[tracking]\ninit = \"snapshot\"\nreorder_window_s = 0.0\n[tracking.nlos]\nmethod = \"none\"");
+        let f = facility(
+            "[tracking]\ninit = \"snapshot\"\nreorder_window_s = 0.0\n[tracking.nlos]\nmethod = \"none\"",
+        );
         let truth = Vector3::new(2.0, 7.0, 0.0);
         let r = true_ranges(truth);
         let mut tr = tracker(&f);
@@ -980,7 +1009,10 @@ ranging = "css"
         assert_eq!(out[5].status, Status::Ok);
         assert_eq!(out[10].status, Status::DeadReckoning);
         assert!(out[10].ranges.iter().all(|r| r.fate == Fate::ReplacedNlos));
-        assert!((out[10].position() - a).norm() < 0.01, "coasts at the old place");
+        assert!(
+            (out[10].position() - a).norm() < 0.01,
+            "coasts at the old place"
+        );
         // Degraded after 1 s without a measured range: the epoch at 1.9 s re-acquires.
         let re = out.iter().position(|e| e.snapshot).expect("re-acquired");
         assert_relative_eq!(out[re].t, T0 + 1.9, epsilon = 1e-9);

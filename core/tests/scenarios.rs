@@ -17,12 +17,22 @@ fn scenario(text: &str) -> Facility {
 }
 
 /// Tracks the scenario's frames with `facility`'s settings and summarises the error.
-fn track(facility: &Facility, frames: &[belfry_proto::Frame], truth: &[sim::TruthSample]) -> (ErrorSummary, Vec<Status>) {
+fn track(
+    facility: &Facility,
+    frames: &[belfry_proto::Frame],
+    truth: &[sim::TruthSample],
+) -> (ErrorSummary, Vec<Status>) {
     let mut tracks: BTreeMap<String, Vec<(f64, Vector3<f64>)>> = BTreeMap::new();
     for s in truth {
-        tracks.entry(s.tag.to_string()).or_default().push((s.t, Vector3::from(s.position)));
+        tracks
+            .entry(s.tag.to_string())
+            .or_default()
+            .push((s.t, Vector3::from(s.position)));
     }
-    let tracks: BTreeMap<String, TruthTrack> = tracks.into_iter().map(|(k, v)| (k, TruthTrack::new(v))).collect();
+    let tracks: BTreeMap<String, TruthTrack> = tracks
+        .into_iter()
+        .map(|(k, v)| (k, TruthTrack::new(v)))
+        .collect();
     let mut set = TrackerSet::new(Arc::new(Layout::new(facility)));
     let mut out = Vec::new();
     for f in frames {
@@ -33,8 +43,14 @@ fn track(facility: &Facility, frames: &[belfry_proto::Frame], truth: &[sim::Trut
         .iter()
         .filter_map(|e| Some((e.position() - tracks.get(e.tag.as_str())?.at(e.t)?).norm()))
         .collect();
-    assert!(errors.len() > out.len() * 9 / 10, "most estimates fall within the truth span");
-    (ErrorSummary::of(&errors).expect("errors"), out.iter().map(|e| e.status).collect())
+    assert!(
+        errors.len() > out.len() * 9 / 10,
+        "most estimates fall within the truth span"
+    );
+    (
+        ErrorSummary::of(&errors).expect("errors"),
+        out.iter().map(|e| e.status).collect(),
+    )
 }
 
 #[test]
@@ -47,8 +63,16 @@ fn css_floor_scale_correction_removes_the_proportional_bias() {
         let (p, _) = track(&plain, &frames, &truth);
         let (c, _) = track(&base, &frames, &truth);
         // Published: 1-2 m off without the correction, about 0.2-0.5 m with it.
-        assert!(p.mean_m > 0.8, "seed {seed}: plain mean {:.3} m should be far off", p.mean_m);
-        assert!(c.mean_m < 0.35, "seed {seed}: corrected mean {:.3} m", c.mean_m);
+        assert!(
+            p.mean_m > 0.8,
+            "seed {seed}: plain mean {:.3} m should be far off",
+            p.mean_m
+        );
+        assert!(
+            c.mean_m < 0.35,
+            "seed {seed}: corrected mean {:.3} m",
+            c.mean_m
+        );
         assert!(c.p95_m < 0.6, "seed {seed}: corrected p95 {:.3} m", c.p95_m);
         assert!(c.mean_m < p.mean_m / 3.0);
     }
@@ -65,12 +89,20 @@ fn ultrasonic_room_etoa_survives_nlos_where_plain_toa_fails() {
         let (p, _) = track(&plain, &frames, &truth);
         let (e, statuses) = track(&base, &frames, &truth);
         // Published: plain TOA unusable under NLOS; ETOA about 20 cm mean (10 cm LOS).
-        assert!(p.mean_m > 0.3, "seed {seed}: plain TOA mean {:.3} m should fail", p.mean_m);
+        assert!(
+            p.mean_m > 0.3,
+            "seed {seed}: plain TOA mean {:.3} m should fail",
+            p.mean_m
+        );
         assert!(e.mean_m < 0.05, "seed {seed}: ETOA mean {:.3} m", e.mean_m);
         assert!(e.p95_m < 0.15, "seed {seed}: ETOA p95 {:.3} m", e.p95_m);
         // While two of three beacons are blocked the tag still counts as tracked.
         let ok = statuses.iter().filter(|s| **s == Status::Ok).count();
-        assert!(ok * 10 > statuses.len() * 9, "seed {seed}: {ok} of {} ok", statuses.len());
+        assert!(
+            ok * 10 > statuses.len() * 9,
+            "seed {seed}: {ok} of {} ok",
+            statuses.len()
+        );
     }
 }
 

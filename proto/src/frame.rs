@@ -479,7 +479,6 @@ struct Raw<'de> {
 
 struct RawVisitor;
 
-
 impl<'de> Visitor<'de> for RawVisitor {
     type Value = Raw<'de>;
 
@@ -684,6 +683,70 @@ fn duration(f: Field, v: f64) -> Result<f64, FieldError> {
     in_range(f, v, 0.0, MAX_DURATION_S)
 }
 
+/// Checks a frame that was built without the JSON parser (the binary codec, a gateway) against
+/// the parser's plausibility rules, in the parser's order and with its errors, so that every
+/// form of a frame accepts exactly the same values. Ids need no check: their types guarantee it.
+pub(crate) fn validate_frame(frame: &Frame) -> Result<(), FieldError> {
+    validate_t(frame.t)?;
+    validate_body(&frame.body)
+}
+
+/// The parser's check of `t`, with its error.
+pub(crate) fn validate_t(t: f64) -> Result<(), FieldError> {
+    if is_valid_t(t) {
+        Ok(())
+    } else {
+        Err(value_err(
+            Field::T,
+            format!("{t} is not a Unix time in seconds"),
+        ))
+    }
+}
+
+/// The parser's checks of a body's values, in its order and with its errors.
+pub(crate) fn validate_body(body: &Body) -> Result<(), FieldError> {
+    let m = MAX_DISPLACEMENT_M;
+    match body {
+        Body::Toa { tof_s, temp_c, .. } => {
+            duration(Field::TofS, *tof_s)?;
+            if let Some(temp) = temp_c {
+                in_range(Field::TempC, *temp, TEMP_RANGE_C.0, TEMP_RANGE_C.1)?;
+            }
+        }
+        Body::Twr {
+            round_a_s,
+            reply_a_s,
+            round_b_s,
+            reply_b_s,
+            ..
+        } => {
+            duration(Field::RoundAS, *round_a_s)?;
+            duration(Field::ReplyAS, *reply_a_s)?;
+            duration(Field::RoundBS, *round_b_s)?;
+            duration(Field::ReplyBS, *reply_b_s)?;
+        }
+        Body::Range { distance_m, .. } => {
+            in_range(Field::DistanceM, *distance_m, 0.0, MAX_DISTANCE_M)?;
+        }
+        Body::Odom(Odometry::Displacement { dx_m, dy_m, dz_m }) => {
+            in_range(Field::DxM, *dx_m, -m, m)?;
+            in_range(Field::DyM, *dy_m, -m, m)?;
+            if let Some(dz) = dz_m {
+                in_range(Field::DzM, *dz, -m, m)?;
+            }
+        }
+        Body::Odom(Odometry::Velocity {
+            speed_mps,
+            heading_rad,
+        }) => {
+            in_range(Field::SpeedMps, *speed_mps, -MAX_SPEED_MPS, MAX_SPEED_MPS)?;
+            // The same bound as `Raw::odometry`.
+            in_range(Field::HeadingRad, *heading_rad, -1e3, 1e3)?;
+        }
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -694,7 +757,10 @@ mod tests {
 
     #[test]
     fn parses_every_design_example() {
-        let toa = parse(r#"{"type":"toa","t":1.5,"tag":"M1","anchor":"U1","tof_s":0.00812,"temp_c":21.0}"#).unwrap();
+        let toa = parse(
+            r#"{"type":"toa","t":1.5,"tag":"M1","anchor":"U1","tof_s":0.00812,"temp_c":21.0}"#,
+        )
+        .unwrap();
         assert_eq!(toa.t, 1.5);
         assert_eq!(toa.tag.as_str(), "M1");
         assert_eq!(
@@ -706,7 +772,9 @@ mod tests {
             }
         );
         let twr = parse(r#"{"type":"twr","t":2,"tag":"R1","anchor":"A1","round_a_s":0.001,"reply_a_s":0.0005,"round_b_s":0.0007,"reply_b_s":0.0008}"#).unwrap();
-        assert!(matches!(twr.body, Body::Twr { round_a_s, reply_b_s, .. } if round_a_s == 0.001 && reply_b_s == 0.0008));
+        assert!(
+            matches!(twr.body, Body::Twr { round_a_s, reply_b_s, .. } if round_a_s == 0.001 && reply_b_s == 0.0008)
+        );
         let range =
             parse(r#"{"type":"range","t":3,"tag":"R1","anchor":"A1","distance_m":3.21}"#).unwrap();
         assert!(matches!(range.body, Body::Range { distance_m, .. } if distance_m == 3.21));
@@ -771,9 +839,11 @@ mod tests {
         for (text, want) in cases {
             assert_eq!(parse(text).unwrap_err(), want, "{text}");
         }
-        let e = parse(r#"{"type":"toa","t":1,"tag":"M 1","anchor":"U1","tof_s":0.01}"#).unwrap_err();
+        let e =
+            parse(r#"{"type":"toa","t":1,"tag":"M 1","anchor":"U1","tof_s":0.01}"#).unwrap_err();
         assert_eq!(e.field(), Some("tag"));
-        let e = parse(r#"{"type":"toa","t":1,"tag":"M1","anchor":"U1","tof_s":-0.01}"#).unwrap_err();
+        let e =
+            parse(r#"{"type":"toa","t":1,"tag":"M1","anchor":"U1","tof_s":-0.01}"#).unwrap_err();
         assert_eq!(e.field(), Some("tof_s"));
         let e = parse(r#"{"type":"fly","t":1,"tag":"M1"}"#).unwrap_err();
         assert_eq!(e.field(), Some("type"));
@@ -783,7 +853,10 @@ mod tests {
             .unwrap_err();
         assert_eq!(e.field(), Some("t"));
         assert!(matches!(parse("[1,2]"), Err(FieldError::Json(_))));
-        assert!(matches!(parse(r#"{"type":"range"} x"#), Err(FieldError::Json(_))));
+        assert!(matches!(
+            parse(r#"{"type":"range"} x"#),
+            Err(FieldError::Json(_))
+        ));
     }
 
     #[test]
@@ -823,22 +896,27 @@ mod tests {
                         temp_c
                     }
                 ),
-                (id(), dur.clone(), dur.clone(), dur.clone(), dur).prop_map(
-                    |(a, w, x, y, z)| Body::Twr {
+                (id(), dur.clone(), dur.clone(), dur.clone(), dur).prop_map(|(a, w, x, y, z)| {
+                    Body::Twr {
                         anchor: AnchorId::new(&a).unwrap(),
                         round_a_s: w,
                         reply_a_s: x,
                         round_b_s: y,
-                        reply_b_s: z
+                        reply_b_s: z,
                     }
-                ),
+                }),
                 (id(), 0.0..1e4f64).prop_map(|(a, d)| Body::Range {
                     anchor: AnchorId::new(&a).unwrap(),
                     distance_m: d
                 }),
-                (-1e3..1e3f64, -1e3..1e3f64, proptest::option::of(-1e3..1e3f64)).prop_map(
-                    |(dx_m, dy_m, dz_m)| Body::Odom(Odometry::Displacement { dx_m, dy_m, dz_m })
-                ),
+                (
+                    -1e3..1e3f64,
+                    -1e3..1e3f64,
+                    proptest::option::of(-1e3..1e3f64)
+                )
+                    .prop_map(|(dx_m, dy_m, dz_m)| Body::Odom(
+                        Odometry::Displacement { dx_m, dy_m, dz_m }
+                    )),
                 (-100.0..100.0f64, -7.0..7.0f64).prop_map(|(speed_mps, heading_rad)| {
                     Body::Odom(Odometry::Velocity {
                         speed_mps,

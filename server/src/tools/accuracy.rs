@@ -77,7 +77,11 @@ fn variants(base: &Facility) -> Vec<(&'static str, Facility)> {
 ///
 /// # Errors
 /// The scenario cannot be simulated.
-pub fn scenario_rows(name: &str, facility: &Facility, seed: Option<u64>) -> anyhow::Result<Vec<Row>> {
+pub fn scenario_rows(
+    name: &str,
+    facility: &Facility,
+    seed: Option<u64>,
+) -> anyhow::Result<Vec<Row>> {
     let (frames, truth) = sim::run_all(facility, seed).context("simulation")?;
     let mut tracks: BTreeMap<String, Vec<(f64, Vector3<f64>)>> = BTreeMap::new();
     for s in &truth {
@@ -86,8 +90,10 @@ pub fn scenario_rows(name: &str, facility: &Facility, seed: Option<u64>) -> anyh
             .or_default()
             .push((s.t, Vector3::from(s.position)));
     }
-    let tracks: BTreeMap<String, TruthTrack> =
-        tracks.into_iter().map(|(k, v)| (k, TruthTrack::new(v))).collect();
+    let tracks: BTreeMap<String, TruthTrack> = tracks
+        .into_iter()
+        .map(|(k, v)| (k, TruthTrack::new(v)))
+        .collect();
     let errors_of = |ests: &[Estimate]| -> Vec<f64> {
         ests.iter()
             .filter_map(|e| {
@@ -119,7 +125,11 @@ pub fn scenario_rows(name: &str, facility: &Facility, seed: Option<u64>) -> anyh
     let mut snap_err = Vec::new();
     let mut crlb = Vec::new();
     for ep in &epochs {
-        let anchors: Vec<Vector3<f64>> = ep.ranges.iter().map(|(i, _)| facility.anchors[*i].position()).collect();
+        let anchors: Vec<Vector3<f64>> = ep
+            .ranges
+            .iter()
+            .map(|(i, _)| facility.anchors[*i].position())
+            .collect();
         let ranges: Vec<f64> = ep.ranges.iter().map(|(_, r)| *r).collect();
         let Some(truth_p) = tracks.get(ep.tag.as_str()).and_then(|t| t.at(ep.t)) else {
             continue;
@@ -130,7 +140,13 @@ pub fn scenario_rows(name: &str, facility: &Facility, seed: Option<u64>) -> anyh
         let s: Vec<f64> = ep
             .ranges
             .iter()
-            .map(|(i, _)| sigmas.get(&facility.anchors[*i].ranging).copied().unwrap_or(0.0).max(1e-6))
+            .map(|(i, _)| {
+                sigmas
+                    .get(&facility.anchors[*i].ranging)
+                    .copied()
+                    .unwrap_or(0.0)
+                    .max(1e-6)
+            })
             .collect();
         if let Ok(b) = geometry::crlb_rms_m(&anchors, truth_p, dims, &s) {
             crlb.push(b);
@@ -165,19 +181,32 @@ struct SnapEpoch {
 /// Groups ranging frames into epochs per tag, as the tracker does (frames are in time order).
 fn group_epochs(facility: &Facility, frames: &[Frame]) -> Vec<SnapEpoch> {
     let window = facility.tracking.epoch_window_s;
-    let index: HashMap<&str, usize> = facility.anchors.iter().enumerate().map(|(i, a)| (a.id.as_str(), i)).collect();
+    let index: HashMap<&str, usize> = facility
+        .anchors
+        .iter()
+        .enumerate()
+        .map(|(i, a)| (a.id.as_str(), i))
+        .collect();
     let mut open: HashMap<TagId, SnapEpoch> = HashMap::new();
     let mut done = Vec::new();
     for f in frames {
         let Some(a) = f.anchor() else { continue };
-        let Some(&i) = index.get(a.as_str()) else { continue };
-        let Ok(r) = ranging::range_m(&f.body, &facility.anchors[i]) else { continue };
+        let Some(&i) = index.get(a.as_str()) else {
+            continue;
+        };
+        let Ok(r) = ranging::range_m(&f.body, &facility.anchors[i]) else {
+            continue;
+        };
         match open.get_mut(&f.tag) {
             Some(ep) if f.t - ep.t <= window => ep.ranges.push((i, r)),
             _ => {
                 if let Some(ep) = open.insert(
                     f.tag.clone(),
-                    SnapEpoch { tag: f.tag.clone(), t: f.t, ranges: vec![(i, r)] },
+                    SnapEpoch {
+                        tag: f.tag.clone(),
+                        t: f.t,
+                        ranges: vec![(i, r)],
+                    },
                 ) {
                     done.push(ep);
                 }
@@ -192,14 +221,27 @@ fn group_epochs(facility: &Facility, frames: &[Frame]) -> Vec<SnapEpoch> {
 /// proportional bias `r = (1 + b) d` is fitted by least squares and removed, then the standard
 /// deviation of the residuals within 3 robust sigmas of their median (which leaves out NLOS
 /// excess) is taken.
-fn measured_sigmas(facility: &Facility, frames: &[Frame], tracks: &BTreeMap<String, TruthTrack>) -> BTreeMap<Ranging, f64> {
+fn measured_sigmas(
+    facility: &Facility,
+    frames: &[Frame],
+    tracks: &BTreeMap<String, TruthTrack>,
+) -> BTreeMap<Ranging, f64> {
     let mut pairs: BTreeMap<Ranging, Vec<(f64, f64)>> = BTreeMap::new();
     for f in frames {
         let Some(a) = f.anchor() else { continue };
-        let Some(anchor) = facility.anchor(a.as_str()) else { continue };
-        let Ok(r) = ranging::range_m(&f.body, anchor) else { continue };
-        let Some(p) = tracks.get(f.tag.as_str()).and_then(|t| t.at(f.t)) else { continue };
-        pairs.entry(anchor.ranging).or_default().push((r, (p - anchor.position()).norm()));
+        let Some(anchor) = facility.anchor(a.as_str()) else {
+            continue;
+        };
+        let Ok(r) = ranging::range_m(&f.body, anchor) else {
+            continue;
+        };
+        let Some(p) = tracks.get(f.tag.as_str()).and_then(|t| t.at(f.t)) else {
+            continue;
+        };
+        pairs
+            .entry(anchor.ranging)
+            .or_default()
+            .push((r, (p - anchor.position()).norm()));
     }
     pairs
         .into_iter()
@@ -207,14 +249,18 @@ fn measured_sigmas(facility: &Facility, frames: &[Frame], tracks: &BTreeMap<Stri
             if v.len() < 3 {
                 return None;
             }
-            let gain = v.iter().map(|(r, d)| r * d).sum::<f64>() / v.iter().map(|(_, d)| d * d).sum::<f64>().max(1e-12);
+            let gain = v.iter().map(|(r, d)| r * d).sum::<f64>()
+                / v.iter().map(|(_, d)| d * d).sum::<f64>().max(1e-12);
             let mut e: Vec<f64> = v.iter().map(|(r, d)| r - gain * d).collect();
             e.sort_by(f64::total_cmp);
             let med = e[e.len() / 2];
             let mut dev: Vec<f64> = e.iter().map(|x| (x - med).abs()).collect();
             dev.sort_by(f64::total_cmp);
             let robust = dev[dev.len() / 2] * 1.4826;
-            let keep: Vec<f64> = e.into_iter().filter(|x| (x - med).abs() <= 3.0 * robust.max(1e-9)).collect();
+            let keep: Vec<f64> = e
+                .into_iter()
+                .filter(|x| (x - med).abs() <= 3.0 * robust.max(1e-9))
+                .collect();
             #[allow(clippy::cast_precision_loss)]
             let n = keep.len() as f64;
             let mean = keep.iter().sum::<f64>() / n;
@@ -230,11 +276,17 @@ fn measured_sigmas(facility: &Facility, frames: &[Frame], tracks: &BTreeMap<Stri
 /// Unreadable or invalid scenario files; a scenario that cannot be simulated.
 pub fn run(args: &AccuracyArgs, mut out: impl Write) -> anyhow::Result<()> {
     let mut all = Vec::new();
-    writeln!(out, "| scenario | method | n | mean (m) | RMSE (m) | p95 (m) | max (m) |")?;
+    writeln!(
+        out,
+        "| scenario | method | n | mean (m) | RMSE (m) | p95 (m) | max (m) |"
+    )?;
     writeln!(out, "|---|---|---:|---:|---:|---:|---:|")?;
     for path in &args.scenarios {
         let facility = super::load_facility(path)?;
-        let name = path.file_name().map_or_else(|| path.display().to_string(), |n| n.to_string_lossy().into_owned());
+        let name = path.file_name().map_or_else(
+            || path.display().to_string(),
+            |n| n.to_string_lossy().into_owned(),
+        );
         let rows = scenario_rows(&name, &facility, args.seed)?;
         for r in &rows {
             match &r.errors {
@@ -249,7 +301,8 @@ pub fn run(args: &AccuracyArgs, mut out: impl Write) -> anyhow::Result<()> {
         all.extend(rows);
     }
     if let Some(p) = &args.json {
-        std::fs::write(p, serde_json::to_string_pretty(&all)?).with_context(|| format!("cannot write {}", p.display()))?;
+        std::fs::write(p, serde_json::to_string_pretty(&all)?)
+            .with_context(|| format!("cannot write {}", p.display()))?;
     }
     Ok(())
 }

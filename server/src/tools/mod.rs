@@ -18,7 +18,7 @@ pub mod solve;
 /// The file cannot be read, or it is not a valid facility file; the message names the file
 /// and the key.
 pub fn load_facility(path: &Path) -> anyhow::Result<Facility> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("cannot read {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
     Facility::from_toml(&text).with_context(|| format!("invalid facility file {}", path.display()))
 }

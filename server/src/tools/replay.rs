@@ -55,7 +55,11 @@ pub struct ReplayCounts {
 ///
 /// # Errors
 /// Unreadable files, an invalid facility file, an unreadable truth file, or a write error.
-pub fn run(args: &ReplayArgs, out: impl Write, mut report: impl Write) -> anyhow::Result<ReplayCounts> {
+pub fn run(
+    args: &ReplayArgs,
+    out: impl Write,
+    mut report: impl Write,
+) -> anyhow::Result<ReplayCounts> {
     let facility = super::load_facility(&args.config)?;
     let layout = Arc::new(Layout::new(&facility));
     let input: Box<dyn BufRead> = if args.input.as_os_str() == "-" {
@@ -75,7 +79,10 @@ pub fn run(args: &ReplayArgs, out: impl Write, mut report: impl Write) -> anyhow
     let mut batch: Vec<Estimate> = Vec::with_capacity(64);
     let mut counts = ReplayCounts::default();
     let mut errors: BTreeMap<String, Vec<f64>> = BTreeMap::new();
-    let mut emit = |batch: &mut Vec<Estimate>, out: &mut BufWriter<_>, counts: &mut ReplayCounts| -> anyhow::Result<()> {
+    let mut emit = |batch: &mut Vec<Estimate>,
+                    out: &mut BufWriter<_>,
+                    counts: &mut ReplayCounts|
+     -> anyhow::Result<()> {
         for est in batch.drain(..) {
             counts.estimates += 1;
             if let Some(p) = truth.as_ref().and_then(|truth| {
@@ -122,8 +129,15 @@ pub fn run(args: &ReplayArgs, out: impl Write, mut report: impl Write) -> anyhow
     writeln!(
         report,
         "replay: {} frames, {} bad lines, {} estimates; late {}, unknown anchor {}, bad range {}, replaced (NLOS) {}, gated {}, re-acquired {}",
-        counts.frames, counts.bad_lines, counts.estimates, stats.late, stats.unknown_anchor,
-        stats.bad_range, stats.replaced, stats.gated, stats.reacquired
+        counts.frames,
+        counts.bad_lines,
+        counts.estimates,
+        stats.late,
+        stats.unknown_anchor,
+        stats.bad_range,
+        stats.replaced,
+        stats.gated,
+        stats.reacquired
     )?;
     if truth.is_some() {
         let mut json = BTreeMap::new();
@@ -138,7 +152,10 @@ pub fn run(args: &ReplayArgs, out: impl Write, mut report: impl Write) -> anyhow
             }
         }
         if errors.is_empty() {
-            writeln!(report, "accuracy: no estimate falls within the truth's time span")?;
+            writeln!(
+                report,
+                "accuracy: no estimate falls within the truth's time span"
+            )?;
         }
         if let Some(path) = &args.summary_json {
             std::fs::write(path, serde_json::to_string_pretty(&json)?)
@@ -159,24 +176,36 @@ pub fn read_truth(path: &Path) -> anyhow::Result<BTreeMap<String, TruthTrack>> {
     let headers = rdr.headers()?.clone();
     let col = |name: &str| headers.iter().position(|h| h.trim() == name);
     let (Some(ct), Some(cx), Some(cy), Some(cz)) = (col("t"), col("x"), col("y"), col("z")) else {
-        bail!("{}: the header must name columns t, x, y and z", path.display());
+        bail!(
+            "{}: the header must name columns t, x, y and z",
+            path.display()
+        );
     };
     let ctag = col("tag");
     let mut tracks: BTreeMap<String, Vec<(f64, Vector3<f64>)>> = BTreeMap::new();
     for (i, rec) in rdr.records().enumerate() {
         let rec = rec.with_context(|| format!("{}: row {}", path.display(), i + 2))?;
         let num = |c: usize| -> anyhow::Result<f64> {
-            let v: f64 = rec
-                .get(c)
-                .unwrap_or("")
-                .trim()
-                .parse()
-                .with_context(|| format!("{}: row {}: column {} is not a number", path.display(), i + 2, c + 1))?;
+            let v: f64 = rec.get(c).unwrap_or("").trim().parse().with_context(|| {
+                format!(
+                    "{}: row {}: column {} is not a number",
+                    path.display(),
+                    i + 2,
+                    c + 1
+                )
+            })?;
             Ok(v)
         };
-        let tag = ctag.and_then(|c| rec.get(c)).unwrap_or("").trim().to_owned();
+        let tag = ctag
+            .and_then(|c| rec.get(c))
+            .unwrap_or("")
+            .trim()
+            .to_owned();
         let sample = (num(ct)?, Vector3::new(num(cx)?, num(cy)?, num(cz)?));
         tracks.entry(tag).or_default().push(sample);
     }
-    Ok(tracks.into_iter().map(|(k, v)| (k, TruthTrack::new(v))).collect())
+    Ok(tracks
+        .into_iter()
+        .map(|(k, v)| (k, TruthTrack::new(v)))
+        .collect())
 }
