@@ -721,6 +721,13 @@ impl TrackerSet {
         }
     }
 
+    /// [`Tracker::flush`] for one tag (the server calls it when the tag has fallen silent).
+    pub fn flush_tag(&mut self, tag: &str, out: &mut Vec<Estimate>) {
+        if let Some(tr) = self.trackers.get_mut(tag) {
+            tr.flush(out);
+        }
+    }
+
     /// Replaces the layout of every tracker.
     pub fn set_layout(&mut self, layout: Arc<Layout>) {
         for tr in self.trackers.values_mut() {

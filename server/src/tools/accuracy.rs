@@ -250,7 +250,11 @@ fn measured_sigmas(
                 return None;
             }
             // The median ratio, not least squares: NLOS excess must not bend the fit.
-            let mut ratios: Vec<f64> = v.iter().filter(|(_, d)| *d > 1e-6).map(|(r, d)| r / d).collect();
+            let mut ratios: Vec<f64> = v
+                .iter()
+                .filter(|(_, d)| *d > 1e-6)
+                .map(|(r, d)| r / d)
+                .collect();
             ratios.sort_by(f64::total_cmp);
             let gain = ratios.get(ratios.len() / 2).copied().unwrap_or(1.0);
             let mut e: Vec<f64> = v.iter().map(|(r, d)| r - gain * d).collect();
