@@ -20,6 +20,7 @@ fn params(nlos: NlosMethod, gate: Option<f64>) -> FilterParams {
         noise_margin_m: None,
         replaced_variance_factor: 4.0,
         gate_threshold: gate,
+        scale_smoothing_s: 0.0,
     }
 }
 
@@ -46,6 +47,7 @@ fn epoch_2d(c: &mut Criterion) {
         dt_s: Some(0.1),
         odometry_m: Some(Vector3::new(0.01, 0.0, 0.0)),
         odometry_speed_mps: Some(0.1),
+        scale_prior: None,
     };
     let mut out = [RangeOutcome::default(); 4];
     let mut g = c.benchmark_group("epoch_2d_4_ranges");

@@ -232,6 +232,9 @@ pub struct TrackingConfig {
     pub init: Init,
     /// CSS scale correction for CSS anchors.
     pub scale_correction: bool,
+    /// Time constant over which the CSS scale factor is averaged, s; 0: a new factor every
+    /// epoch (the published method).
+    pub scale_smoothing_s: f64,
     /// Ranges of one tag within this many seconds form one epoch.
     pub epoch_window_s: f64,
     /// Frames may arrive out of order by up to this many seconds; older ones are dropped.
@@ -256,6 +259,7 @@ impl Default for TrackingConfig {
             initial_variance: 1.0,
             init: Init::Fixed,
             scale_correction: true,
+            scale_smoothing_s: 0.0,
             epoch_window_s: 0.05,
             reorder_window_s: 0.2,
             lost_after_s: 10.0,
@@ -480,6 +484,7 @@ impl Facility {
             ));
         }
         non_negative("tracking.epoch_window_s", t.epoch_window_s)?;
+        non_negative("tracking.scale_smoothing_s", t.scale_smoothing_s)?;
         non_negative("tracking.reorder_window_s", t.reorder_window_s)?;
         positive("tracking.lost_after_s", t.lost_after_s)?;
         non_negative("tracking.nlos.max_speed_mps", t.nlos.max_speed_mps)?;

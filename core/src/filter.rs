@@ -39,6 +39,8 @@ pub struct FilterParams {
     pub replaced_variance_factor: f64,
     /// Chi-square gate threshold (1 dof), if the gate is on.
     pub gate_threshold: Option<f64>,
+    /// Time constant of the CSS scale factor's smoothing, s (0: per epoch, as published).
+    pub scale_smoothing_s: f64,
 }
 
 impl FilterParams {
@@ -53,6 +55,7 @@ impl FilterParams {
             noise_margin_m: t.nlos.noise_margin_m,
             replaced_variance_factor: t.nlos.replaced_variance_factor,
             gate_threshold: t.gate.enabled.then_some(t.gate.threshold),
+            scale_smoothing_s: t.scale_smoothing_s,
         }
     }
 }
@@ -125,6 +128,8 @@ pub struct EpochInput {
     pub odometry_m: Option<Vector3<f64>>,
     /// The tag's speed from odometry over the interval, if known, m/s (ETOA's V).
     pub odometry_speed_mps: Option<f64>,
+    /// The CSS scale factor applied at the previous epoch (for smoothing).
+    pub scale_prior: Option<f64>,
 }
 
 /// The summary of one epoch.
@@ -331,7 +336,19 @@ impl<const N: usize> Ekf<N> {
             count += 1;
         }
         if count >= 2 && ny2 > 0.0 {
-            scale_factor = Some((nh2 / ny2).sqrt());
+            let raw = (nh2 / ny2).sqrt();
+            // Belfry's refinement: the per-epoch factor of the published method forces |y'| to
+            // the predicted length and so discards the length information of every epoch. A
+            // proportional bias changes slowly, so with `scale_smoothing_s` the factor is
+            // averaged over that time constant instead, and each epoch's ranges keep their
+            // own length.
+            let applied = match (input.scale_prior, input.dt_s) {
+                (Some(prior), Some(dt)) if params.scale_smoothing_s > 0.0 => {
+                    prior + (dt / params.scale_smoothing_s).min(1.0) * (raw - prior)
+                }
+                _ => raw,
+            };
+            scale_factor = Some(applied);
         }
 
         let mut summary = EpochSummary {
@@ -459,6 +476,7 @@ mod tests {
             noise_margin_m: None,
             replaced_variance_factor: 4.0,
             gate_threshold: None,
+            scale_smoothing_s: 0.0,
         }
     }
 
@@ -531,6 +549,7 @@ mod tests {
             dt_s: None,
             odometry_m: None,
             odometry_speed_mps: None,
+            scale_prior: None,
         };
         ekf.epoch(
             &params(),
@@ -582,6 +601,7 @@ mod tests {
             dt_s: None,
             odometry_m: None,
             odometry_speed_mps: None,
+            scale_prior: None,
         };
         let s = ekf.epoch(
             &params(),
@@ -605,6 +625,38 @@ mod tests {
             &mut out,
         );
         assert_relative_eq!(out[0].innovation_m, h * 0.18, epsilon = 1e-12);
+    }
+
+    #[test]
+    fn smoothed_scale_factor_moves_by_dt_over_tau() {
+        // Raw factor 1/1.18 (as in `scale_correction_by_hand`); prior 1.0, dt 0.5 s, tau 5 s:
+        // applied = 1 + (0.5 / 5) (1/1.18 - 1) = 0.98474...
+        let anchors = square();
+        let h = (2.0f64).sqrt() * 4.5;
+        let ys = [h * 1.18; 4];
+        let mut p = params();
+        p.scale_smoothing_s = 5.0;
+        p.process_noise = 0.0;
+        let mut ekf = Ekf::<2>::new(2, 0.0, Vector3::new(4.5, 4.5, 0.0), 1.0);
+        let mut out = [RangeOutcome::default(); 4];
+        let input = EpochInput {
+            t: 0.0,
+            dt_s: Some(0.5),
+            odometry_m: None,
+            odometry_speed_mps: None,
+            scale_prior: Some(1.0),
+        };
+        let s = ekf.epoch(&p, &input, &ranges_of(&anchors, &ys, 0.85, true), &mut out);
+        assert_relative_eq!(
+            s.scale_factor.unwrap(),
+            1.0 + 0.1 * (1.0 / 1.18 - 1.0),
+            epsilon = 1e-12
+        );
+        assert_relative_eq!(
+            out[0].used_m,
+            h * 1.18 * s.scale_factor.unwrap(),
+            epsilon = 1e-12
+        );
     }
 
     #[test]
@@ -637,6 +689,7 @@ mod tests {
             dt_s: Some(0.1),
             odometry_m: None,
             odometry_speed_mps: None,
+            scale_prior: None,
         };
         let s = ekf.epoch(&p, &input, &ranges, &mut out);
         assert_eq!((s.used, s.replaced), (3, 1));
@@ -664,6 +717,7 @@ mod tests {
             dt_s: Some(0.1),
             odometry_m: None,
             odometry_speed_mps: None,
+            scale_prior: None,
         };
         let s = ekf.epoch(&p, &input, &ranges_of(&anchors, &ys, 0.01, false), &mut out);
         assert_eq!(s.gated, 1);
@@ -694,6 +748,7 @@ mod tests {
             dt_s: None,
             odometry_m: None,
             odometry_speed_mps: None,
+            scale_prior: None,
         };
         let s = ekf.epoch(&p, &input, &ranges_of(&anchors, &ys, 0.01, false), &mut out);
         assert!(out.iter().filter(|o| o.nis > 9.0).count() > 3);
@@ -749,6 +804,7 @@ mod tests {
                     0.0,
                 )),
                 odometry_speed_mps: None,
+                scale_prior: None,
             };
             let scale = step["scale"].as_bool().unwrap();
             ekf.epoch(&p, &input, &ranges_of(&anchors, &ys, r, scale), &mut out);
@@ -779,7 +835,7 @@ mod tests {
                 for (dt, dx, dy, noise) in steps {
                     let truth = ekf.position();
                     let ys: Vec<f64> = anchors.iter().zip(&noise).map(|(a, n)| ((truth - a).norm() + n).max(0.0)).collect();
-                    let input = EpochInput { t: 0.0, dt_s: Some(dt), odometry_m: Some(Vector3::new(dx, dy, 0.0)), odometry_speed_mps: None };
+                    let input = EpochInput { t: 0.0, dt_s: Some(dt), odometry_m: Some(Vector3::new(dx, dy, 0.0)), odometry_speed_mps: None, scale_prior: None };
                     ekf.epoch(&params(), &input, &ranges_of(&anchors, &ys, var, true), &mut out);
                     prop_assert!(ekf.x.iter().all(|v| v.is_finite()));
                     let asym = (ekf.p - ekf.p.transpose()).abs().max();

@@ -289,6 +289,8 @@ pub struct Tracker {
     /// Per anchor index: the range last used and its time (ETOA memory).
     previous: Vec<Option<(f64, f64)>>,
     last_measured_t: Option<f64>,
+    /// The CSS scale factor applied last (smoothing memory).
+    scale_factor: Option<f64>,
     status: Status,
     stats: TrackerStats,
     // Scratch buffers, kept to avoid allocating per epoch.
@@ -315,6 +317,7 @@ impl Tracker {
             last_epoch_t: None,
             previous: vec![None; n],
             last_measured_t: None,
+            scale_factor: None,
             status: Status::Ok,
             stats: TrackerStats::default(),
             scratch_ranges: Vec::with_capacity(8),
@@ -600,6 +603,7 @@ impl Tracker {
             dt_s,
             odometry_m: odo.reported.then_some(odo.displacement_m),
             odometry_speed_mps: odo.speed_mps,
+            scale_prior: self.scale_factor,
         };
         let summary: EpochSummary = match self.filter.as_mut() {
             Some(f) => {
@@ -620,6 +624,9 @@ impl Tracker {
             });
         }
         self.stats.epochs += 1;
+        if summary.scale_factor.is_some() {
+            self.scale_factor = summary.scale_factor;
+        }
         self.stats.replaced += summary.replaced as u64;
         self.stats.gated += summary.gated as u64;
         if summary.used > 0 {

@@ -61,7 +61,10 @@ fn variants(base: &Facility) -> Vec<(&'static str, Facility)> {
     if has_css {
         let mut v = plain.clone();
         v.tracking.scale_correction = true;
-        out.push(("EKF + scale correction", v));
+        out.push(("EKF + scale correction", v.clone()));
+        let mut smooth = v;
+        smooth.tracking.scale_smoothing_s = 30.0;
+        out.push(("EKF + scale correction, factor smoothed over 30 s", smooth));
     }
     let mut etoa = plain.clone();
     etoa.tracking.nlos.method = NlosMethod::Etoa;
