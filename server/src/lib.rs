@@ -1,5 +1,15 @@
 //! belfry-server: the Belfry server library behind the `belfryd` binary.
 //!
-//! For now it holds the offline tools ([`tools`]); ingest, pipeline, storage and HTTP follow.
+//! - [`app`]: building and running `belfryd serve` (sockets, tasks, shutdown).
+//! - [`ingest`]: authenticated UDP datagrams in, acks out.
+//! - [`pipeline`]: per-tag trackers on N workers; latest view, stream, store queue.
+//! - [`store`]: SQLite through sqlx: migrations, batched writer, queries.
+//! - [`http`]: the REST and WebSocket API.
+//! - [`tools`]: the offline tools (`solve`, `plan`, `replay`, `simulate`, `accuracy`).
 
+pub mod app;
+pub mod http;
+pub mod ingest;
+pub mod pipeline;
+pub mod store;
 pub mod tools;

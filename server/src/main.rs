@@ -16,6 +16,8 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// Run the server: UDP ingest, tracking, SQLite store, REST and WebSocket API.
+    Serve(ServeArgs),
     /// Solve single epochs of ranges (stdin: one JSON object per line, anchor id -> metres).
     Solve(tools::solve::SolveArgs),
     /// Geometry quality of an anchor layout: at one point (--at, --json) or as a floor grid.
@@ -28,16 +30,99 @@ enum Command {
     Accuracy(tools::accuracy::AccuracyArgs),
 }
 
+/// `belfryd serve` arguments. Each overrides the facility file; each can also come from the
+/// environment (`BELFRY_...`): flags win over the environment, which wins over the file.
+#[derive(clap::Args, Debug)]
+struct ServeArgs {
+    /// Facility file.
+    #[arg(long, env = "BELFRY_CONFIG")]
+    config: std::path::PathBuf,
+    /// HTTP listen address (server.http_listen).
+    #[arg(long, env = "BELFRY_HTTP_LISTEN")]
+    http_listen: Option<String>,
+    /// UDP ingest listen address (server.udp_listen).
+    #[arg(long, env = "BELFRY_UDP_LISTEN")]
+    udp_listen: Option<String>,
+    /// SQLite file (storage.path).
+    #[arg(long, env = "BELFRY_DB")]
+    db: Option<String>,
+    /// Pipeline workers (default: the number of cores).
+    #[arg(long, env = "BELFRY_WORKERS")]
+    workers: Option<usize>,
+    /// Log as JSON lines.
+    #[arg(long, env = "BELFRY_LOG_JSON")]
+    log_json: bool,
+}
+
+fn serve(args: ServeArgs) -> anyhow::Result<()> {
+    let mut facility = tools::load_facility(&args.config)?;
+    if let Some(v) = args.http_listen {
+        facility.server.http_listen = v;
+    }
+    if let Some(v) = args.udp_listen {
+        facility.server.udp_listen = v;
+    }
+    if let Some(v) = args.db {
+        facility.storage.path = v;
+    }
+    facility
+        .validate()
+        .context("settings after flags and environment")?;
+    let mut opts = belfry_server::app::ServeOptions::default();
+    if let Some(w) = args.workers {
+        anyhow::ensure!(w >= 1, "--workers must be at least 1");
+        opts.workers = w;
+    }
+    let rt = tokio::runtime::Runtime::new().context("tokio runtime")?;
+    rt.block_on(async move {
+        let app = belfry_server::app::App::build(facility, opts).await?;
+        let (http, udp) = (app.http_addr()?, app.udp_addr()?);
+        tracing::info!(%http, %udp, "belfryd listening");
+        // A machine-readable line for scripts and tests that bind port 0.
+        let mut out = std::io::stdout().lock();
+        writeln!(out, "listening: http={http} udp={udp}")?;
+        out.flush()?;
+        drop(out);
+        app.run_until_stopped(shutdown_signal()).await
+    })
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        () = ctrl_c => {},
+        () = term => {},
+    }
+    tracing::info!("shutting down");
+}
+
 fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_env("BELFRY_LOG")
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
     let cli = Cli::parse();
+    let filter = tracing_subscriber::EnvFilter::try_from_env("BELFRY_LOG")
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    if matches!(&cli.command, Command::Serve(a) if a.log_json) {
+        builder.json().init();
+    } else {
+        builder.init();
+    }
     match cli.command {
+        Command::Serve(args) => serve(args),
         Command::Solve(args) => {
             let stdin = std::io::stdin().lock();
             let stdout = std::io::stdout().lock();

@@ -3,5 +3,6 @@
 
 mod common;
 mod replay;
+mod server;
 mod simulate;
 mod solve_plan;

@@ -1,0 +1,271 @@
+//! `belfryd serve`: building the server from a facility and running it until shutdown.
+//!
+//! [`App::build`] binds both sockets, opens (and migrates) the database and starts nothing
+//! yet, so a caller (a test) can bind `127.0.0.1:0` and read the ports back;
+//! [`App::run_until_stopped`] starts every task under one `CancellationToken` and one
+//! `TaskTracker` and, when the shutdown future resolves, stops ingest, lets the pipeline
+//! flush its open epochs, lets the store writer write everything queued, closes the
+//! WebSockets, and returns.
+
+use std::collections::HashMap;
+use std::future::Future;
+use std::net::SocketAddr;
+use std::sync::{Arc, OnceLock};
+use std::time::Duration;
+
+use anyhow::Context;
+use belfry_core::config::Facility;
+use belfry_core::tracker::Layout;
+use metrics_exporter_prometheus::{PrometheusBuilder, PrometheusHandle};
+use tokio::net::{TcpListener, UdpSocket};
+use tokio_util::sync::CancellationToken;
+use tokio_util::task::TaskTracker;
+
+use crate::http::{self, ApiContext};
+use crate::ingest::{self, IngestOptions};
+use crate::pipeline::{Pipeline, PipelineOptions};
+use crate::store::{self, Store};
+
+/// Settings of one server run beyond the facility file.
+#[derive(Debug, Clone)]
+pub struct ServeOptions {
+    /// Pipeline workers (default: the number of cores).
+    pub workers: usize,
+    /// Store queue capacity, in estimates.
+    pub store_queue: usize,
+    /// Largest store batch.
+    pub store_batch: usize,
+    /// Longest a row waits before its batch is written.
+    pub store_delay: Duration,
+    /// Ingest time checks.
+    pub ingest: IngestOptions,
+    /// Wall time after which a silent tag's open epoch is closed.
+    pub silence_timeout: Duration,
+    /// Messages a WebSocket may fall behind.
+    pub stream_capacity: usize,
+    /// How long shutdown may take before it gives up waiting.
+    pub shutdown_grace: Duration,
+}
+
+impl Default for ServeOptions {
+    fn default() -> Self {
+        Self {
+            workers: std::thread::available_parallelism().map_or(2, std::num::NonZero::get),
+            store_queue: 200_000,
+            store_batch: 5_000,
+            store_delay: Duration::from_millis(100),
+            ingest: IngestOptions::default(),
+            silence_timeout: Duration::from_millis(500),
+            stream_capacity: 4_096,
+            shutdown_grace: Duration::from_secs(10),
+        }
+    }
+}
+
+/// The process-wide Prometheus recorder (a process has one global recorder).
+pub fn metrics_handle() -> PrometheusHandle {
+    static HANDLE: OnceLock<PrometheusHandle> = OnceLock::new();
+    HANDLE
+        .get_or_init(|| {
+            let recorder = PrometheusBuilder::new().build_recorder();
+            let handle = recorder.handle();
+            // Fails only if another recorder is installed already; then ours stays empty.
+            let _ = metrics::set_global_recorder(recorder);
+            handle
+        })
+        .clone()
+}
+
+/// A built, not yet running server.
+#[derive(Debug)]
+pub struct App {
+    facility: Facility,
+    opts: ServeOptions,
+    http: TcpListener,
+    udp: UdpSocket,
+    store: Store,
+}
+
+impl App {
+    /// Binds the sockets and opens the database.
+    ///
+    /// # Errors
+    /// An address that cannot be bound or parsed, or a database that cannot be opened.
+    pub async fn build(mut facility: Facility, opts: ServeOptions) -> anyhow::Result<Self> {
+        let http_addr: SocketAddr = facility.server.http_listen.parse().with_context(|| {
+            format!(
+                "server.http_listen: {:?} is not an address",
+                facility.server.http_listen
+            )
+        })?;
+        let udp_addr: SocketAddr = facility.server.udp_listen.parse().with_context(|| {
+            format!(
+                "server.udp_listen: {:?} is not an address",
+                facility.server.udp_listen
+            )
+        })?;
+        let http = TcpListener::bind(http_addr)
+            .await
+            .with_context(|| format!("cannot listen on {http_addr} (server.http_listen)"))?;
+        let udp = ingest::bind(udp_addr)
+            .with_context(|| format!("cannot bind {udp_addr} (server.udp_listen)"))?;
+        let store = Store::open(std::path::Path::new(&facility.storage.path)).await?;
+        // The database wins after the first start, so anchors changed through the API survive
+        // a restart; the first start seeds it from the facility file.
+        let stored = store.load_anchors().await?;
+        if stored.is_empty() {
+            store.replace_anchors(&facility.anchors, now_s()).await?;
+        } else {
+            tracing::info!(
+                anchors = stored.len(),
+                "anchors loaded from the database (the API's changes win over the file)"
+            );
+            facility.anchors = stored;
+            facility
+                .validate()
+                .context("anchors stored in the database")?;
+        }
+        if facility.auth.is_none() && !http.local_addr()?.ip().is_loopback() {
+            tracing::warn!("no [auth] table: the API is open to anyone who can reach it");
+        }
+        Ok(Self {
+            facility,
+            opts,
+            http,
+            udp,
+            store,
+        })
+    }
+
+    /// The bound HTTP address.
+    ///
+    /// # Errors
+    /// The socket has no local address.
+    pub fn http_addr(&self) -> std::io::Result<SocketAddr> {
+        self.http.local_addr()
+    }
+
+    /// The bound UDP address.
+    ///
+    /// # Errors
+    /// The socket has no local address.
+    pub fn udp_addr(&self) -> std::io::Result<SocketAddr> {
+        self.udp.local_addr()
+    }
+
+    /// Runs until `shutdown` resolves, then stops gracefully.
+    ///
+    /// # Errors
+    /// The HTTP server fails.
+    pub async fn run_until_stopped(
+        self,
+        shutdown: impl Future<Output = ()> + Send + 'static,
+    ) -> anyhow::Result<()> {
+        let Self {
+            facility,
+            opts,
+            http,
+            udp,
+            store,
+        } = self;
+        let metrics = metrics_handle();
+        let cancel = CancellationToken::new();
+        // Ingest and HTTP stop first; the pipeline and the writer drain after them.
+        let drain = CancellationToken::new();
+        let tasks = TaskTracker::new();
+        let writer_tasks = TaskTracker::new();
+
+        let (store_tx, store_rx) = tokio::sync::mpsc::channel(opts.store_queue.max(1));
+        let health = store.health();
+        // The writer ends when the last worker (the last sender) is gone, after writing all
+        // it was sent; its token is only the backstop should a worker hang.
+        let writer_cancel = CancellationToken::new();
+        let writer = store::spawn_writer(
+            store.clone(),
+            store_rx,
+            writer_cancel.clone(),
+            opts.store_batch,
+            opts.store_delay,
+        );
+        let layout = Arc::new(Layout::new(&facility));
+        let pipeline = Pipeline::start(
+            layout,
+            &PipelineOptions {
+                workers: opts.workers,
+                queue_batches: 4_096,
+                silence_timeout: opts.silence_timeout,
+                stream_capacity: opts.stream_capacity,
+            },
+            store_tx,
+            drain.clone(),
+            &writer_tasks,
+        );
+        let gateways = ingest::gateways(&facility.gateways)?;
+        let counters: HashMap<_, _> = gateways
+            .iter()
+            .map(|(id, g)| (id.clone(), Arc::clone(&g.counters)))
+            .collect();
+        tasks.spawn(ingest::run(
+            udp,
+            gateways,
+            pipeline.clone(),
+            opts.ingest,
+            cancel.clone(),
+        ));
+
+        let ctx_store = store.clone();
+        let ctx = ApiContext {
+            pipeline,
+            store,
+            store_health: health,
+            auth: facility.auth.clone().map(Arc::new),
+            facility: Arc::new(tokio::sync::Mutex::new(facility)),
+            metrics,
+            gateways: Arc::new(counters),
+            cancel: cancel.clone(),
+        };
+        let app = http::router(ctx);
+        let stop = cancel.clone();
+        tokio::spawn(async move {
+            shutdown.await;
+            stop.cancel();
+        });
+        let serve_cancel = cancel.clone();
+        let listener = axum::serve::ListenerExt::tap_io(http, |tcp| {
+            // Nagle alone pushed p99 WebSocket delivery from ~0.6 ms to ~17 ms here.
+            let _ = tcp.set_nodelay(true);
+        });
+        axum::serve(listener, app)
+            .with_graceful_shutdown(async move { serve_cancel.cancelled().await })
+            .await
+            .context("HTTP server")?;
+        tasks.close();
+        let grace = opts.shutdown_grace;
+        if tokio::time::timeout(grace, tasks.wait()).await.is_err() {
+            tracing::warn!("ingest did not stop in time");
+        }
+        // Now nothing new arrives: the workers flush, then the writer writes all it holds.
+        drain.cancel();
+        writer_tasks.close();
+        if tokio::time::timeout(grace, writer_tasks.wait())
+            .await
+            .is_err()
+        {
+            tracing::warn!("pipeline did not drain in time");
+            writer_cancel.cancel();
+        }
+        match tokio::time::timeout(grace, writer).await {
+            Ok(Ok(stats)) => tracing::info!(?stats, "store writer finished"),
+            Ok(Err(e)) => tracing::error!(error = %e, "store writer failed"),
+            Err(_) => tracing::error!("store writer did not finish in time: rows may be lost"),
+        }
+        ctx_store.close().await;
+        Ok(())
+    }
+}
+
+fn now_s() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
+}

@@ -1,0 +1,229 @@
+//! The HTTP and WebSocket API (axum).
+//!
+//! One router per resource file (`tags`, `anchors`, `stream`, `system`), merged here with the
+//! authentication layer; the state is one [`ApiContext`]. Errors are an [`ApiError`] that maps
+//! to a status and a JSON body `{"error": "..."}`; internal details are logged, never sent.
+//! Request input is validated by the handlers (and axum's extractor rejections are turned into
+//! the same JSON form), so bad input gets a clear 4xx, never a 500.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use axum::Router;
+use axum::extract::{FromRequestParts, Request, State};
+use axum::http::{Method, StatusCode, header};
+use axum::middleware::Next;
+use axum::response::{IntoResponse, Response};
+use belfry_core::config::{AuthConfig, Facility};
+use belfry_proto::GatewayId;
+use metrics_exporter_prometheus::PrometheusHandle;
+use tokio_util::sync::CancellationToken;
+
+use crate::ingest::GatewayCounters;
+use crate::pipeline::Pipeline;
+use crate::store::{Store, StoreHealth};
+
+pub mod anchors;
+pub mod stream;
+pub mod system;
+pub mod tags;
+
+/// Everything a handler may need.
+#[derive(Clone)]
+pub struct ApiContext {
+    /// The running pipeline (latest view, stream, layout).
+    pub pipeline: Pipeline,
+    /// The database.
+    pub store: Store,
+    /// Whether the store writer is keeping up.
+    pub store_health: Arc<StoreHealth>,
+    /// The facility as currently configured; the anchors API changes it. The mutex makes
+    /// anchor changes one at a time (validate, store, publish the layout).
+    pub facility: Arc<tokio::sync::Mutex<Facility>>,
+    /// Tokens; `None`: the API is open.
+    pub auth: Option<Arc<AuthConfig>>,
+    /// Renders `/metrics`.
+    pub metrics: PrometheusHandle,
+    /// Per-gateway counters from ingest.
+    pub gateways: Arc<HashMap<GatewayId, Arc<GatewayCounters>>>,
+    /// Server shutdown, handed to each WebSocket.
+    pub cancel: CancellationToken,
+}
+
+impl std::fmt::Debug for ApiContext {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ApiContext").finish_non_exhaustive()
+    }
+}
+
+/// An API error: a status and a message for the client.
+#[derive(Debug, thiserror::Error)]
+pub enum ApiError {
+    /// 400.
+    #[error("{0}")]
+    BadRequest(String),
+    /// 401.
+    #[error("{0}")]
+    Unauthorized(&'static str),
+    /// 403.
+    #[error("{0}")]
+    Forbidden(&'static str),
+    /// 404.
+    #[error("{0}")]
+    NotFound(String),
+    /// 422: well-formed but invalid content.
+    #[error("{0}")]
+    Invalid(String),
+    /// 500; the detail is logged, the client gets a generic message.
+    #[error("internal error")]
+    Internal(#[source] anyhow::Error),
+    /// 503.
+    #[error("{0}")]
+    Unavailable(String),
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let status = match &self {
+            ApiError::BadRequest(_) => StatusCode::BAD_REQUEST,
+            ApiError::Unauthorized(_) => StatusCode::UNAUTHORIZED,
+            ApiError::Forbidden(_) => StatusCode::FORBIDDEN,
+            ApiError::NotFound(_) => StatusCode::NOT_FOUND,
+            ApiError::Invalid(_) => StatusCode::UNPROCESSABLE_ENTITY,
+            ApiError::Internal(e) => {
+                tracing::error!(error = ?e, "request failed");
+                StatusCode::INTERNAL_SERVER_ERROR
+            }
+            ApiError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
+        };
+        json_error(status, &self.to_string())
+    }
+}
+
+impl From<crate::store::StoreError> for ApiError {
+    fn from(e: crate::store::StoreError) -> Self {
+        ApiError::Internal(e.into())
+    }
+}
+
+/// A JSON error response.
+pub fn json_error(status: StatusCode, message: &str) -> Response {
+    (status, axum::Json(serde_json::json!({ "error": message }))).into_response()
+}
+
+/// The whole application router.
+pub fn router(ctx: ApiContext) -> Router {
+    let api = Router::new()
+        .merge(tags::router())
+        .merge(anchors::router())
+        .merge(stream::router())
+        .merge(system::api_router())
+        .route_layer(axum::middleware::from_fn_with_state(
+            ctx.clone(),
+            authenticate,
+        ));
+    Router::new()
+        .merge(system::router())
+        .merge(api)
+        .fallback(|| async { json_error(StatusCode::NOT_FOUND, "no such path") })
+        .layer(tower_http::trace::TraceLayer::new_for_http())
+        .with_state(ctx)
+}
+
+/// Which tokens a request carries.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Access {
+    /// May read.
+    Read,
+    /// May read and change.
+    Admin,
+}
+
+/// Bearer-token authentication for `/api`: read-only tokens may `GET`, admin tokens may do
+/// anything. The WebSocket may pass the token as `?token=` (browsers cannot set headers on a
+/// WebSocket). Tokens are compared in constant time.
+async fn authenticate(State(ctx): State<ApiContext>, req: Request, next: Next) -> Response {
+    let Some(auth) = &ctx.auth else {
+        return next.run(req).await;
+    };
+    let header_token = req
+        .headers()
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "))
+        .map(str::to_owned);
+    let query_token = req.uri().query().and_then(|q| {
+        q.split('&')
+            .filter_map(|kv| kv.split_once('='))
+            .find(|(k, _)| *k == "token")
+            .map(|(_, v)| v.to_owned())
+    });
+    let Some(token) = header_token.or(query_token) else {
+        return ApiError::Unauthorized("missing bearer token (Authorization: Bearer <token>)")
+            .into_response();
+    };
+    let access = if auth.admin_tokens.iter().any(|t| ct_eq(t, &token)) {
+        Access::Admin
+    } else if auth.read_tokens.iter().any(|t| ct_eq(t, &token)) {
+        Access::Read
+    } else {
+        return ApiError::Unauthorized("invalid token").into_response();
+    };
+    let writes = !matches!(*req.method(), Method::GET | Method::HEAD | Method::OPTIONS);
+    if writes && access != Access::Admin {
+        return ApiError::Forbidden("this token may only read").into_response();
+    }
+    next.run(req).await
+}
+
+fn ct_eq(a: &str, b: &str) -> bool {
+    let (a, b) = (a.as_bytes(), b.as_bytes());
+    if a.len() != b.len() {
+        return false;
+    }
+    a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+/// `Query<T>` whose rejection is a JSON 400.
+#[derive(Debug)]
+pub struct Query<T>(pub T);
+
+impl<T, S> FromRequestParts<S> for Query<T>
+where
+    T: serde::de::DeserializeOwned,
+    S: Send + Sync,
+{
+    type Rejection = ApiError;
+
+    async fn from_request_parts(
+        parts: &mut axum::http::request::Parts,
+        state: &S,
+    ) -> Result<Self, ApiError> {
+        axum::extract::Query::<T>::from_request_parts(parts, state)
+            .await
+            .map(|q| Query(q.0))
+            .map_err(|e| ApiError::BadRequest(e.body_text()))
+    }
+}
+
+/// `Path<T>` whose rejection is a JSON 400.
+#[derive(Debug)]
+pub struct Path<T>(pub T);
+
+impl<T, S> FromRequestParts<S> for Path<T>
+where
+    T: serde::de::DeserializeOwned + Send,
+    S: Send + Sync,
+{
+    type Rejection = ApiError;
+
+    async fn from_request_parts(
+        parts: &mut axum::http::request::Parts,
+        state: &S,
+    ) -> Result<Self, ApiError> {
+        axum::extract::Path::<T>::from_request_parts(parts, state)
+            .await
+            .map(|p| Path(p.0))
+            .map_err(|e| ApiError::BadRequest(e.body_text()))
+    }
+}

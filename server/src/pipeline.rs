@@ -1,0 +1,303 @@
+//! The tracking pipeline: N worker tasks, each owning the trackers of its tags.
+//!
+//! Frames are routed by a hash of the tag id, so all frames of one tag go to one worker and
+//! stay in order, and no lock is taken on the hot path: a worker owns its
+//! [`TrackerSet`] outright. Each estimate is published three ways: into the worker's shard of
+//! the latest-position view (read by REST), serialised once into shared bytes for every
+//! WebSocket subscriber, and queued for the store writer. Neither a slow subscriber (the
+//! broadcast drops its oldest messages) nor a slow disk (the store queue is bounded and full
+//! means dropped and counted) can stall a worker.
+//!
+//! A tag's open epoch is closed by its window in frame time, and also when the tag has sent
+//! nothing for `silence_timeout` of wall time, so the last epoch of a tag that falls silent is
+//! still processed. Both rules apply to the stream the same way `belfryd replay` applies the
+//! first, so replaying a recording reproduces the served positions.
+
+use std::collections::HashMap;
+use std::hash::BuildHasher;
+use std::sync::{Arc, RwLock};
+use std::time::{Duration, Instant};
+
+use belfry_core::tracker::{Estimate, Layout, TrackerSet};
+use belfry_proto::{Frame, TagId};
+use bytes::Bytes;
+use tokio::sync::{broadcast, mpsc, watch};
+use tokio_util::sync::CancellationToken;
+
+use crate::store::WriteItem;
+
+/// One estimate, serialised once, for every WebSocket subscriber.
+#[derive(Debug)]
+pub struct StreamItem {
+    /// The tag, for subscribers' filters.
+    pub tag: TagId,
+    /// The estimate's JSON text.
+    pub json: Bytes,
+}
+
+/// The latest estimate of each tag, sharded by worker: each shard is written by its worker
+/// only and read by HTTP handlers.
+#[derive(Debug)]
+pub struct LatestView {
+    shards: Vec<RwLock<HashMap<TagId, Arc<Estimate>>>>,
+    hasher: std::hash::RandomState,
+}
+
+impl LatestView {
+    fn new(n: usize) -> Self {
+        Self {
+            shards: (0..n).map(|_| RwLock::new(HashMap::new())).collect(),
+            hasher: std::hash::RandomState::new(),
+        }
+    }
+
+    /// The worker (and shard) of a tag.
+    pub fn shard_of(&self, tag: &str) -> usize {
+        // The modulo of a 64-bit hash by a small count: truncation is the point.
+        #[allow(clippy::cast_possible_truncation)]
+        let i = (self.hasher.hash_one(tag) % self.shards.len() as u64) as usize;
+        i
+    }
+
+    /// The latest estimate of `tag`.
+    pub fn get(&self, tag: &str) -> Option<Arc<Estimate>> {
+        let shard = self.shards[self.shard_of(tag)].read().ok()?;
+        shard.get(tag).cloned()
+    }
+
+    /// Every tag's latest estimate, sorted by tag.
+    pub fn all(&self) -> Vec<Arc<Estimate>> {
+        let mut out: Vec<Arc<Estimate>> = self
+            .shards
+            .iter()
+            .filter_map(|s| {
+                s.read()
+                    .ok()
+                    .map(|m| m.values().cloned().collect::<Vec<_>>())
+            })
+            .flatten()
+            .collect();
+        out.sort_by(|a, b| a.tag.cmp(&b.tag));
+        out
+    }
+
+    fn put(&self, shard: usize, est: Arc<Estimate>) {
+        if let Ok(mut m) = self.shards[shard].write() {
+            m.insert(est.tag.clone(), est);
+        }
+    }
+}
+
+/// Handles to a running pipeline.
+#[derive(Debug, Clone)]
+pub struct Pipeline {
+    /// One sender per worker.
+    senders: Vec<mpsc::Sender<Vec<Frame>>>,
+    /// The latest estimates.
+    pub latest: Arc<LatestView>,
+    /// Estimates for WebSocket subscribers.
+    pub stream: broadcast::Sender<Arc<StreamItem>>,
+    /// The layout every worker follows; sending a new one applies it to running trackers.
+    pub layout: watch::Sender<Arc<Layout>>,
+}
+
+/// Pipeline settings.
+#[derive(Debug, Clone)]
+pub struct PipelineOptions {
+    /// Number of workers.
+    pub workers: usize,
+    /// Frames (in batches) queued per worker.
+    pub queue_batches: usize,
+    /// A tag silent this long (wall time) has its pending epoch closed.
+    pub silence_timeout: Duration,
+    /// Messages a WebSocket subscriber may fall behind before it loses the oldest.
+    pub stream_capacity: usize,
+}
+
+impl Pipeline {
+    /// Starts the workers.
+    pub fn start(
+        layout: Arc<Layout>,
+        opts: &PipelineOptions,
+        store: mpsc::Sender<WriteItem>,
+        cancel: CancellationToken,
+        tasks: &tokio_util::task::TaskTracker,
+    ) -> Self {
+        let n = opts.workers.max(1);
+        let latest = Arc::new(LatestView::new(n));
+        let (stream, _) = broadcast::channel(opts.stream_capacity.max(16));
+        let (layout_tx, layout_rx) = watch::channel(layout);
+        let mut senders = Vec::with_capacity(n);
+        for shard in 0..n {
+            let (tx, rx) = mpsc::channel(opts.queue_batches.max(1));
+            senders.push(tx);
+            let worker = Worker {
+                shard,
+                rx,
+                layout: layout_rx.clone(),
+                latest: Arc::clone(&latest),
+                stream: stream.clone(),
+                store: store.clone(),
+                silence_timeout: opts.silence_timeout,
+            };
+            tasks.spawn(worker.run(cancel.clone()));
+        }
+        Self {
+            senders,
+            latest,
+            stream,
+            layout: layout_tx,
+        }
+    }
+
+    /// Routes frames to their workers; frames a full worker queue cannot take are dropped and
+    /// counted (`belfry_frames_dropped_total{reason="queue_full"}`).
+    pub fn route(&self, frames: Vec<Frame>) {
+        let n = self.senders.len();
+        if n == 1 {
+            self.send(0, frames);
+            return;
+        }
+        let mut per: Vec<Vec<Frame>> = (0..n).map(|_| Vec::new()).collect();
+        for f in frames {
+            per[self.latest.shard_of(f.tag.as_str())].push(f);
+        }
+        for (i, batch) in per.into_iter().enumerate() {
+            if !batch.is_empty() {
+                self.send(i, batch);
+            }
+        }
+    }
+
+    fn send(&self, i: usize, batch: Vec<Frame>) {
+        let len = batch.len() as u64;
+        if self.senders[i].try_send(batch).is_err() {
+            metrics::counter!("belfry_frames_dropped_total", "reason" => "queue_full")
+                .increment(len);
+        }
+    }
+
+    /// Frames queued (in batches) across workers.
+    pub fn queue_depth(&self) -> usize {
+        self.senders
+            .iter()
+            .map(|s| s.max_capacity() - s.capacity())
+            .sum()
+    }
+}
+
+struct Worker {
+    shard: usize,
+    rx: mpsc::Receiver<Vec<Frame>>,
+    layout: watch::Receiver<Arc<Layout>>,
+    latest: Arc<LatestView>,
+    stream: broadcast::Sender<Arc<StreamItem>>,
+    store: mpsc::Sender<WriteItem>,
+    silence_timeout: Duration,
+}
+
+impl Worker {
+    #[tracing::instrument(name = "pipeline_worker", skip_all, fields(shard = self.shard))]
+    async fn run(mut self, cancel: CancellationToken) {
+        let mut set = TrackerSet::new(Arc::clone(&self.layout.borrow()));
+        let mut out: Vec<Estimate> = Vec::with_capacity(64);
+        let mut last_arrival: HashMap<TagId, Instant> = HashMap::new();
+        let mut tick =
+            tokio::time::interval(self.silence_timeout.max(Duration::from_millis(10)) / 2);
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        let mut stats_seen = belfry_core::tracker::TrackerStats::default();
+        loop {
+            tokio::select! {
+                batch = self.rx.recv() => {
+                    let Some(batch) = batch else { break };
+                    let now = Instant::now();
+                    for f in batch {
+                        match last_arrival.get_mut(f.tag.as_str()) {
+                            Some(t) => *t = now,
+                            None => { last_arrival.insert(f.tag.clone(), now); }
+                        }
+                        set.push(f, &mut out);
+                    }
+                    self.publish(&mut out);
+                }
+                _ = tick.tick() => {
+                    let now = Instant::now();
+                    let timeout = self.silence_timeout;
+                    last_arrival.retain(|tag, t| {
+                        if now.duration_since(*t) >= timeout {
+                            set.flush_tag(tag.as_str(), &mut out);
+                            false
+                        } else {
+                            true
+                        }
+                    });
+                    self.publish(&mut out);
+                    export_stats(&set, &mut stats_seen);
+                }
+                changed = self.layout.changed() => {
+                    if changed.is_err() { break; }
+                    let layout = Arc::clone(&self.layout.borrow_and_update());
+                    set.set_layout(layout);
+                }
+                () = cancel.cancelled() => break,
+            }
+        }
+        // Shutdown: take what is still queued, close every open epoch, publish and store it.
+        while let Ok(batch) = self.rx.try_recv() {
+            for f in batch {
+                set.push(f, &mut out);
+            }
+        }
+        set.flush(&mut out);
+        self.publish(&mut out);
+        export_stats(&set, &mut stats_seen);
+    }
+
+    fn publish(&self, out: &mut Vec<Estimate>) {
+        if out.is_empty() {
+            return;
+        }
+        metrics::counter!("belfry_estimates_total").increment(out.len() as u64);
+        for est in out.drain(..) {
+            let est = Arc::new(est);
+            if self.stream.receiver_count() > 0 {
+                match serde_json::to_vec(&*est) {
+                    Ok(json) => {
+                        let _ = self.stream.send(Arc::new(StreamItem {
+                            tag: est.tag.clone(),
+                            json: Bytes::from(json),
+                        }));
+                    }
+                    Err(e) => tracing::error!(error = %e, "estimate did not serialise"),
+                }
+            }
+            if self
+                .store
+                .try_send(WriteItem::Position(Arc::clone(&est)))
+                .is_err()
+            {
+                metrics::counter!("belfry_store_dropped_total", "reason" => "queue_full")
+                    .increment(1);
+            }
+            self.latest.put(self.shard, est);
+        }
+    }
+}
+
+/// Adds what the trackers counted since the last call to the metrics.
+fn export_stats(set: &TrackerSet, seen: &mut belfry_core::tracker::TrackerStats) {
+    let now = set.stats();
+    let d = |a: u64, b: u64| a.saturating_sub(b);
+    metrics::counter!("belfry_frames_tracked_total").increment(d(now.frames, seen.frames));
+    metrics::counter!("belfry_frames_dropped_total", "reason" => "late")
+        .increment(d(now.late, seen.late));
+    metrics::counter!("belfry_frames_dropped_total", "reason" => "unknown_anchor")
+        .increment(d(now.unknown_anchor, seen.unknown_anchor));
+    metrics::counter!("belfry_frames_dropped_total", "reason" => "bad_range")
+        .increment(d(now.bad_range, seen.bad_range));
+    metrics::counter!("belfry_epochs_total").increment(d(now.epochs, seen.epochs));
+    metrics::counter!("belfry_ranges_replaced_total").increment(d(now.replaced, seen.replaced));
+    metrics::counter!("belfry_ranges_gated_total").increment(d(now.gated, seen.gated));
+    metrics::counter!("belfry_reacquisitions_total").increment(d(now.reacquired, seen.reacquired));
+    *seen = now;
+}

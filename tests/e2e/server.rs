@@ -1,0 +1,391 @@
+//! `belfryd serve` end to end: a real server process on ephemeral ports with a fresh SQLite
+//! file; authenticated datagrams over real UDP; positions read back over REST and WebSocket
+//! and compared with `belfryd replay` of the same frames.
+
+use std::io::{BufRead, BufReader};
+use std::net::UdpSocket;
+use std::num::NonZeroU64;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use belfry_core::config::Facility;
+use belfry_proto::codec::{self, DatagramBuilder, GatewayKey};
+use belfry_proto::{Frame, GatewayId};
+
+use crate::common::{belfryd, bin, stderr, stdout, temp_dir};
+
+const KEY_HEX: &str = "00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff";
+const READ: &str = "read-token-123";
+const ADMIN: &str = "admin-token-123";
+
+/// A running `belfryd serve`.
+struct Server {
+    child: Child,
+    http: String,
+    udp: String,
+}
+
+impl Server {
+    fn start(config: &Path) -> Server {
+        let mut child = Command::new(bin("belfryd"))
+            .args(["serve", "--config", config.to_str().unwrap()])
+            .env("BELFRY_LOG", "warn")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("spawn belfryd serve");
+        let out = child.stdout.take().unwrap();
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let mut lines = BufReader::new(out).lines();
+            if let Some(Ok(l)) = lines.next() {
+                let _ = tx.send(l);
+            }
+            for _ in lines {}
+        });
+        let line = rx
+            .recv_timeout(Duration::from_secs(30))
+            .expect("server printed its addresses");
+        let rest = line.strip_prefix("listening: ").expect("listening line");
+        let mut http = String::new();
+        let mut udp = String::new();
+        for part in rest.split(' ') {
+            if let Some(v) = part.strip_prefix("http=") {
+                http = v.to_owned();
+            }
+            if let Some(v) = part.strip_prefix("udp=") {
+                udp = v.to_owned();
+            }
+        }
+        Server { child, http, udp }
+    }
+
+    fn url(&self, path: &str) -> String {
+        format!("http://{}{path}", self.http)
+    }
+
+    /// SIGTERM, then wait for a clean exit.
+    fn stop(mut self) {
+        let pid = self.child.id().to_string();
+        let _ = Command::new("kill").args(["-TERM", &pid]).status();
+        let deadline = Instant::now() + Duration::from_secs(20);
+        loop {
+            if let Some(status) = self.child.try_wait().unwrap() {
+                assert!(status.success(), "belfryd exited with {status}");
+                return;
+            }
+            assert!(Instant::now() < deadline, "belfryd did not stop on SIGTERM");
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn now() -> f64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .unwrap()
+        .as_secs_f64()
+}
+
+/// The css-floor scenario as a server facility file: ephemeral ports, a fresh database, one
+/// gateway, read and admin tokens.
+fn config(dir: &Path) -> PathBuf {
+    let base = std::fs::read_to_string("scenarios/css-floor.toml").unwrap();
+    let text = format!(
+        "{base}\n[server]\nhttp_listen = \"127.0.0.1:0\"\nudp_listen = \"127.0.0.1:0\"\n\n[storage]\npath = \"{}\"\n\n[[gateways]]\nid = \"G1\"\nkey_hex = \"{KEY_HEX}\"\n\n[auth]\nread_tokens = [\"{READ}\"]\nadmin_tokens = [\"{ADMIN}\"]\n",
+        dir.join("belfry.db").display()
+    );
+    let path = dir.join("facility.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// Simulated css-floor frames, shifted so that the last one is about now.
+fn frames(seconds: f64) -> Vec<Frame> {
+    let f =
+        Facility::from_toml(&std::fs::read_to_string("scenarios/css-floor.toml").unwrap()).unwrap();
+    let (mut frames, _) = belfry_core::sim::run_all(&f, Some(7)).unwrap();
+    let t0 = frames[0].t;
+    frames.retain(|fr| fr.t < t0 + seconds);
+    let shift = now() - seconds - t0;
+    for fr in &mut frames {
+        fr.t += shift;
+    }
+    frames
+}
+
+/// Packs frames into authenticated datagrams.
+fn datagrams(frames: &[Frame], session: u64) -> Vec<Vec<u8>> {
+    let key = GatewayKey::from_hex(KEY_HEX).unwrap();
+    let gw = GatewayId::new("G1").unwrap();
+    let mut out = Vec::new();
+    let mut b = DatagramBuilder::new(gw.clone(), session);
+    let mut seq = 1u64;
+    for f in frames {
+        if b.try_push(f).is_err() {
+            let full = std::mem::replace(&mut b, DatagramBuilder::new(gw.clone(), session));
+            out.push(full.finish(
+                NonZeroU64::new(seq).unwrap(),
+                NonZeroU64::new(seq).unwrap(),
+                &key,
+            ));
+            seq += 1;
+            b.try_push(f).unwrap();
+        }
+    }
+    out.push(b.finish(
+        NonZeroU64::new(seq).unwrap(),
+        NonZeroU64::new(seq).unwrap(),
+        &key,
+    ));
+    out
+}
+
+fn get(url: &str, token: Option<&str>) -> Result<serde_json::Value, (u16, serde_json::Value)> {
+    let mut req = ureq::get(url).timeout(Duration::from_secs(10));
+    if let Some(t) = token {
+        req = req.set("Authorization", &format!("Bearer {t}"));
+    }
+    match req.call() {
+        Ok(r) => Ok(r.into_json().unwrap()),
+        Err(ureq::Error::Status(code, r)) => {
+            Err((code, r.into_json().unwrap_or(serde_json::Value::Null)))
+        }
+        Err(e) => panic!("{url}: {e}"),
+    }
+}
+
+/// Polls the stored track of `tag` until it has `n` rows (or the deadline passes).
+fn wait_track(s: &Server, tag: &str, n: usize) -> Vec<serde_json::Value> {
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let mut rows = Vec::new();
+        let mut after: Option<f64> = None;
+        loop {
+            let mut url = s.url(&format!("/api/v1/tags/{tag}/track?limit=100"));
+            if let Some(a) = after {
+                url.push_str(&format!("&after={a}"));
+            }
+            let page = get(&url, Some(READ)).unwrap();
+            rows.extend(page["rows"].as_array().unwrap().iter().cloned());
+            match page.get("next").and_then(serde_json::Value::as_f64) {
+                Some(a) => after = Some(a),
+                None => break,
+            }
+        }
+        if rows.len() >= n || Instant::now() > deadline {
+            return rows;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+#[test]
+fn served_positions_equal_replay_and_survive_a_restart() {
+    let dir = temp_dir("serve");
+    let cfg = config(&dir);
+    let frames = frames(30.0);
+    // The reference: `belfryd replay` of exactly these frames.
+    let jsonl: String = frames.iter().map(|f| f.to_json() + "\n").collect();
+    let input = dir.join("frames.jsonl");
+    std::fs::write(&input, &jsonl).unwrap();
+    let o = belfryd(
+        &[
+            "replay",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--input",
+            input.to_str().unwrap(),
+        ],
+        "",
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let reference: Vec<serde_json::Value> = stdout(&o)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert!(reference.len() >= 55, "{}", reference.len());
+
+    let server = Server::start(&cfg);
+    // A live subscriber, filtered to the tag.
+    let (mut ws, _) = tungstenite::connect(format!(
+        "ws://{}/api/v1/stream?tags=R1&token={READ}",
+        server.http
+    ))
+    .expect("websocket");
+    if let tungstenite::stream::MaybeTlsStream::Plain(s) = ws.get_mut() {
+        s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    }
+
+    let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
+    sock.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    let session = 1_000_000;
+    let grams = datagrams(&frames, session);
+    let key = GatewayKey::from_hex(KEY_HEX).unwrap();
+    for g in &grams {
+        sock.send_to(g, &server.udp).unwrap();
+    }
+    // Duplicates, a forged datagram and garbage must change nothing.
+    sock.send_to(&grams[0], &server.udp).unwrap();
+    let mut forged = grams[1].clone();
+    let last = forged.len() - 1;
+    forged[last] ^= 1;
+    sock.send_to(&forged, &server.udp).unwrap();
+    sock.send_to(b"\x01\x01garbage", &server.udp).unwrap();
+    // Acks: the last one covers every datagram.
+    let mut best = 0;
+    let mut buf = [0u8; 2048];
+    while best < grams.len() as u64 {
+        let (n, _) = sock.recv_from(&mut buf).expect("ack");
+        let ack = codec::decode_ack(&buf[..n], &key).expect("authentic ack");
+        assert_eq!(ack.session, session);
+        best = best.max(ack.cumulative);
+    }
+
+    let rows = wait_track(&server, "R1", reference.len());
+    assert_eq!(rows.len(), reference.len(), "stored rows vs replay");
+    for (row, want) in rows.iter().zip(&reference) {
+        for k in ["t", "x", "y", "z"] {
+            assert_eq!(
+                row[k].as_f64(),
+                want[k].as_f64(),
+                "{k}: served {row} vs replay {want}"
+            );
+        }
+        assert_eq!(row["status"], want["status"]);
+    }
+    // The WebSocket delivered the same estimates.
+    let mut streamed = Vec::new();
+    while streamed.len() < reference.len() {
+        if let tungstenite::Message::Text(t) = ws.read().expect("stream message") {
+            let v: serde_json::Value = serde_json::from_str(&t).unwrap();
+            if v.get("tag").is_some() {
+                streamed.push(v);
+            }
+        }
+    }
+    for (s, want) in streamed.iter().zip(&reference) {
+        assert_eq!(s["x"].as_f64(), want["x"].as_f64());
+    }
+    // Latest position and tag list.
+    let pos = get(&server.url("/api/v1/tags/R1/position"), Some(READ)).unwrap();
+    assert_eq!(pos["t"].as_f64(), reference.last().unwrap()["t"].as_f64());
+    let tags = get(&server.url("/api/v1/tags"), Some(READ)).unwrap();
+    assert_eq!(tags.as_array().unwrap().len(), 1);
+    // Metrics counted each kind of bad datagram once.
+    let metrics = ureq::get(&server.url("/metrics"))
+        .call()
+        .unwrap()
+        .into_string()
+        .unwrap();
+    for (reason, n) in [("duplicate", 1), ("bad_mac", 1)] {
+        let line = metrics
+            .lines()
+            .find(|l| {
+                l.starts_with("belfry_datagrams_dropped_total")
+                    && l.contains(&format!("reason=\"{reason}\""))
+            })
+            .unwrap_or_else(|| panic!("no {reason} counter in\n{metrics}"));
+        assert!(line.ends_with(&format!(" {n}")), "{line}");
+    }
+    assert!(
+        metrics
+            .lines()
+            .any(|l| l.starts_with("belfry_datagrams_dropped_total")
+                && !l.contains("duplicate")
+                && !l.contains("bad_mac")),
+        "garbage counted"
+    );
+    server.stop();
+
+    // Restart on the same database: the track is all there.
+    let server = Server::start(&cfg);
+    let rows = wait_track(&server, "R1", reference.len());
+    assert_eq!(rows.len(), reference.len());
+    let tags = get(&server.url("/api/v1/tags"), Some(READ)).unwrap();
+    assert_eq!(tags[0]["id"], "R1");
+    server.stop();
+}
+
+#[test]
+fn auth_and_validation_give_json_errors_and_anchor_changes_apply() {
+    let dir = temp_dir("serve-auth");
+    let server = Server::start(&config(&dir));
+    // No token, a wrong token: 401 with a JSON error.
+    let (code, body) = get(&server.url("/api/v1/tags"), None).unwrap_err();
+    assert_eq!(code, 401);
+    assert!(body["error"].as_str().unwrap().contains("token"));
+    assert_eq!(
+        get(&server.url("/api/v1/tags"), Some("nope-nope-nope"))
+            .unwrap_err()
+            .0,
+        401
+    );
+    // Bad input: 400, never 500.
+    for path in [
+        "/api/v1/tags/R1/track?from=abc",
+        "/api/v1/tags/R1/track?limit=0",
+        "/api/v1/tags/R1/track?from=10&to=5",
+        "/api/v1/tags/bad%20id/position",
+    ] {
+        let (code, body) = get(&server.url(path), Some(READ)).unwrap_err();
+        assert_eq!(code, 400, "{path}: {body}");
+        assert!(body["error"].is_string(), "{path}");
+    }
+    assert_eq!(
+        get(&server.url("/api/v1/tags/NOPE/position"), Some(READ))
+            .unwrap_err()
+            .0,
+        404
+    );
+    assert_eq!(
+        get(&server.url("/api/v1/nothing"), Some(READ))
+            .unwrap_err()
+            .0,
+        404
+    );
+
+    // A read token cannot change anchors; an admin token can, with validation.
+    let anchor = serde_json::json!({"id": "A5", "position": [4.5, 0.0, 0.0], "ranging": "css"});
+    let put = |token: &str, id: &str, body: &serde_json::Value| match ureq::put(
+        &server.url(&format!("/api/v1/anchors/{id}")),
+    )
+    .set("Authorization", &format!("Bearer {token}"))
+    .send_json(body.clone())
+    {
+        Ok(r) => r.status(),
+        Err(ureq::Error::Status(c, _)) => c,
+        Err(e) => panic!("{e}"),
+    };
+    assert_eq!(put(READ, "A5", &anchor), 403);
+    assert_eq!(put(ADMIN, "A6", &anchor), 400, "id mismatch");
+    let bad = serde_json::json!({"id": "A5", "position": [1.0, 2.0], "ranging": "css"});
+    assert_eq!(put(ADMIN, "A5", &bad), 400, "two coordinates");
+    assert_eq!(put(ADMIN, "A5", &anchor), 201);
+    assert_eq!(put(ADMIN, "A5", &anchor), 200);
+    let list = get(&server.url("/api/v1/anchors"), Some(READ)).unwrap();
+    assert_eq!(list.as_array().unwrap().len(), 5);
+    let del = ureq::delete(&server.url("/api/v1/anchors/A5"))
+        .set("Authorization", &format!("Bearer {ADMIN}"))
+        .call()
+        .unwrap();
+    assert_eq!(del.status(), 204);
+    assert_eq!(
+        get(&server.url("/api/v1/anchors/A5"), Some(READ))
+            .unwrap_err()
+            .0,
+        404
+    );
+    // Health is open and says ok.
+    let h = get(&server.url("/healthz"), None).unwrap();
+    assert_eq!(h["status"], "ok");
+    server.stop();
+}
