@@ -187,6 +187,10 @@ impl App {
             opts.store_batch,
             opts.store_delay,
         );
+        let raw_frames = facility.storage.store_frames.then(|| store_tx.clone());
+        if let Some(days) = facility.storage.retention_days {
+            tasks.spawn(retention(store.clone(), days, cancel.clone()));
+        }
         let layout = Arc::new(Layout::new(&facility));
         let pipeline = Pipeline::start(
             layout,
@@ -210,6 +214,7 @@ impl App {
             gateways,
             pipeline.clone(),
             opts.ingest,
+            raw_frames,
             cancel.clone(),
         ));
 
@@ -261,6 +266,28 @@ impl App {
         }
         ctx_store.close().await;
         Ok(())
+    }
+}
+
+/// Deletes positions and frames older than `days`, once a minute, in small batches so the
+/// writer is never blocked for long.
+async fn retention(store: Store, days: f64, cancel: CancellationToken) {
+    let mut tick = tokio::time::interval(Duration::from_secs(60));
+    loop {
+        tokio::select! {
+            _ = tick.tick() => {
+                let cutoff = now_s() - days * 86_400.0;
+                match store.delete_older_than(cutoff, 1_000).await {
+                    Ok(n) if n > 0 => {
+                        metrics::counter!("belfry_store_retention_deleted_total").increment(n);
+                        tracing::info!(rows = n, "retention deleted old rows");
+                    }
+                    Ok(_) => {}
+                    Err(e) => tracing::error!(error = %e, "retention failed"),
+                }
+            }
+            () = cancel.cancelled() => break,
+        }
     }
 }
 

@@ -154,6 +154,7 @@ pub async fn run(
     mut gateways: HashMap<GatewayId, GatewayState>,
     pipeline: Pipeline,
     opts: IngestOptions,
+    raw_frames: Option<tokio::sync::mpsc::Sender<crate::store::WriteItem>>,
     cancel: CancellationToken,
 ) {
     let mut buf = vec![0u8; 65_536];
@@ -177,6 +178,18 @@ pub async fn run(
                 if !frames.is_empty() {
                     metrics::counter!("belfry_frames_received_total")
                         .increment(frames.len() as u64);
+                    // `store_frames = true`: keep the raw frames for re-processing.
+                    if let Some(tx) = &raw_frames {
+                        for f in &frames {
+                            if tx
+                                .try_send(crate::store::WriteItem::Frame(f.clone()))
+                                .is_err()
+                            {
+                                metrics::counter!("belfry_store_dropped_total", "reason" => "queue_full")
+                                    .increment(1);
+                            }
+                        }
+                    }
                     pipeline.route(frames);
                 }
                 if let Some(ack) = ack

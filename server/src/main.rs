@@ -49,6 +49,9 @@ struct ServeArgs {
     /// Pipeline workers (default: the number of cores).
     #[arg(long, env = "BELFRY_WORKERS")]
     workers: Option<usize>,
+    /// Estimates a WebSocket subscriber may fall behind before it loses the oldest.
+    #[arg(long, env = "BELFRY_STREAM_CAPACITY")]
+    stream_capacity: Option<usize>,
     /// Log as JSON lines.
     #[arg(long, env = "BELFRY_LOG_JSON")]
     log_json: bool,
@@ -72,6 +75,10 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
     if let Some(w) = args.workers {
         anyhow::ensure!(w >= 1, "--workers must be at least 1");
         opts.workers = w;
+    }
+    if let Some(c) = args.stream_capacity {
+        anyhow::ensure!(c >= 1, "--stream-capacity must be at least 1");
+        opts.stream_capacity = c;
     }
     let rt = tokio::runtime::Runtime::new().context("tokio runtime")?;
     rt.block_on(async move {

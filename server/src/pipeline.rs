@@ -125,7 +125,7 @@ impl Pipeline {
     ) -> Self {
         let n = opts.workers.max(1);
         let latest = Arc::new(LatestView::new(n));
-        let (stream, _) = broadcast::channel(opts.stream_capacity.max(16));
+        let (stream, _) = broadcast::channel(opts.stream_capacity.max(1));
         let (layout_tx, layout_rx) = watch::channel(layout);
         let mut senders = Vec::with_capacity(n);
         for shard in 0..n {

@@ -122,31 +122,50 @@ fn frames(seconds: f64) -> Vec<Frame> {
     frames
 }
 
-/// Packs frames into authenticated datagrams.
+/// Packs frames into authenticated datagrams, as a gateway would that keeps the last 60
+/// unacknowledged datagrams for resending (so `floor` trails `seq` by 60).
 fn datagrams(frames: &[Frame], session: u64) -> Vec<Vec<u8>> {
-    let key = GatewayKey::from_hex(KEY_HEX).unwrap();
+    datagrams_with(frames, session, KEY_HEX)
+}
+
+fn datagrams_with(frames: &[Frame], session: u64, key_hex: &str) -> Vec<Vec<u8>> {
+    let key = GatewayKey::from_hex(key_hex).unwrap();
     let gw = GatewayId::new("G1").unwrap();
+    let floor = |seq: u64| NonZeroU64::new(seq.saturating_sub(60).max(1)).unwrap();
     let mut out = Vec::new();
     let mut b = DatagramBuilder::new(gw.clone(), session);
     let mut seq = 1u64;
     for f in frames {
         if b.try_push(f).is_err() {
             let full = std::mem::replace(&mut b, DatagramBuilder::new(gw.clone(), session));
-            out.push(full.finish(
-                NonZeroU64::new(seq).unwrap(),
-                NonZeroU64::new(seq).unwrap(),
-                &key,
-            ));
+            out.push(full.finish(NonZeroU64::new(seq).unwrap(), floor(seq), &key));
             seq += 1;
             b.try_push(f).unwrap();
         }
     }
-    out.push(b.finish(
-        NonZeroU64::new(seq).unwrap(),
-        NonZeroU64::new(seq).unwrap(),
-        &key,
-    ));
+    out.push(b.finish(NonZeroU64::new(seq).unwrap(), floor(seq), &key));
     out
+}
+
+/// Sends datagrams as a gateway does: at most 60 unacknowledged at a time (acks read from the
+/// same socket), so a burst never overruns the server's receive buffer.
+fn send_paced(sock: &UdpSocket, to: &str, grams: &[Vec<u8>], key_hex: &str) {
+    let key = GatewayKey::from_hex(key_hex).unwrap();
+    sock.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    let mut acked = 0u64;
+    let mut buf = [0u8; 2048];
+    for (i, g) in grams.iter().enumerate() {
+        let seq = i as u64 + 1;
+        while seq > acked + 60 {
+            let (n, _) = sock.recv_from(&mut buf).expect("ack");
+            acked = acked.max(codec::decode_ack(&buf[..n], &key).expect("ack").cumulative);
+        }
+        sock.send_to(g, to).unwrap();
+    }
+    while acked < grams.len() as u64 {
+        let (n, _) = sock.recv_from(&mut buf).expect("ack");
+        acked = acked.max(codec::decode_ack(&buf[..n], &key).expect("ack").cumulative);
+    }
 }
 
 fn get(url: &str, token: Option<&str>) -> Result<serde_json::Value, (u16, serde_json::Value)> {
@@ -387,5 +406,287 @@ fn auth_and_validation_give_json_errors_and_anchor_changes_apply() {
     // Health is open and says ok.
     let h = get(&server.url("/healthz"), None).unwrap();
     assert_eq!(h["status"], "ok");
+    server.stop();
+}
+
+/// Starts a server with extra flags.
+fn start_with(config: &Path, extra: &[&str]) -> Server {
+    let mut child = Command::new(bin("belfryd"))
+        .args(["serve", "--config", config.to_str().unwrap()])
+        .args(extra)
+        .env("BELFRY_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("spawn belfryd serve");
+    let out = child.stdout.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let mut lines = BufReader::new(out).lines();
+        if let Some(Ok(l)) = lines.next() {
+            let _ = tx.send(l);
+        }
+        for _ in lines {}
+    });
+    let line = rx
+        .recv_timeout(Duration::from_secs(30))
+        .expect("listening line");
+    let field = |k: &str| {
+        line.split(' ')
+            .find_map(|p| p.strip_prefix(k))
+            .unwrap()
+            .to_owned()
+    };
+    Server {
+        http: field("http="),
+        udp: field("udp="),
+        child,
+    }
+}
+
+fn metric(s: &Server, name: &str, label: Option<&str>) -> f64 {
+    let text = ureq::get(&s.url("/metrics"))
+        .call()
+        .unwrap()
+        .into_string()
+        .unwrap();
+    text.lines()
+        .filter(|l| l.starts_with(name) && label.is_none_or(|lb| l.contains(lb)))
+        .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
+        .sum()
+}
+
+#[test]
+fn reordered_frames_silent_tags_unknown_gateways_and_live_anchor_changes() {
+    let dir = temp_dir("serve-order");
+    let cfg = config(&dir);
+    let frames = frames(20.0);
+    let jsonl: String = frames.iter().map(|f| f.to_json() + "\n").collect();
+    let input = dir.join("frames.jsonl");
+    std::fs::write(&input, &jsonl).unwrap();
+    let o = belfryd(
+        &[
+            "replay",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--input",
+            input.to_str().unwrap(),
+        ],
+        "",
+    );
+    let reference: Vec<serde_json::Value> = stdout(&o)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+
+    let server = Server::start(&cfg);
+    let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
+    // Frames swapped with a neighbour less than 0.1 s apart (within the 0.2 s reorder
+    // window): the track must not change.
+    let mut shuffled = frames.clone();
+    let mut swaps = 0;
+    let mut i = 0;
+    while i + 1 < shuffled.len() {
+        if shuffled[i + 1].t - shuffled[i].t < 0.1 {
+            shuffled.swap(i, i + 1);
+            swaps += 1;
+            i += 2;
+        } else {
+            i += 1;
+        }
+    }
+    assert!(swaps > 100, "{swaps}");
+    let grams = datagrams(&shuffled, 5);
+    send_paced(&sock, &server.udp, &grams, KEY_HEX);
+    let rows = wait_track(&server, "R1", reference.len());
+    assert_eq!(rows.len(), reference.len());
+    for (row, want) in rows.iter().zip(&reference) {
+        assert_eq!(
+            row["x"].as_f64(),
+            want["x"].as_f64(),
+            "reordered: {row} vs {want}"
+        );
+    }
+
+    // A datagram from a gateway the server does not know: dropped and counted.
+    let stranger = {
+        let key = GatewayKey::from_hex(KEY_HEX).unwrap();
+        let mut b = DatagramBuilder::new(GatewayId::new("G9").unwrap(), 1);
+        b.try_push(&frames[0]).unwrap();
+        b.finish(NonZeroU64::MIN, NonZeroU64::MIN, &key)
+    };
+    sock.send_to(&stranger, &server.udp).unwrap();
+
+    // Remove an anchor live; then one more epoch for a new tag, alone, with nothing after it:
+    // the silence timeout closes it, and it uses only the three remaining anchors.
+    let del = ureq::delete(&server.url("/api/v1/anchors/A4"))
+        .set("Authorization", &format!("Bearer {ADMIN}"))
+        .call()
+        .unwrap();
+    assert_eq!(del.status(), 204);
+    let t = now();
+    let lonely: Vec<Frame> = ["A1", "A2", "A3", "A4"]
+        .iter()
+        .enumerate()
+        .map(|(i, a)| {
+            Frame::from_json(&format!(
+                r#"{{"type":"range","t":{},"tag":"S1","anchor":"{a}","distance_m":{}}}"#,
+                t + 0.001 * i as f64,
+                4.0 + i as f64 * 0.1
+            ))
+            .unwrap()
+        })
+        .collect();
+    for g in datagrams(&lonely, 6) {
+        sock.send_to(&g, &server.udp).unwrap();
+    }
+    let rows = wait_track(&server, "S1", 1);
+    assert_eq!(rows.len(), 1, "the silent tag's epoch was processed");
+    let used: Vec<&str> = rows[0]["ranges"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["anchor"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        used,
+        ["A1", "A2", "A3"],
+        "the deleted anchor is no longer used"
+    );
+    assert_eq!(
+        metric(
+            &server,
+            "belfry_datagrams_dropped_total",
+            Some("unknown_gateway")
+        ),
+        1.0
+    );
+    assert_eq!(
+        metric(
+            &server,
+            "belfry_frames_dropped_total",
+            Some("unknown_anchor")
+        ),
+        1.0
+    );
+    // The gateway status endpoint saw G1's datagrams.
+    let gws = get(&server.url("/api/v1/gateways"), Some(READ)).unwrap();
+    assert_eq!(gws[0]["id"], "G1");
+    assert_eq!(
+        gws[0]["datagrams"].as_u64().unwrap() as usize,
+        grams.len() + 1
+    );
+    server.stop();
+}
+
+#[test]
+fn slow_subscriber_loses_oldest_and_shutdown_writes_everything_queued() {
+    let dir = temp_dir("serve-slow");
+    // The warehouse: 56 tags, thousands of estimates in a burst.
+    let base = std::fs::read_to_string("scenarios/warehouse.toml").unwrap();
+    let text = base
+        .replace(
+            "http_listen = \"127.0.0.1:8080\"",
+            "http_listen = \"127.0.0.1:0\"",
+        )
+        .replace(
+            "udp_listen = \"127.0.0.1:7700\"",
+            "udp_listen = \"127.0.0.1:0\"",
+        )
+        .replace(
+            "path = \"warehouse.db\"",
+            &format!("path = \"{}\"", dir.join("wh.db").display()),
+        );
+    assert_ne!(text, base);
+    let cfg = dir.join("wh.toml");
+    std::fs::write(&cfg, &text).unwrap();
+    let facility = Facility::from_toml(&text).unwrap();
+    let (mut frames, _) = belfry_core::sim::run_all(
+        &{
+            let mut f = facility.clone();
+            f.simulation.as_mut().unwrap().duration_s = 40.0;
+            f
+        },
+        Some(3),
+    )
+    .unwrap();
+    let shift = now() - 40.0 - frames[0].t;
+    for f in &mut frames {
+        f.t += shift;
+    }
+    let jsonl: String = frames.iter().map(|f| f.to_json() + "\n").collect();
+    let input = dir.join("frames.jsonl");
+    std::fs::write(&input, &jsonl).unwrap();
+    let o = belfryd(
+        &[
+            "replay",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--input",
+            input.to_str().unwrap(),
+            "--quiet",
+        ],
+        "",
+    );
+    let expected: usize = stderr(&o)
+        .lines()
+        .find_map(|l| {
+            l.strip_prefix("replay: ")?
+                .split(", ")
+                .nth(2)?
+                .split(' ')
+                .next()?
+                .parse()
+                .ok()
+        })
+        .expect("replay count");
+    assert!(expected > 5_000, "{expected}");
+
+    let server = start_with(&cfg, &["--stream-capacity", "32"]);
+    // A subscriber that does not read until the burst is over.
+    let (mut ws, _) = tungstenite::connect(format!("ws://{}/api/v1/stream", server.http)).unwrap();
+    if let tungstenite::stream::MaybeTlsStream::Plain(s) = ws.get_mut() {
+        s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    }
+    let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let grams = datagrams_with(&frames, 9, &facility.gateways[0].key_hex);
+    send_paced(&sock, &server.udp, &grams, &facility.gateways[0].key_hex);
+    // Stop at once: the pipeline and the writer must still store every estimate.
+    std::thread::sleep(Duration::from_millis(300));
+    let mut lagged = 0u64;
+    let mut got = 0usize;
+    for _ in 0..2_000 {
+        match ws.read() {
+            Ok(tungstenite::Message::Text(t)) => {
+                let v: serde_json::Value = serde_json::from_str(&t).unwrap();
+                if v["type"] == "lagged" {
+                    lagged += v["dropped"].as_u64().unwrap();
+                } else {
+                    got += 1;
+                }
+            }
+            Ok(_) => {}
+            Err(_) => break,
+        }
+        if lagged > 0 && got > 100 {
+            break;
+        }
+    }
+    assert!(
+        lagged > 0,
+        "the slow subscriber was told it lost messages (got {got})"
+    );
+    assert!(metric(&server, "belfry_ws_dropped_total", None) > 0.0);
+    server.stop();
+    let server = Server::start(&cfg);
+    let tags = get(&server.url("/api/v1/tags"), None).unwrap();
+    let mut stored = 0;
+    for tag in tags.as_array().unwrap() {
+        stored += wait_track(&server, tag["id"].as_str().unwrap(), 0).len();
+    }
+    assert_eq!(
+        stored, expected,
+        "every estimate stored despite the slow subscriber and the stop"
+    );
     server.stop();
 }

@@ -24,6 +24,7 @@ use crate::pipeline::Pipeline;
 use crate::store::{Store, StoreHealth};
 
 pub mod anchors;
+pub mod geometry;
 pub mod stream;
 pub mod system;
 pub mod tags;
@@ -116,6 +117,7 @@ pub fn router(ctx: ApiContext) -> Router {
     let api = Router::new()
         .merge(tags::router())
         .merge(anchors::router())
+        .merge(geometry::router())
         .merge(stream::router())
         .merge(system::api_router())
         .route_layer(axum::middleware::from_fn_with_state(

@@ -119,6 +119,9 @@ pub struct TrackQuery {
     pub limit: Option<u32>,
     /// Cursor: the `next` of the previous page (rows strictly after this time).
     pub after: Option<f64>,
+    /// `json` (default), `csv` or `geojson`. For CSV and GeoJSON the next page's cursor is
+    /// in the `X-Belfry-Next` response header.
+    pub format: Option<String>,
 }
 
 /// One page of a track.
@@ -137,7 +140,8 @@ async fn track(
     State(ctx): State<ApiContext>,
     Path(id): Path<String>,
     Query(q): Query<TrackQuery>,
-) -> Result<Json<TrackResponse>, ApiError> {
+) -> Result<axum::response::Response, ApiError> {
+    use axum::response::IntoResponse;
     check_id(&id)?;
     let from = q.from.unwrap_or(0.0);
     let to = q.to.unwrap_or(f64::MAX);
@@ -155,10 +159,73 @@ async fn track(
             "`limit` must be within 1..={MAX_TRACK_LIMIT}"
         )));
     }
+    let format = q.format.as_deref().unwrap_or("json");
+    if !matches!(format, "json" | "csv" | "geojson") {
+        return Err(ApiError::BadRequest(
+            "`format` must be json, csv or geojson".into(),
+        ));
+    }
     let page = ctx.store.track(&id, from, to, limit, q.after).await?;
-    Ok(Json(TrackResponse {
-        tag: id,
-        rows: page.rows,
-        next: page.next_after_t,
-    }))
+    let next = page.next_after_t;
+    let mut resp = match format {
+        "csv" => (
+            [(axum::http::header::CONTENT_TYPE, "text/csv; charset=utf-8")],
+            track_csv(&page.rows),
+        )
+            .into_response(),
+        "geojson" => (
+            [(axum::http::header::CONTENT_TYPE, "application/geo+json")],
+            Json(track_geojson(&id, &page.rows)),
+        )
+            .into_response(),
+        _ => Json(TrackResponse {
+            tag: id,
+            rows: page.rows,
+            next,
+        })
+        .into_response(),
+    };
+    if let Some(n) = next
+        && let Ok(v) = axum::http::HeaderValue::from_str(&n.to_string())
+    {
+        resp.headers_mut().insert("x-belfry-next", v);
+    }
+    Ok(resp)
+}
+
+/// A track as CSV: one row per estimate, the covariance's upper triangle in columns.
+fn track_csv(rows: &[crate::store::PositionRow]) -> String {
+    use std::fmt::Write;
+    let mut out =
+        String::from("t,x,y,z,status,cov_xx,cov_xy,cov_xz,cov_yy,cov_yz,cov_zz,scale_factor\n");
+    for r in rows {
+        let c = r.cov;
+        let sf = r.scale_factor.map(|v| v.to_string()).unwrap_or_default();
+        let _ = writeln!(
+            out,
+            "{},{},{},{},{},{},{},{},{},{},{},{sf}",
+            r.t, r.x, r.y, r.z, r.status, c[0], c[1], c[2], c[3], c[4], c[5]
+        );
+    }
+    out
+}
+
+/// A track as GeoJSON: a `LineString` of the path plus one `Point` per estimate. Coordinates
+/// are facility metres `[x, y, z]`, not WGS84 longitude and latitude: GIS tools must be told
+/// the facility's local projection.
+fn track_geojson(tag: &str, rows: &[crate::store::PositionRow]) -> serde_json::Value {
+    let line: Vec<[f64; 3]> = rows.iter().map(|r| [r.x, r.y, r.z]).collect();
+    let mut features = vec![serde_json::json!({
+        "type": "Feature",
+        "geometry": { "type": "LineString", "coordinates": line },
+        "properties": { "tag": tag, "from": rows.first().map(|r| r.t), "to": rows.last().map(|r| r.t) }
+    })];
+    features.extend(rows.iter().map(|r| {
+        serde_json::json!({
+            "type": "Feature",
+            "geometry": { "type": "Point", "coordinates": [r.x, r.y, r.z] },
+            "properties": { "tag": tag, "t": r.t, "status": r.status, "cov": r.cov }
+        })
+    }));
+    serde_json::json!({ "type": "FeatureCollection", "features": features })
 }

@@ -7,6 +7,7 @@ use anyhow::Context;
 use belfry_core::config::Facility;
 
 pub mod accuracy;
+pub mod loadgen;
 pub mod plan;
 pub mod replay;
 pub mod simulate;

@@ -98,26 +98,55 @@ fn parse_positive(s: &str) -> Result<f64, String> {
     }
 }
 
-/// What one `--at` analysis reports.
+/// What one `--at` analysis reports (also the HTTP geometry endpoint's answer).
 #[derive(Debug, Serialize)]
-struct PointReport {
-    singular_values: Vec<f64>,
-    max_position_error_m: f64,
-    sensitivity_min: Option<f64>,
-    sensitivity_max: Option<f64>,
-    gdop: f64,
+pub struct PointReport {
+    /// Singular values of the line-of-sight matrix, descending.
+    pub singular_values: Vec<f64>,
+    /// Worst-case position error for the range error, metres.
+    pub max_position_error_m: f64,
+    /// Lower end of the sensitivity interval (`None` at the origin).
+    pub sensitivity_min: Option<f64>,
+    /// Upper end of the sensitivity interval.
+    pub sensitivity_max: Option<f64>,
+    /// Geometric dilution of precision.
+    pub gdop: f64,
     /// Root trace of the Cramer-Rao bound with each anchor's configured range variance.
-    crlb_rms_m: f64,
+    pub crlb_rms_m: f64,
     /// The Cramer-Rao bound itself, m^2.
-    crlb_covariance_m2: Vec<Vec<f64>>,
-    at: [f64; 3],
-    dims: usize,
-    anchors: usize,
-    range_error_m: f64,
+    pub crlb_covariance_m2: Vec<Vec<f64>>,
+    /// The point analysed.
+    pub at: [f64; 3],
+    /// Estimated coordinates (2 or 3).
+    pub dims: usize,
+    /// Anchors in the layout.
+    pub anchors: usize,
+    /// The range error the bound assumes, metres.
+    pub range_error_m: f64,
+}
+
+/// A grid of geometry reports over the floor.
+#[derive(Debug)]
+pub struct Grid {
+    /// First column's x, metres.
+    pub xmin: f64,
+    /// First row's y, metres.
+    pub ymin: f64,
+    /// Spacing, metres.
+    pub step: f64,
+    /// Columns.
+    pub nx: usize,
+    /// Rows.
+    pub ny: usize,
+    /// Height of the grid, metres.
+    pub z: f64,
+    /// Row-major cells; `None` where the geometry is singular.
+    pub cells: Vec<Option<Geometry>>,
 }
 
 /// The layout as the tool sees it.
-struct Setup {
+#[derive(Debug)]
+pub struct Setup {
     anchors: Vec<Vector3<f64>>,
     sigmas_m: Vec<f64>,
     range_error_m: f64,
@@ -125,12 +154,20 @@ struct Setup {
 }
 
 impl Setup {
-    fn new(facility: &Facility, args: &PlanArgs) -> anyhow::Result<Self> {
+    /// The layout of `facility`, with an optional range error and dimension override.
+    ///
+    /// # Errors
+    /// The facility has no anchors.
+    pub fn new(
+        facility: &Facility,
+        range_error: Option<f64>,
+        dims: Option<u8>,
+    ) -> anyhow::Result<Self> {
         if facility.anchors.is_empty() {
-            bail!("the facility file has no anchors");
+            bail!("the facility has no anchors");
         }
         let t = &facility.tracking;
-        let range_error_m = match args.range_error {
+        let range_error_m = match range_error {
             Some(e) => e,
             None => facility
                 .anchors
@@ -146,7 +183,7 @@ impl Setup {
                 .map(|a| a.range_variance_m2(t).sqrt())
                 .collect(),
             range_error_m,
-            dims_count: usize::from(args.dims.unwrap_or(t.dims)),
+            dims_count: usize::from(dims.unwrap_or(t.dims)),
         })
     }
 
@@ -171,40 +208,109 @@ impl Setup {
 /// analysed (singular, tag at an anchor); the grid is too large; writing fails.
 pub fn run(args: &PlanArgs, out: impl Write) -> anyhow::Result<()> {
     let facility = super::load_facility(&args.anchors)?;
-    let setup = Setup::new(&facility, args)?;
+    let setup = Setup::new(&facility, args.range_error, args.dims)?;
     match args.at {
         Some(at) => point(&setup, at, args.json, out),
         None => grid(&setup, &facility, args, out),
     }
 }
 
+impl Setup {
+    /// The full report at one point.
+    ///
+    /// # Errors
+    /// The geometry there cannot be analysed (singular, tag at an anchor).
+    pub fn report(&self, at: [f64; 3]) -> anyhow::Result<PointReport> {
+        let x = Vector3::from(at);
+        let where_ = format!("at ({}, {}, {})", at[0], at[1], at[2]);
+        let g = self
+            .analyze(x)
+            .with_context(|| format!("cannot analyse the geometry {where_}"))?;
+        let crlb = geometry::crlb_covariance(&self.anchors, x, self.dims(x.z), &self.sigmas_m)
+            .with_context(|| format!("cannot compute the Cramer-Rao bound {where_}"))?;
+        let crlb_rms_m = crlb
+            .iter()
+            .enumerate()
+            .map(|(i, r)| r[i])
+            .sum::<f64>()
+            .sqrt();
+        Ok(PointReport {
+            singular_values: g.singular_values,
+            max_position_error_m: g.max_position_error_m,
+            sensitivity_min: g.sensitivity_min,
+            sensitivity_max: g.sensitivity_max,
+            gdop: g.gdop,
+            crlb_rms_m,
+            crlb_covariance_m2: crlb,
+            at,
+            dims: self.dims_count,
+            anchors: self.anchors.len(),
+            range_error_m: self.range_error_m,
+        })
+    }
+
+    /// The range error the bound assumes, metres.
+    #[must_use]
+    pub fn range_error_m(&self) -> f64 {
+        self.range_error_m
+    }
+
+    /// The anchors' xy bounding box plus 1 m: the default grid bounds.
+    #[must_use]
+    pub fn default_bounds(&self) -> [f64; 4] {
+        let (mut b0, mut b1, mut b2, mut b3) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
+        for a in &self.anchors {
+            (b0, b1, b2, b3) = (b0.min(a.x), b1.min(a.y), b2.max(a.x), b3.max(a.y));
+        }
+        [b0 - 1.0, b1 - 1.0, b2 + 1.0, b3 + 1.0]
+    }
+
+    /// Every grid point's geometry over `bounds` at height `z`, `step` apart.
+    ///
+    /// # Errors
+    /// A non-finite `z`, or more than `MAX_GRID_POINTS` points.
+    pub fn grid(&self, bounds: [f64; 4], step: f64, z: f64) -> anyhow::Result<Grid> {
+        if !z.is_finite() {
+            bail!("z must be a finite number");
+        }
+        if !(step.is_finite() && step > 0.0) {
+            bail!("step must be a positive number");
+        }
+        let [xmin, ymin, xmax, ymax] = bounds;
+        // The tolerance keeps a bound that is a whole number of steps away on the grid.
+        let count = |lo: f64, hi: f64| ((hi - lo) / step + 1e-9).floor() + 1.0;
+        let (nx, ny) = (count(xmin, xmax), count(ymin, ymax));
+        let points = nx * ny;
+        if !points.is_finite() || nx < 1.0 || ny < 1.0 || points > MAX_GRID_POINTS as f64 {
+            bail!(
+                "the grid would have {nx} x {ny} points, more than {MAX_GRID_POINTS} (or none): use a larger step or other bounds"
+            );
+        }
+        // Both are at least 1 and their product is bounded, so the conversion is exact.
+        let (nx, ny) = (nx as usize, ny as usize);
+        let mut cells = Vec::with_capacity(nx * ny);
+        for j in 0..ny {
+            let y = ymin + j as f64 * step;
+            for i in 0..nx {
+                let x = xmin + i as f64 * step;
+                cells.push(self.analyze(Vector3::new(x, y, z)).ok());
+            }
+        }
+        Ok(Grid {
+            xmin,
+            ymin,
+            step,
+            nx,
+            ny,
+            z,
+            cells,
+        })
+    }
+}
+
 fn point(setup: &Setup, at: [f64; 3], json: bool, mut out: impl Write) -> anyhow::Result<()> {
-    let x = Vector3::from(at);
     let where_ = format!("at ({}, {}, {})", at[0], at[1], at[2]);
-    let g = setup
-        .analyze(x)
-        .with_context(|| format!("cannot analyse the geometry {where_}"))?;
-    let crlb = geometry::crlb_covariance(&setup.anchors, x, setup.dims(x.z), &setup.sigmas_m)
-        .with_context(|| format!("cannot compute the Cramer-Rao bound {where_}"))?;
-    let crlb_rms_m = crlb
-        .iter()
-        .enumerate()
-        .map(|(i, r)| r[i])
-        .sum::<f64>()
-        .sqrt();
-    let report = PointReport {
-        singular_values: g.singular_values,
-        max_position_error_m: g.max_position_error_m,
-        sensitivity_min: g.sensitivity_min,
-        sensitivity_max: g.sensitivity_max,
-        gdop: g.gdop,
-        crlb_rms_m,
-        crlb_covariance_m2: crlb,
-        at,
-        dims: setup.dims_count,
-        anchors: setup.anchors.len(),
-        range_error_m: setup.range_error_m,
-    };
+    let report = setup.report(at)?;
     if json {
         serde_json::to_writer(&mut out, &report)?;
         writeln!(out)?;
@@ -249,38 +355,30 @@ fn grid(
     out: impl Write,
 ) -> anyhow::Result<()> {
     let z = args.z.unwrap_or(facility.tracking.tag_height_m);
-    if !z.is_finite() {
-        bail!("--z must be a finite number");
-    }
-    let [xmin, ymin, xmax, ymax] = args.bounds.unwrap_or_else(|| {
-        let (mut b0, mut b1, mut b2, mut b3) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
-        for a in &setup.anchors {
-            (b0, b1, b2, b3) = (b0.min(a.x), b1.min(a.y), b2.max(a.x), b3.max(a.y));
-        }
-        [b0 - 1.0, b1 - 1.0, b2 + 1.0, b3 + 1.0]
-    });
-    let step = args.step;
-    // The tolerance keeps a bound that is a whole number of steps away on the grid.
-    let count = |lo: f64, hi: f64| ((hi - lo) / step + 1e-9).floor() + 1.0;
-    let (nx, ny) = (count(xmin, xmax), count(ymin, ymax));
-    let points = nx * ny;
-    if !points.is_finite() || points > MAX_GRID_POINTS as f64 {
-        bail!(
-            "the grid would have {nx} x {ny} points, more than {MAX_GRID_POINTS}: use a larger --step or smaller --bounds"
-        );
-    }
-    // Both are at least 1 and their product is bounded, so the conversion is exact.
-    let (nx, ny) = (nx as usize, ny as usize);
+    let bounds = args.bounds.unwrap_or_else(|| setup.default_bounds());
+    let g = setup.grid(bounds, args.step, z)?;
+    let Grid {
+        xmin,
+        ymin,
+        step,
+        nx,
+        ny,
+        ..
+    } = g;
     // Every point first, then the PNG, then the CSV: a reader that stops early (`| head`)
     // must not cost the heat map.
-    let mut cells = Vec::with_capacity(nx * ny);
-    for j in 0..ny {
-        let y = ymin + j as f64 * step;
-        for i in 0..nx {
-            let x = xmin + i as f64 * step;
-            cells.push((x, y, setup.analyze(Vector3::new(x, y, z)).ok()));
-        }
-    }
+    let cells: Vec<(f64, f64, Option<Geometry>)> = g
+        .cells
+        .into_iter()
+        .enumerate()
+        .map(|(k, c)| {
+            (
+                xmin + (k % nx) as f64 * step,
+                ymin + (k / nx) as f64 * step,
+                c,
+            )
+        })
+        .collect();
     if let Some(path) = &args.png {
         let values: Vec<Option<f64>> = cells
             .iter()
