@@ -100,7 +100,7 @@ fn now() -> f64 {
 fn config(dir: &Path) -> PathBuf {
     let base = std::fs::read_to_string("scenarios/css-floor.toml").unwrap();
     let text = format!(
-        "{base}\n[server]\nhttp_listen = \"127.0.0.1:0\"\nudp_listen = \"127.0.0.1:0\"\n\n[storage]\npath = \"{}\"\n\n[[gateways]]\nid = \"G1\"\nkey_hex = \"{KEY_HEX}\"\n\n[auth]\nread_tokens = [\"{READ}\"]\nadmin_tokens = [\"{ADMIN}\"]\n",
+        "{base}\n[server]\nhttp_listen = \"127.0.0.1:0\"\nudp_listen = \"127.0.0.1:0\"\n\n[storage]\npath = \"{}\"\nstore_frames = true\n\n[[gateways]]\nid = \"G1\"\nkey_hex = \"{KEY_HEX}\"\n\n[auth]\nread_tokens = [\"{READ}\"]\nadmin_tokens = [\"{ADMIN}\"]\n",
         dir.join("belfry.db").display()
     );
     let path = dir.join("facility.toml");
@@ -324,6 +324,25 @@ fn served_positions_equal_replay_and_survive_a_restart() {
         "garbage counted"
     );
     server.stop();
+
+    // The stored raw frames re-processed offline give the same track again.
+    let db = dir.join("belfry.db");
+    let o = belfryd(
+        &[
+            "replay",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--db",
+            db.to_str().unwrap(),
+        ],
+        "",
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let again: Vec<serde_json::Value> = stdout(&o)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(again, reference, "replay --db reproduces the served track");
 
     // Restart on the same database: the track is all there.
     let server = Server::start(&cfg);

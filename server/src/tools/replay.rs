@@ -7,7 +7,7 @@
 
 use std::collections::BTreeMap;
 use std::fs::File;
-use std::io::{BufRead, BufReader, BufWriter, Write};
+use std::io::{BufReader, BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -27,8 +27,17 @@ pub struct ReplayArgs {
     #[arg(long)]
     pub config: PathBuf,
     /// Frames, one JSON object per line ("-" for standard input).
+    #[arg(long, required_unless_present = "db", conflicts_with = "db")]
+    pub input: Option<PathBuf>,
+    /// Re-process frames stored by a server with `storage.store_frames = true`.
     #[arg(long)]
-    pub input: PathBuf,
+    pub db: Option<PathBuf>,
+    /// With --db: from this Unix time (inclusive).
+    #[arg(long, requires = "db")]
+    pub from: Option<f64>,
+    /// With --db: to this Unix time (inclusive).
+    #[arg(long, requires = "db")]
+    pub to: Option<f64>,
     /// Ground truth CSV (`t,x,y,z[,tag]`): print an accuracy summary to stderr.
     #[arg(long)]
     pub truth: Option<PathBuf>,
@@ -62,13 +71,18 @@ pub fn run(
 ) -> anyhow::Result<ReplayCounts> {
     let facility = super::load_facility(&args.config)?;
     let layout = Arc::new(Layout::new(&facility));
-    let input: Box<dyn BufRead> = if args.input.as_os_str() == "-" {
-        Box::new(BufReader::with_capacity(1 << 20, std::io::stdin().lock()))
-    } else {
-        let f = File::open(&args.input)
-            .with_context(|| format!("cannot open {}", args.input.display()))?;
-        Box::new(BufReader::with_capacity(1 << 20, f))
-    };
+    let source: Box<dyn Iterator<Item = Result<belfry_proto::Frame, belfry_proto::FrameError>>> =
+        match (&args.input, &args.db) {
+            (_, Some(db)) => Box::new(DbFrames::open(db, args.from, args.to)?),
+            (Some(p), None) if p.as_os_str() == "-" => Box::new(FrameReader::new(
+                BufReader::with_capacity(1 << 20, std::io::stdin().lock()),
+            )),
+            (Some(p), None) => {
+                let f = File::open(p).with_context(|| format!("cannot open {}", p.display()))?;
+                Box::new(FrameReader::new(BufReader::with_capacity(1 << 20, f)))
+            }
+            (None, None) => bail!("give --input FILE or --db FILE"),
+        };
     let truth = match &args.truth {
         Some(p) => Some(read_truth(p)?),
         None => None,
@@ -103,7 +117,7 @@ pub fn run(
         }
         Ok(())
     };
-    for item in FrameReader::new(input) {
+    for item in source {
         match item {
             Ok(frame) => {
                 counts.frames += 1;
@@ -163,6 +177,68 @@ pub fn run(
         }
     }
     Ok(counts)
+}
+
+/// Frames stored in a server's database, in time order, read a page at a time.
+struct DbFrames {
+    rt: tokio::runtime::Runtime,
+    store: crate::store::Store,
+    from: f64,
+    to: f64,
+    cursor: Option<crate::store::FrameCursor>,
+    page: std::collections::VecDeque<belfry_proto::Frame>,
+    done: bool,
+}
+
+impl DbFrames {
+    const PAGE: u32 = 10_000;
+
+    fn open(path: &Path, from: Option<f64>, to: Option<f64>) -> anyhow::Result<Self> {
+        anyhow::ensure!(path.exists(), "no database at {}", path.display());
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()?;
+        let store = rt.block_on(crate::store::Store::open(path))?;
+        Ok(Self {
+            rt,
+            store,
+            from: from.unwrap_or(0.0),
+            to: to.unwrap_or(f64::MAX),
+            cursor: None,
+            page: std::collections::VecDeque::new(),
+            done: false,
+        })
+    }
+}
+
+impl Iterator for DbFrames {
+    type Item = Result<belfry_proto::Frame, belfry_proto::FrameError>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        if self.page.is_empty() && !self.done {
+            let got = self.rt.block_on(self.store.frames(
+                self.from,
+                self.to,
+                Self::PAGE,
+                self.cursor.as_ref(),
+            ));
+            match got {
+                Ok(page) => {
+                    self.done = page.next.is_none();
+                    self.cursor = page.next;
+                    self.page.extend(page.frames);
+                }
+                Err(e) => {
+                    self.done = true;
+                    return Some(Err(belfry_proto::FrameError::Io {
+                        line: 0,
+                        source: std::io::Error::other(e),
+                    }));
+                }
+            }
+        }
+        self.page.pop_front().map(Ok)
+    }
 }
 
 /// Reads a truth CSV with a header naming `t`, `x`, `y`, `z` and optionally `tag`; without a
