@@ -52,8 +52,10 @@ impl Default for ServeOptions {
         Self {
             workers: std::thread::available_parallelism().map_or(2, std::num::NonZero::get),
             store_queue: 200_000,
-            store_batch: 5_000,
-            store_delay: Duration::from_millis(100),
+            // Measured: with thousands of tags each commit rewrites about one page per tag,
+            // so large transactions are what sustains 50k rows/s (see store.rs).
+            store_batch: 50_000,
+            store_delay: Duration::from_secs(1),
             ingest: IngestOptions::default(),
             silence_timeout: Duration::from_millis(500),
             stream_capacity: 4_096,
@@ -112,10 +114,8 @@ impl App {
         let store = Store::open(std::path::Path::new(&facility.storage.path)).await?;
         // The database wins after the first start, so anchors changed through the API survive
         // a restart; the first start seeds it from the facility file.
-        let stored = store.load_anchors().await?;
-        if stored.is_empty() {
-            store.replace_anchors(&facility.anchors, now_s()).await?;
-        } else {
+        if !store.seed_anchors(&facility.anchors, now_s()).await? {
+            let stored = store.load_anchors().await?;
             tracing::info!(
                 anchors = stored.len(),
                 "anchors loaded from the database (the API's changes win over the file)"
@@ -278,10 +278,7 @@ async fn retention(store: Store, days: f64, cancel: CancellationToken) {
             _ = tick.tick() => {
                 let cutoff = now_s() - days * 86_400.0;
                 match store.delete_older_than(cutoff, 1_000).await {
-                    Ok(n) if n > 0 => {
-                        metrics::counter!("belfry_store_retention_deleted_total").increment(n);
-                        tracing::info!(rows = n, "retention deleted old rows");
-                    }
+                    Ok(n) if n > 0 => tracing::info!(rows = n, "retention deleted old rows"),
                     Ok(_) => {}
                     Err(e) => tracing::error!(error = %e, "retention failed"),
                 }

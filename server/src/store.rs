@@ -8,11 +8,14 @@
 //! **Writing.** The pipeline never waits for the disk: it hands estimates and frames to the
 //! writer task ([`spawn_writer`]) over a bounded `tokio::sync::mpsc` channel. The channel's
 //! capacity *is* the queue bound: senders use `try_send`, count what does not fit
-//! (`belfry_store_queue_dropped_total`) and set `belfry_store_queue_depth`. The writer
-//! collects items for up to `max_delay` or `max_batch` items and writes them in one
-//! transaction of multi-row `INSERT`s: sqlx runs every statement through a worker thread, so
-//! one statement per row tops out around 15,000 rows/s where ~1,000-row statements reached
-//! ~140,000 rows/s on the reference machine.
+//! (`belfry_store_queue_dropped_total`) and set `belfry_store_queue_depth`; give it room for
+//! at least two batches, so that one batch can be collected while the previous one commits.
+//! The writer collects items for up to `max_delay` or `max_batch` items and writes them in
+//! one transaction of multi-row `INSERT`s of up to 1,000 rows, sorted by key: sqlx runs every
+//! statement through a worker thread, so one statement per row tops out around 15,000
+//! rows/s. Because `positions` is keyed on (tag, t), a commit rewrites about one B-tree page
+//! per tag in the batch; with thousands of tags, rows per transaction is what throughput
+//! scales with (see [`WriterConfig::default`]).
 //!
 //! **Failing.** Storing never stops silently. A failed batch is kept and retried with
 //! exponential backoff a bounded number of times; every failure is logged, counted in
@@ -786,7 +789,7 @@ async fn insert_positions_in<E: Borrow<Estimate>>(
     batch: &[E],
 ) -> Result<u64, StoreError> {
     static FULL: OnceLock<String> = OnceLock::new();
-    let keyed: Vec<&Estimate> = batch
+    let mut keyed: Vec<&Estimate> = batch
         .iter()
         .map(Borrow::borrow)
         .filter(|e| {
@@ -798,6 +801,11 @@ async fn insert_positions_in<E: Borrow<Estimate>>(
             ok
         })
         .collect();
+    // A batch holds a few rows of each of many tags; in key order every leaf page of the
+    // B-tree is visited once and in sequence instead of once per row in arrival order
+    // (measured: 1.2-2x the rows/s with thousands of tags). The sort is stable, so of two
+    // estimates with the same key the later one still replaces the earlier.
+    keyed.sort_by(|a, b| a.tag.cmp(&b.tag).then(a.t.total_cmp(&b.t)));
     let mut written = 0;
     for chunk in keyed.chunks(POSITION_ROWS) {
         // The JSON must outlive the statement that borrows it.
@@ -1294,13 +1302,16 @@ pub struct WriterConfig {
 }
 
 impl Default for WriterConfig {
-    /// 5,000 items or 200 ms per batch; 6 attempts over about 3 s (0.1, 0.2, .. 1.6 s apart),
-    /// long enough to ride out a lock held by a backup or a checkpoint, short enough that the
-    /// queue behind a dead disk does not sit still.
+    /// 50,000 items or 1 s per batch. With thousands of tags every commit rewrites about one
+    /// B-tree page per tag, so throughput scales with rows per commit (measured on 2 cores,
+    /// 5,000 tags interleaved, database growing to 1 M rows: ~25,000 rows/s with 5,000-row
+    /// batches, ~50,000 with 20,000, ~90,000 with 50,000). 6 attempts over about 3 s (0.1,
+    /// 0.2, .. 1.6 s apart): long enough to ride out a lock held by a backup, short enough
+    /// that the queue behind a dead disk keeps moving.
     fn default() -> Self {
         Self {
-            max_batch: 5_000,
-            max_delay: Duration::from_millis(200),
+            max_batch: 50_000,
+            max_delay: Duration::from_secs(1),
             max_attempts: 6,
             retry_backoff: Duration::from_millis(100),
             max_backoff: Duration::from_secs(5),

@@ -28,37 +28,7 @@ struct Server {
 
 impl Server {
     fn start(config: &Path) -> Server {
-        let mut child = Command::new(bin("belfryd"))
-            .args(["serve", "--config", config.to_str().unwrap()])
-            .env("BELFRY_LOG", "warn")
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .expect("spawn belfryd serve");
-        let out = child.stdout.take().unwrap();
-        let (tx, rx) = std::sync::mpsc::channel();
-        std::thread::spawn(move || {
-            let mut lines = BufReader::new(out).lines();
-            if let Some(Ok(l)) = lines.next() {
-                let _ = tx.send(l);
-            }
-            for _ in lines {}
-        });
-        let line = rx
-            .recv_timeout(Duration::from_secs(30))
-            .expect("server printed its addresses");
-        let rest = line.strip_prefix("listening: ").expect("listening line");
-        let mut http = String::new();
-        let mut udp = String::new();
-        for part in rest.split(' ') {
-            if let Some(v) = part.strip_prefix("http=") {
-                http = v.to_owned();
-            }
-            if let Some(v) = part.strip_prefix("udp=") {
-                udp = v.to_owned();
-            }
-        }
-        Server { child, http, udp }
+        start_with(config, &[])
     }
 
     fn url(&self, path: &str) -> String {
