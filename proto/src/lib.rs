@@ -6,6 +6,7 @@
 //! runtime and no linear algebra, so every binary (server, gateway, client) can depend on it
 //! without pulling in the others' stacks.
 
+pub mod api;
 pub mod codec;
 pub mod frame;
 pub mod ids;

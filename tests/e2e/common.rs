@@ -22,7 +22,10 @@ pub fn bin(name: &str) -> PathBuf {
         .expect("target dir")
         .to_path_buf();
     let path = dir.join(name);
-    if !path.exists() {
+    // `cargo test --workspace` builds the binary first; `cargo test -p belfry` does not, and
+    // would run a stale one after an edit. Build only when it is missing or older than the
+    // sources (a rebuild from here may resolve features differently and recompile deps).
+    if !path.exists() || is_stale(&path) {
         BUILT.get_or_init(|| {
             let release = dir.ends_with("release");
             let mut cmd = Command::new(env!("CARGO"));
@@ -37,6 +40,30 @@ pub fn bin(name: &str) -> PathBuf {
     }
     assert!(path.exists(), "binary {} not found", path.display());
     path
+}
+
+/// Whether any source of the binaries is newer than `bin`.
+fn is_stale(bin: &Path) -> bool {
+    fn newest(dir: &Path) -> Option<std::time::SystemTime> {
+        let mut best = None;
+        for entry in std::fs::read_dir(dir).ok()?.flatten() {
+            let p = entry.path();
+            let t = if p.is_dir() {
+                newest(&p)
+            } else {
+                entry.metadata().ok()?.modified().ok()
+            };
+            best = best.max(t);
+        }
+        best
+    }
+    let Ok(built) = std::fs::metadata(bin).and_then(|m| m.modified()) else {
+        return true;
+    };
+    ["server/src", "core/src", "proto/src", "migrations"]
+        .iter()
+        .filter_map(|d| newest(&repo_root().join(d)))
+        .any(|t| t > built)
 }
 
 /// Runs `belfryd` with `args`, feeding `stdin`, and returns its output.

@@ -392,6 +392,31 @@ fn auth_and_validation_give_json_errors_and_anchor_changes_apply() {
             .0,
         404
     );
+    // A wrong method is a JSON 405 too.
+    match ureq::post(&server.url("/api/v1/tags"))
+        .set("Authorization", &format!("Bearer {ADMIN}"))
+        .call()
+    {
+        Err(ureq::Error::Status(405, r)) => {
+            let body: serde_json::Value = r.into_json().unwrap();
+            assert!(body["error"].is_string());
+        }
+        other => panic!("POST /api/v1/tags: {other:?}"),
+    }
+    // The OpenAPI document is served without a token and lists the design's fixed paths.
+    let doc = get(&server.url("/api/v1/openapi.json"), None).unwrap();
+    assert!(doc["openapi"].as_str().unwrap().starts_with("3."));
+    for path in [
+        "/api/v1/tags",
+        "/api/v1/tags/{id}/position",
+        "/api/v1/tags/{id}/track",
+        "/api/v1/anchors/{id}",
+        "/api/v1/stream",
+        "/healthz",
+        "/metrics",
+    ] {
+        assert!(doc["paths"].get(path).is_some(), "{path} not documented");
+    }
     // Health is open and says ok.
     let h = get(&server.url("/healthz"), None).unwrap();
     assert_eq!(h["status"], "ok");

@@ -1,11 +1,15 @@
 //! `/api/v1/geometry`: the geometry quality of the current anchor layout (the `belfryd plan`
 //! computation), at one point or as a floor grid for the dashboard's heat map.
+//!
+//! The answers are `belfry_proto::api` types: a [`GeometryPoint`] is the same JSON as
+//! `belfryd plan --at .. --json` prints (the tests check it), a [`GeometryGrid`] the error
+//! bound and GDOP per cell.
 
+use axum::Json;
 use axum::extract::State;
-use axum::routing::get;
-use axum::{Json, Router};
-use serde::{Deserialize, Serialize};
+use belfry_proto::api::{ErrorBody, GeometryGrid, GeometryPoint, GeometryQuery, GridQuery};
 
+use super::openapi::Routes;
 use super::{ApiContext, ApiError, Query};
 use crate::tools::plan::{PointReport, Setup};
 
@@ -13,10 +17,10 @@ use crate::tools::plan::{PointReport, Setup};
 pub const MAX_API_GRID_POINTS: usize = 40_000;
 
 /// The router of this resource.
-pub fn router() -> Router<ApiContext> {
-    Router::new()
-        .route("/api/v1/geometry", get(point))
-        .route("/api/v1/geometry/grid", get(grid))
+pub fn router() -> Routes {
+    Routes::new()
+        .route(__path_point, point)
+        .route(__path_grid, grid)
 }
 
 fn numbers<const N: usize>(s: &str, what: &str) -> Result<[f64; N], ApiError> {
@@ -36,17 +40,6 @@ fn numbers<const N: usize>(s: &str, what: &str) -> Result<[f64; N], ApiError> {
     Ok(arr)
 }
 
-/// Query of `/geometry`.
-#[derive(Debug, Deserialize)]
-pub struct PointQuery {
-    /// `x,y,z` in metres.
-    pub at: String,
-    /// Worst-case range error, metres (default: the largest of the anchors').
-    pub range_error: Option<f64>,
-    /// 2 or 3 (default: the facility's).
-    pub dims: Option<u8>,
-}
-
 async fn setup(
     ctx: &ApiContext,
     range_error: Option<f64>,
@@ -64,57 +57,79 @@ async fn setup(
     Setup::new(&facility, range_error, dims).map_err(|e| ApiError::Invalid(e.to_string()))
 }
 
+/// The geometry at one point.
+///
+/// The geometry quality of the current anchor layout at `at` (the `belfryd plan --at`
+/// computation): singular values, the worst-case position error for the range error,
+/// sensitivity, GDOP and the Cramer-Rao bound.
+#[utoipa::path(
+    get,
+    path = "/api/v1/geometry",
+    operation_id = "geometry_point",
+    tag = "geometry",
+    security(("bearer" = [])),
+    params(GeometryQuery),
+    responses(
+        (status = 200, description = "The geometry at the point", body = GeometryPoint),
+        (status = 400, description = "Invalid `at`, `range_error` or `dims`", body = ErrorBody),
+        (status = 401, description = "Missing or invalid token", body = ErrorBody),
+        (status = 422, description = "The layout cannot be analysed there (too few anchors, \
+            singular geometry)", body = ErrorBody),
+    )
+)]
 async fn point(
     State(ctx): State<ApiContext>,
-    Query(q): Query<PointQuery>,
-) -> Result<Json<PointReport>, ApiError> {
+    Query(q): Query<GeometryQuery>,
+) -> Result<Json<GeometryPoint>, ApiError> {
     let at = numbers::<3>(&q.at, "at")?;
     let s = setup(&ctx, q.range_error, q.dims).await?;
     s.report(at)
-        .map(Json)
+        .map(|r| Json(point_body(r)))
         .map_err(|e| ApiError::Invalid(format!("{e:#}")))
 }
 
-/// Query of `/geometry/grid`.
-#[derive(Debug, Deserialize)]
-pub struct GridQuery {
-    /// Spacing, metres (default 0.5).
-    pub step: Option<f64>,
-    /// Height, metres (default: the tag height).
-    pub z: Option<f64>,
-    /// `xmin,ymin,xmax,ymax` (default: the anchors' box plus 1 m).
-    pub bounds: Option<String>,
-    /// Worst-case range error, metres.
-    pub range_error: Option<f64>,
+/// A report in the API's form (the same JSON).
+fn point_body(r: PointReport) -> GeometryPoint {
+    GeometryPoint {
+        singular_values: r.singular_values,
+        max_position_error_m: r.max_position_error_m,
+        sensitivity_min: r.sensitivity_min,
+        sensitivity_max: r.sensitivity_max,
+        gdop: r.gdop,
+        crlb_rms_m: r.crlb_rms_m,
+        crlb_covariance_m2: r.crlb_covariance_m2,
+        at: r.at,
+        dims: r.dims as u64,
+        anchors: r.anchors as u64,
+        range_error_m: r.range_error_m,
+    }
 }
 
-/// A grid of the error bound, row-major from (`xmin`, `ymin`).
-#[derive(Debug, Serialize)]
-pub struct GridResponse {
-    /// First column's x.
-    pub xmin: f64,
-    /// First row's y.
-    pub ymin: f64,
-    /// Spacing.
-    pub step: f64,
-    /// Columns.
-    pub nx: usize,
-    /// Rows.
-    pub ny: usize,
-    /// Height.
-    pub z: f64,
-    /// The range error assumed.
-    pub range_error_m: f64,
-    /// Worst-case position error per cell (null: singular geometry).
-    pub max_position_error_m: Vec<Option<f64>>,
-    /// GDOP per cell.
-    pub gdop: Vec<Option<f64>>,
-}
-
+/// The geometry bound over a grid.
+///
+/// The worst-case position error and GDOP of the current layout at every point of a grid in
+/// the plane at height `z`, for heat maps; at most 40,000 points.
+#[utoipa::path(
+    get,
+    path = "/api/v1/geometry/grid",
+    operation_id = "geometry_grid",
+    tag = "geometry",
+    security(("bearer" = [])),
+    params(GridQuery),
+    responses(
+        (status = 200, description = "The grid, row-major from (xmin, ymin)", body = GeometryGrid),
+        (status = 400, description = "Invalid `step`, `bounds` or `range_error`, or too many \
+            points", body = ErrorBody),
+        (status = 401, description = "Missing or invalid token", body = ErrorBody),
+        (status = 422, description = "The layout cannot be analysed (too few anchors)",
+            body = ErrorBody),
+        (status = 500, description = "The computation failed", body = ErrorBody),
+    )
+)]
 async fn grid(
     State(ctx): State<ApiContext>,
     Query(q): Query<GridQuery>,
-) -> Result<Json<GridResponse>, ApiError> {
+) -> Result<Json<GeometryGrid>, ApiError> {
     let s = setup(&ctx, q.range_error, None).await?;
     let bounds = match &q.bounds {
         Some(b) => numbers::<4>(b, "bounds")?,
@@ -142,12 +157,12 @@ async fn grid(
         .await
         .map_err(|e| ApiError::Internal(e.into()))?
         .map_err(|e| ApiError::BadRequest(format!("{e:#}")))?;
-    Ok(Json(GridResponse {
+    Ok(Json(GeometryGrid {
         xmin: g.xmin,
         ymin: g.ymin,
         step: g.step,
-        nx: g.nx,
-        ny: g.ny,
+        nx: g.nx as u64,
+        ny: g.ny as u64,
         z: g.z,
         range_error_m,
         max_position_error_m: g
@@ -157,4 +172,43 @@ async fn grid(
             .collect(),
         gdop: g.cells.iter().map(|c| c.as_ref().map(|g| g.gdop)).collect(),
     }))
+}
+
+#[cfg(test)]
+mod tests {
+    use belfry_core::config::Facility;
+
+    use super::*;
+
+    /// The endpoint's `GeometryPoint` is the same JSON as `belfryd plan --json` prints (the
+    /// `PointReport`), also at the facility origin (no sensitivity: `null`).
+    #[test]
+    fn point_bodies_are_plan_reports() {
+        // css-floor with its first anchor moved off the origin.
+        let text = include_str!("../../../scenarios/css-floor.toml").replacen(
+            "[0.0, 0.0, 0.0]",
+            "[-1.0, -1.0, 0.0]",
+            1,
+        );
+        let facility = Facility::from_toml(&text).unwrap();
+        let setup = Setup::new(&facility, None, None).unwrap();
+        let origin = setup.report([0.0, 0.0, 0.0]).unwrap();
+        assert_eq!(origin.sensitivity_min, None);
+        for at in [[4.5, 4.5, 0.0], [0.0, 0.0, 0.0], [1.0, 7.5, 0.0]] {
+            let report = setup.report(at).unwrap();
+            let printed = serde_json::to_value(&report).unwrap();
+            let served = serde_json::to_value(point_body(report)).unwrap();
+            assert_eq!(served, printed, "at {at:?}");
+            let back: GeometryPoint = serde_json::from_value(printed.clone()).unwrap();
+            assert_eq!(serde_json::to_value(back).unwrap(), printed);
+        }
+    }
+
+    #[test]
+    fn numbers_are_parsed_or_refused() {
+        assert_eq!(numbers::<3>("1, 2.5,-3", "at").unwrap(), [1.0, 2.5, -3.0]);
+        for bad in ["1,2", "1,2,3,4", "a,b,c", "1,2,inf", ""] {
+            assert!(numbers::<3>(bad, "at").is_err(), "{bad}");
+        }
+    }
 }

@@ -1,8 +1,12 @@
 //! The HTTP and WebSocket API (axum).
 //!
-//! One router per resource file (`tags`, `anchors`, `stream`, `system`), merged here with the
-//! authentication layer; the state is one [`ApiContext`]. Errors are an [`ApiError`] that maps
-//! to a status and a JSON body `{"error": "..."}`; internal details are logged, never sent.
+//! One router per resource file (`tags`, `anchors`, `geometry`, `stream`, `system`, `openapi`),
+//! merged here with the authentication layer; the state is one [`ApiContext`]. Each handler is
+//! documented with `#[utoipa::path]` and routed through [`openapi::Routes`], which serves it
+//! where its documentation says, so the OpenAPI document (`/api/v1/openapi.json`) and the
+//! router cannot disagree. Bodies and query strings are `belfry_proto::api` types. Errors are
+//! an [`ApiError`] that maps to a status and a JSON body `{"error": "..."}` (`ErrorBody`);
+//! internal details are logged, never sent.
 //! Request input is validated by the handlers (and axum's extractor rejections are turned into
 //! the same JSON form), so bad input gets a clear 4xx, never a 500.
 
@@ -16,15 +20,18 @@ use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 use belfry_core::config::{AuthConfig, Facility};
 use belfry_proto::GatewayId;
+use belfry_proto::api::ErrorBody;
 use metrics_exporter_prometheus::PrometheusHandle;
 use tokio_util::sync::CancellationToken;
 
 use crate::ingest::GatewayCounters;
 use crate::pipeline::Pipeline;
 use crate::store::{Store, StoreHealth};
+use openapi::Routes;
 
 pub mod anchors;
 pub mod geometry;
+pub mod openapi;
 pub mod stream;
 pub mod system;
 pub mod tags;
@@ -107,29 +114,58 @@ impl From<crate::store::StoreError> for ApiError {
     }
 }
 
-/// A JSON error response.
+/// A JSON error response: `{"error": "..."}`.
 pub fn json_error(status: StatusCode, message: &str) -> Response {
-    (status, axum::Json(serde_json::json!({ "error": message }))).into_response()
+    (status, axum::Json(ErrorBody::new(message))).into_response()
+}
+
+/// Every route the server serves, in two groups: `public` (no authentication: `/healthz`,
+/// `/metrics`, the OpenAPI document) and `api` (behind the token check).
+#[must_use]
+pub fn routes() -> (Routes, Routes) {
+    let public = system::router().merge(openapi::router());
+    let api = tags::router()
+        .merge(anchors::router())
+        .merge(geometry::router())
+        .merge(stream::router())
+        .merge(system::api_router());
+    (public, api)
 }
 
 /// The whole application router.
 pub fn router(ctx: ApiContext) -> Router {
-    let api = Router::new()
-        .merge(tags::router())
-        .merge(anchors::router())
-        .merge(geometry::router())
-        .merge(stream::router())
-        .merge(system::api_router())
+    let (public, api) = routes();
+    let api = api
+        .into_router()
         .route_layer(axum::middleware::from_fn_with_state(
             ctx.clone(),
             authenticate,
         ));
     Router::new()
-        .merge(system::router())
+        .merge(public.into_router())
         .merge(api)
         .fallback(|| async { json_error(StatusCode::NOT_FOUND, "no such path") })
+        // axum answers a wrong method with an empty 405; every error here is JSON.
+        .layer(axum::middleware::map_response(json_405))
         .layer(tower_http::trace::TraceLayer::new_for_http())
         .with_state(ctx)
+}
+
+/// Turns axum's empty 405 into the JSON error form, keeping its `Allow` header.
+async fn json_405(resp: Response) -> Response {
+    if resp.status() != StatusCode::METHOD_NOT_ALLOWED
+        || resp.headers().contains_key(header::CONTENT_TYPE)
+    {
+        return resp;
+    }
+    let mut json = json_error(
+        StatusCode::METHOD_NOT_ALLOWED,
+        "method not allowed on this path",
+    );
+    if let Some(allow) = resp.headers().get(header::ALLOW).cloned() {
+        json.headers_mut().insert(header::ALLOW, allow);
+    }
+    json
 }
 
 /// Which tokens a request carries.

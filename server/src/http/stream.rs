@@ -6,34 +6,50 @@
 //! (`{"type":"lagged","dropped":N}`), and the loss is counted
 //! (`belfry_ws_dropped_total`); it never slows the pipeline. The server pings every 15 s
 //! and closes the socket cleanly (close frame "server shutting down") on shutdown.
+//!
+//! The messages are `belfry_proto::api::StreamMessage`s: an estimate (the pipeline's
+//! serialised `Estimate`, whose mirror is `PositionMessage`) or a `StreamNotice`.
 
 use std::collections::HashSet;
 use std::time::Duration;
 
-use axum::Router;
 use axum::extract::State;
 use axum::extract::ws::{CloseFrame, Message, Utf8Bytes, WebSocket, WebSocketUpgrade};
 use axum::response::Response;
-use axum::routing::get;
-use serde::Deserialize;
+use belfry_proto::api::{ErrorBody, StreamMessage, StreamNotice, StreamQuery};
 use tokio::sync::broadcast::error::RecvError;
 
+use super::openapi::Routes;
 use super::{ApiContext, ApiError, Query};
 
 /// The router of this resource.
-pub fn router() -> Router<ApiContext> {
-    Router::new().route("/api/v1/stream", get(upgrade))
+pub fn router() -> Routes {
+    Routes::new().route(__path_upgrade, upgrade)
 }
 
-/// Query of `/stream`.
-#[derive(Debug, Deserialize)]
-pub struct StreamQuery {
-    /// Comma-separated tag ids; absent: every tag.
-    pub tags: Option<String>,
-    /// The token (browsers cannot set headers on a WebSocket); checked by the auth layer.
-    pub token: Option<String>,
-}
-
+/// Live estimates (WebSocket).
+///
+/// Upgrades to a WebSocket that sends one JSON text message per estimate of the selected tags
+/// (the same JSON as `/api/v1/tags/{id}/position`), and `{"type":"lagged","dropped":N}` when
+/// this subscriber fell behind and lost its N oldest messages. The server pings every 15 s and
+/// closes with code 1001 on shutdown. Messages from the client are ignored. Browsers, which
+/// cannot set headers on a WebSocket, pass the token as `?token=`.
+#[utoipa::path(
+    get,
+    path = "/api/v1/stream",
+    operation_id = "stream",
+    tag = "stream",
+    security(("bearer" = []), ("token" = [])),
+    params(StreamQuery),
+    responses(
+        (status = 101, description = "Switched to the WebSocket protocol; every text message \
+            is a StreamMessage: an estimate (no `type` field) or a notice (`type`)",
+            body = StreamMessage),
+        (status = 400, description = "Not a WebSocket upgrade request, or an invalid tag id \
+            in `tags`", body = ErrorBody),
+        (status = 401, description = "Missing or invalid token", body = ErrorBody),
+    )
+)]
 async fn upgrade(
     State(ctx): State<ApiContext>,
     Query(q): Query<StreamQuery>,
@@ -55,12 +71,19 @@ async fn upgrade(
             Some(set)
         }
     };
-    Ok(ws.on_upgrade(move |socket| serve(socket, ctx, filter)))
+    // Subscribe before the 101 goes out: a client that starts sending frames as soon as its
+    // handshake completes must not miss the first estimates.
+    let rx = ctx.pipeline.stream.subscribe();
+    Ok(ws.on_upgrade(move |socket| serve(socket, ctx, filter, rx)))
 }
 
 #[tracing::instrument(name = "ws", skip_all)]
-async fn serve(mut socket: WebSocket, ctx: ApiContext, filter: Option<HashSet<String>>) {
-    let mut rx = ctx.pipeline.stream.subscribe();
+async fn serve(
+    mut socket: WebSocket,
+    ctx: ApiContext,
+    filter: Option<HashSet<String>>,
+    mut rx: tokio::sync::broadcast::Receiver<std::sync::Arc<crate::pipeline::StreamItem>>,
+) {
     let mut ping = tokio::time::interval(Duration::from_secs(15));
     ping.tick().await;
     metrics::counter!("belfry_ws_connections_total").increment(1);
@@ -79,7 +102,8 @@ async fn serve(mut socket: WebSocket, ctx: ApiContext, filter: Option<HashSet<St
                 }
                 Err(RecvError::Lagged(n)) => {
                     metrics::counter!("belfry_ws_dropped_total").increment(n);
-                    let note = format!("{{\"type\":\"lagged\",\"dropped\":{n}}}");
+                    let notice = StreamNotice::Lagged { dropped: n };
+                    let Ok(note) = serde_json::to_string(&notice) else { continue };
                     if socket.send(Message::Text(note.into())).await.is_err() {
                         break;
                     }

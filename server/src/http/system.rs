@@ -1,37 +1,63 @@
-//! `/healthz`, `/metrics` and `/api/v1/gateways`.
+//! `/healthz`, `/metrics` (both unauthenticated) and `/api/v1/gateways`.
 
 use std::sync::atomic::Ordering;
 
+use axum::Json;
 use axum::extract::State;
 use axum::http::StatusCode;
 use axum::response::IntoResponse;
-use axum::routing::get;
-use axum::{Json, Router};
-use serde::Serialize;
+use belfry_proto::api::{ErrorBody, GatewayStatus, HealthBody, HealthStatus, StoreHealthBody};
 
 use super::ApiContext;
+use super::openapi::Routes;
 
 /// Unauthenticated routes.
-pub fn router() -> Router<ApiContext> {
-    Router::new()
-        .route("/healthz", get(healthz))
-        .route("/metrics", get(metrics_text))
+pub fn router() -> Routes {
+    Routes::new()
+        .route(__path_healthz, healthz)
+        .route(__path_metrics_text, metrics_text)
 }
 
 /// Authenticated system routes.
-pub fn api_router() -> Router<ApiContext> {
-    Router::new().route("/api/v1/gateways", get(gateways))
+pub fn api_router() -> Routes {
+    Routes::new().route(__path_gateways, gateways)
 }
 
+/// Health.
+///
+/// Whether the server works: `ok` (200) or `degraded` (503, the store is failing to write;
+/// tracking and the live API go on). Needs no token, for load balancers and probes.
+#[utoipa::path(
+    get,
+    path = "/healthz",
+    operation_id = "healthz",
+    tag = "system",
+    responses(
+        (status = 200, description = "Healthy", body = HealthBody),
+        (status = 503, description = "Degraded: the store is failing (same body)",
+            body = HealthBody),
+    )
+)]
 async fn healthz(State(ctx): State<ApiContext>) -> impl IntoResponse {
     let report = ctx.store_health.report();
     let store_ok = report.healthy;
-    let body = serde_json::json!({
-        "status": if store_ok { "ok" } else { "degraded" },
-        "store": report,
-        "tags": ctx.pipeline.latest.all().len(),
-        "queue_depth": ctx.pipeline.queue_depth(),
-    });
+    let body = HealthBody {
+        status: if store_ok {
+            HealthStatus::Ok
+        } else {
+            HealthStatus::Degraded
+        },
+        store: StoreHealthBody {
+            healthy: report.healthy,
+            consecutive_failures: report.consecutive_failures,
+            failures: report.failures,
+            dropped_rows: report.dropped_rows,
+            last_error: report.last_error,
+            last_error_t: report.last_error_t,
+        },
+        tags: ctx.pipeline.latest.all().len() as u64,
+        queue_depth: ctx.pipeline.queue_depth() as u64,
+    };
     let status = if store_ok {
         StatusCode::OK
     } else {
@@ -40,6 +66,19 @@ async fn healthz(State(ctx): State<ApiContext>) -> impl IntoResponse {
     (status, Json(body))
 }
 
+/// Prometheus metrics.
+///
+/// Counters and gauges in the Prometheus text format (`belfry_...`). Needs no token.
+#[utoipa::path(
+    get,
+    path = "/metrics",
+    operation_id = "metrics",
+    tag = "system",
+    responses(
+        (status = 200, description = "Prometheus text exposition format 0.0.4", body = String,
+            content_type = "text/plain; version=0.0.4"),
+    )
+)]
 async fn metrics_text(State(ctx): State<ApiContext>) -> impl IntoResponse {
     metrics::gauge!("belfry_pipeline_queue_batches").set(ctx.pipeline.queue_depth() as f64);
     metrics::gauge!("belfry_ws_subscribers").set(ctx.pipeline.stream.receiver_count() as f64);
@@ -52,25 +91,20 @@ async fn metrics_text(State(ctx): State<ApiContext>) -> impl IntoResponse {
     )
 }
 
-/// One gateway's status.
-#[derive(Debug, Serialize)]
-pub struct GatewayStatus {
-    /// The gateway.
-    pub id: String,
-    /// Unix time of its last authentic datagram (absent: never seen).
-    pub last_seen_t: Option<f64>,
-    /// Authentic datagrams accepted.
-    pub datagrams: u64,
-    /// Frames accepted.
-    pub frames: u64,
-    /// Duplicates dropped.
-    pub duplicates: u64,
-    /// Datagrams refused after authentication.
-    pub refused: u64,
-    /// Highest cumulative sequence acknowledged.
-    pub acked: u64,
-}
-
+/// The gateways.
+///
+/// Every configured gateway with its counters since the server started, sorted by id.
+#[utoipa::path(
+    get,
+    path = "/api/v1/gateways",
+    operation_id = "list_gateways",
+    tag = "system",
+    security(("bearer" = [])),
+    responses(
+        (status = 200, description = "Every configured gateway", body = Vec<GatewayStatus>),
+        (status = 401, description = "Missing or invalid token", body = ErrorBody),
+    )
+)]
 async fn gateways(State(ctx): State<ApiContext>) -> Json<Vec<GatewayStatus>> {
     let mut out: Vec<GatewayStatus> = ctx
         .gateways
@@ -80,7 +114,7 @@ async fn gateways(State(ctx): State<ApiContext>) -> Json<Vec<GatewayStatus>> {
             #[allow(clippy::cast_precision_loss)]
             let last_seen_t = (ms > 0).then(|| ms as f64 / 1000.0);
             GatewayStatus {
-                id: id.to_string(),
+                id: id.clone(),
                 last_seen_t,
                 datagrams: c.datagrams.load(Ordering::Relaxed),
                 frames: c.frames.load(Ordering::Relaxed),
@@ -92,4 +126,32 @@ async fn gateways(State(ctx): State<ApiContext>) -> Json<Vec<GatewayStatus>> {
         .collect();
     out.sort_by(|a, b| a.id.cmp(&b.id));
     Json(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use belfry_proto::api::StoreHealthBody;
+
+    use crate::store::StoreHealth;
+
+    /// `/healthz`'s `store` is the store's own report, field for field.
+    #[test]
+    fn store_health_is_the_store_report() {
+        let report = StoreHealth::default().report();
+        let own = serde_json::to_value(&report).unwrap();
+        let body = StoreHealthBody {
+            healthy: report.healthy,
+            consecutive_failures: report.consecutive_failures,
+            failures: report.failures,
+            dropped_rows: report.dropped_rows,
+            last_error: report.last_error,
+            last_error_t: report.last_error_t,
+        };
+        assert_eq!(serde_json::to_value(&body).unwrap(), own);
+        let mut failed = own.clone();
+        failed["last_error"] = "disk full".into();
+        failed["last_error_t"] = 1_767_225_600.5.into();
+        let back: StoreHealthBody = serde_json::from_value(failed.clone()).unwrap();
+        assert_eq!(serde_json::to_value(back).unwrap(), failed);
+    }
 }

@@ -1,43 +1,43 @@
 //! `/api/v1/tags`: the tag list, a tag's latest position, and its stored track.
 
+use axum::Json;
 use axum::extract::State;
-use axum::routing::get;
-use axum::{Json, Router};
+use axum::response::{IntoResponse, Response};
+use belfry_proto::TagId;
+use belfry_proto::api::{
+    self, ErrorBody, PositionResponse, TagSummary, TrackFormat, TrackPage, TrackQuery, TrackRow,
+};
+pub use belfry_proto::api::{DEFAULT_TRACK_LIMIT, MAX_TRACK_LIMIT};
 use belfry_proto::ids::validate_id;
-use serde::{Deserialize, Serialize};
 
+use super::openapi::Routes;
 use super::{ApiContext, ApiError, Path, Query};
-
-/// Largest page of a track.
-pub const MAX_TRACK_LIMIT: u32 = 10_000;
-/// Page size when `limit` is not given.
-pub const DEFAULT_TRACK_LIMIT: u32 = 1_000;
+use crate::store::{PositionRow, TagRow};
 
 /// The router of this resource.
-pub fn router() -> Router<ApiContext> {
-    Router::new()
-        .route("/api/v1/tags", get(list))
-        .route("/api/v1/tags/{id}/position", get(position))
-        .route("/api/v1/tags/{id}/track", get(track))
+pub fn router() -> Routes {
+    Routes::new()
+        .route(__path_list, list)
+        .route(__path_position, position)
+        .route(__path_track, track)
 }
 
-/// One row of the tag list.
-#[derive(Debug, Serialize, Deserialize)]
-pub struct TagSummary {
-    /// The tag.
-    pub id: String,
-    /// Time of its last estimate, Unix s.
-    pub t: f64,
-    /// Last position, metres.
-    pub x: f64,
-    /// Last position, metres.
-    pub y: f64,
-    /// Last position, metres.
-    pub z: f64,
-    /// Last status.
-    pub status: String,
-}
-
+/// List the tags.
+///
+/// Every tag with its latest position: those tracked by this process and those known only
+/// from the database (e.g. after a restart), sorted by id.
+#[utoipa::path(
+    get,
+    path = "/api/v1/tags",
+    operation_id = "list_tags",
+    tag = "tags",
+    security(("bearer" = [])),
+    responses(
+        (status = 200, description = "Every known tag, sorted by id", body = Vec<TagSummary>),
+        (status = 401, description = "Missing or invalid token", body = ErrorBody),
+        (status = 500, description = "The database failed", body = ErrorBody),
+    )
+)]
 async fn list(State(ctx): State<ApiContext>) -> Result<Json<Vec<TagSummary>>, ApiError> {
     let mut out: Vec<TagSummary> = ctx
         .pipeline
@@ -45,103 +45,126 @@ async fn list(State(ctx): State<ApiContext>) -> Result<Json<Vec<TagSummary>>, Ap
         .all()
         .iter()
         .map(|e| TagSummary {
-            id: e.tag.to_string(),
+            id: e.tag.clone(),
             t: e.t,
             x: e.x,
             y: e.y,
             z: e.z,
-            status: status_name(e.status).to_owned(),
+            status: status_of(e.status),
         })
         .collect();
     // Tags known from before a restart, not yet seen by this process.
     for row in ctx.store.tags().await? {
-        if !out.iter().any(|s| s.id == row.id) {
-            out.push(TagSummary {
-                id: row.id,
-                t: row.last_seen_t,
-                x: row.x,
-                y: row.y,
-                z: row.z,
-                status: row.status,
-            });
+        if out.iter().any(|s| s.id.as_str() == row.id) {
+            continue;
+        }
+        match stored_summary(row) {
+            Ok(s) => out.push(s),
+            Err(e) => tracing::warn!(error = %e, "skipping a stored tag"),
         }
     }
     out.sort_by(|a, b| a.id.cmp(&b.id));
     Ok(Json(out))
 }
 
-fn status_name(s: belfry_core::tracker::Status) -> &'static str {
+/// The API's name of a tracker status.
+pub(crate) fn status_of(s: belfry_core::tracker::Status) -> api::Status {
     use belfry_core::tracker::Status;
     match s {
-        Status::Ok => "ok",
-        Status::DeadReckoning => "dead_reckoning",
-        Status::Degraded => "degraded",
-        Status::Lost => "lost",
+        Status::Ok => api::Status::Ok,
+        Status::DeadReckoning => api::Status::DeadReckoning,
+        Status::Degraded => api::Status::Degraded,
+        Status::Lost => api::Status::Lost,
     }
+}
+
+/// A tag's stored bookkeeping as a summary; fails only on a database row that this server
+/// did not write (an invalid id or status).
+fn stored_summary(row: TagRow) -> anyhow::Result<TagSummary> {
+    Ok(TagSummary {
+        id: TagId::new(&row.id).map_err(|e| anyhow::anyhow!("stored tag {:?}: {e}", row.id))?,
+        t: row.last_seen_t,
+        x: row.x,
+        y: row.y,
+        z: row.z,
+        status: row.status.parse()?,
+    })
 }
 
 fn check_id(id: &str) -> Result<(), ApiError> {
     validate_id(id).map_err(|e| ApiError::BadRequest(format!("tag id: {e}")))
 }
 
+/// A tag's latest position.
+///
+/// The latest estimate when this process has tracked the tag (the same JSON as the
+/// WebSocket stream sends), otherwise its last stored position (a `TagSummary`).
+#[utoipa::path(
+    get,
+    path = "/api/v1/tags/{id}/position",
+    operation_id = "tag_position",
+    tag = "tags",
+    security(("bearer" = [])),
+    params(("id" = TagId, Path, description = "The tag")),
+    responses(
+        (status = 200, description = "The latest estimate, or the last stored summary",
+            body = PositionResponse),
+        (status = 400, description = "The id is not a valid tag id", body = ErrorBody),
+        (status = 401, description = "Missing or invalid token", body = ErrorBody),
+        (status = 404, description = "No such tag", body = ErrorBody),
+        (status = 500, description = "The database failed", body = ErrorBody),
+    )
+)]
 async fn position(
     State(ctx): State<ApiContext>,
     Path(id): Path<String>,
-) -> Result<axum::response::Response, ApiError> {
-    use axum::response::IntoResponse;
+) -> Result<Response, ApiError> {
     check_id(&id)?;
+    // The estimate as the pipeline made it: the same JSON as the stream (see the tests).
     if let Some(e) = ctx.pipeline.latest.get(&id) {
         return Ok(Json(&*e).into_response());
     }
     // Known from before a restart: its last stored row.
     if let Some(row) = ctx.store.tags().await?.into_iter().find(|r| r.id == id) {
-        return Ok(Json(TagSummary {
-            id: row.id,
-            t: row.last_seen_t,
-            x: row.x,
-            y: row.y,
-            z: row.z,
-            status: row.status,
-        })
-        .into_response());
+        let summary = stored_summary(row).map_err(ApiError::Internal)?;
+        return Ok(Json(PositionResponse::Stored(summary)).into_response());
     }
     Err(ApiError::NotFound(format!("unknown tag {id:?}")))
 }
 
-/// Query of `/track`.
-#[derive(Debug, Deserialize)]
-pub struct TrackQuery {
-    /// Start, Unix s (inclusive); default: the beginning.
-    pub from: Option<f64>,
-    /// End, Unix s (inclusive); default: no end.
-    pub to: Option<f64>,
-    /// Rows per page, 1..=10000; default 1000.
-    pub limit: Option<u32>,
-    /// Cursor: the `next` of the previous page (rows strictly after this time).
-    pub after: Option<f64>,
-    /// `json` (default), `csv` or `geojson`. For CSV and GeoJSON the next page's cursor is
-    /// in the `X-Belfry-Next` response header.
-    pub format: Option<String>,
-}
-
-/// One page of a track.
-#[derive(Debug, Serialize)]
-pub struct TrackResponse {
-    /// The tag.
-    pub tag: String,
-    /// Rows in time order.
-    pub rows: Vec<crate::store::PositionRow>,
-    /// Cursor for the next page (`after=`), absent on the last page.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub next: Option<f64>,
-}
-
+/// A tag's stored track, one page at a time.
+///
+/// Rows in increasing time from `from` to `to`, at most `limit` per page. When more rows
+/// follow, the cursor of the next page is the JSON's `next` and the `X-Belfry-Next` header
+/// (for every format): pass it as `after=` with the same `from`, `to` and `limit`. An unknown
+/// tag has an empty track.
+#[utoipa::path(
+    get,
+    path = "/api/v1/tags/{id}/track",
+    operation_id = "tag_track",
+    tag = "tags",
+    security(("bearer" = [])),
+    params(("id" = TagId, Path, description = "The tag"), TrackQuery),
+    responses(
+        (status = 200, description = "One page of the track",
+            content(
+                (TrackPage = "application/json"),
+                (String = "text/csv"),
+                (Object = "application/geo+json"),
+            ),
+            headers(("x-belfry-next" = f64,
+                description = "Cursor of the next page (`after=`); absent on the last page"))),
+        (status = 400, description = "Invalid id, time range, limit, cursor or format",
+            body = ErrorBody),
+        (status = 401, description = "Missing or invalid token", body = ErrorBody),
+        (status = 500, description = "The database failed", body = ErrorBody),
+    )
+)]
 async fn track(
     State(ctx): State<ApiContext>,
     Path(id): Path<String>,
     Query(q): Query<TrackQuery>,
-) -> Result<axum::response::Response, ApiError> {
-    use axum::response::IntoResponse;
+) -> Result<Response, ApiError> {
     check_id(&id)?;
     let from = q.from.unwrap_or(0.0);
     let to = q.to.unwrap_or(f64::MAX);
@@ -159,42 +182,67 @@ async fn track(
             "`limit` must be within 1..={MAX_TRACK_LIMIT}"
         )));
     }
-    let format = q.format.as_deref().unwrap_or("json");
-    if !matches!(format, "json" | "csv" | "geojson") {
-        return Err(ApiError::BadRequest(
-            "`format` must be json, csv or geojson".into(),
-        ));
-    }
+    let format = match q.format.as_deref().unwrap_or("json") {
+        "json" => TrackFormat::Json,
+        "csv" => TrackFormat::Csv,
+        "geojson" => TrackFormat::Geojson,
+        _ => {
+            return Err(ApiError::BadRequest(
+                "`format` must be json, csv or geojson".into(),
+            ));
+        }
+    };
     let page = ctx.store.track(&id, from, to, limit, q.after).await?;
     let next = page.next_after_t;
     let mut resp = match format {
-        "csv" => (
+        TrackFormat::Csv => (
             [(axum::http::header::CONTENT_TYPE, "text/csv; charset=utf-8")],
             track_csv(&page.rows),
         )
             .into_response(),
-        "geojson" => (
+        TrackFormat::Geojson => (
             [(axum::http::header::CONTENT_TYPE, "application/geo+json")],
             Json(track_geojson(&id, &page.rows)),
         )
             .into_response(),
-        _ => Json(TrackResponse {
-            tag: id,
-            rows: page.rows,
-            next,
-        })
-        .into_response(),
+        TrackFormat::Json => {
+            let tag = TagId::new(&id).map_err(|e| ApiError::BadRequest(format!("tag id: {e}")))?;
+            let rows = page
+                .rows
+                .into_iter()
+                .map(track_row)
+                .collect::<Result<Vec<_>, _>>()
+                .map_err(ApiError::Internal)?;
+            Json(TrackPage { tag, rows, next }).into_response()
+        }
     };
     if let Some(n) = next
         && let Ok(v) = axum::http::HeaderValue::from_str(&n.to_string())
     {
-        resp.headers_mut().insert("x-belfry-next", v);
+        resp.headers_mut().insert(api::NEXT_HEADER, v);
     }
     Ok(resp)
 }
 
+/// A stored row in the API's form; fails only on a database row that this server did not
+/// write (an unknown status, ranges of another shape).
+fn track_row(r: PositionRow) -> anyhow::Result<TrackRow> {
+    Ok(TrackRow {
+        t: r.t,
+        x: r.x,
+        y: r.y,
+        z: r.z,
+        cov: r.cov,
+        velocity: r.velocity,
+        status: r.status.parse()?,
+        scale_factor: r.scale_factor,
+        snapshot: r.snapshot,
+        ranges: serde_json::from_value(r.ranges)?,
+    })
+}
+
 /// A track as CSV: one row per estimate, the covariance's upper triangle in columns.
-fn track_csv(rows: &[crate::store::PositionRow]) -> String {
+fn track_csv(rows: &[PositionRow]) -> String {
     use std::fmt::Write;
     let mut out =
         String::from("t,x,y,z,status,cov_xx,cov_xy,cov_xz,cov_yy,cov_yz,cov_zz,scale_factor\n");
@@ -213,7 +261,7 @@ fn track_csv(rows: &[crate::store::PositionRow]) -> String {
 /// A track as GeoJSON: a `LineString` of the path plus one `Point` per estimate. Coordinates
 /// are facility metres `[x, y, z]`, not WGS84 longitude and latitude: GIS tools must be told
 /// the facility's local projection.
-fn track_geojson(tag: &str, rows: &[crate::store::PositionRow]) -> serde_json::Value {
+fn track_geojson(tag: &str, rows: &[PositionRow]) -> serde_json::Value {
     let line: Vec<[f64; 3]> = rows.iter().map(|r| [r.x, r.y, r.z]).collect();
     let mut features = vec![serde_json::json!({
         "type": "Feature",
@@ -228,4 +276,136 @@ fn track_geojson(tag: &str, rows: &[crate::store::PositionRow]) -> serde_json::V
         })
     }));
     serde_json::json!({ "type": "FeatureCollection", "features": features })
+}
+
+#[cfg(test)]
+mod tests {
+    use belfry_core::filter::Fate;
+    use belfry_core::tracker::{Estimate, RangeReport, Status};
+    use belfry_proto::AnchorId;
+    use belfry_proto::api::{PositionMessage, StreamMessage};
+    use serde_json::Value;
+
+    use super::*;
+
+    /// Estimates with every optional field present and absent, every status and every fate.
+    fn estimates() -> Vec<Estimate> {
+        let fates = [Fate::Used, Fate::ReplacedNlos, Fate::Gated];
+        let statuses = [
+            Status::Ok,
+            Status::DeadReckoning,
+            Status::Degraded,
+            Status::Lost,
+        ];
+        statuses
+            .iter()
+            .enumerate()
+            .map(|(i, &status)| {
+                let odd = i % 2 == 1;
+                Estimate {
+                    tag: TagId::new("R1").unwrap(),
+                    t: 1_767_225_600.0 + 0.1 * i as f64,
+                    x: 1.0 / 3.0,
+                    y: -2.5e-7,
+                    z: 1.25,
+                    cov: [0.3, -0.05, 1e-9, 0.31, 0.0, 4.0],
+                    velocity: odd.then_some([0.29, 0.0039, -0.0]),
+                    status,
+                    scale_factor: (!odd).then_some(0.885),
+                    snapshot: odd,
+                    ranges: fates
+                        .iter()
+                        .take(i)
+                        .enumerate()
+                        .map(|(k, &fate)| RangeReport {
+                            anchor: AnchorId::new(&format!("A{k}")).unwrap(),
+                            measured_m: 2.893 + k as f64,
+                            used_m: 2.561 + k as f64,
+                            fate,
+                        })
+                        .collect(),
+                }
+            })
+            .collect()
+    }
+
+    /// What `/position` and the stream send (core's `Estimate`) is exactly what the API's
+    /// `PositionMessage` reads and writes: a field added to one and not the other fails here.
+    #[test]
+    fn estimates_are_position_messages() {
+        for e in estimates() {
+            let sent = serde_json::to_value(&e).unwrap();
+            let msg: PositionMessage = serde_json::from_value(sent.clone()).unwrap();
+            assert_eq!(serde_json::to_value(&msg).unwrap(), sent);
+            let streamed: StreamMessage = serde_json::from_value(sent.clone()).unwrap();
+            assert_eq!(streamed, StreamMessage::Position(msg.clone()));
+            let live: PositionResponse = serde_json::from_value(sent).unwrap();
+            assert_eq!(live, PositionResponse::Estimate(msg.clone()));
+            assert_eq!(msg.status, status_of(e.status));
+        }
+    }
+
+    #[test]
+    fn statuses_have_the_stored_names() {
+        for e in estimates() {
+            let core_name = serde_json::to_value(e.status).unwrap();
+            assert_eq!(core_name, Value::from(status_of(e.status).as_str()));
+        }
+    }
+
+    /// A stored row converts to a `TrackRow` with the JSON the row itself had.
+    #[test]
+    fn stored_rows_are_track_rows() {
+        for e in estimates() {
+            let row = PositionRow {
+                t: e.t,
+                x: e.x,
+                y: e.y,
+                z: e.z,
+                cov: e.cov,
+                velocity: e.velocity,
+                status: status_of(e.status).as_str().to_owned(),
+                scale_factor: e.scale_factor,
+                snapshot: e.snapshot,
+                ranges: serde_json::to_value(&e.ranges).unwrap(),
+            };
+            let before = serde_json::to_value(&row).unwrap();
+            let converted = serde_json::to_value(track_row(row).unwrap()).unwrap();
+            assert_eq!(converted, before);
+            // ... which is the estimate without its tag.
+            let mut est = serde_json::to_value(&e).unwrap();
+            est.as_object_mut().unwrap().remove("tag");
+            assert_eq!(converted, est);
+        }
+    }
+
+    #[test]
+    fn rows_the_server_did_not_write_are_errors_not_panics() {
+        let mut row = PositionRow {
+            t: 1.0,
+            x: 0.0,
+            y: 0.0,
+            z: 0.0,
+            cov: [0.0; 6],
+            velocity: None,
+            status: "running".into(),
+            scale_factor: None,
+            snapshot: false,
+            ranges: serde_json::json!([]),
+        };
+        assert!(track_row(row.clone()).is_err());
+        row.status = "ok".into();
+        row.ranges = serde_json::json!([{"anchor": "bad id", "measured_m": 1.0}]);
+        assert!(track_row(row).is_err());
+        let tag = TagRow {
+            id: "bad id".into(),
+            first_seen_t: 0.0,
+            last_seen_t: 1.0,
+            x: 0.0,
+            y: 0.0,
+            z: 0.0,
+            status: "ok".into(),
+        };
+        assert!(stored_summary(tag).is_err());
+    }
 }
