@@ -54,8 +54,9 @@ async fn list(State(ctx): State<ApiContext>) -> Result<Json<Vec<TagSummary>>, Ap
         })
         .collect();
     // Tags known from before a restart, not yet seen by this process.
+    let live: std::collections::HashSet<String> = out.iter().map(|s| s.id.to_string()).collect();
     for row in ctx.store.tags().await? {
-        if out.iter().any(|s| s.id.as_str() == row.id) {
+        if live.contains(&row.id) {
             continue;
         }
         match stored_summary(row) {
