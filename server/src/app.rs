@@ -58,7 +58,7 @@ impl Default for ServeOptions {
             store_delay: Duration::from_secs(1),
             ingest: IngestOptions::default(),
             silence_timeout: Duration::from_millis(500),
-            stream_capacity: 4_096,
+            stream_capacity: 16_384,
             shutdown_grace: Duration::from_secs(10),
         }
     }

@@ -28,6 +28,8 @@ enum Command {
     Simulate(tools::simulate::SimulateArgs),
     /// Accuracy of every method on simulated scenarios against ground truth (Markdown table).
     Accuracy(tools::accuracy::AccuracyArgs),
+    /// Load generator: authenticated datagrams for many tags, WebSocket subscribers, a report.
+    Loadgen(tools::loadgen::LoadgenArgs),
 }
 
 /// `belfryd serve` arguments. Each overrides the facility file; each can also come from the
@@ -143,5 +145,7 @@ fn main() -> anyhow::Result<()> {
         }
         Command::Simulate(args) => tools::simulate::run(&args),
         Command::Accuracy(args) => tools::accuracy::run(&args, std::io::stdout().lock()),
+        // It prints its JSON report and a summary line itself.
+        Command::Loadgen(args) => tools::loadgen::run(&args).map(|_| ()),
     }
 }

@@ -17,7 +17,16 @@ use axum::extract::State;
 use axum::extract::ws::{CloseFrame, Message, Utf8Bytes, WebSocket, WebSocketUpgrade};
 use axum::response::Response;
 use belfry_proto::api::{ErrorBody, StreamMessage, StreamNotice, StreamQuery};
-use tokio::sync::broadcast::error::RecvError;
+use std::sync::Arc;
+
+use tokio::sync::broadcast;
+use tokio::sync::broadcast::error::{RecvError, TryRecvError};
+use tokio_util::sync::CancellationToken;
+
+use crate::pipeline::StreamItem;
+
+/// Most messages fed before one flush.
+const MAX_BATCH_MESSAGES: usize = 256;
 
 use super::openapi::Routes;
 use super::{ApiContext, ApiError, Query};
@@ -79,52 +88,86 @@ async fn upgrade(
 
 #[tracing::instrument(name = "ws", skip_all)]
 async fn serve(
-    mut socket: WebSocket,
+    socket: WebSocket,
     ctx: ApiContext,
     filter: Option<HashSet<String>>,
-    mut rx: tokio::sync::broadcast::Receiver<std::sync::Arc<crate::pipeline::StreamItem>>,
+    mut rx: broadcast::Receiver<Arc<StreamItem>>,
 ) {
+    use futures_util::{SinkExt, StreamExt};
     let mut ping = tokio::time::interval(Duration::from_secs(15));
     ping.tick().await;
     metrics::counter!("belfry_ws_connections_total").increment(1);
+    // The client's side is read by its own task: polling the read half in the send loop
+    // zero-filled tungstenite's read buffer on every message (7.6 % of the server's CPU under
+    // load, measured).
+    let (mut sink, mut stream) = socket.split();
+    let closed = CancellationToken::new();
+    let reader_closed = closed.clone();
+    let reader = tokio::spawn(async move {
+        while let Some(Ok(msg)) = stream.next().await {
+            if matches!(msg, Message::Close(_)) {
+                break;
+            }
+        }
+        reader_closed.cancel();
+    });
     loop {
         tokio::select! {
-            item = rx.recv() => match item {
-                Ok(item) => {
-                    if filter.as_ref().is_some_and(|f| !f.contains(item.tag.as_str())) {
-                        continue;
+            first = rx.recv() => {
+                // Everything already queued goes out with one flush (one write syscall)
+                // instead of one per message.
+                let mut next = Some(first);
+                let mut fed = 0;
+                while let Some(item) = next.take() {
+                    let msg = match item {
+                        Ok(it) if filter.as_ref().is_none_or(|f| f.contains(it.tag.as_str())) => {
+                            Utf8Bytes::try_from(it.json.clone()).ok().map(Message::Text)
+                        }
+                        Ok(_) => None,
+                        Err(RecvError::Lagged(k)) => {
+                            metrics::counter!("belfry_ws_dropped_total").increment(k);
+                            serde_json::to_string(&StreamNotice::Lagged { dropped: k })
+                                .ok()
+                                .map(|n| Message::Text(n.into()))
+                        }
+                        Err(RecvError::Closed) => {
+                            reader.abort();
+                            return;
+                        }
+                    };
+                    if let Some(m) = msg {
+                        if sink.feed(m).await.is_err() {
+                            reader.abort();
+                            return;
+                        }
+                        fed += 1;
                     }
-                    // The JSON is valid UTF-8 (serde_json wrote it); Bytes clones share it.
-                    let Ok(text) = Utf8Bytes::try_from(item.json.clone()) else { continue };
-                    if socket.send(Message::Text(text)).await.is_err() {
-                        break;
+                    if fed < MAX_BATCH_MESSAGES {
+                        next = match rx.try_recv() {
+                            Ok(it) => Some(Ok(it)),
+                            Err(TryRecvError::Lagged(k)) => Some(Err(RecvError::Lagged(k))),
+                            Err(TryRecvError::Closed) => Some(Err(RecvError::Closed)),
+                            Err(TryRecvError::Empty) => None,
+                        };
                     }
                 }
-                Err(RecvError::Lagged(n)) => {
-                    metrics::counter!("belfry_ws_dropped_total").increment(n);
-                    let notice = StreamNotice::Lagged { dropped: n };
-                    let Ok(note) = serde_json::to_string(&notice) else { continue };
-                    if socket.send(Message::Text(note.into())).await.is_err() {
-                        break;
-                    }
+                if sink.flush().await.is_err() {
+                    break;
                 }
-                Err(RecvError::Closed) => break,
             },
-            msg = socket.recv() => match msg {
-                Some(Ok(Message::Close(_))) | None | Some(Err(_)) => break,
-                Some(Ok(_)) => {}
-            },
+            () = closed.cancelled() => break,
             _ = ping.tick() => {
-                if socket.send(Message::Ping(Default::default())).await.is_err() {
+                if sink.send(Message::Ping(Default::default())).await.is_err() {
                     break;
                 }
             }
             () = ctx.cancel.cancelled() => {
-                let _ = socket
+                let _ = sink
                     .send(Message::Close(Some(CloseFrame { code: 1001, reason: "server shutting down".into() })))
                     .await;
                 break;
             }
         }
     }
+    reader.abort();
 }

@@ -19,13 +19,15 @@
 //! slice (1 ms by default), so batching adds at most one slice of delay.
 //!
 //! **Latency.** Because `t` is a function of `(i, k)`, a subscriber can tell from an estimate's
-//! `tag` and `t` which epoch it is, and the sender records, per tag, when each epoch's last
-//! frame was handed to the kernel (a small ring of atomics shared with the subscribers). A
-//! tracker closes epoch `k` when the first frame of a later epoch is released (with a reorder
-//! window of 0, epoch `k + 1`), so two latencies are reported: `latency_ms`, from sending the
-//! datagram that closes the epoch to receiving the estimate on the WebSocket (the server's
-//! own delay, the figure the performance target is about), and `epoch_latency_ms`, from
-//! sending the epoch's last frame (which adds the wait for the next epoch, one period).
+//! `tag` and `t` which epoch it is, and the sender records, per tag, when the datagram carrying
+//! each epoch (an epoch never straddles two datagrams) was handed to the kernel: a small ring
+//! of atomics shared with the subscribers. A tracker closes epoch `k` when the first frame of
+//! a later epoch is released (with a reorder window of 0, epoch `k + 1`), so two latencies are
+//! reported: `latency_ms`, from sending the datagram that closes the epoch to receiving the
+//! estimate on the WebSocket (the server's own delay plus loopback and this client's reading:
+//! the figure the performance target is about), and `epoch_latency_ms`, from sending the
+//! epoch's last frame (which adds the wait for the next epoch, one period). Estimates closed
+//! by the server's silence timer (each tag's last epoch) are counted, not timed.
 
 use std::collections::{BTreeMap, VecDeque};
 use std::io::ErrorKind;
@@ -241,6 +243,8 @@ pub struct SubscriberReport {
     pub messages: u64,
     /// Of which estimates of this run's tags.
     pub estimates: u64,
+    /// Notices (messages with a `type`, such as `lagged`).
+    pub notices: u64,
     /// Messages the server reported dropped for this subscriber (`lagged`).
     pub lagged_dropped: u64,
     /// Estimates closed by the server's silence timer rather than a later epoch (each tag's
@@ -273,6 +277,8 @@ pub struct LatencyReport {
     pub p999: f64,
     /// Largest sample (exact).
     pub max: f64,
+    /// Share of the samples at or above 10 ms (exact: a bucket boundary).
+    pub share_over_10ms: f64,
 }
 
 /// The server's counters over the run (after minus before).
@@ -309,6 +315,8 @@ pub struct ProcessReport {
     pub cpu_s: f64,
     /// `cpu_s` over the wall time: cores used on average.
     pub cores: f64,
+    /// Cores used on average while the uplink was sending (before settling).
+    pub load_cores: f64,
     /// CPU per 1,000 positions (estimates the server counted), milliseconds.
     pub cpu_ms_per_1000_positions: Option<f64>,
     /// Largest resident set sampled during the run (every 200 ms), MB.
@@ -392,8 +400,8 @@ impl World {
             out,
             "# Written by `belfryd loadgen --write-facility`: {} anchors on the perimeter of a\n\
              # {} m square, matching the ranges loadgen generates with the same --anchors and\n\
-             # --size-m. reorder_window_s = {} so that the next epoch closes an epoch at once\n\
-             # (the reorder window adds its own length to every estimate's delay).\n",
+             # --size-m. reorder_window_s = {:?} so that the next epoch closes an epoch at once\n\
+             # (a reorder window adds its own length to every estimate's delay).\n",
             self.anchors.len(),
             self.size_m,
             args.reorder_window_s,
@@ -411,7 +419,7 @@ impl World {
             "[tracking]\nmodel = \"position\"\ndims = 2\ntag_height_m = {TAG_Z_M:.1}\n\
              process_noise = 0.05\nrange_variance = 0.01\ninitial_position = [{c:.3}, {c:.3}]\n\
              initial_variance = 100.0\ninit = \"fixed\"\nscale_correction = false\n\
-             epoch_window_s = 0.05\nreorder_window_s = {}\n\n\
+             epoch_window_s = 0.05\nreorder_window_s = {:?}\n\n\
              [tracking.nlos]\nmethod = \"etoa\"\nmax_speed_mps = 1.0\nwindow_factor = 4.0\n\n\
              [server]\nhttp_listen = \"127.0.0.1:0\"\nudp_listen = \"127.0.0.1:0\"\n\n\
              [storage]\npath = {}\n",
@@ -575,9 +583,13 @@ struct Queued {
 #[derive(Debug)]
 struct InFlight {
     bytes: Vec<u8>,
-    frames: u64,
     last_sent: Instant,
     rto: Duration,
+}
+
+/// Encoded length of a `range` frame (`docs/protocol.md`: 19 + tag + anchor bytes).
+fn range_frame_len(f: &Frame) -> usize {
+    19 + f.tag.as_str().len() + f.anchor().map_or(0, |a| a.as_str().len())
 }
 
 /// One simulated gateway: its socket, session, send queue and in-flight window.
@@ -632,7 +644,19 @@ impl Uplink {
     }
 
     /// Appends one epoch's frames, starting a new datagram whenever one is full.
+    ///
+    /// An epoch that does not fit the open datagram whole starts a new one: the server closes
+    /// the previous epoch on this epoch's first frame, and the latency is measured from the
+    /// send time recorded for the datagram with its last frame, so both must be one datagram.
     fn push_epoch(&mut self, frames: &[Frame], tag: u32, k: u64) -> anyhow::Result<()> {
+        let need: usize = frames.iter().map(range_frame_len).sum();
+        if let Some(open) = self.open.take() {
+            if open.builder.encoded_len() + need > codec::MAX_DATAGRAM_BYTES {
+                self.seal(open);
+            } else {
+                self.open = Some(open);
+            }
+        }
         for f in frames {
             let mut open = match self.open.take() {
                 Some(q) => q,
@@ -748,7 +772,6 @@ impl Uplink {
                 self.next_seq,
                 InFlight {
                     bytes,
-                    frames,
                     last_sent: now,
                     rto: Duration::ZERO,
                 },
@@ -977,6 +1000,11 @@ impl Histogram {
             p99: self.quantile_ms(0.99),
             p999: self.quantile_ms(0.999),
             max: self.max_us as f64 / 1e3,
+            share_over_10ms: if self.n == 0 {
+                0.0
+            } else {
+                self.counts[Self::bucket(HIST_FINE)..].iter().sum::<u64>() as f64 / self.n as f64
+            },
         }
     }
 }
@@ -1015,9 +1043,11 @@ fn tag_and_t(msg: &[u8]) -> Option<(&[u8], f64)> {
 
 /// `{"type":"lagged","dropped":N}`: the server's note that it dropped N messages.
 fn lagged(msg: &[u8]) -> Option<u64> {
-    let rest = msg.strip_prefix(b"{\"type\":\"lagged\",\"dropped\":")?;
-    let end = rest.iter().position(|&c| c == b'}')?;
-    std::str::from_utf8(&rest[..end]).ok()?.parse().ok()
+    const DROPPED: &[u8] = b"\"dropped\":";
+    find(msg, b"\"type\":\"lagged\"")?;
+    let rest = &msg[find(msg, DROPPED)? + DROPPED.len()..];
+    let end = rest.iter().position(|&c| c == b',' || c == b'}')?;
+    std::str::from_utf8(&rest[..end]).ok()?.trim().parse().ok()
 }
 
 impl SubscriberResult {
@@ -1025,8 +1055,10 @@ impl SubscriberResult {
         let r = &mut self.report;
         r.messages += 1;
         r.bytes += msg.len() as u64;
-        if let Some(n) = lagged(msg) {
-            r.lagged_dropped += n;
+        // Notices have a `type`; estimates do not (`belfry_proto::api::StreamMessage`).
+        if msg.starts_with(b"{\"type\":") {
+            r.lagged_dropped += lagged(msg).unwrap_or(0);
+            r.notices += 1;
             return;
         }
         let Some((i, k)) = tag_and_t(msg)
@@ -1427,6 +1459,11 @@ fn validate(args: &LoadgenArgs) -> anyhow::Result<()> {
         "--gateways must be 1 to 64"
     );
     ensure!(args.subscribers <= 100, "--subscribers must be at most 100");
+    // The token goes into an HTTP header line and the facility file.
+    ensure!(
+        !args.token.is_empty() && args.token.chars().all(|c| c.is_ascii_graphic()),
+        "--token must be printable ASCII without spaces"
+    );
     ensure!(
         args.subscribers == 0 || args.http.is_some(),
         "--subscribers needs --http"
@@ -1579,6 +1616,8 @@ async fn drive(
         Ok(r) => r?,
         Err(_) => bail!("the uplink thread panicked"),
     };
+    let load_wall_s = started.elapsed().as_secs_f64();
+    let cpu_at_load_end = pid.as_deref().and_then(proc_cpu_s);
     let expected = sent.epochs;
 
     // Settle: wait (bounded) until the server has counted, stored and streamed everything.
@@ -1646,10 +1685,15 @@ async fn drive(
             _ => 0.0,
         };
         let positions = server.as_ref().map_or(0, |s| s.estimates);
+        let load_cpu_s = match (cpu_before, cpu_at_load_end) {
+            (Some(a), Some(b)) => b - a,
+            _ => 0.0,
+        };
         ProcessReport {
             pid: p,
             cpu_s,
             cores: cpu_s / wall_s,
+            load_cores: load_cpu_s / load_wall_s,
             cpu_ms_per_1000_positions: (positions > 0)
                 .then(|| cpu_s * 1e3 / (positions as f64 / 1e3)),
             rss_max_mb,
@@ -1781,5 +1825,297 @@ impl From<&LoadgenArgs> for SenderArgs {
             slice_ms: a.slice_ms,
             resend_ms: a.resend_ms,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser, Debug)]
+    struct Cli {
+        #[command(flatten)]
+        args: LoadgenArgs,
+    }
+
+    fn args(extra: &[&str]) -> LoadgenArgs {
+        let mut argv = vec!["loadgen"];
+        argv.extend_from_slice(extra);
+        Cli::parse_from(argv).args
+    }
+
+    #[test]
+    fn the_written_facility_validates_and_matches_the_ranges() {
+        let a = args(&["--anchors", "5", "--tags", "3", "--gateways", "2"]);
+        let world = World::new(&a).unwrap();
+        let ids = gateway_ids(&a).unwrap();
+        let f = Facility::from_toml(&world.facility_toml(&a, &ids)).unwrap();
+        assert_eq!(f.anchors.len(), 5);
+        assert_eq!(f.gateways.len(), 2);
+        assert_eq!(f.gateways[1].id.as_str(), "G1-2");
+        assert_eq!(f.tracking.reorder_window_s, 0.0);
+        assert_eq!(
+            f.auth.unwrap().read_tokens,
+            vec!["belfry-loadgen".to_owned()]
+        );
+        for (cfg, (id, p)) in f.anchors.iter().zip(&world.anchors) {
+            assert_eq!(&cfg.id, id);
+            assert_eq!(cfg.position, *p);
+        }
+        // Tags stay inside the square and move at walking pace.
+        for i in 0..3 {
+            let d0 = world.distance_m(i, 0.0, 0);
+            let d1 = world.distance_m(i, 0.1, 0);
+            assert!(d0 > 2.0 && d0 < 30.0 * 2f64.sqrt() + 1.0, "{d0}");
+            assert!((d1 - d0).abs() <= TAG_SPEED_MPS * 0.1 + 1e-9);
+        }
+    }
+
+    #[test]
+    fn epochs_never_straddle_two_datagrams() {
+        let a = args(&["--tags", "10"]);
+        let world = World::new(&a).unwrap();
+        let key = GatewayKey::from_hex(DEFAULT_KEY_HEX).unwrap();
+        let server: SocketAddr = "127.0.0.1:9".parse().unwrap();
+        let mut u = Uplink::new(GatewayId::new("G1").unwrap(), key, server).unwrap();
+        for k in 0..40u64 {
+            let frames: Vec<Frame> = (0..4)
+                .map(|j| Frame {
+                    t: 1.0 + k as f64,
+                    tag: world.tags[0].clone(),
+                    gateway: None,
+                    body: Body::Range {
+                        anchor: world.anchors[j].0.clone(),
+                        distance_m: 1.0,
+                    },
+                })
+                .collect();
+            let mut b = DatagramBuilder::new(GatewayId::new("G1").unwrap(), 1);
+            let empty = b.encoded_len();
+            b.try_push(&frames[0]).unwrap();
+            assert_eq!(b.encoded_len() - empty, range_frame_len(&frames[0]));
+            u.push_epoch(&frames, 0, k).unwrap();
+        }
+        u.flush();
+        assert!(u.queue.len() >= 3);
+        for q in &u.queue {
+            assert_eq!(q.builder.len(), 4 * q.epochs.len(), "whole epochs only");
+        }
+    }
+
+    #[test]
+    fn schedule_times_map_back_to_their_epochs() {
+        let s = Shared::new(5_000, 10.0, 0.0);
+        assert_eq!(s.closing_offset, 1);
+        for (i, k) in [(0usize, 0u64), (4_999, 0), (1_234, 77), (17, 20_000_000)] {
+            let t = s.t0_unix + s.epoch_offset_s(i, k);
+            assert_eq!(s.epoch_of(i, t), Some(k), "tag {i} epoch {k}");
+            s.record(i, k, 123_456);
+            assert_eq!(s.sent_us(i, k), Some(123_456));
+            assert_eq!(
+                s.sent_us(i, k + RING as u64),
+                None,
+                "another epoch, same slot"
+            );
+        }
+        assert_eq!(s.epoch_of(3, s.t0_unix + 0.05), None, "between two epochs");
+        let tag = format!("T{:05}", 42);
+        assert_eq!(s.tag_index(tag.as_bytes()), Some(42));
+        assert_eq!(s.tag_index(b"T5000"), None);
+        assert_eq!(s.tag_index(b"T99999"), None);
+        assert_eq!(s.tag_index(b"X00001"), None);
+        // A 0.2 s reorder window at 10 Hz: epoch k is closed by epoch k + 3.
+        assert_eq!(Shared::new(1, 10.0, 0.2).closing_offset, 3);
+        assert_eq!(Shared::new(1, 10.0, 0.15).closing_offset, 3);
+    }
+
+    #[test]
+    fn estimates_are_read_without_a_json_parser() {
+        let msg =
+            br#"{"tag":"T00042","t":1700000000.125,"x":1.0,"y":2.0,"z":1.0,"cov":[1,0,0,1,0,1]}"#;
+        let (tag, t) = tag_and_t(msg).unwrap();
+        assert_eq!(tag, b"T00042");
+        assert_eq!(t, 1_700_000_000.125);
+        assert_eq!(tag_and_t(b"{\"tag\":\"T1\"}"), None);
+        assert_eq!(tag_and_t(b"garbage"), None);
+        assert_eq!(lagged(br#"{"type":"lagged","dropped":17}"#), Some(17));
+        assert_eq!(lagged(br#"{"type":"lagged","dropped": 5 }"#), Some(5));
+        assert_eq!(lagged(msg), None);
+    }
+
+    #[test]
+    fn websocket_headers_of_every_length_form() {
+        assert_eq!(ws_header(&[0x81]).unwrap(), None);
+        assert_eq!(ws_header(&[0x81, 5]).unwrap(), Some((2, 5, true, 1)));
+        assert_eq!(ws_header(&[0x01, 126, 0x01]).unwrap(), None);
+        assert_eq!(
+            ws_header(&[0x01, 126, 0x01, 0x00]).unwrap(),
+            Some((4, 256, false, 1))
+        );
+        let mut long = vec![0x82, 127];
+        long.extend_from_slice(&70_000u64.to_be_bytes());
+        assert_eq!(ws_header(&long).unwrap(), Some((10, 70_000, true, 2)));
+        assert!(ws_header(&[0x81, 0x85]).is_err(), "a masked server frame");
+        let mut huge = vec![0x82, 127];
+        huge.extend_from_slice(&u64::MAX.to_be_bytes());
+        assert!(ws_header(&huge).is_err());
+        let pong = ws_client_frame(0xA, b"hi");
+        assert_eq!(pong[..2], [0x8A, 0x82]);
+        assert_eq!(pong[6] ^ pong[2], b'h');
+        assert_eq!(pong[7] ^ pong[3], b'i');
+    }
+
+    #[test]
+    fn histogram_quantiles_are_bucket_upper_edges() {
+        let mut h = Histogram::new();
+        for us in 1..=1_000 {
+            h.add(us);
+        }
+        let r = h.report();
+        assert_eq!(r.count, 1_000);
+        // 500 µs lies in [500, 510): the upper edge is reported.
+        assert_eq!(r.p50, 0.51);
+        assert_eq!(r.p90, 0.91);
+        assert_eq!(r.max, 1.0);
+        let mut g = Histogram::new();
+        g.add(25_500);
+        g.add(2_000_000);
+        h.merge(&g);
+        assert_eq!(h.quantile_ms(1.0), 2_000.0);
+        assert_eq!(Histogram::upper_us(Histogram::bucket(25_500)), 26_000);
+        assert_eq!(Histogram::bucket(u64::MAX), HIST_BUCKETS - 1);
+        assert_eq!(h.report().share_over_10ms, 2.0 / 1_002.0);
+    }
+
+    #[test]
+    fn metrics_text_and_counter_deltas() {
+        let before = parse_metrics(
+            "# TYPE belfry_frames_received_total counter\nbelfry_frames_received_total 10\n",
+        );
+        let after = parse_metrics(
+            "belfry_frames_received_total 110\n\
+             belfry_frames_dropped_total{reason=\"late\"} 3\n\
+             belfry_datagrams_dropped_total{reason=\"duplicate\"} 2\n\
+             belfry_store_rows_written_total{table=\"positions\"} 25\n\
+             belfry_store_rows_written_total{table=\"frames\"} 99\n\
+             belfry_estimates_total 25\n\
+             belfry_store_batch_rows{quantile=\"0.5\"} 12.5\n",
+        );
+        let c = counter_deltas(&before, &after);
+        assert_eq!(c.frames_received, 100);
+        assert_eq!(c.frames_dropped.get("late"), Some(&3));
+        assert_eq!(c.datagrams_dropped.get("duplicate"), Some(&2));
+        assert_eq!(c.store_rows_written, 25);
+        assert_eq!(c.estimates, 25);
+        assert_eq!(
+            c.after.get("belfry_store_batch_rows{quantile=\"0.5\"}"),
+            Some(&12.5)
+        );
+        assert_eq!(
+            dechunk(b"5\r\nhello\r\n1;x=y\r\n!\r\n0\r\n\r\n").unwrap(),
+            b"hello!"
+        );
+        assert!(dechunk(b"9\r\nhello\r\n").is_err());
+    }
+
+    #[test]
+    fn arguments_are_bounded() {
+        assert!(validate(&args(&["--duration", "601"])).is_err());
+        assert!(validate(&args(&["--anchors", "2"])).is_err());
+        assert!(validate(&args(&["--rate-hz", "0"])).is_err());
+        assert!(
+            validate(&args(&["--subscribers", "2"])).is_err(),
+            "needs --http"
+        );
+        assert!(validate(&args(&[])).is_ok());
+    }
+
+    /// The whole tool against a real server in this process: every epoch is acknowledged,
+    /// counted, and streamed to every subscriber. (The store's row count is not asserted:
+    /// the metrics recorder is process-wide and other tests may write rows meanwhile.)
+    #[test]
+    fn a_short_run_against_a_real_server_loses_nothing() {
+        let dir = std::env::temp_dir().join(format!(
+            "belfry-loadgen-test-{}-{}",
+            std::process::id(),
+            SystemTime::now()
+                .duration_since(UNIX_EPOCH)
+                .map_or(0, |d| d.as_nanos())
+        ));
+        std::fs::create_dir_all(&dir).unwrap();
+        let db = dir.join("t.db").display().to_string();
+        let facility_args = args(&["--db", &db]);
+        let world = World::new(&facility_args).unwrap();
+        let ids = gateway_ids(&facility_args).unwrap();
+        let facility = Facility::from_toml(&world.facility_toml(&facility_args, &ids)).unwrap();
+
+        let (addr_tx, addr_rx) = std::sync::mpsc::channel();
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let server = std::thread::spawn(move || {
+            let rt = tokio::runtime::Runtime::new().unwrap();
+            rt.block_on(async move {
+                let opts = crate::app::ServeOptions {
+                    workers: 2,
+                    ..Default::default()
+                };
+                let app = crate::app::App::build(facility, opts).await.unwrap();
+                addr_tx
+                    .send((app.http_addr().unwrap(), app.udp_addr().unwrap()))
+                    .unwrap();
+                app.run_until_stopped(async {
+                    let _ = stop_rx.await;
+                })
+                .await
+                .unwrap();
+            });
+        });
+        let (http, udp) = addr_rx.recv_timeout(Duration::from_secs(20)).unwrap();
+        let (http, udp) = (http.to_string(), udp.to_string());
+        let a = args(&[
+            "--server",
+            &udp,
+            "--http",
+            &http,
+            "--tags",
+            "20",
+            "--rate-hz",
+            "10",
+            "--duration",
+            "1",
+            "--subscribers",
+            "2",
+            "--settle-s",
+            "10",
+        ]);
+        let report = run(&a).unwrap();
+        let _ = stop_tx.send(());
+        server.join().unwrap();
+        let _ = std::fs::remove_dir_all(&dir);
+
+        let r = report.run.unwrap();
+        assert_eq!(
+            r.sender.epochs,
+            20 * 10 + 1,
+            "1 s at 10 Hz, both ends included"
+        );
+        assert_eq!(r.sender.frames_sent, r.sender.epochs * 4);
+        assert_eq!(r.sender.datagrams_acked, r.sender.datagrams_sent);
+        assert_eq!(r.sender.unacked_at_end, 0);
+        let s = r.server.unwrap();
+        assert_eq!(s.frames_received, r.sender.frames_sent);
+        assert!(s.frames_dropped.is_empty(), "{:?}", s.frames_dropped);
+        assert_eq!(s.estimates, r.expected_estimates);
+        for sub in &r.subscribers {
+            assert_eq!(sub.estimates, r.expected_estimates, "{sub:?}");
+            assert_eq!(sub.unmatched, 0);
+            // Each tag's last epoch is closed by the server's silence timer.
+            assert_eq!(sub.closed_by_timer, 20);
+        }
+        assert_eq!(r.latency_ms.count, 2 * (r.expected_estimates - 20));
+        assert!(
+            r.epoch_latency_ms.p50 >= 90.0,
+            "the next epoch is 100 ms later"
+        );
     }
 }
