@@ -177,12 +177,8 @@ fn wait_track(s: &Server, tag: &str, n: usize) -> Vec<serde_json::Value> {
     }
 }
 
-#[test]
-fn served_positions_equal_replay_and_survive_a_restart() {
-    let dir = temp_dir("serve");
-    let cfg = config(&dir);
-    let frames = frames(30.0);
-    // The reference: `belfryd replay` of exactly these frames.
+/// The reference: `belfryd replay` of exactly `frames` with `cfg`, one JSON value per estimate.
+fn replay_reference(dir: &Path, cfg: &Path, frames: &[Frame]) -> Vec<serde_json::Value> {
     let jsonl: String = frames.iter().map(|f| f.to_json() + "\n").collect();
     let input = dir.join("frames.jsonl");
     std::fs::write(&input, &jsonl).unwrap();
@@ -197,10 +193,18 @@ fn served_positions_equal_replay_and_survive_a_restart() {
         "",
     );
     assert!(o.status.success(), "{}", stderr(&o));
-    let reference: Vec<serde_json::Value> = stdout(&o)
+    stdout(&o)
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+        .collect()
+}
+
+#[test]
+fn served_positions_equal_replay_and_survive_a_restart() {
+    let dir = temp_dir("serve");
+    let cfg = config(&dir);
+    let frames = frames(30.0);
+    let reference = replay_reference(&dir, &cfg, &frames);
     assert!(reference.len() >= 55, "{}", reference.len());
 
     let server = Server::start(&cfg);
@@ -475,23 +479,7 @@ fn reordered_frames_silent_tags_unknown_gateways_and_live_anchor_changes() {
     let dir = temp_dir("serve-order");
     let cfg = config(&dir);
     let frames = frames(20.0);
-    let jsonl: String = frames.iter().map(|f| f.to_json() + "\n").collect();
-    let input = dir.join("frames.jsonl");
-    std::fs::write(&input, &jsonl).unwrap();
-    let o = belfryd(
-        &[
-            "replay",
-            "--config",
-            cfg.to_str().unwrap(),
-            "--input",
-            input.to_str().unwrap(),
-        ],
-        "",
-    );
-    let reference: Vec<serde_json::Value> = stdout(&o)
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    let reference = replay_reference(&dir, &cfg, &frames);
 
     let server = Server::start(&cfg);
     let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
