@@ -526,7 +526,8 @@ fn reordered_frames_silent_tags_unknown_gateways_and_live_anchor_changes() {
         .call()
         .unwrap();
     assert_eq!(del.status(), 204);
-    let t = now();
+    // Its one epoch is 30 s old: stored as measured, but listed as lost (silent > 10 s).
+    let t = now() - 30.0;
     let lonely: Vec<Frame> = ["A1", "A2", "A3", "A4"]
         .iter()
         .enumerate()
@@ -555,6 +556,18 @@ fn reordered_frames_silent_tags_unknown_gateways_and_live_anchor_changes() {
         ["A1", "A2", "A3"],
         "the deleted anchor is no longer used"
     );
+    let tags = get(&server.url("/api/v1/tags"), Some(READ)).unwrap();
+    let status = |id: &str| {
+        tags.as_array()
+            .unwrap()
+            .iter()
+            .find(|t| t["id"] == id)
+            .unwrap()["status"]
+            .clone()
+    };
+    assert_eq!(status("S1"), "lost");
+    assert_eq!(status("R1"), "ok");
+    assert_eq!(rows[0]["status"], "ok");
     assert_eq!(
         metric(
             &server,

@@ -64,6 +64,17 @@ async fn list(State(ctx): State<ApiContext>) -> Result<Json<Vec<TagSummary>>, Ap
             Err(e) => tracing::warn!(error = %e, "skipping a stored tag"),
         }
     }
+    // A tag that has fallen silent has no epoch that could mark it lost: judge its last
+    // estimate's age against the server's clock instead.
+    let lost_after_s = ctx.facility.lock().await.tracking.lost_after_s;
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64());
+    for s in &mut out {
+        if now - s.t > lost_after_s {
+            s.status = api::Status::Lost;
+        }
+    }
     out.sort_by(|a, b| a.id.cmp(&b.id));
     Ok(Json(out))
 }
