@@ -1,0 +1,516 @@
+//! `belfry`: the command-line client of a Belfry server.
+//!
+//! Human output by default, `--json` for scripts. Exit codes:
+//!
+//! | code | meaning |
+//! |---|---|
+//! | 0 | success |
+//! | 1 | any other error (bad input refused by the server, server error, unexpected answer) |
+//! | 2 | usage error (bad arguments) |
+//! | 3 | the server is unreachable |
+//! | 4 | authentication or authorisation failed (bad or missing token, read-only token) |
+//! | 5 | not found (unknown tag or anchor) |
+
+use std::io::Write;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use belfry_client::{Client, Error};
+use belfry_proto::TagId;
+use belfry_proto::api::{AnchorBody, PositionResponse, Ranging, TrackRow};
+use clap::{Parser, Subcommand, ValueEnum};
+use futures_util::StreamExt;
+
+/// Command-line client of a Belfry server.
+#[derive(Debug, Parser)]
+#[command(name = "belfry", version, after_help = EXIT_CODES)]
+struct Cli {
+    /// The server's base URL.
+    #[arg(
+        long,
+        env = "BELFRY_URL",
+        default_value = "http://127.0.0.1:8080",
+        global = true
+    )]
+    url: String,
+    /// A read token (or an admin token for `anchors add|rm`).
+    #[arg(long, env = "BELFRY_TOKEN", hide_env_values = true, global = true)]
+    token: Option<String>,
+    /// Request timeout, seconds.
+    #[arg(long, default_value_t = 10.0, global = true)]
+    timeout: f64,
+    /// Machine-readable JSON output.
+    #[arg(long, global = true)]
+    json: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+const EXIT_CODES: &str = "Exit codes: 0 ok, 1 other error, 2 usage, 3 server unreachable, \
+4 bad or missing token (or not allowed), 5 not found.";
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Every tag with its latest position.
+    Tags,
+    /// A tag's latest position.
+    Position {
+        /// The tag id.
+        tag: String,
+    },
+    /// A tag's stored track, all pages.
+    Track {
+        /// The tag id.
+        tag: String,
+        /// Start, Unix seconds.
+        #[arg(long)]
+        from: Option<f64>,
+        /// End, Unix seconds.
+        #[arg(long)]
+        to: Option<f64>,
+        /// Output format (`--json` means jsonl).
+        #[arg(long, value_enum)]
+        format: Option<Format>,
+        /// Rows per page requested from the server.
+        #[arg(long, default_value_t = 1000)]
+        page_size: u32,
+    },
+    /// Live estimates, one line each, until interrupted.
+    Watch {
+        /// Tag ids (default: all).
+        tags: Vec<String>,
+        /// Stop after this many estimates.
+        #[arg(long)]
+        count: Option<u64>,
+    },
+    /// The anchor layout.
+    Anchors {
+        #[command(subcommand)]
+        command: AnchorCommand,
+    },
+    /// Geometry quality of the layout at a point.
+    Plan {
+        /// The point, `X,Y,Z` metres.
+        #[arg(long, value_parser = parse_point, allow_hyphen_values = true)]
+        at: [f64; 3],
+    },
+    /// Gateways and their counters.
+    Gateways,
+    /// The server's health.
+    Health,
+}
+
+#[derive(Debug, Subcommand)]
+enum AnchorCommand {
+    /// List the anchors.
+    List,
+    /// Create or replace an anchor (admin token).
+    Add {
+        /// The anchor id.
+        id: String,
+        /// Position `X,Y,Z`, metres.
+        #[arg(long, value_parser = parse_point, allow_hyphen_values = true)]
+        at: [f64; 3],
+        /// Ranging technology.
+        #[arg(long, value_enum)]
+        ranging: RangingArg,
+        /// Range variance, m^2.
+        #[arg(long)]
+        range_variance: Option<f64>,
+    },
+    /// Create or replace every anchor of a JSON file: an array of anchors, as
+    /// `belfry anchors list --json` prints it (admin token).
+    Import {
+        /// The JSON file.
+        file: std::path::PathBuf,
+    },
+    /// Delete an anchor (admin token).
+    Rm {
+        /// The anchor id.
+        id: String,
+    },
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum Format {
+    Csv,
+    Geojson,
+    Jsonl,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum RangingArg {
+    Ultrasonic,
+    Css,
+    Uwb,
+}
+
+impl From<RangingArg> for Ranging {
+    fn from(r: RangingArg) -> Ranging {
+        match r {
+            RangingArg::Ultrasonic => Ranging::Ultrasonic,
+            RangingArg::Css => Ranging::Css,
+            RangingArg::Uwb => Ranging::Uwb,
+        }
+    }
+}
+
+fn parse_point(s: &str) -> Result<[f64; 3], String> {
+    let parts: Vec<&str> = s.split(',').collect();
+    let [x, y, z] = parts.as_slice() else {
+        return Err(format!("expected X,Y,Z, got {s:?}"));
+    };
+    let num = |v: &str| {
+        v.trim()
+            .parse::<f64>()
+            .ok()
+            .filter(|f| f.is_finite())
+            .ok_or_else(|| format!("{v:?} is not a finite number"))
+    };
+    Ok([num(x)?, num(y)?, num(z)?])
+}
+
+/// A failure of a command: a client error (mapped to its exit code) or another one.
+#[derive(Debug)]
+enum Failure {
+    Client(Error),
+    Usage(String),
+    Other(anyhow::Error),
+}
+
+impl From<Error> for Failure {
+    fn from(e: Error) -> Self {
+        Failure::Client(e)
+    }
+}
+
+impl From<std::io::Error> for Failure {
+    fn from(e: std::io::Error) -> Self {
+        Failure::Other(e.into())
+    }
+}
+
+impl From<serde_json::Error> for Failure {
+    fn from(e: serde_json::Error) -> Self {
+        Failure::Other(e.into())
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = match Cli::try_parse() {
+        Ok(c) => c,
+        Err(e) => {
+            let _ = e.print();
+            return ExitCode::from(if e.use_stderr() { 2 } else { 0 });
+        }
+    };
+    let rt = match tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+    {
+        Ok(rt) => rt,
+        Err(e) => {
+            eprintln!("belfry: {e}");
+            return ExitCode::from(1);
+        }
+    };
+    match rt.block_on(run(cli)) {
+        Ok(()) => ExitCode::SUCCESS,
+        // A closed pipe (`belfry track ... | head`) is not an error.
+        Err(Failure::Other(e))
+            if e.downcast_ref::<std::io::Error>()
+                .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe) =>
+        {
+            ExitCode::SUCCESS
+        }
+        Err(f) => {
+            let (code, msg) = describe(&f);
+            eprintln!("belfry: {msg}");
+            ExitCode::from(code)
+        }
+    }
+}
+
+/// The exit code and message of a failure.
+fn describe(f: &Failure) -> (u8, String) {
+    match f {
+        Failure::Usage(m) => (2, m.clone()),
+        Failure::Other(e) => (1, format!("{e:#}")),
+        Failure::Client(e) => match e {
+            Error::InvalidUrl(_) => (2, e.to_string()),
+            Error::Unreachable(m) => (3, format!("cannot reach the server ({m})")),
+            Error::Unauthorized(m) => (
+                4,
+                format!("the server refused the token: {m} (set --token or BELFRY_TOKEN)"),
+            ),
+            Error::Forbidden(m) => (4, format!("not allowed: {m} (an admin token is needed)")),
+            Error::NotFound(m) => (5, m.clone()),
+            _ => (1, e.to_string()),
+        },
+    }
+}
+
+async fn run(cli: Cli) -> Result<(), Failure> {
+    if !(cli.timeout.is_finite() && cli.timeout > 0.0) {
+        return Err(Failure::Usage("--timeout must be a positive number".into()));
+    }
+    let mut b = Client::builder(&cli.url).timeout(Duration::from_secs_f64(cli.timeout));
+    if let Some(t) = &cli.token {
+        b = b.token(t);
+    }
+    let client = b.build()?;
+    let json = cli.json;
+    let stdout = std::io::stdout();
+    let mut out = std::io::BufWriter::new(stdout.lock());
+    match cli.command {
+        Command::Tags => {
+            let tags = client.tags().await?;
+            if json {
+                writeln!(out, "{}", serde_json::to_string(&tags)?)?;
+            } else {
+                writeln!(
+                    out,
+                    "{:<16} {:>17} {:>28} STATUS",
+                    "ID", "LAST SEEN", "POSITION (m)"
+                )?;
+                for t in &tags {
+                    writeln!(
+                        out,
+                        "{:<16} {:>17.3} {:>28} {}",
+                        t.id.as_str(),
+                        t.t,
+                        format!("({:.3}, {:.3}, {:.3})", t.x, t.y, t.z),
+                        t.status
+                    )?;
+                }
+            }
+        }
+        Command::Position { tag } => {
+            let p = client.position(&tag).await?;
+            if json {
+                writeln!(out, "{}", serde_json::to_string(&p)?)?;
+            } else {
+                let (t, x, y, z, status) = match &p {
+                    PositionResponse::Estimate(e) => (e.t, e.x, e.y, e.z, e.status),
+                    PositionResponse::Stored(s) => (s.t, s.x, s.y, s.z, s.status),
+                };
+                writeln!(
+                    out,
+                    "{tag} t={t:.3} x={x:.3} y={y:.3} z={z:.3} status={status}"
+                )?;
+            }
+        }
+        Command::Track {
+            tag,
+            from,
+            to,
+            format,
+            page_size,
+        } => {
+            let format = format.unwrap_or(if json { Format::Jsonl } else { Format::Csv });
+            let rows = client.track_all(&tag, from, to, page_size);
+            let mut rows = std::pin::pin!(rows);
+            let mut points: Vec<[f64; 3]> = Vec::new();
+            let mut features: Vec<serde_json::Value> = Vec::new();
+            if matches!(format, Format::Csv) {
+                writeln!(
+                    out,
+                    "t,x,y,z,status,cov_xx,cov_xy,cov_xz,cov_yy,cov_yz,cov_zz,scale_factor"
+                )?;
+            }
+            while let Some(row) = rows.next().await {
+                let row = row?;
+                match format {
+                    Format::Csv => writeln!(out, "{}", csv_line(&row))?,
+                    Format::Jsonl => writeln!(out, "{}", serde_json::to_string(&row)?)?,
+                    Format::Geojson => {
+                        points.push([row.x, row.y, row.z]);
+                        features.push(serde_json::json!({
+                            "type": "Feature",
+                            "geometry": {"type": "Point", "coordinates": [row.x, row.y, row.z]},
+                            "properties": {"t": row.t, "status": row.status},
+                        }));
+                    }
+                }
+            }
+            if matches!(format, Format::Geojson) {
+                let mut all = vec![serde_json::json!({
+                    "type": "Feature",
+                    "geometry": {"type": "LineString", "coordinates": points},
+                    "properties": {"tag": tag},
+                })];
+                all.extend(features);
+                let fc = serde_json::json!({"type": "FeatureCollection", "features": all});
+                writeln!(out, "{fc}")?;
+            }
+        }
+        Command::Watch { tags, count } => {
+            let ids = tags
+                .iter()
+                .map(|t| TagId::new(t).map_err(|e| Failure::Usage(format!("tag {t:?}: {e}"))))
+                .collect::<Result<Vec<_>, _>>()?;
+            let mut s = std::pin::pin!(client.stream(&ids));
+            let mut n = 0u64;
+            while count.is_none_or(|c| n < c) {
+                let Some(est) = s.next().await else { break };
+                let est = est?;
+                if json {
+                    writeln!(out, "{}", serde_json::to_string(&est)?)?;
+                } else {
+                    writeln!(
+                        out,
+                        "{} t={:.3} x={:.3} y={:.3} z={:.3} status={}",
+                        est.tag, est.t, est.x, est.y, est.z, est.status
+                    )?;
+                }
+                out.flush()?;
+                n += 1;
+            }
+        }
+        Command::Anchors { command } => match command {
+            AnchorCommand::List => {
+                let anchors = client.anchors().await?;
+                if json {
+                    writeln!(out, "{}", serde_json::to_string(&anchors)?)?;
+                } else {
+                    writeln!(out, "{:<16} {:>28} RANGING", "ID", "POSITION (m)")?;
+                    for a in &anchors {
+                        let ranging = serde_json::to_value(a.ranging)?;
+                        writeln!(
+                            out,
+                            "{:<16} {:>28} {}",
+                            a.id.as_str(),
+                            format!(
+                                "({:.3}, {:.3}, {:.3})",
+                                a.position[0], a.position[1], a.position[2]
+                            ),
+                            ranging.as_str().unwrap_or("?")
+                        )?;
+                    }
+                }
+            }
+            AnchorCommand::Add {
+                id,
+                at,
+                ranging,
+                range_variance,
+            } => {
+                let mut body = serde_json::json!({
+                    "id": id,
+                    "position": at,
+                    "ranging": Ranging::from(ranging),
+                });
+                if let Some(v) = range_variance {
+                    body["range_variance"] = v.into();
+                }
+                let body: AnchorBody = serde_json::from_value(body)
+                    .map_err(|e| Failure::Usage(format!("anchor {id:?}: {e}")))?;
+                let stored = client.put_anchor(&body).await?;
+                if json {
+                    writeln!(out, "{}", serde_json::to_string(&stored)?)?;
+                } else {
+                    writeln!(out, "anchor {} stored", stored.id)?;
+                }
+            }
+            AnchorCommand::Import { file } => {
+                let text = std::fs::read_to_string(&file)
+                    .map_err(|e| Failure::Usage(format!("cannot read {}: {e}", file.display())))?;
+                let anchors: Vec<AnchorBody> = serde_json::from_str(&text).map_err(|e| {
+                    Failure::Usage(format!(
+                        "{}: not a JSON array of anchors: {e}",
+                        file.display()
+                    ))
+                })?;
+                let mut stored = Vec::with_capacity(anchors.len());
+                for a in &anchors {
+                    stored.push(client.put_anchor(a).await?);
+                }
+                if json {
+                    writeln!(out, "{}", serde_json::to_string(&stored)?)?;
+                } else {
+                    writeln!(out, "{} anchors stored", stored.len())?;
+                }
+            }
+            AnchorCommand::Rm { id } => {
+                client.delete_anchor(&id).await?;
+                if json {
+                    writeln!(out, "{}", serde_json::json!({"deleted": id}))?;
+                } else {
+                    writeln!(out, "anchor {id} deleted")?;
+                }
+            }
+        },
+        Command::Plan { at } => {
+            let g = client.geometry_at(at[0], at[1], at[2]).await?;
+            if json {
+                writeln!(out, "{}", serde_json::to_string(&g)?)?;
+            } else {
+                writeln!(
+                    out,
+                    "at ({}, {}, {}): {} anchors, {}-D",
+                    g.at[0], g.at[1], g.at[2], g.anchors, g.dims
+                )?;
+                writeln!(out, "max position error  {:.3} m", g.max_position_error_m)?;
+                writeln!(out, "gdop                {:.3}", g.gdop)?;
+                writeln!(out, "crlb rms            {:.3} m", g.crlb_rms_m)?;
+                writeln!(out, "range error         {:.3} m", g.range_error_m)?;
+            }
+        }
+        Command::Gateways => {
+            let gws = client.gateways().await?;
+            if json {
+                writeln!(out, "{}", serde_json::to_string(&gws)?)?;
+            } else {
+                writeln!(
+                    out,
+                    "{:<16} {:>17} {:>9} {:>9} {:>9} {:>9} {:>9}",
+                    "ID", "LAST SEEN", "DATAGRAMS", "FRAMES", "DUPS", "REFUSED", "ACKED"
+                )?;
+                for g in &gws {
+                    let seen = g
+                        .last_seen_t
+                        .map_or_else(|| "never".to_owned(), |t| format!("{t:.3}"));
+                    writeln!(
+                        out,
+                        "{:<16} {:>17} {:>9} {:>9} {:>9} {:>9} {:>9}",
+                        g.id.as_str(),
+                        seen,
+                        g.datagrams,
+                        g.frames,
+                        g.duplicates,
+                        g.refused,
+                        g.acked
+                    )?;
+                }
+            }
+        }
+        Command::Health => {
+            let h = client.health().await?;
+            if json {
+                writeln!(out, "{}", serde_json::to_string(&h)?)?;
+            } else {
+                let status = serde_json::to_value(h.status)?;
+                writeln!(
+                    out,
+                    "{} tags={} queue_depth={} store_healthy={}",
+                    status.as_str().unwrap_or("?"),
+                    h.tags,
+                    h.queue_depth,
+                    h.store.healthy
+                )?;
+            }
+        }
+    }
+    out.flush()?;
+    Ok(())
+}
+
+/// One CSV line, in the column order of the server's `format=csv`.
+fn csv_line(r: &TrackRow) -> String {
+    let c = r.cov;
+    let sf = r.scale_factor.map(|s| s.to_string()).unwrap_or_default();
+    format!(
+        "{},{},{},{},{},{},{},{},{},{},{},{}",
+        r.t, r.x, r.y, r.z, r.status, c[0], c[1], c[2], c[3], c[4], c[5], sf
+    )
+}
