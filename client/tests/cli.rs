@@ -2,198 +2,17 @@
 //! fresh SQLite file, frames fed through authenticated UDP datagrams; every CLI output is
 //! compared with what the library (or plain JSON over HTTP) reads independently.
 
-use std::io::{BufRead, BufReader};
 use std::net::UdpSocket;
-use std::num::NonZeroU64;
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
 
 use belfry_client::{Client, Error};
-use belfry_core::config::Facility;
-use belfry_proto::codec::{self, DatagramBuilder, GatewayKey};
-use belfry_proto::{Frame, GatewayId};
+use belfry_testkit::{
+    ADMIN, KEY_HEX, READ, Server, css_floor_config, css_floor_frames, datagrams, send_paced,
+    temp_dir,
+};
 use futures_util::TryStreamExt;
 use serde_json::Value;
-
-const KEY_HEX: &str = "00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff";
-const READ: &str = "read-token-123";
-const ADMIN: &str = "admin-token-123";
-
-fn repo_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .expect("workspace root")
-        .to_path_buf()
-}
-
-/// `target/<profile>`, from the test executable `target/<profile>/deps/cli-xxxx`.
-fn target_dir() -> PathBuf {
-    let exe = std::env::current_exe().expect("test executable path");
-    exe.parent()
-        .and_then(Path::parent)
-        .expect("target dir")
-        .to_path_buf()
-}
-
-/// `belfryd`, built by `cargo test --workspace` (server/tests/cli.rs); built here if missing.
-fn belfryd() -> PathBuf {
-    static BUILT: std::sync::OnceLock<()> = std::sync::OnceLock::new();
-    let dir = target_dir();
-    let path = dir.join("belfryd");
-    if !path.exists() {
-        BUILT.get_or_init(|| {
-            let mut cmd = Command::new(env!("CARGO"));
-            cmd.args(["build", "-p", "belfry-server", "--bins"])
-                .current_dir(repo_root());
-            if dir.ends_with("release") {
-                cmd.arg("--release");
-            }
-            assert!(cmd.status().expect("cargo build").success());
-        });
-    }
-    assert!(path.exists(), "{} not found", path.display());
-    path
-}
-
-fn temp_dir(name: &str) -> PathBuf {
-    let nanos = SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .unwrap()
-        .as_nanos();
-    let dir = std::env::temp_dir().join(format!(
-        "belfry-client-{name}-{}-{nanos}",
-        std::process::id()
-    ));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
-/// A running `belfryd serve`.
-struct Server {
-    child: Child,
-    http: String,
-    udp: String,
-}
-
-impl Server {
-    fn start(config: &Path) -> Server {
-        let mut child = Command::new(belfryd())
-            .args(["serve", "--config", config.to_str().unwrap()])
-            .current_dir(repo_root())
-            .env("BELFRY_LOG", "warn")
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .expect("spawn belfryd serve");
-        let out = child.stdout.take().unwrap();
-        let (tx, rx) = std::sync::mpsc::channel();
-        std::thread::spawn(move || {
-            let mut lines = BufReader::new(out).lines();
-            if let Some(Ok(l)) = lines.next() {
-                let _ = tx.send(l);
-            }
-            for _ in lines {}
-        });
-        let line = rx
-            .recv_timeout(Duration::from_secs(30))
-            .expect("listening line");
-        let field = |k: &str| {
-            line.split(' ')
-                .find_map(|p| p.strip_prefix(k))
-                .unwrap_or_else(|| panic!("{k} in {line:?}"))
-                .to_owned()
-        };
-        Server {
-            http: field("http="),
-            udp: field("udp="),
-            child,
-        }
-    }
-
-    fn base(&self) -> String {
-        format!("http://{}", self.http)
-    }
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn now() -> f64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .unwrap()
-        .as_secs_f64()
-}
-
-fn config(dir: &Path) -> PathBuf {
-    let base = std::fs::read_to_string(repo_root().join("scenarios/css-floor.toml")).unwrap();
-    let text = format!(
-        "{base}\n[server]\nhttp_listen = \"127.0.0.1:0\"\nudp_listen = \"127.0.0.1:0\"\n\n[storage]\npath = \"{}\"\n\n[[gateways]]\nid = \"G1\"\nkey_hex = \"{KEY_HEX}\"\n\n[auth]\nread_tokens = [\"{READ}\"]\nadmin_tokens = [\"{ADMIN}\"]\n",
-        dir.join("belfry.db").display()
-    );
-    let path = dir.join("facility.toml");
-    std::fs::write(&path, text).unwrap();
-    path
-}
-
-/// Simulated css-floor frames, shifted so that the last one is about now.
-fn frames(seconds: f64) -> Vec<Frame> {
-    let text = std::fs::read_to_string(repo_root().join("scenarios/css-floor.toml")).unwrap();
-    let f = Facility::from_toml(&text).unwrap();
-    let (mut frames, _) = belfry_core::sim::run_all(&f, Some(7)).unwrap();
-    let t0 = frames[0].t;
-    frames.retain(|fr| fr.t < t0 + seconds);
-    let shift = now() - seconds - t0;
-    for fr in &mut frames {
-        fr.t += shift;
-    }
-    frames
-}
-
-fn datagrams(frames: &[Frame], session: u64) -> Vec<Vec<u8>> {
-    let key = GatewayKey::from_hex(KEY_HEX).unwrap();
-    let gw = GatewayId::new("G1").unwrap();
-    let floor = |seq: u64| NonZeroU64::new(seq.saturating_sub(60).max(1)).unwrap();
-    let mut out = Vec::new();
-    let mut b = DatagramBuilder::new(gw.clone(), session);
-    let mut seq = 1u64;
-    for f in frames {
-        if b.try_push(f).is_err() {
-            let full = std::mem::replace(&mut b, DatagramBuilder::new(gw.clone(), session));
-            out.push(full.finish(NonZeroU64::new(seq).unwrap(), floor(seq), &key));
-            seq += 1;
-            b.try_push(f).unwrap();
-        }
-    }
-    out.push(b.finish(NonZeroU64::new(seq).unwrap(), floor(seq), &key));
-    out
-}
-
-/// Sends datagrams with at most 60 unacknowledged, as a gateway does.
-fn send_paced(to: &str, grams: &[Vec<u8>]) {
-    let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
-    let key = GatewayKey::from_hex(KEY_HEX).unwrap();
-    sock.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
-    let mut acked = 0u64;
-    let mut buf = [0u8; 2048];
-    for (i, g) in grams.iter().enumerate() {
-        let seq = i as u64 + 1;
-        while seq > acked + 60 {
-            let (n, _) = sock.recv_from(&mut buf).expect("ack");
-            acked = acked.max(codec::decode_ack(&buf[..n], &key).expect("ack").cumulative);
-        }
-        sock.send_to(g, to).unwrap();
-    }
-    while acked < grams.len() as u64 {
-        let (n, _) = sock.recv_from(&mut buf).expect("ack");
-        acked = acked.max(codec::decode_ack(&buf[..n], &key).expect("ack").cumulative);
-    }
-}
 
 fn rt() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_current_thread()
@@ -256,7 +75,7 @@ fn settle(rt: &tokio::runtime::Runtime, c: &Client, tag: &str) -> usize {
 #[test]
 fn cli_commands_match_the_api_of_a_real_server() {
     let dir = temp_dir("cli");
-    let cfg = config(&dir);
+    let cfg = css_floor_config(&dir);
     let server = Server::start(&cfg);
     let url = server.base();
     let rt = rt();
@@ -273,8 +92,13 @@ fn cli_commands_match_the_api_of_a_real_server() {
         .unwrap();
     std::thread::sleep(Duration::from_millis(500));
 
-    let frames = frames(10.0);
-    send_paced(&server.udp, &datagrams(&frames, 1_000_000));
+    let frames = css_floor_frames(10.0);
+    send_paced(
+        &UdpSocket::bind("127.0.0.1:0").unwrap(),
+        &server.udp,
+        &datagrams(&frames, 1_000_000, KEY_HEX),
+        KEY_HEX,
+    );
     let n = settle(&rt, &c, "R1");
     assert!(n >= 10, "{n} rows");
 
@@ -514,17 +338,6 @@ fn an_unreachable_server_exits_3() {
     ));
 }
 
-/// SIGTERM, then wait for the exit.
-fn stop(mut s: Server) {
-    let pid = s.child.id().to_string();
-    let _ = Command::new("kill").args(["-TERM", &pid]).status();
-    let deadline = Instant::now() + Duration::from_secs(20);
-    while s.child.try_wait().unwrap().is_none() {
-        assert!(Instant::now() < deadline, "belfryd did not stop on SIGTERM");
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
-
 #[test]
 fn the_stream_resumes_after_a_server_restart_without_duplicates() {
     let dir = temp_dir("restart");
@@ -534,7 +347,7 @@ fn the_stream_resumes_after_a_server_restart_without_duplicates() {
         .local_addr()
         .unwrap()
         .port();
-    let cfg = config(&dir);
+    let cfg = css_floor_config(&dir);
     let text = std::fs::read_to_string(&cfg).unwrap().replace(
         "http_listen = \"127.0.0.1:0\"",
         &format!("http_listen = \"127.0.0.1:{port}\""),
@@ -566,10 +379,15 @@ fn the_stream_resumes_after_a_server_restart_without_duplicates() {
     });
     std::thread::sleep(Duration::from_millis(500));
 
-    let frames = frames(10.0);
+    let frames = css_floor_frames(10.0);
     let mid = frames[0].t + 5.0;
     let (first, _) = frames.split_at(frames.iter().position(|f| f.t >= mid).unwrap());
-    send_paced(&server.udp, &datagrams(first, 1_000_000));
+    send_paced(
+        &UdpSocket::bind("127.0.0.1:0").unwrap(),
+        &server.udp,
+        &datagrams(first, 1_000_000, KEY_HEX),
+        KEY_HEX,
+    );
     let mut seen = Vec::new();
     while let Ok(e) = rx.recv_timeout(Duration::from_secs(2)) {
         seen.push(e.unwrap().t);
@@ -578,13 +396,18 @@ fn the_stream_resumes_after_a_server_restart_without_duplicates() {
     let before = seen.len();
     let last_before = *seen.last().unwrap();
 
-    stop(server);
+    server.stop();
     let server = Server::start(&cfg);
     assert_eq!(server.base(), url);
     // Every frame again (the first half too) in a new session: the server may re-estimate
     // epochs the stream already yielded; the client must not yield them twice.
     std::thread::sleep(Duration::from_secs(1));
-    send_paced(&server.udp, &datagrams(&frames, 2_000_000));
+    send_paced(
+        &UdpSocket::bind("127.0.0.1:0").unwrap(),
+        &server.udp,
+        &datagrams(&frames, 2_000_000, KEY_HEX),
+        KEY_HEX,
+    );
     while let Ok(e) = rx.recv_timeout(Duration::from_secs(3)) {
         seen.push(e.unwrap().t);
     }

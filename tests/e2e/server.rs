@@ -2,141 +2,19 @@
 //! file; authenticated datagrams over real UDP; positions read back over REST and WebSocket
 //! and compared with `belfryd replay` of the same frames.
 
-use std::io::{BufRead, BufReader};
 use std::net::UdpSocket;
 use std::num::NonZeroU64;
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::path::Path;
+use std::time::{Duration, Instant};
 
 use belfry_core::config::Facility;
 use belfry_proto::codec::{self, DatagramBuilder, GatewayKey};
 use belfry_proto::{Frame, GatewayId};
+use belfry_testkit::{
+    ADMIN, KEY_HEX, READ, Server, css_floor_config, css_floor_frames, datagrams, now, send_paced,
+};
 
-use crate::common::{belfryd, bin, stderr, stdout, temp_dir};
-
-const KEY_HEX: &str = "00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff";
-const READ: &str = "read-token-123";
-const ADMIN: &str = "admin-token-123";
-
-/// A running `belfryd serve`.
-struct Server {
-    child: Child,
-    http: String,
-    udp: String,
-}
-
-impl Server {
-    fn start(config: &Path) -> Server {
-        start_with(config, &[])
-    }
-
-    fn url(&self, path: &str) -> String {
-        format!("http://{}{path}", self.http)
-    }
-
-    /// SIGTERM, then wait for a clean exit.
-    fn stop(mut self) {
-        let pid = self.child.id().to_string();
-        let _ = Command::new("kill").args(["-TERM", &pid]).status();
-        let deadline = Instant::now() + Duration::from_secs(20);
-        loop {
-            if let Some(status) = self.child.try_wait().unwrap() {
-                assert!(status.success(), "belfryd exited with {status}");
-                return;
-            }
-            assert!(Instant::now() < deadline, "belfryd did not stop on SIGTERM");
-            std::thread::sleep(Duration::from_millis(50));
-        }
-    }
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn now() -> f64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .unwrap()
-        .as_secs_f64()
-}
-
-/// The css-floor scenario as a server facility file: ephemeral ports, a fresh database, one
-/// gateway, read and admin tokens.
-fn config(dir: &Path) -> PathBuf {
-    let base = std::fs::read_to_string("scenarios/css-floor.toml").unwrap();
-    let text = format!(
-        "{base}\n[server]\nhttp_listen = \"127.0.0.1:0\"\nudp_listen = \"127.0.0.1:0\"\n\n[storage]\npath = \"{}\"\nstore_frames = true\n\n[[gateways]]\nid = \"G1\"\nkey_hex = \"{KEY_HEX}\"\n\n[auth]\nread_tokens = [\"{READ}\"]\nadmin_tokens = [\"{ADMIN}\"]\n",
-        dir.join("belfry.db").display()
-    );
-    let path = dir.join("facility.toml");
-    std::fs::write(&path, text).unwrap();
-    path
-}
-
-/// Simulated css-floor frames, shifted so that the last one is about now.
-fn frames(seconds: f64) -> Vec<Frame> {
-    let f =
-        Facility::from_toml(&std::fs::read_to_string("scenarios/css-floor.toml").unwrap()).unwrap();
-    let (mut frames, _) = belfry_core::sim::run_all(&f, Some(7)).unwrap();
-    let t0 = frames[0].t;
-    frames.retain(|fr| fr.t < t0 + seconds);
-    let shift = now() - seconds - t0;
-    for fr in &mut frames {
-        fr.t += shift;
-    }
-    frames
-}
-
-/// Packs frames into authenticated datagrams, as a gateway would that keeps the last 60
-/// unacknowledged datagrams for resending (so `floor` trails `seq` by 60).
-fn datagrams(frames: &[Frame], session: u64) -> Vec<Vec<u8>> {
-    datagrams_with(frames, session, KEY_HEX)
-}
-
-fn datagrams_with(frames: &[Frame], session: u64, key_hex: &str) -> Vec<Vec<u8>> {
-    let key = GatewayKey::from_hex(key_hex).unwrap();
-    let gw = GatewayId::new("G1").unwrap();
-    let floor = |seq: u64| NonZeroU64::new(seq.saturating_sub(60).max(1)).unwrap();
-    let mut out = Vec::new();
-    let mut b = DatagramBuilder::new(gw.clone(), session);
-    let mut seq = 1u64;
-    for f in frames {
-        if b.try_push(f).is_err() {
-            let full = std::mem::replace(&mut b, DatagramBuilder::new(gw.clone(), session));
-            out.push(full.finish(NonZeroU64::new(seq).unwrap(), floor(seq), &key));
-            seq += 1;
-            b.try_push(f).unwrap();
-        }
-    }
-    out.push(b.finish(NonZeroU64::new(seq).unwrap(), floor(seq), &key));
-    out
-}
-
-/// Sends datagrams as a gateway does: at most 60 unacknowledged at a time (acks read from the
-/// same socket), so a burst never overruns the server's receive buffer.
-fn send_paced(sock: &UdpSocket, to: &str, grams: &[Vec<u8>], key_hex: &str) {
-    let key = GatewayKey::from_hex(key_hex).unwrap();
-    sock.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
-    let mut acked = 0u64;
-    let mut buf = [0u8; 2048];
-    for (i, g) in grams.iter().enumerate() {
-        let seq = i as u64 + 1;
-        while seq > acked + 60 {
-            let (n, _) = sock.recv_from(&mut buf).expect("ack");
-            acked = acked.max(codec::decode_ack(&buf[..n], &key).expect("ack").cumulative);
-        }
-        sock.send_to(g, to).unwrap();
-    }
-    while acked < grams.len() as u64 {
-        let (n, _) = sock.recv_from(&mut buf).expect("ack");
-        acked = acked.max(codec::decode_ack(&buf[..n], &key).expect("ack").cumulative);
-    }
-}
+use crate::common::{belfryd, stderr, stdout, temp_dir};
 
 fn get(url: &str, token: Option<&str>) -> Result<serde_json::Value, (u16, serde_json::Value)> {
     let mut req = ureq::get(url).timeout(Duration::from_secs(10));
@@ -202,8 +80,8 @@ fn replay_reference(dir: &Path, cfg: &Path, frames: &[Frame]) -> Vec<serde_json:
 #[test]
 fn served_positions_equal_replay_and_survive_a_restart() {
     let dir = temp_dir("serve");
-    let cfg = config(&dir);
-    let frames = frames(30.0);
+    let cfg = css_floor_config(&dir);
+    let frames = css_floor_frames(30.0);
     let reference = replay_reference(&dir, &cfg, &frames);
     assert!(reference.len() >= 55, "{}", reference.len());
 
@@ -221,7 +99,7 @@ fn served_positions_equal_replay_and_survive_a_restart() {
     let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
     sock.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
     let session = 1_000_000;
-    let grams = datagrams(&frames, session);
+    let grams = datagrams(&frames, session, KEY_HEX);
     let key = GatewayKey::from_hex(KEY_HEX).unwrap();
     for g in &grams {
         sock.send_to(g, &server.udp).unwrap();
@@ -330,7 +208,7 @@ fn served_positions_equal_replay_and_survive_a_restart() {
 #[test]
 fn auth_and_validation_give_json_errors_and_anchor_changes_apply() {
     let dir = temp_dir("serve-auth");
-    let server = Server::start(&config(&dir));
+    let server = Server::start(&css_floor_config(&dir));
     // No token, a wrong token: 401 with a JSON error.
     let (code, body) = get(&server.url("/api/v1/tags"), None).unwrap_err();
     assert_eq!(code, 401);
@@ -427,41 +305,6 @@ fn auth_and_validation_give_json_errors_and_anchor_changes_apply() {
     server.stop();
 }
 
-/// Starts a server with extra flags.
-fn start_with(config: &Path, extra: &[&str]) -> Server {
-    let mut child = Command::new(bin("belfryd"))
-        .args(["serve", "--config", config.to_str().unwrap()])
-        .args(extra)
-        .env("BELFRY_LOG", "warn")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("spawn belfryd serve");
-    let out = child.stdout.take().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        let mut lines = BufReader::new(out).lines();
-        if let Some(Ok(l)) = lines.next() {
-            let _ = tx.send(l);
-        }
-        for _ in lines {}
-    });
-    let line = rx
-        .recv_timeout(Duration::from_secs(30))
-        .expect("listening line");
-    let field = |k: &str| {
-        line.split(' ')
-            .find_map(|p| p.strip_prefix(k))
-            .unwrap()
-            .to_owned()
-    };
-    Server {
-        http: field("http="),
-        udp: field("udp="),
-        child,
-    }
-}
-
 fn metric(s: &Server, name: &str, label: Option<&str>) -> f64 {
     let text = ureq::get(&s.url("/metrics"))
         .call()
@@ -477,8 +320,8 @@ fn metric(s: &Server, name: &str, label: Option<&str>) -> f64 {
 #[test]
 fn reordered_frames_silent_tags_unknown_gateways_and_live_anchor_changes() {
     let dir = temp_dir("serve-order");
-    let cfg = config(&dir);
-    let frames = frames(20.0);
+    let cfg = css_floor_config(&dir);
+    let frames = css_floor_frames(20.0);
     let reference = replay_reference(&dir, &cfg, &frames);
 
     let server = Server::start(&cfg);
@@ -498,7 +341,7 @@ fn reordered_frames_silent_tags_unknown_gateways_and_live_anchor_changes() {
         }
     }
     assert!(swaps > 100, "{swaps}");
-    let grams = datagrams(&shuffled, 5);
+    let grams = datagrams(&shuffled, 5, KEY_HEX);
     send_paced(&sock, &server.udp, &grams, KEY_HEX);
     let rows = wait_track(&server, "R1", reference.len());
     assert_eq!(rows.len(), reference.len());
@@ -540,7 +383,7 @@ fn reordered_frames_silent_tags_unknown_gateways_and_live_anchor_changes() {
             .unwrap()
         })
         .collect();
-    for g in datagrams(&lonely, 6) {
+    for g in datagrams(&lonely, 6, KEY_HEX) {
         sock.send_to(&g, &server.udp).unwrap();
     }
     let rows = wait_track(&server, "S1", 1);
@@ -657,14 +500,14 @@ fn slow_subscriber_loses_oldest_and_shutdown_writes_everything_queued() {
         .expect("replay count");
     assert!(expected > 5_000, "{expected}");
 
-    let server = start_with(&cfg, &["--stream-capacity", "32"]);
+    let server = Server::start_with(&cfg, &["--stream-capacity", "32"]);
     // A subscriber that does not read until the burst is over.
     let (mut ws, _) = tungstenite::connect(format!("ws://{}/api/v1/stream", server.http)).unwrap();
     if let tungstenite::stream::MaybeTlsStream::Plain(s) = ws.get_mut() {
         s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
     }
     let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
-    let grams = datagrams_with(&frames, 9, &facility.gateways[0].key_hex);
+    let grams = datagrams(&frames, 9, &facility.gateways[0].key_hex);
     send_paced(&sock, &server.udp, &grams, &facility.gateways[0].key_hex);
     // Stop at once: the pipeline and the writer must still store every estimate.
     std::thread::sleep(Duration::from_millis(300));
