@@ -134,12 +134,26 @@ impl Frame {
     /// # Errors
     /// [`FieldError`] for invalid JSON, a missing, ill-typed or implausible field.
     pub fn from_json(s: &str) -> Result<Self, FieldError> {
+        Self::parse_raw(s)?.into_frame(None).map(|(f, _)| f)
+    }
+
+    /// Parses one JSON object whose `t` may be absent: such a frame gets `arrival_t` (a
+    /// gateway stamping frames from hardware without a clock) and the flag says it did.
+    /// Everything else is checked exactly as by [`Frame::from_json`].
+    ///
+    /// # Errors
+    /// As [`Frame::from_json`], and when `arrival_t` is needed but is not a valid Unix time.
+    pub fn from_json_or_stamp(s: &str, arrival_t: f64) -> Result<(Self, bool), FieldError> {
+        Self::parse_raw(s)?.into_frame(Some(arrival_t))
+    }
+
+    fn parse_raw(s: &str) -> Result<Raw<'_>, FieldError> {
         let mut de = serde_json::Deserializer::from_str(s);
         let raw = (&mut de)
             .deserialize_map(RawVisitor)
             .map_err(|e| FieldError::Json(e.to_string()))?;
         de.end().map_err(|e| FieldError::Json(e.to_string()))?;
-        raw.into_frame()
+        Ok(raw)
     }
 
     /// The JSON form of this frame as one line (no trailing newline).
@@ -556,7 +570,9 @@ impl Raw<'_> {
             .ok_or(FieldError::Missing("anchor"))
     }
 
-    fn into_frame(mut self) -> Result<Frame, FieldError> {
+    /// `default_t`: the time of a frame without `t` (none: `t` is required). Returns whether
+    /// the default was used.
+    fn into_frame(mut self, default_t: Option<f64>) -> Result<(Frame, bool), FieldError> {
         if let Some(f) = self.duplicate {
             return Err(FieldError::Duplicate(f));
         }
@@ -564,7 +580,11 @@ impl Raw<'_> {
             .str_opt(Field::Type)?
             .ok_or(FieldError::Missing("type"))?
             .into_owned();
-        let t = self.num(Field::T)?;
+        let (t, stamped) = match (self.num_opt(Field::T)?, default_t) {
+            (Some(t), _) => (t, false),
+            (None, Some(t)) => (t, true),
+            (None, None) => return Err(FieldError::Missing("t")),
+        };
         if !is_valid_t(t) {
             return Err(value_err(
                 Field::T,
@@ -613,12 +633,15 @@ impl Raw<'_> {
                 ));
             }
         };
-        Ok(Frame {
-            t,
-            tag,
-            gateway,
-            body,
-        })
+        Ok((
+            Frame {
+                t,
+                tag,
+                gateway,
+                body,
+            },
+            stamped,
+        ))
     }
 
     fn odometry(&mut self) -> Result<Odometry, FieldError> {
@@ -753,6 +776,24 @@ mod tests {
 
     fn parse(s: &str) -> Result<Frame, FieldError> {
         Frame::from_json(s)
+    }
+
+    #[test]
+    fn a_frame_without_t_is_stamped_only_when_asked() {
+        let line = r#"{"type":"range","tag":"R1","anchor":"A1","distance_m":3.21}"#;
+        assert_eq!(Frame::from_json(line), Err(FieldError::Missing("t")));
+        let (f, stamped) = Frame::from_json_or_stamp(line, 1_700_000_000.25).unwrap();
+        assert!(stamped);
+        assert_eq!(f.t, 1_700_000_000.25);
+        let with_t = r#"{"type":"range","t":5,"tag":"R1","anchor":"A1","distance_m":3.21}"#;
+        let (f, stamped) = Frame::from_json_or_stamp(with_t, 1_700_000_000.25).unwrap();
+        assert!(!stamped);
+        assert_eq!(f.t, 5.0);
+        // The stamp is validated like any t.
+        assert!(matches!(
+            Frame::from_json_or_stamp(line, f64::NAN),
+            Err(FieldError::Value { field: "t", .. })
+        ));
     }
 
     #[test]

@@ -30,6 +30,8 @@ enum Command {
     Accuracy(tools::accuracy::AccuracyArgs),
     /// Load generator: authenticated datagrams for many tags, WebSocket subscribers, a report.
     Loadgen(tools::loadgen::LoadgenArgs),
+    /// The whole system at once: the server and a simulated 56-tag warehouse gateway.
+    Demo(tools::demo::DemoArgs),
 }
 
 /// `belfryd serve` arguments. Each overrides the facility file; each can also come from the
@@ -92,30 +94,9 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
         writeln!(out, "listening: http={http} udp={udp}")?;
         out.flush()?;
         drop(out);
-        app.run_until_stopped(shutdown_signal()).await
+        app.run_until_stopped(belfry_server::app::shutdown_signal())
+            .await
     })
-}
-
-async fn shutdown_signal() {
-    let ctrl_c = async {
-        let _ = tokio::signal::ctrl_c().await;
-    };
-    #[cfg(unix)]
-    let term = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(_) => std::future::pending::<()>().await,
-        }
-    };
-    #[cfg(not(unix))]
-    let term = std::future::pending::<()>();
-    tokio::select! {
-        () = ctrl_c => {},
-        () = term => {},
-    }
-    tracing::info!("shutting down");
 }
 
 fn main() -> anyhow::Result<()> {
@@ -147,5 +128,6 @@ fn main() -> anyhow::Result<()> {
         Command::Accuracy(args) => tools::accuracy::run(&args, std::io::stdout().lock()),
         // It prints its JSON report and a summary line itself.
         Command::Loadgen(args) => tools::loadgen::run(&args).map(|_| ()),
+        Command::Demo(args) => tools::demo::run(&args),
     }
 }

@@ -50,8 +50,15 @@ pub fn bin(name: &str) -> PathBuf {
     if !path.exists() || is_stale(&path) {
         BUILT.get_or_init(|| {
             let mut cmd = Command::new(env!("CARGO"));
-            cmd.args(["build", "-p", "belfry-server", "--bins"])
-                .current_dir(repo_root());
+            cmd.args([
+                "build",
+                "-p",
+                "belfry-server",
+                "-p",
+                "belfry-gateway",
+                "--bins",
+            ])
+            .current_dir(repo_root());
             if dir.ends_with("release") {
                 cmd.arg("--release");
             }
@@ -81,10 +88,16 @@ fn is_stale(bin: &Path) -> bool {
     let Ok(built) = std::fs::metadata(bin).and_then(|m| m.modified()) else {
         return true;
     };
-    ["server/src", "core/src", "proto/src", "migrations"]
-        .iter()
-        .filter_map(|d| newest(&repo_root().join(d)))
-        .any(|t| t > built)
+    [
+        "server/src",
+        "core/src",
+        "proto/src",
+        "migrations",
+        "beacon-gateway/src",
+    ]
+    .iter()
+    .filter_map(|d| newest(&repo_root().join(d)))
+    .any(|t| t > built)
 }
 
 /// A fresh temporary directory, unique per call.

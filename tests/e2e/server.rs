@@ -16,7 +16,10 @@ use belfry_testkit::{
 
 use crate::common::{belfryd, stderr, stdout, temp_dir};
 
-fn get(url: &str, token: Option<&str>) -> Result<serde_json::Value, (u16, serde_json::Value)> {
+pub(crate) fn get(
+    url: &str,
+    token: Option<&str>,
+) -> Result<serde_json::Value, (u16, serde_json::Value)> {
     let mut req = ureq::get(url).timeout(Duration::from_secs(10));
     if let Some(t) = token {
         req = req.set("Authorization", &format!("Bearer {t}"));
@@ -31,7 +34,7 @@ fn get(url: &str, token: Option<&str>) -> Result<serde_json::Value, (u16, serde_
 }
 
 /// Polls the stored track of `tag` until it has `n` rows (or the deadline passes).
-fn wait_track(s: &Server, tag: &str, n: usize) -> Vec<serde_json::Value> {
+pub(crate) fn wait_track(s: &Server, tag: &str, n: usize) -> Vec<serde_json::Value> {
     let deadline = Instant::now() + Duration::from_secs(30);
     loop {
         let mut rows = Vec::new();
@@ -56,7 +59,7 @@ fn wait_track(s: &Server, tag: &str, n: usize) -> Vec<serde_json::Value> {
 }
 
 /// The reference: `belfryd replay` of exactly `frames` with `cfg`, one JSON value per estimate.
-fn replay_reference(dir: &Path, cfg: &Path, frames: &[Frame]) -> Vec<serde_json::Value> {
+pub(crate) fn replay_reference(dir: &Path, cfg: &Path, frames: &[Frame]) -> Vec<serde_json::Value> {
     let jsonl: String = frames.iter().map(|f| f.to_json() + "\n").collect();
     let input = dir.join("frames.jsonl");
     std::fs::write(&input, &jsonl).unwrap();

@@ -1,5 +1,6 @@
-//! Offline tools of `belfryd`: `solve`, `plan`, `replay`, `simulate`. Each reads files and
-//! standard input, runs the same `belfry-core` code the server runs, and writes plain text.
+//! Tools of `belfryd` besides `serve`: the offline ones (`solve`, `plan`, `replay`,
+//! `simulate`, `accuracy`), which read files and standard input, run the same `belfry-core`
+//! code the server runs and write plain text; the load generator; and `demo`.
 
 use std::path::Path;
 
@@ -7,6 +8,7 @@ use anyhow::Context;
 use belfry_core::config::Facility;
 
 pub mod accuracy;
+pub mod demo;
 pub mod loadgen;
 pub mod plan;
 pub mod replay;

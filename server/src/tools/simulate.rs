@@ -1,8 +1,8 @@
 //! `belfryd simulate`: runs the `[simulation]` of a scenario (facility) file and writes what
 //! the hardware would have sent, as JSONL frames, and the ground truth, as CSV.
 //!
-//! The simulation itself is `belfry_core::sim`, the same code the gateway's `simulate`
-//! command streams in real time; this module only opens, writes and flushes the files.
+//! The simulation itself is `belfry_core::sim` and the writing `belfry_gateway`'s, the same
+//! code as `belfry-gateway simulate --out`; this module only opens and names the files.
 //! Output is deterministic: the same file and seed give byte-identical files.
 
 use std::fs::File;
@@ -10,7 +10,8 @@ use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
-use belfry_core::sim::{Event, SimOptions, Simulator, TruthSample};
+use belfry_core::sim::{SimOptions, Simulator};
+use belfry_gateway::source::simulate::write_files;
 
 /// Arguments of `belfryd simulate`.
 #[derive(clap::Args, Debug)]
@@ -70,34 +71,21 @@ pub fn run(args: &SimulateArgs) -> anyhow::Result<()> {
         },
     );
     let mut truth_out = BufWriter::with_capacity(1 << 16, create(&args.truth)?);
-    truth_out
-        .write_all(b"t,x,y,z,tag\n")
-        .with_context(|| format!("cannot write {}", args.truth.display()))?;
-
-    let (mut n_frames, mut n_truth) = (0_u64, 0_u64);
-    for event in sim {
-        match event {
-            Event::Frame(frame) => {
-                // The same serialisation as `Frame::to_json`, without a String per frame.
-                serde_json::to_writer(&mut frames_out, &frame)
-                    .map_err(std::io::Error::from)
-                    .and_then(|()| frames_out.write_all(b"\n"))
-                    .with_context(|| format!("cannot write {}", args.out.display()))?;
-                n_frames += 1;
-            }
-            Event::Truth(sample) => {
-                write_truth(&mut truth_out, &sample)
-                    .with_context(|| format!("cannot write {}", args.truth.display()))?;
-                n_truth += 1;
-            }
+    let path = |which: &str| {
+        if which == "truth" {
+            args.truth.display().to_string()
+        } else {
+            args.out.display().to_string()
         }
-    }
-    frames_out
-        .flush()
-        .with_context(|| format!("cannot write {}", args.out.display()))?;
-    truth_out
-        .flush()
-        .with_context(|| format!("cannot write {}", args.truth.display()))?;
+    };
+    let counts = write_files(sim, &mut frames_out, &mut truth_out)
+        .and_then(|c| {
+            frames_out.flush().map_err(|e| ("frames", e))?;
+            truth_out.flush().map_err(|e| ("truth", e))?;
+            Ok(c)
+        })
+        .map_err(|(which, e)| anyhow::anyhow!("cannot write {}: {e}", path(which)))?;
+    let (n_frames, n_truth) = (counts.frames, counts.truth);
     eprintln!("simulated {tags} tags (seed {seed}): {n_frames} frames, {n_truth} truth samples");
     Ok(())
 }
@@ -106,31 +94,9 @@ fn create(path: &Path) -> anyhow::Result<File> {
     File::create(path).with_context(|| format!("cannot create {}", path.display()))
 }
 
-/// One CSV row. Numbers in Rust's shortest round-trip form (exact, deterministic); ids need
-/// no quoting (`[A-Za-z0-9._:-]`).
-fn write_truth(w: &mut impl Write, s: &TruthSample) -> std::io::Result<()> {
-    let [x, y, z] = s.position;
-    writeln!(w, "{},{x},{y},{z},{}", s.t, s.tag)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn truth_rows_are_t_x_y_z_tag() {
-        let mut out = Vec::new();
-        let s = TruthSample {
-            tag: "R1".parse().unwrap(),
-            t: 1_767_225_600.25,
-            position: [1.5, -2.0, 0.3],
-        };
-        write_truth(&mut out, &s).unwrap();
-        assert_eq!(
-            String::from_utf8(out).unwrap(),
-            "1767225600.25,1.5,-2,0.3,R1\n"
-        );
-    }
 
     #[test]
     fn writes_both_files_deterministically() {

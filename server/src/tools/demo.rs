@@ -1,0 +1,227 @@
+//! `belfryd demo`: the whole system in one command, for a newcomer on a fresh clone.
+//!
+//! Owns nothing of its own: it starts the real server ([`crate::app::App`], a SQLite file in
+//! the working directory) and, in the same process, a real simulated gateway
+//! (`belfry_gateway`'s simulated source and uplink) streaming the warehouse scenario (56 tags)
+//! in real time, endlessly, over authenticated UDP on loopback: the frames take exactly the
+//! path a hardware gateway's take (codec, MAC, acks, ingest), not a shortcut into the
+//! pipeline. The gateway key and the API tokens are random for each run, so a demo left
+//! running on a shared machine is not an open door. It prints
+//! `dashboard: http://ADDR/?token=TOKEN` and runs until Ctrl-C (or SIGTERM).
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context;
+use belfry_core::config::{AuthConfig, Facility, GatewayConfig};
+use belfry_core::sim::{SimOptions, Simulator};
+use belfry_gateway::source::simulate::{self, Pace};
+use belfry_gateway::stats::Stats;
+use belfry_gateway::uplink::{self, UplinkConfig, UplinkSettings};
+use belfry_proto::codec::GatewayKey;
+use tokio_util::sync::CancellationToken;
+
+/// The scenario the demo runs, embedded so the binary needs no file.
+pub const WAREHOUSE: &str = include_str!("../../../scenarios/warehouse.toml");
+
+/// Arguments of `belfryd demo`.
+#[derive(clap::Args, Debug)]
+pub struct DemoArgs {
+    /// HTTP listen address (the dashboard and the API).
+    #[arg(long, value_name = "ADDR", default_value = "127.0.0.1:8080")]
+    pub listen: String,
+    /// SQLite file (created in the working directory by default).
+    #[arg(long, value_name = "PATH", default_value = "belfry-demo.db")]
+    pub db: PathBuf,
+    /// Another scenario instead of the embedded warehouse.
+    #[arg(long, value_name = "FILE")]
+    pub scenario: Option<PathBuf>,
+    /// Simulated seconds per second.
+    #[arg(long, default_value_t = 1.0)]
+    pub speed: f64,
+    /// Stop after this many seconds (default: run until Ctrl-C).
+    #[arg(long, value_name = "S")]
+    pub duration: Option<f64>,
+}
+
+fn random_hex(bytes: usize) -> anyhow::Result<String> {
+    let mut buf = vec![0_u8; bytes];
+    getrandom::fill(&mut buf).map_err(|e| anyhow::anyhow!("no randomness: {e}"))?;
+    Ok(buf.iter().map(|b| format!("{b:02x}")).collect())
+}
+
+/// The facility the demo serves: the scenario with this run's listen address, database,
+/// fresh gateway key and fresh tokens.
+///
+/// # Errors
+/// The scenario is invalid, or no randomness is available.
+pub fn demo_facility(
+    scenario_text: &str,
+    args: &DemoArgs,
+) -> anyhow::Result<(Facility, AuthConfig)> {
+    let mut facility = Facility::from_toml(scenario_text).context("invalid demo scenario")?;
+    facility.server.http_listen = args.listen.clone();
+    // Loopback and an ephemeral port: only the in-process gateway sends here.
+    facility.server.udp_listen = "127.0.0.1:0".into();
+    facility.storage.path = args.db.display().to_string();
+    let gateway = facility
+        .simulation
+        .as_ref()
+        .and_then(|s| s.gateway.clone())
+        .or_else(|| facility.gateways.first().map(|g| g.id.clone()))
+        .unwrap_or_else(|| "demo".parse().expect("a valid id"));
+    facility.gateways = vec![GatewayConfig {
+        id: gateway,
+        key_hex: random_hex(32)?,
+    }];
+    let auth = AuthConfig {
+        read_tokens: vec![format!("read-{}", random_hex(12)?)],
+        admin_tokens: vec![format!("admin-{}", random_hex(12)?)],
+    };
+    facility.auth = Some(auth.clone());
+    facility.validate().context("demo settings")?;
+    Ok((facility, auth))
+}
+
+/// Runs the demo until Ctrl-C (or `--duration`).
+///
+/// # Errors
+/// The scenario is invalid, an address cannot be bound, or the database cannot be opened.
+pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        args.speed.is_finite() && args.speed > 0.0,
+        "--speed must be a positive number"
+    );
+    let text = match &args.scenario {
+        Some(p) => {
+            std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?
+        }
+        None => WAREHOUSE.to_string(),
+    };
+    let (facility, auth) = demo_facility(&text, args)?;
+    let rt = tokio::runtime::Runtime::new().context("tokio runtime")?;
+    rt.block_on(async move {
+        let gateway = facility.gateways[0].clone();
+        let sim = Simulator::with_options(
+            &facility,
+            &SimOptions {
+                seed: None,
+                duration_s: Some(args.duration.map_or(f64::INFINITY, |d| d * args.speed)),
+                start_t: Some(crate::app::now_s()),
+            },
+        )
+        .context("invalid demo scenario")?;
+        let tags = sim.tag_ids().count();
+        let app = crate::app::App::build(facility, crate::app::ServeOptions::default())
+            .await
+            .with_context(|| {
+                format!(
+                    "cannot start the demo server (is {} in use? try --listen 127.0.0.1:0)",
+                    args.listen
+                )
+            })?;
+        let (http, udp) = (app.http_addr()?, app.udp_addr()?);
+        let stop = CancellationToken::new();
+        let server_stop = stop.clone();
+        let server = tokio::spawn(app.run_until_stopped(async move {
+            server_stop.cancelled().await;
+        }));
+
+        let stats = Arc::new(Stats::default());
+        let (tx, rx) = tokio::sync::mpsc::channel(16_384);
+        let uplink_stop = CancellationToken::new();
+        let up = tokio::spawn(uplink::run(
+            UplinkSettings {
+                server: udp,
+                gateway: gateway.id.clone(),
+                key: GatewayKey::from_hex(&gateway.key_hex)?,
+                config: UplinkConfig::default(),
+                drain_timeout: Duration::from_secs(2),
+            },
+            rx,
+            stats.clone(),
+            uplink_stop.clone(),
+        ));
+        let sim_stop = CancellationToken::new();
+        let source = tokio::spawn(simulate::stream(
+            sim,
+            Pace::Speed(args.speed),
+            stats.clone(),
+            tx,
+            None,
+            sim_stop.clone(),
+        ));
+
+        let read = &auth.read_tokens[0];
+        let admin = &auth.admin_tokens[0];
+        tracing::info!(%http, %udp, tags, db = %args.db.display(), "demo running");
+        let mut out = std::io::stdout().lock();
+        writeln!(
+            out,
+            "Belfry demo: {tags} simulated tags in a warehouse, stored in {}",
+            args.db.display()
+        )?;
+        writeln!(out, "dashboard: http://{http}/?token={admin}")?;
+        writeln!(
+            out,
+            "api: http://{http}/api/v1/tags  (Authorization: Bearer {read})"
+        )?;
+        writeln!(out, "Ctrl-C to stop.")?;
+        out.flush()?;
+        drop(out);
+
+        let until = async {
+            match args.duration {
+                Some(d) => tokio::time::sleep(Duration::from_secs_f64(d)).await,
+                None => crate::app::shutdown_signal().await,
+            }
+        };
+        until.await;
+        tracing::info!("demo stopping");
+        // Source first, then let the uplink deliver what it holds, then the server.
+        sim_stop.cancel();
+        let _ = source.await;
+        let outcome = up.await.context("uplink task")??;
+        stop.cancel();
+        server.await.context("server task")??;
+        tracing::info!(
+            sent = outcome.counters.frames_sent,
+            acked = outcome.counters.frames_acked,
+            "demo stopped"
+        );
+        Ok(())
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn args() -> DemoArgs {
+        DemoArgs {
+            listen: "127.0.0.1:0".into(),
+            db: "x.db".into(),
+            scenario: None,
+            speed: 1.0,
+            duration: None,
+        }
+    }
+
+    #[test]
+    fn each_run_gets_its_own_key_and_tokens() {
+        let (a, auth_a) = demo_facility(WAREHOUSE, &args()).unwrap();
+        let (b, auth_b) = demo_facility(WAREHOUSE, &args()).unwrap();
+        assert_ne!(a.gateways[0].key_hex, b.gateways[0].key_hex);
+        assert_ne!(auth_a, auth_b);
+        // The repository's demo key is not used: it is public.
+        let shipped = Facility::from_toml(WAREHOUSE).unwrap();
+        assert_ne!(a.gateways[0].key_hex, shipped.gateways[0].key_hex);
+        assert_eq!(a.gateways[0].key_hex.len(), 64);
+        assert!(a.server.udp_listen.starts_with("127.0.0.1:"));
+        assert_eq!(a.storage.path, "x.db");
+        // The warehouse promise of the issue: at least 50 tags.
+        assert!(a.simulation.as_ref().unwrap().tags.len() >= 50);
+    }
+}
