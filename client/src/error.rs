@@ -30,6 +30,10 @@ pub enum Error {
         /// The server's error message.
         message: String,
     },
+    /// The TLS connection could not be set up: the server's certificate is not trusted (or
+    /// invalid), the server does not speak TLS, or an extra CA certificate is unusable.
+    #[error("TLS failure: {0}")]
+    Tls(String),
     /// The answer was not the JSON this client expects.
     #[error("unexpected answer: {0}")]
     Decode(String),

@@ -5,8 +5,10 @@
 //! server's `{"error": ...}` message. [`Client::stream`] follows the live WebSocket stream,
 //! reconnecting with backoff and skipping estimates it has already yielded.
 //!
-//! Plain HTTP only for now (`reqwest` without TLS): [`ClientBuilder::build`] refuses
-//! `https://` URLs with [`Error::InvalidUrl`].
+//! `http://` and `https://` base URLs are accepted; with `https://` the stream uses `wss://`.
+//! TLS is rustls (ring provider) with the system's trusted roots, plus any CA certificate
+//! given to [`ClientBuilder::ca_cert_pem`] (e.g. the CA of a self-signed reverse proxy). A
+//! certificate that is not trusted fails with [`Error::Tls`].
 //!
 //! # Examples
 //!
@@ -24,12 +26,15 @@
 
 mod error;
 mod stream;
+mod tls;
 
+use std::sync::Arc;
 use std::time::Duration;
 
 use belfry_proto::TagId;
 use belfry_proto::api::{
-    AnchorBody, ErrorBody, GatewayStatus, GeometryPoint, HealthBody, NEXT_HEADER, PositionResponse,
+    AnchorBody, ErrorBody, GatewayStatus, GeometryGrid, GeometryPoint, GeometryQuery, GridQuery,
+    HealthBody, NEXT_HEADER, PositionResponse,
     TagSummary, TrackPage, TrackQuery, TrackRow,
 };
 use futures_util::Stream;
@@ -52,6 +57,10 @@ pub struct ClientBuilder {
     connect_timeout: Duration,
     /// Reconnect policy of [`Client::stream`].
     backoff: Backoff,
+    /// Extra trusted CA certificates (PEM documents) for `https://` servers.
+    ca_certs: Vec<Vec<u8>>,
+    /// Whether the system's trusted roots are used too.
+    system_roots: bool,
 }
 
 impl ClientBuilder {
@@ -83,12 +92,41 @@ impl ClientBuilder {
         self
     }
 
+    /// Also trusts the CA certificate(s) of this PEM document (one or more `BEGIN
+    /// CERTIFICATE` blocks) for `https://` and `wss://`, besides the system's roots. May be
+    /// called more than once. The PEM is checked by [`ClientBuilder::build`].
+    ///
+    /// # Examples
+    ///
+    /// ```no_run
+    /// let pem = std::fs::read("/etc/belfry/ca.pem").expect("readable CA file");
+    /// let client = belfry_client::Client::builder("https://rtls.example.invalid")
+    ///     .ca_cert_pem(pem)
+    ///     .build()?;
+    /// # Ok::<(), belfry_client::Error>(())
+    /// ```
+    #[must_use]
+    pub fn ca_cert_pem(mut self, pem: impl Into<Vec<u8>>) -> Self {
+        self.ca_certs.push(pem.into());
+        self
+    }
+
+    /// Whether the system's trusted root certificates are used (default `true`); with
+    /// `false` only the CAs of [`ClientBuilder::ca_cert_pem`] are trusted (certificate
+    /// pinning to a private CA).
+    #[must_use]
+    pub fn system_roots(mut self, use_them: bool) -> Self {
+        self.system_roots = use_them;
+        self
+    }
+
     /// Builds the client.
     ///
     /// # Errors
     ///
-    /// [`Error::InvalidUrl`] if the base URL is not an `http://host[:port]` URL (`https://` is
-    /// not supported yet), or
+    /// [`Error::InvalidUrl`] if the base URL is not an `http://host[:port]` or
+    /// `https://host[:port]` URL, [`Error::Tls`] if a CA certificate given to
+    /// [`ClientBuilder::ca_cert_pem`] is not a usable PEM certificate, or
     /// [`Error::Unreachable`] if the HTTP client cannot be set up.
     ///
     /// # Examples
@@ -105,19 +143,26 @@ impl ClientBuilder {
         let base = self.base.trim_end_matches('/').to_owned();
         let url =
             reqwest::Url::parse(&base).map_err(|e| Error::InvalidUrl(format!("{base}: {e}")))?;
-        if url.scheme() == "https" {
+        if !matches!(url.scheme(), "http" | "https") || url.host_str().is_none() {
             return Err(Error::InvalidUrl(format!(
-                "{base}: https is not supported yet (this build has no TLS)"
+                "{base}: expected http://host:port or https://host:port"
             )));
         }
-        if url.scheme() != "http" || url.host_str().is_none() {
-            return Err(Error::InvalidUrl(format!(
-                "{base}: expected http://host:port"
-            )));
-        }
-        let http = reqwest::Client::builder()
+        // The TLS configuration is built only for https (a plain-HTTP client never reads the
+        // system's certificate store); the CA PEMs are checked either way.
+        let tls = if url.scheme() == "https" {
+            Some(tls::client_config(&self.ca_certs, self.system_roots)?)
+        } else {
+            tls::client_config(&self.ca_certs, false)?;
+            None
+        };
+        let mut http = reqwest::Client::builder()
             .timeout(self.timeout)
-            .connect_timeout(self.connect_timeout)
+            .connect_timeout(self.connect_timeout);
+        if let Some(cfg) = &tls {
+            http = http.use_preconfigured_tls(rustls::ClientConfig::clone(cfg));
+        }
+        let http = http
             .build()
             .map_err(|e| Error::Unreachable(e.to_string()))?;
         Ok(Client {
@@ -125,6 +170,7 @@ impl ClientBuilder {
             base,
             token: self.token,
             backoff: self.backoff,
+            tls,
         })
     }
 }
@@ -140,6 +186,8 @@ pub struct Client {
     token: Option<String>,
     /// Reconnect policy of the stream.
     backoff: Backoff,
+    /// The TLS configuration of `https://` (REST) and `wss://` (stream); `None` for `http://`.
+    tls: Option<Arc<rustls::ClientConfig>>,
 }
 
 impl Client {
@@ -158,6 +206,8 @@ impl Client {
             timeout: Duration::from_secs(10),
             connect_timeout: Duration::from_secs(5),
             backoff: Backoff::default(),
+            ca_certs: Vec::new(),
+            system_roots: true,
         }
     }
 
@@ -196,7 +246,9 @@ impl Client {
     }
 
     fn transport(&self, e: reqwest::Error) -> Error {
-        if e.is_decode() {
+        if let Some(r) = tls::find_rustls_error(&e) {
+            tls::handshake_error(&self.base, r)
+        } else if e.is_decode() {
             Error::Decode(e.to_string())
         } else {
             Error::Unreachable(format!("{}: {}", self.base, error::chain(&e)))
@@ -451,9 +503,70 @@ impl Client {
     /// # }
     /// ```
     pub async fn geometry_at(&self, x: f64, y: f64, z: f64) -> Result<GeometryPoint, Error> {
+        self.geometry(&GeometryQuery {
+            at: format!("{x},{y},{z}"),
+            range_error: None,
+            dims: None,
+        })
+        .await
+    }
+
+    /// Geometry quality at a point with every option of the endpoint (`GET
+    /// /api/v1/geometry?at=x,y,z&range_error=&dims=`).
+    ///
+    /// # Errors
+    ///
+    /// [`Error::BadRequest`] for an invalid point, range error or dims;
+    /// [`Error::Server`] with status 422 where the layout cannot be analysed (e.g. the point
+    /// is at an anchor); or any other [`Error`].
+    ///
+    /// # Examples
+    ///
+    /// ```no_run
+    /// # async fn run(client: belfry_client::Client) -> Result<(), belfry_client::Error> {
+    /// use belfry_proto::api::GeometryQuery;
+    /// let q = GeometryQuery { at: "4.5,4.5,0".into(), range_error: Some(0.3), dims: Some(2) };
+    /// let g = client.geometry(&q).await?;
+    /// assert_eq!(g.range_error_m, 0.3);
+    /// # Ok(())
+    /// # }
+    /// ```
+    pub async fn geometry(&self, query: &GeometryQuery) -> Result<GeometryPoint, Error> {
+        let req = self.request(Method::GET, "/api/v1/geometry").query(query);
+        let resp = self.send(req).await?;
+        resp.json().await.map_err(|e| Error::Decode(e.to_string()))
+    }
+
+    /// The geometry bound of the current layout over a grid in a plane (`GET
+    /// /api/v1/geometry/grid`): the worst-case position error and GDOP per cell, row-major
+    /// from (`xmin`, `ymin`), `None` where the geometry is singular (e.g. at an anchor).
+    /// Every field of the query is optional (server defaults: step 0.5 m, the anchors'
+    /// bounding box plus 1 m, the tag height); at most 40,000 cells.
+    ///
+    /// # Errors
+    ///
+    /// [`Error::BadRequest`] for an invalid step or bounds or too many cells, or any other
+    /// [`Error`].
+    ///
+    /// # Examples
+    ///
+    /// ```no_run
+    /// # async fn run(client: belfry_client::Client) -> Result<(), belfry_client::Error> {
+    /// use belfry_proto::api::GridQuery;
+    /// let q = GridQuery { step: Some(1.0), bounds: Some("0,0,9,9".into()), ..GridQuery::default() };
+    /// let g = client.geometry_grid(&q).await?;
+    /// for (i, gdop) in g.gdop.iter().enumerate() {
+    ///     let x = g.xmin + (i as u64 % g.nx) as f64 * g.step;
+    ///     let y = g.ymin + (i as u64 / g.nx) as f64 * g.step;
+    ///     println!("{x},{y},{gdop:?}");
+    /// }
+    /// # Ok(())
+    /// # }
+    /// ```
+    pub async fn geometry_grid(&self, query: &GridQuery) -> Result<GeometryGrid, Error> {
         let req = self
-            .request(Method::GET, "/api/v1/geometry")
-            .query(&[("at", format!("{x},{y},{z}"))]);
+            .request(Method::GET, "/api/v1/geometry/grid")
+            .query(query);
         let resp = self.send(req).await?;
         resp.json().await.map_err(|e| Error::Decode(e.to_string()))
     }
@@ -555,6 +668,10 @@ impl Client {
     pub(crate) fn backoff_policy(&self) -> Backoff {
         self.backoff
     }
+
+    pub(crate) fn tls_config(&self) -> Option<Arc<rustls::ClientConfig>> {
+        self.tls.clone()
+    }
 }
 
 /// Percent-encodes what is not an id character, so that an invalid id reaches the server
@@ -590,9 +707,16 @@ mod tests {
             "ws://127.0.0.1:8080/api/v1/stream?tags=R1,R2"
         );
         assert_eq!(c.ws_url(&[]), "ws://127.0.0.1:8080/api/v1/stream");
+        let https = Client::builder("https://example.invalid:8443")
+            .build()
+            .unwrap();
+        assert_eq!(
+            https.ws_url(&[]),
+            "wss://example.invalid:8443/api/v1/stream"
+        );
         assert!(matches!(
-            Client::builder("https://example.invalid").build(),
-            Err(Error::InvalidUrl(m)) if m.contains("no TLS")
+            Client::builder("ftp://example.invalid").build(),
+            Err(Error::InvalidUrl(_))
         ));
         assert!(matches!(
             Client::builder("127.0.0.1:8080").build(),

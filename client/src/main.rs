@@ -10,14 +10,22 @@
 //! | 3 | the server is unreachable |
 //! | 4 | authentication or authorisation failed (bad or missing token, read-only token) |
 //! | 5 | not found (unknown tag or anchor) |
+//! | 6 | TLS failure (the server's certificate is not trusted or invalid, or not TLS) |
+//!
+//! `docs/cli.md` documents every command.
 
-use std::io::Write;
+use std::collections::BTreeMap;
+use std::io::{IsTerminal, Write};
+use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
 
 use belfry_client::{Client, Error};
 use belfry_proto::TagId;
-use belfry_proto::api::{AnchorBody, PositionResponse, Ranging, TrackRow};
+use belfry_proto::api::{
+    AnchorBody, GeometryGrid, GeometryQuery, GridQuery, PositionMessage, PositionResponse, Ranging,
+    TrackRow,
+};
 use clap::{Parser, Subcommand, ValueEnum};
 use futures_util::StreamExt;
 
@@ -36,6 +44,10 @@ struct Cli {
     /// A read token (or an admin token for `anchors add|rm`).
     #[arg(long, env = "BELFRY_TOKEN", hide_env_values = true, global = true)]
     token: Option<String>,
+    /// A PEM file with the CA certificate(s) to trust for an https:// server, besides the
+    /// system's roots (e.g. a reverse proxy with a private CA).
+    #[arg(long, env = "BELFRY_CA_CERT", value_name = "FILE", global = true)]
+    ca_cert: Option<PathBuf>,
     /// Request timeout, seconds.
     #[arg(long, default_value_t = 10.0, global = true)]
     timeout: f64,
@@ -47,7 +59,7 @@ struct Cli {
 }
 
 const EXIT_CODES: &str = "Exit codes: 0 ok, 1 other error, 2 usage, 3 server unreachable, \
-4 bad or missing token (or not allowed), 5 not found.";
+4 bad or missing token (or not allowed), 5 not found, 6 TLS failure (untrusted certificate).";
 
 #[derive(Debug, Subcommand)]
 enum Command {
@@ -75,24 +87,50 @@ enum Command {
         #[arg(long, default_value_t = 1000)]
         page_size: u32,
     },
-    /// Live estimates, one line each, until interrupted.
+    /// Live estimates, one line each (or a refreshing table with --table), until
+    /// interrupted.
     Watch {
         /// Tag ids (default: all).
         tags: Vec<String>,
         /// Stop after this many estimates.
         #[arg(long)]
         count: Option<u64>,
+        /// One row per tag, redrawn in place on a terminal; otherwise the table is printed
+        /// once per --interval in which an estimate arrived (and once at the end).
+        #[arg(long)]
+        table: bool,
+        /// Refresh interval of --table, seconds.
+        #[arg(long, default_value_t = 1.0, requires = "table")]
+        interval: f64,
     },
     /// The anchor layout.
     Anchors {
         #[command(subcommand)]
         command: AnchorCommand,
     },
-    /// Geometry quality of the layout at a point.
+    /// Geometry quality of the layout at a point (--at), or over a floor grid as CSV
+    /// `x,y,max_position_error_m,gdop` (without --at).
     Plan {
         /// The point, `X,Y,Z` metres.
         #[arg(long, value_parser = parse_point, allow_hyphen_values = true)]
-        at: [f64; 3],
+        at: Option<[f64; 3]>,
+        /// Worst-case range error, metres (default: the largest of the anchors').
+        #[arg(long)]
+        range_error: Option<f64>,
+        /// Estimated coordinates at the point, 2 or 3 (default: tracking.dims; --at only).
+        #[arg(long, requires = "at")]
+        dims: Option<u8>,
+        /// Grid spacing, metres (default 0.5).
+        #[arg(long, conflicts_with_all = ["at", "dims"])]
+        step: Option<f64>,
+        /// Height of the grid plane, metres (default: tracking.tag_height_m).
+        #[arg(long, conflicts_with_all = ["at", "dims"], allow_hyphen_values = true)]
+        z: Option<f64>,
+        /// Grid bounds `XMIN,YMIN,XMAX,YMAX`, metres (default: the anchors' bounding box
+        /// plus 1 m).
+        #[arg(long, value_parser = parse_bounds, conflicts_with_all = ["at", "dims"],
+              allow_hyphen_values = true)]
+        bounds: Option<[f64; 4]>,
     },
     /// Gateways and their counters.
     Gateways,
@@ -155,19 +193,34 @@ impl From<RangingArg> for Ranging {
     }
 }
 
-fn parse_point(s: &str) -> Result<[f64; 3], String> {
+/// `N` comma-separated finite numbers.
+fn parse_numbers<const N: usize>(s: &str, form: &str) -> Result<[f64; N], String> {
     let parts: Vec<&str> = s.split(',').collect();
-    let [x, y, z] = parts.as_slice() else {
-        return Err(format!("expected X,Y,Z, got {s:?}"));
-    };
-    let num = |v: &str| {
-        v.trim()
+    if parts.len() != N {
+        return Err(format!("expected {form}, got {s:?}"));
+    }
+    let mut out = [0.0; N];
+    for (o, v) in out.iter_mut().zip(parts) {
+        *o = v
+            .trim()
             .parse::<f64>()
             .ok()
             .filter(|f| f.is_finite())
-            .ok_or_else(|| format!("{v:?} is not a finite number"))
-    };
-    Ok([num(x)?, num(y)?, num(z)?])
+            .ok_or_else(|| format!("{v:?} is not a finite number"))?;
+    }
+    Ok(out)
+}
+
+fn parse_point(s: &str) -> Result<[f64; 3], String> {
+    parse_numbers(s, "X,Y,Z")
+}
+
+fn parse_bounds(s: &str) -> Result<[f64; 4], String> {
+    let b = parse_numbers::<4>(s, "XMIN,YMIN,XMAX,YMAX")?;
+    if b[2] < b[0] || b[3] < b[1] {
+        return Err(format!("{s:?}: XMAX must be >= XMIN and YMAX >= YMIN"));
+    }
+    Ok(b)
 }
 
 /// A failure of a command: a client error (mapped to its exit code) or another one.
@@ -245,6 +298,7 @@ fn describe(f: &Failure) -> (u8, String) {
             ),
             Error::Forbidden(m) => (4, format!("not allowed: {m} (an admin token is needed)")),
             Error::NotFound(m) => (5, m.clone()),
+            Error::Tls(m) => (6, format!("TLS failure: {m}")),
             _ => (1, e.to_string()),
         },
     }
@@ -257,6 +311,12 @@ async fn run(cli: Cli) -> Result<(), Failure> {
     let mut b = Client::builder(&cli.url).timeout(Duration::from_secs_f64(cli.timeout));
     if let Some(t) = &cli.token {
         b = b.token(t);
+    }
+    if let Some(path) = &cli.ca_cert {
+        let pem = std::fs::read(path).map_err(|e| {
+            Failure::Usage(format!("--ca-cert: cannot read {}: {e}", path.display()))
+        })?;
+        b = b.ca_cert_pem(pem);
     }
     let client = b.build()?;
     let json = cli.json;
@@ -344,11 +404,24 @@ async fn run(cli: Cli) -> Result<(), Failure> {
                 writeln!(out, "{fc}")?;
             }
         }
-        Command::Watch { tags, count } => {
+        Command::Watch {
+            tags,
+            count,
+            table,
+            interval,
+        } => {
             let ids = tags
                 .iter()
                 .map(|t| TagId::new(t).map_err(|e| Failure::Usage(format!("tag {t:?}: {e}"))))
                 .collect::<Result<Vec<_>, _>>()?;
+            if table {
+                if !(interval.is_finite() && interval > 0.0) {
+                    return Err(Failure::Usage("--interval must be a positive number".into()));
+                }
+                let tty = std::io::stdout().is_terminal();
+                let interval = Duration::from_secs_f64(interval);
+                return watch_table(&client, &ids, count, interval, json, tty, &mut out).await;
+            }
             let mut s = std::pin::pin!(client.stream(&ids));
             let mut n = 0u64;
             while count.is_none_or(|c| n < c) {
@@ -440,8 +513,39 @@ async fn run(cli: Cli) -> Result<(), Failure> {
                 }
             }
         },
-        Command::Plan { at } => {
-            let g = client.geometry_at(at[0], at[1], at[2]).await?;
+        Command::Plan {
+            at: None,
+            range_error,
+            step,
+            z,
+            bounds,
+            ..
+        } => {
+            let q = GridQuery {
+                step,
+                z,
+                bounds: bounds.map(|b| format!("{},{},{},{}", b[0], b[1], b[2], b[3])),
+                range_error,
+            };
+            let g = client.geometry_grid(&q).await?;
+            if json {
+                writeln!(out, "{}", serde_json::to_string(&g)?)?;
+            } else {
+                write_grid_csv(&g, &mut out)?;
+            }
+        }
+        Command::Plan {
+            at: Some(at),
+            range_error,
+            dims,
+            ..
+        } => {
+            let q = GeometryQuery {
+                at: format!("{},{},{}", at[0], at[1], at[2]),
+                range_error,
+                dims,
+            };
+            let g = client.geometry(&q).await?;
             if json {
                 writeln!(out, "{}", serde_json::to_string(&g)?)?;
             } else {
@@ -503,6 +607,132 @@ async fn run(cli: Cli) -> Result<(), Failure> {
     }
     out.flush()?;
     Ok(())
+}
+
+/// The grid as CSV `x,y,max_position_error_m,gdop`, row-major from (xmin, ymin); a singular
+/// cell has empty error and GDOP fields.
+fn write_grid_csv(g: &GeometryGrid, out: &mut impl Write) -> std::io::Result<()> {
+    writeln!(out, "x,y,max_position_error_m,gdop")?;
+    let field = |v: Option<f64>| v.map(|v| v.to_string()).unwrap_or_default();
+    for (i, (err, gdop)) in g.max_position_error_m.iter().zip(&g.gdop).enumerate() {
+        let i = i as u64;
+        let x = g.xmin + (i % g.nx.max(1)) as f64 * g.step;
+        let y = g.ymin + (i / g.nx.max(1)) as f64 * g.step;
+        writeln!(out, "{x},{y},{},{}", field(*err), field(*gdop))?;
+    }
+    Ok(())
+}
+
+/// The latest estimate of each tag and how many arrived, for `watch --table`.
+#[derive(Debug, Default)]
+struct WatchTable {
+    /// Per tag (sorted by id): the latest estimate and the number received.
+    rows: BTreeMap<TagId, (PositionMessage, u64)>,
+    /// Whether an estimate arrived since the table was last printed.
+    dirty: bool,
+    /// Lines drawn last time on the terminal (to move the cursor back over them).
+    drawn: usize,
+}
+
+impl WatchTable {
+    fn update(&mut self, est: PositionMessage) {
+        let n = self.rows.get(&est.tag).map_or(0, |(_, n)| *n) + 1;
+        self.rows.insert(est.tag.clone(), (est, n));
+        self.dirty = true;
+    }
+
+    /// The table's lines: a header, then one row per tag. At most 76 characters with ids of
+    /// up to 12 characters, so that a row does not wrap on an 80-column terminal (a wrapped
+    /// row would throw the in-place redraw off by a line).
+    fn lines(&self) -> Vec<String> {
+        let mut lines = vec![format!(
+            "{:<12} {:>14} {:>8} {:>8} {:>7} {:<14} {:>6}",
+            "TAG", "T", "X", "Y", "Z", "STATUS", "N"
+        )];
+        for (e, n) in self.rows.values() {
+            lines.push(format!(
+                "{:<12} {:>14.3} {:>8.3} {:>8.3} {:>7.3} {:<14} {:>6}",
+                e.tag.as_str(),
+                e.t,
+                e.x,
+                e.y,
+                e.z,
+                e.status.as_str(),
+                n
+            ));
+        }
+        lines
+    }
+
+    /// Prints the table if an estimate arrived since the last time: on a terminal redrawn in
+    /// place (cursor up over the previous drawing, each line cleared), otherwise appended as a
+    /// snapshot; with `json` one JSON array of the latest estimates per snapshot.
+    fn print(&mut self, json: bool, tty: bool, out: &mut impl Write) -> Result<(), Failure> {
+        if !self.dirty {
+            return Ok(());
+        }
+        self.dirty = false;
+        if json {
+            let latest: Vec<&PositionMessage> = self.rows.values().map(|(e, _)| e).collect();
+            writeln!(out, "{}", serde_json::to_string(&latest)?)?;
+        } else {
+            let lines = self.lines();
+            if tty && self.drawn > 0 {
+                // Cursor up to the first line drawn last time, at column 1.
+                write!(out, "\x1b[{}A\r", self.drawn)?;
+            }
+            for l in &lines {
+                if tty {
+                    // Clear the old line before writing the new one.
+                    write!(out, "\x1b[2K")?;
+                }
+                writeln!(out, "{l}")?;
+            }
+            if tty {
+                // Clear anything left below.
+                write!(out, "\x1b[J")?;
+            }
+            self.drawn = lines.len();
+        }
+        out.flush()?;
+        Ok(())
+    }
+}
+
+/// `watch --table`: follows the stream and prints the table every `interval` (if anything
+/// changed) and once more at the end (after `count` estimates, or when the stream ends).
+async fn watch_table(
+    client: &Client,
+    ids: &[TagId],
+    count: Option<u64>,
+    interval: Duration,
+    json: bool,
+    tty: bool,
+    out: &mut impl Write,
+) -> Result<(), Failure> {
+    let mut s = std::pin::pin!(client.stream(ids));
+    let mut table = WatchTable::default();
+    let mut tick = tokio::time::interval(interval);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut n = 0u64;
+    let result = loop {
+        if count.is_some_and(|c| n >= c) {
+            break Ok(());
+        }
+        tokio::select! {
+            est = s.next() => match est {
+                Some(Ok(est)) => {
+                    table.update(est);
+                    n += 1;
+                }
+                Some(Err(e)) => break Err(Failure::Client(e)),
+                None => break Ok(()),
+            },
+            _ = tick.tick() => table.print(json, tty, out)?,
+        }
+    };
+    table.print(json, tty, out)?;
+    result
 }
 
 /// One CSV line, in the column order of the server's `format=csv`.

@@ -151,7 +151,10 @@ async fn connect(client: &Client, tags: &[TagId]) -> Result<Ws, Error> {
             .map_err(|_| Error::BadRequest("the token is not a valid header value".into()))?;
         req.headers_mut().insert("authorization", value);
     }
-    match tokio_tungstenite::connect_async(req).await {
+    let connector = client
+        .tls_config()
+        .map(tokio_tungstenite::Connector::Rustls);
+    match tokio_tungstenite::connect_async_tls_with_config(req, None, false, connector).await {
         Ok((ws, _)) => Ok(ws),
         Err(tungstenite::Error::Http(resp)) => {
             let status = resp.status().as_u16();
@@ -163,10 +166,13 @@ async fn connect(client: &Client, tags: &[TagId]) -> Result<Ws, Error> {
                 .unwrap_or_else(|| resp.status().to_string());
             Err(Error::from_status(status, message))
         }
-        Err(e) => Err(Error::Unreachable(format!(
+        Err(e) => Err(match crate::tls::find_rustls_error(&e) {
+            Some(r) => crate::tls::handshake_error(&url, r),
+            None => Error::Unreachable(format!(
             "{url}: {}",
             crate::error::chain(&e)
-        ))),
+            )),
+        }),
     }
 }
 
