@@ -34,8 +34,7 @@ use std::time::Duration;
 use belfry_proto::TagId;
 use belfry_proto::api::{
     AnchorBody, ErrorBody, GatewayStatus, GeometryGrid, GeometryPoint, GeometryQuery, GridQuery,
-    HealthBody, NEXT_HEADER, PositionResponse,
-    TagSummary, TrackPage, TrackQuery, TrackRow,
+    HealthBody, NEXT_HEADER, PositionResponse, TagSummary, TrackPage, TrackQuery, TrackRow,
 };
 use futures_util::Stream;
 use reqwest::{Method, RequestBuilder, Response, StatusCode};

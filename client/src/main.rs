@@ -416,7 +416,9 @@ async fn run(cli: Cli) -> Result<(), Failure> {
                 .collect::<Result<Vec<_>, _>>()?;
             if table {
                 if !(interval.is_finite() && interval > 0.0) {
-                    return Err(Failure::Usage("--interval must be a positive number".into()));
+                    return Err(Failure::Usage(
+                        "--interval must be a positive number".into(),
+                    ));
                 }
                 let tty = std::io::stdout().is_terminal();
                 let interval = Duration::from_secs_f64(interval);

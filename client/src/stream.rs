@@ -168,10 +168,7 @@ async fn connect(client: &Client, tags: &[TagId]) -> Result<Ws, Error> {
         }
         Err(e) => Err(match crate::tls::find_rustls_error(&e) {
             Some(r) => crate::tls::handshake_error(&url, r),
-            None => Error::Unreachable(format!(
-            "{url}: {}",
-            crate::error::chain(&e)
-            )),
+            None => Error::Unreachable(format!("{url}: {}", crate::error::chain(&e))),
         }),
     }
 }

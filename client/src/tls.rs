@@ -101,7 +101,10 @@ mod tests {
     #[test]
     fn pem_without_a_certificate_is_refused() {
         let e = client_config(&[b"hello".to_vec()], false).unwrap_err();
-        assert!(matches!(&e, Error::Tls(m) if m.contains("no `BEGIN CERTIFICATE`")), "{e}");
+        assert!(
+            matches!(&e, Error::Tls(m) if m.contains("no `BEGIN CERTIFICATE`")),
+            "{e}"
+        );
         assert!(client_config(&[], false).is_ok());
     }
 

@@ -27,6 +27,7 @@ fn belfry(url: &str, token: Option<&str>, args: &[&str]) -> Output {
     cmd.args(args)
         .env("BELFRY_URL", url)
         .env_remove("BELFRY_TOKEN")
+        .env_remove("BELFRY_CA_CERT")
         .stdin(Stdio::null());
     if let Some(t) = token {
         cmd.env("BELFRY_TOKEN", t);
@@ -52,8 +53,48 @@ fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
-/// Waits until the server has processed and stored everything: the track of `tag` stops
-/// growing and the tag list is the same twice in a row.
+/// Polls `cond` every 50 ms until it holds; panics naming `what` after 30 s.
+fn wait_for(what: &str, mut cond: impl FnMut() -> bool) {
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while !cond() {
+        assert!(Instant::now() < deadline, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// The server's `belfry_ws_subscribers` gauge (`/metrics`, no token needed).
+fn subscribers(rt: &tokio::runtime::Runtime, base: &str) -> f64 {
+    let text = rt
+        .block_on(async { reqwest::get(format!("{base}/metrics")).await?.text().await })
+        .expect("GET /metrics");
+    text.lines()
+        .find_map(|l| l.strip_prefix("belfry_ws_subscribers "))
+        .map_or(0.0, |v| v.trim().parse().expect("a number"))
+}
+
+/// Waits until `n` WebSocket subscribers are connected to the server at `base`.
+fn wait_subscribers(rt: &tokio::runtime::Runtime, base: &str, n: usize) {
+    wait_for(&format!("{n} stream subscribers"), || {
+        subscribers(rt, base) >= n as f64
+    });
+}
+
+/// Spawns `belfry` with `args` (URL and token in `args`), stdout and stderr piped.
+fn spawn_belfry(args: &[&str]) -> std::process::Child {
+    Command::new(env!("CARGO_BIN_EXE_belfry"))
+        .args(args)
+        .env_remove("BELFRY_URL")
+        .env_remove("BELFRY_TOKEN")
+        .env_remove("BELFRY_CA_CERT")
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn belfry")
+}
+
+/// Waits until the server has processed and stored everything: the track of `tag` ends with
+/// the tag's latest estimate, and it and the tag list are the same twice in a row.
 fn settle(rt: &tokio::runtime::Runtime, c: &Client, tag: &str) -> usize {
     let deadline = Instant::now() + Duration::from_secs(30);
     let mut last = (usize::MAX, Vec::new());
@@ -62,8 +103,13 @@ fn settle(rt: &tokio::runtime::Runtime, c: &Client, tag: &str) -> usize {
             .block_on(std::pin::pin!(c.track_all(tag, None, None, 1000)).try_collect::<Vec<_>>())
             .unwrap();
         let tags = rt.block_on(c.tags()).unwrap();
+        // The store has the tag's latest estimate (it writes in batches, up to 1 s late).
+        let stored_latest = tags
+            .iter()
+            .find(|t| t.id.as_str() == tag)
+            .is_some_and(|t| rows.last().is_some_and(|r| r.t == t.t));
         let now = (rows.len(), tags);
-        if now.0 > 0 && now == last {
+        if stored_latest && now == last {
             return now.0;
         }
         assert!(Instant::now() < deadline, "the server did not settle");
@@ -81,16 +127,38 @@ fn cli_commands_match_the_api_of_a_real_server() {
     let rt = rt();
     let c = Client::builder(&url).token(READ).build().unwrap();
 
-    // A live watcher started before any frame arrives.
-    let watch = Command::new(env!("CARGO_BIN_EXE_belfry"))
-        .args([
-            "--url", &url, "--token", READ, "--json", "watch", "R1", "--count", "3",
-        ])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    std::thread::sleep(Duration::from_millis(500));
+    // Live watchers started (and connected) before any frame arrives: one line per
+    // estimate, and the table as JSON snapshots and as text snapshots (stdout is a pipe).
+    let watch = spawn_belfry(&[
+        "--url", &url, "--token", READ, "--json", "watch", "R1", "--count", "3",
+    ]);
+    let table_json = spawn_belfry(&[
+        "--url",
+        &url,
+        "--token",
+        READ,
+        "--json",
+        "watch",
+        "--table",
+        "--count",
+        "6",
+        "--interval",
+        "0.05",
+    ]);
+    let table_text = spawn_belfry(&[
+        "--url",
+        &url,
+        "--token",
+        READ,
+        "watch",
+        "R1",
+        "--table",
+        "--count",
+        "6",
+        "--interval",
+        "0.05",
+    ]);
+    wait_subscribers(&rt, &url, 3);
 
     let frames = css_floor_frames(10.0);
     send_paced(
@@ -121,6 +189,53 @@ fn cli_commands_match_the_api_of_a_real_server() {
             .expect("watched estimate is stored");
         assert_eq!(l["x"].as_f64().unwrap(), row.x);
     }
+
+    // watch --table --json: one JSON array (latest estimate per tag) per snapshot; the
+    // watcher saw every estimate from the first, so after 6 the row is the 6th stored one.
+    let snaps: Vec<Value> = ok_stdout(&table_json.wait_with_output().unwrap())
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("a JSON array per line"))
+        .collect();
+    assert!(!snaps.is_empty());
+    let mut last_t = f64::NEG_INFINITY;
+    for snap in &snaps {
+        let rows = snap.as_array().unwrap();
+        assert_eq!(rows.len(), 1, "one row per tag (only R1): {snap}");
+        let t = rows[0]["t"].as_f64().unwrap();
+        assert!(t > last_t, "each snapshot is newer than the previous");
+        last_t = t;
+    }
+    let final_row = &snaps.last().unwrap()[0];
+    assert_eq!(final_row["tag"], "R1");
+    assert_eq!(final_row["t"].as_f64().unwrap(), all[5].t);
+    assert_eq!(final_row["x"].as_f64().unwrap(), all[5].x);
+    assert_eq!(final_row["y"].as_f64().unwrap(), all[5].y);
+    // watch --table (text, not a terminal): snapshots of a header and one row per tag,
+    // appended, no ANSI codes; the last one has the 6th estimate and N = 6.
+    let text = ok_stdout(&table_text.wait_with_output().unwrap());
+    assert!(
+        !text.contains('\x1b'),
+        "no escape codes off a terminal: {text:?}"
+    );
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines.len() % 2, 0, "header + one row per snapshot: {text}");
+    for pair in lines.chunks(2) {
+        assert!(pair[0].starts_with("TAG "), "{text}");
+        assert!(pair[1].starts_with("R1 "), "{text}");
+    }
+    let last: Vec<&str> = lines.last().unwrap().split_whitespace().collect();
+    assert_eq!(
+        last,
+        [
+            "R1",
+            &format!("{:.3}", all[5].t),
+            &format!("{:.3}", all[5].x),
+            &format!("{:.3}", all[5].y),
+            &format!("{:.3}", all[5].z),
+            all[5].status.as_str(),
+            "6"
+        ]
+    );
 
     // tags
     let tags = rt.block_on(c.tags()).unwrap();
@@ -338,25 +453,42 @@ fn an_unreachable_server_exits_3() {
     ));
 }
 
-#[test]
-fn the_stream_resumes_after_a_server_restart_without_duplicates() {
-    let dir = temp_dir("restart");
-    // A fixed port (just free), so that the restarted server has the same URL.
+/// A config of the css-floor facility in `dir` with a fixed HTTP port (just free), so that a
+/// restarted server has the same URL.
+fn fixed_port_config(dir: &std::path::Path) -> std::path::PathBuf {
     let port = std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()
         .unwrap()
         .port();
-    let cfg = css_floor_config(&dir);
+    let cfg = css_floor_config(dir);
     let text = std::fs::read_to_string(&cfg).unwrap().replace(
         "http_listen = \"127.0.0.1:0\"",
         &format!("http_listen = \"127.0.0.1:{port}\""),
     );
     std::fs::write(&cfg, text).unwrap();
+    cfg
+}
+
+/// The library's stream across a server restart (same SQLite file, same ports): two tags
+/// with epochs at the same times, and after the restart every frame is sent again in a new
+/// gateway session, so the new server re-estimates epochs the stream already yielded. The
+/// stream must yield each estimate at most once, in increasing `t` per tag (a single mark
+/// over all tags would drop R2's epochs, which share R1's times), and every estimate made
+/// after the restart that is newer than what was yielded before.
+#[test]
+fn the_stream_resumes_after_a_server_restart_without_duplicates() {
+    use belfry_proto::api::PositionMessage;
+    use std::collections::BTreeMap;
+
+    let dir = temp_dir("restart");
+    let cfg = fixed_port_config(&dir);
     let server = Server::start(&cfg);
     let url = server.base();
+    let rt = rt();
+    let c = Client::builder(&url).token(READ).build().unwrap();
 
-    let (tx, rx) = std::sync::mpsc::channel();
+    let (tx, rx) = std::sync::mpsc::channel::<Result<PositionMessage, Error>>();
     let client = Client::builder(&url)
         .token(READ)
         .backoff(belfry_client::Backoff {
@@ -366,10 +498,9 @@ fn the_stream_resumes_after_a_server_restart_without_duplicates() {
         .build()
         .unwrap();
     std::thread::spawn(move || {
-        rt().block_on(async move {
+        self::rt().block_on(async move {
             use futures_util::StreamExt;
-            let tag = belfry_proto::TagId::new("R1").unwrap();
-            let mut s = std::pin::pin!(client.stream(&[tag]));
+            let mut s = std::pin::pin!(client.stream(&[]));
             while let Some(e) = s.next().await {
                 if tx.send(e).is_err() {
                     break;
@@ -377,44 +508,366 @@ fn the_stream_resumes_after_a_server_restart_without_duplicates() {
             }
         });
     });
-    std::thread::sleep(Duration::from_millis(500));
+    wait_subscribers(&rt, &url, 1);
 
-    let frames = css_floor_frames(10.0);
+    // R1's frames and a copy for R2 with the same times.
+    let mut frames = css_floor_frames(10.0);
+    let r2: Vec<_> = frames
+        .iter()
+        .cloned()
+        .map(|mut f| {
+            f.tag = belfry_proto::TagId::new("R2").unwrap();
+            f
+        })
+        .collect();
+    frames.extend(r2);
+    frames.sort_by(|a, b| a.t.total_cmp(&b.t));
     let mid = frames[0].t + 5.0;
-    let (first, _) = frames.split_at(frames.iter().position(|f| f.t >= mid).unwrap());
+    let first: Vec<_> = frames.iter().filter(|f| f.t < mid).cloned().collect();
+
+    let mut seen: BTreeMap<String, Vec<f64>> = BTreeMap::new();
+    // Receives until, for every tag the server lists, the stream has yielded the server's
+    // latest estimate of it (and at least `want` tags).
+    let caught_up = |seen: &mut BTreeMap<String, Vec<f64>>, want: usize| {
+        wait_for("the stream to catch up with the server", || {
+            while let Ok(e) = rx.try_recv() {
+                let e = e.expect("the stream yields no error across a restart");
+                seen.entry(e.tag.to_string()).or_default().push(e.t);
+            }
+            let tags = rt.block_on(c.tags()).unwrap();
+            tags.len() >= want
+                && tags
+                    .iter()
+                    .all(|t| seen.get(t.id.as_str()).and_then(|v| v.last()) == Some(&t.t))
+        });
+    };
+
     send_paced(
         &UdpSocket::bind("127.0.0.1:0").unwrap(),
         &server.udp,
-        &datagrams(first, 1_000_000, KEY_HEX),
+        &datagrams(&first, 1_000_000, KEY_HEX),
         KEY_HEX,
     );
-    let mut seen = Vec::new();
-    while let Ok(e) = rx.recv_timeout(Duration::from_secs(2)) {
-        seen.push(e.unwrap().t);
-    }
-    assert!(!seen.is_empty(), "estimates before the restart");
-    let before = seen.len();
-    let last_before = *seen.last().unwrap();
+    caught_up(&mut seen, 2);
+    let before: BTreeMap<String, (usize, f64)> = seen
+        .iter()
+        .map(|(k, v)| (k.clone(), (v.len(), *v.last().unwrap())))
+        .collect();
 
     server.stop();
     let server = Server::start(&cfg);
     assert_eq!(server.base(), url);
-    // Every frame again (the first half too) in a new session: the server may re-estimate
-    // epochs the stream already yielded; the client must not yield them twice.
-    std::thread::sleep(Duration::from_secs(1));
+    // The stream reconnects by itself (backoff up to 500 ms).
+    wait_subscribers(&rt, &url, 1);
     send_paced(
         &UdpSocket::bind("127.0.0.1:0").unwrap(),
         &server.udp,
         &datagrams(&frames, 2_000_000, KEY_HEX),
         KEY_HEX,
     );
-    while let Ok(e) = rx.recv_timeout(Duration::from_secs(3)) {
-        seen.push(e.unwrap().t);
+    // Caught up with the new server's latest estimates, which are later than before.
+    wait_for("the new server's estimates to pass the old ones", || {
+        let tags = rt.block_on(c.tags()).unwrap();
+        tags.len() == 2 && tags.iter().all(|t| t.t > before[t.id.as_str()].1)
+    });
+    caught_up(&mut seen, 2);
+
+    for (tag, ts) in &seen {
+        assert!(
+            ts.windows(2).all(|w| w[0] < w[1]),
+            "{tag}: strictly increasing, so no duplicates: {ts:?}"
+        );
+        let (n_before, last_before) = before[tag];
+        assert!(ts.len() > n_before, "{tag}: estimates after the restart");
+        // Every estimate the store holds after the last one yielded before the restart was
+        // made by the new server, and each was yielded exactly once (the store writes in
+        // batches: wait until it has everything).
+        settle(&rt, &c, tag);
+        let stored: Vec<f64> = rt
+            .block_on(std::pin::pin!(c.track_all(tag, None, None, 1000)).try_collect::<Vec<_>>())
+            .unwrap()
+            .into_iter()
+            .map(|r| r.t)
+            .collect();
+        let stored_after: Vec<f64> = stored
+            .iter()
+            .copied()
+            .filter(|t| *t > last_before)
+            .collect();
+        assert_eq!(ts[n_before..], stored_after[..], "{tag}");
+        for t in &ts[..n_before] {
+            assert!(stored.contains(t), "{tag}: {t} was stored");
+        }
     }
-    assert!(seen.len() > before, "estimates after the restart");
-    assert!(seen[before] > last_before);
-    assert!(
-        seen.windows(2).all(|w| w[0] < w[1]),
-        "strictly increasing, no duplicates: {seen:?}"
+}
+
+/// A minimal terminal: applies text, `\r`, `\n`, cursor up (`ESC [ n A`), clear line
+/// (`ESC [ 2 K`) and clear below (`ESC [ J`) to a screen of lines, and returns the screen.
+fn emulate_terminal(out: &str) -> Vec<String> {
+    let mut screen: Vec<String> = vec![String::new()];
+    let (mut row, mut col) = (0usize, 0usize);
+    let mut chars = out.chars().peekable();
+    while let Some(ch) = chars.next() {
+        match ch {
+            '\r' => col = 0,
+            '\n' => {
+                row += 1;
+                col = 0;
+                if screen.len() <= row {
+                    screen.push(String::new());
+                }
+            }
+            '\x1b' => {
+                assert_eq!(chars.next(), Some('['), "CSI expected in {out:?}");
+                let mut arg = String::new();
+                let cmd = loop {
+                    let c = chars.next().expect("a complete escape sequence");
+                    if c.is_ascii_digit() {
+                        arg.push(c);
+                    } else {
+                        break c;
+                    }
+                };
+                match cmd {
+                    'A' => row = row.saturating_sub(arg.parse().unwrap_or(1)),
+                    'K' => screen[row].clear(),
+                    'J' => {
+                        screen[row].truncate(col);
+                        screen.truncate(row + 1);
+                    }
+                    other => panic!("unexpected escape {other:?} in {out:?}"),
+                }
+            }
+            c => {
+                let line = &mut screen[row];
+                // Overwrite at `col` (lines here are ASCII).
+                if col < line.len() {
+                    line.replace_range(col..=col, &c.to_string());
+                } else {
+                    line.push(c);
+                }
+                col += 1;
+            }
+        }
+    }
+    while screen.last().is_some_and(String::is_empty) {
+        screen.pop();
+    }
+    screen
+}
+
+/// `watch --table` on a terminal (a pseudo-terminal from `script`): the table is redrawn in
+/// place, so the screen ends with exactly one header and one row per tag, the latest.
+#[test]
+fn watch_table_redraws_in_place_on_a_terminal() {
+    let dir = temp_dir("tty");
+    let cfg = css_floor_config(&dir);
+    let server = Server::start(&cfg);
+    let url = server.base();
+    let rt = rt();
+    let c = Client::builder(&url).token(READ).build().unwrap();
+
+    let cmd = format!(
+        "{} --url {url} --token {READ} watch --table --interval 0.05",
+        env!("CARGO_BIN_EXE_belfry")
     );
+    let mut child = Command::new("script")
+        .args(["-q", "-e", "-c", &cmd, "/dev/null"])
+        .env_remove("BELFRY_CA_CERT")
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("`script` (util-linux) runs the CLI on a pseudo-terminal");
+    let shared = std::sync::Arc::new(std::sync::Mutex::new(Vec::<u8>::new()));
+    let reader = {
+        let shared = shared.clone();
+        let mut out = child.stdout.take().unwrap();
+        std::thread::spawn(move || {
+            let mut buf = [0u8; 4096];
+            while let Ok(n) = std::io::Read::read(&mut out, &mut buf) {
+                if n == 0 {
+                    break;
+                }
+                shared.lock().unwrap().extend_from_slice(&buf[..n]);
+            }
+        })
+    };
+    let screen = || emulate_terminal(&String::from_utf8_lossy(&shared.lock().unwrap()));
+    wait_subscribers(&rt, &url, 1);
+
+    // Two bursts of frames; the second only once the first is on the screen, so that the
+    // table is drawn at least twice.
+    let frames = css_floor_frames(10.0);
+    let mid = frames[0].t + 5.0;
+    let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let (first, second): (Vec<_>, Vec<_>) = frames.iter().cloned().partition(|f| f.t < mid);
+    send_paced(&sock, &server.udp, &datagrams(&first, 1, KEY_HEX), KEY_HEX);
+    wait_for("the first drawing", || {
+        screen().iter().any(|l| l.starts_with("R1 "))
+    });
+    send_paced(&sock, &server.udp, &datagrams(&second, 2, KEY_HEX), KEY_HEX);
+    let n = settle(&rt, &c, "R1");
+    let latest = rt.block_on(c.tags()).unwrap().remove(0);
+    let want_row = format!("{:.3}", latest.t);
+    wait_for("the latest estimate on the screen", || {
+        screen()
+            .iter()
+            .any(|l| l.starts_with("R1 ") && l.contains(&want_row))
+    });
+    let _ = child.kill();
+    let _ = child.wait();
+    let _ = reader.join();
+
+    let raw = String::from_utf8_lossy(&shared.lock().unwrap()).into_owned();
+    assert!(
+        raw.contains("\x1b[2A"),
+        "redrawn over header + row: {raw:?}"
+    );
+    let screen = emulate_terminal(&raw);
+    assert_eq!(screen.len(), 2, "one header and one row: {screen:#?}");
+    assert!(screen[0].starts_with("TAG "), "{screen:#?}");
+    let cells: Vec<&str> = screen[1].split_whitespace().collect();
+    assert_eq!(cells[0], "R1");
+    assert_eq!(cells[1], want_row);
+    assert_eq!(cells[2], format!("{:.3}", latest.x));
+    assert_eq!(cells[6], n.to_string(), "every stored estimate was counted");
+}
+
+/// The eigenvalues-based figures of a 2-D layout at `p`, computed here from the anchors
+/// alone: A has the unit vectors to the anchors as rows; `(gdop, s_min)` with
+/// `gdop = sqrt(trace((A^T A)^-1))` and `s_min` the smallest singular value of A.
+fn hand_geometry(anchors: &[[f64; 2]], p: [f64; 2]) -> Option<(f64, f64)> {
+    let (mut a, mut b, mut d) = (0.0, 0.0, 0.0); // A^T A = [[a, b], [b, d]]
+    for q in anchors {
+        let (dx, dy) = (q[0] - p[0], q[1] - p[1]);
+        let r = dx.hypot(dy);
+        if r < 1e-6 {
+            return None; // at an anchor: no line of sight
+        }
+        let (ux, uy) = (dx / r, dy / r);
+        a += ux * ux;
+        b += ux * uy;
+        d += uy * uy;
+    }
+    let det = a * d - b * b;
+    let trace_inv = (a + d) / det;
+    let lambda_min = (a + d) / 2.0 - (((a - d) / 2.0).powi(2) + b * b).sqrt();
+    Some((trace_inv.sqrt(), lambda_min.sqrt()))
+}
+
+/// `plan` without `--at`: the grid, as CSV and JSON, against the point endpoint at some
+/// cells and against the geometry computed by hand at every cell.
+#[test]
+fn plan_grid_matches_the_point_geometry_and_hand_derived_values() {
+    let dir = temp_dir("grid");
+    let server = Server::start(&css_floor_config(&dir));
+    let url = server.base();
+    let rt = rt();
+    let c = Client::builder(&url).token(READ).build().unwrap();
+    let anchors: Vec<[f64; 2]> = rt
+        .block_on(c.anchors())
+        .unwrap()
+        .iter()
+        .map(|a| [a.position[0], a.position[1]])
+        .collect();
+    assert_eq!(anchors.len(), 4);
+
+    let args = [
+        "plan",
+        "--step",
+        "1.5",
+        "--bounds",
+        "0,0,9,9",
+        "--range-error",
+        "0.5",
+    ];
+    let csv = ok_stdout(&belfry(&url, Some(READ), &args));
+    let mut lines = csv.lines();
+    assert_eq!(lines.next(), Some("x,y,max_position_error_m,gdop"));
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len(), 7 * 7, "0, 1.5, .., 9 in x and y");
+    let mut singular = 0;
+    for (i, r) in rows.iter().enumerate() {
+        let (x, y): (f64, f64) = (r[0].parse().unwrap(), r[1].parse().unwrap());
+        // Row-major from (xmin, ymin).
+        assert_eq!((x, y), ((i % 7) as f64 * 1.5, (i / 7) as f64 * 1.5));
+        match hand_geometry(&anchors, [x, y]) {
+            None => {
+                assert_eq!((r[2], r[3]), ("", ""), "singular at an anchor ({x}, {y})");
+                singular += 1;
+            }
+            Some((gdop, s_min)) => {
+                let err: f64 = r[2].parse().unwrap();
+                let g: f64 = r[3].parse().unwrap();
+                // e * sqrt(n) / s_min with e = 0.5 m and n = 4 anchors.
+                let want_err = 0.5 * 2.0 / s_min;
+                assert!((g - gdop).abs() < 1e-9, "gdop at ({x}, {y}): {g} vs {gdop}");
+                assert!((err - want_err).abs() < 1e-9, "bound at ({x}, {y}): {err}");
+            }
+        }
+    }
+    assert_eq!(singular, 4, "the four corners are anchors");
+    // The centre by hand: unit vectors on the diagonals, A^T A = 2 I, GDOP 1, s_min sqrt 2.
+    let centre = &rows[3 * 7 + 3];
+    assert_eq!((centre[0], centre[1]), ("4.5", "4.5"));
+    assert!((centre[3].parse::<f64>().unwrap() - 1.0).abs() < 1e-12);
+    assert!((centre[2].parse::<f64>().unwrap() - 2f64.sqrt() * 0.5).abs() < 1e-12);
+
+    // --json is the server's grid; its cells equal the point endpoint's answers.
+    let mut json_args = args.to_vec();
+    json_args.push("--json");
+    let grid: belfry_proto::api::GeometryGrid =
+        serde_json::from_value(json_of(&belfry(&url, Some(READ), &json_args))).unwrap();
+    assert_eq!(
+        (grid.nx, grid.ny, grid.step, grid.range_error_m),
+        (7, 7, 1.5, 0.5)
+    );
+    for i in [1usize, 8, 17, 24, 30, 47] {
+        let (x, y) = ((i % 7) as f64 * 1.5, (i / 7) as f64 * 1.5);
+        let q = belfry_proto::api::GeometryQuery {
+            at: format!("{x},{y},0"),
+            range_error: Some(0.5),
+            dims: None,
+        };
+        let point = rt.block_on(c.geometry(&q)).unwrap();
+        assert_eq!(grid.gdop[i], Some(point.gdop), "gdop at ({x}, {y})");
+        assert_eq!(
+            grid.max_position_error_m[i],
+            Some(point.max_position_error_m),
+            "bound at ({x}, {y})"
+        );
+        let csv_gdop: f64 = rows[i][3].parse().unwrap();
+        assert_eq!(csv_gdop, point.gdop, "CSV keeps every digit");
+    }
+    // At an anchor the point endpoint refuses (422) what the grid leaves empty.
+    assert!(matches!(
+        rt.block_on(c.geometry_at(0.0, 0.0, 0.0)),
+        Err(Error::Server { status: 422, .. })
+    ));
+    // The server's defaults (bounds: the anchors' box plus 1 m, step 0.5).
+    let default = json_of(&belfry(&url, Some(READ), &["plan", "--json"]));
+    assert_eq!(
+        (default["xmin"].as_f64(), default["nx"].as_u64()),
+        (Some(-1.0), Some(23))
+    );
+    // --at with options: the point endpoint's answer.
+    let at = json_of(&belfry(
+        &url,
+        Some(READ),
+        &["plan", "--at", "3,4,0", "--range-error", "0.25", "--json"],
+    ));
+    assert_eq!(at["range_error_m"], 0.25);
+    let (gdop, s_min) = hand_geometry(&anchors, [3.0, 4.0]).unwrap();
+    assert!((at["gdop"].as_f64().unwrap() - gdop).abs() < 1e-9);
+    assert!((at["max_position_error_m"].as_f64().unwrap() - 0.25 * 2.0 / s_min).abs() < 1e-9);
+    // Usage errors: grid options with --at, bad bounds.
+    for bad in [
+        &["plan", "--at", "1,2,0", "--step", "1"][..],
+        &["plan", "--bounds", "9,0,0,9"],
+        &["plan", "--dims", "2"],
+    ] {
+        let o = belfry(&url, Some(READ), bad);
+        assert_eq!(o.status.code(), Some(2), "{bad:?}: {}", stderr(&o));
+    }
 }
