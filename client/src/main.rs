@@ -298,6 +298,14 @@ fn describe(f: &Failure) -> (u8, String) {
             ),
             Error::Forbidden(m) => (4, format!("not allowed: {m} (an admin token is needed)")),
             Error::NotFound(m) => (5, m.clone()),
+            Error::Tls(m) if m.contains("UnknownIssuer") => (
+                6,
+                format!(
+                    "TLS failure: {} (the server's certificate is not signed by a trusted \
+                     CA: pass that CA with --ca-cert FILE or BELFRY_CA_CERT)",
+                    m.split(" (").next().unwrap_or(m)
+                ),
+            ),
             Error::Tls(m) => (6, format!("TLS failure: {m}")),
             _ => (1, e.to_string()),
         },
@@ -318,7 +326,11 @@ async fn run(cli: Cli) -> Result<(), Failure> {
         })?;
         b = b.ca_cert_pem(pem);
     }
-    let client = b.build()?;
+    let client = b.build().map_err(|e| match (e, &cli.ca_cert) {
+        // An unusable CA file is the caller's input, not a failed handshake.
+        (Error::Tls(m), Some(path)) => Failure::Usage(format!("--ca-cert {}: {m}", path.display())),
+        (e, _) => Failure::Client(e),
+    })?;
     let json = cli.json;
     let stdout = std::io::stdout();
     let mut out = std::io::BufWriter::new(stdout.lock());

@@ -84,8 +84,8 @@ pub(crate) fn find_rustls_error<'a>(
 pub(crate) fn handshake_error(server: &str, e: &rustls::Error) -> Error {
     let hint = match e {
         rustls::Error::InvalidCertificate(rustls::CertificateError::UnknownIssuer) => {
-            " (the server's certificate is not signed by a trusted CA: pass its CA certificate \
-             with --ca-cert FILE / BELFRY_CA_CERT, or ClientBuilder::ca_cert_pem)"
+            " (the server's certificate is not signed by a trusted CA: add that CA with \
+             ClientBuilder::ca_cert_pem)"
         }
         rustls::Error::InvalidCertificate(_) => " (the server's certificate was refused)",
         rustls::Error::InvalidMessage(_) => " (is the server speaking TLS on this port?)",
@@ -116,6 +116,6 @@ mod tests {
         let other = std::io::Error::other("no");
         assert_eq!(find_rustls_error(&other), None);
         let m = handshake_error("https://h:1", &inner).to_string();
-        assert!(m.contains("--ca-cert"), "{m}");
+        assert!(m.contains("ca_cert_pem"), "{m}");
     }
 }

@@ -871,3 +871,267 @@ fn plan_grid_matches_the_point_geometry_and_hand_derived_values() {
         assert_eq!(o.status.code(), Some(2), "{bad:?}: {}", stderr(&o));
     }
 }
+
+/// A test PKI made with rcgen: a CA and a server certificate it signed for `127.0.0.1` and
+/// `localhost`.
+struct TestPki {
+    /// The CA certificate, PEM (what `--ca-cert` is given).
+    ca_pem: String,
+    /// The server certificate, DER.
+    cert: rustls_pki_types::CertificateDer<'static>,
+    /// The server's private key, PKCS#8 DER.
+    key: Vec<u8>,
+}
+
+fn test_pki() -> TestPki {
+    use rcgen::{BasicConstraints, CertificateParams, CertifiedIssuer, DnType, IsCa, KeyPair};
+    let mut ca = CertificateParams::new(Vec::<String>::new()).unwrap();
+    ca.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+    ca.distinguished_name
+        .push(DnType::CommonName, "Belfry test CA");
+    let ca = CertifiedIssuer::self_signed(ca, KeyPair::generate().unwrap()).unwrap();
+    let key = KeyPair::generate().unwrap();
+    let cert = CertificateParams::new(vec!["127.0.0.1".to_owned(), "localhost".to_owned()])
+        .unwrap()
+        .signed_by(&key, &ca)
+        .unwrap();
+    TestPki {
+        ca_pem: ca.pem(),
+        cert: cert.der().clone(),
+        key: key.serialize_der(),
+    }
+}
+
+/// A TLS-terminating proxy on an ephemeral loopback port in front of `backend` (a plain
+/// `host:port`), as a reverse proxy in front of belfryd would be. Runs on its own thread
+/// until the test process exits. Returns its address.
+fn tls_proxy(backend: String, pki: &TestPki) -> std::net::SocketAddr {
+    use std::sync::Arc;
+    #[allow(deprecated)] // ring, as the client (see client/src/tls.rs)
+    let provider = Arc::new(rustls::crypto::ring::default_provider());
+    let config = rustls::ServerConfig::builder_with_provider(provider)
+        .with_safe_default_protocol_versions()
+        .unwrap()
+        .with_no_client_auth()
+        .with_single_cert(
+            vec![pki.cert.clone()],
+            rustls_pki_types::PrivateKeyDer::Pkcs8(pki.key.clone().into()),
+        )
+        .unwrap();
+    let acceptor = tokio_rustls::TlsAcceptor::from(Arc::new(config));
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    listener.set_nonblocking(true).unwrap();
+    let addr = listener.local_addr().unwrap();
+    std::thread::spawn(move || {
+        rt().block_on(async move {
+            let listener = tokio::net::TcpListener::from_std(listener).unwrap();
+            loop {
+                let Ok((tcp, _)) = listener.accept().await else {
+                    continue;
+                };
+                let (acceptor, backend) = (acceptor.clone(), backend.clone());
+                tokio::spawn(async move {
+                    // A client that refuses the certificate aborts the handshake: nothing to do.
+                    let Ok(mut tls) = acceptor.accept(tcp).await else {
+                        return;
+                    };
+                    let Ok(mut up) = tokio::net::TcpStream::connect(&backend).await else {
+                        return;
+                    };
+                    let _ = tokio::io::copy_bidirectional(&mut tls, &mut up).await;
+                });
+            }
+        });
+    });
+    addr
+}
+
+/// https and wss through a TLS proxy with a private CA: with `--ca-cert` (or BELFRY_CA_CERT,
+/// or `ClientBuilder::ca_cert_pem`) every command and the stream work and answer what plain
+/// HTTP answers; without it the certificate is refused: exit code 6 and a message that says
+/// so; a plain-HTTP port behind an https URL is a TLS failure too.
+#[test]
+fn https_and_wss_through_a_tls_proxy_with_a_private_ca() {
+    use futures_util::StreamExt;
+
+    let dir = temp_dir("tls");
+    let server = Server::start(&css_floor_config(&dir));
+    let plain = server.base();
+    let pki = test_pki();
+    let proxy = tls_proxy(server.http.clone(), &pki);
+    let https = format!("https://{proxy}");
+    let ca = dir.join("ca.pem");
+    std::fs::write(&ca, &pki.ca_pem).unwrap();
+    let ca = ca.to_str().unwrap();
+    let rt = rt();
+    let c = Client::builder(&plain).token(READ).build().unwrap();
+    let tc = Client::builder(&https)
+        .token(READ)
+        .ca_cert_pem(pki.ca_pem.clone())
+        .build()
+        .unwrap();
+
+    // Watchers over wss, connected before the frames: the CLI (flag), the library, and a
+    // CLI without the CA that must fail.
+    let watch = spawn_belfry(&[
+        "--url",
+        &https,
+        "--token",
+        READ,
+        "--ca-cert",
+        ca,
+        "--json",
+        "watch",
+        "R1",
+        "--count",
+        "4",
+    ]);
+    let (tx, rx) = std::sync::mpsc::channel();
+    let stream_client = tc.clone();
+    std::thread::spawn(move || {
+        self::rt().block_on(async move {
+            let tag = belfry_proto::TagId::new("R1").unwrap();
+            let mut s = std::pin::pin!(stream_client.stream(&[tag]).take(4));
+            while let Some(e) = s.next().await {
+                let _ = tx.send(e);
+            }
+        });
+    });
+    wait_subscribers(&rt, &plain, 2);
+    let untrusted_watch = belfry(&https, Some(READ), &["watch", "R1", "--count", "1"]);
+    assert_eq!(
+        untrusted_watch.status.code(),
+        Some(6),
+        "{}",
+        stderr(&untrusted_watch)
+    );
+    assert!(
+        stderr(&untrusted_watch).contains("certificate"),
+        "{}",
+        stderr(&untrusted_watch)
+    );
+
+    let frames = css_floor_frames(6.0);
+    send_paced(
+        &UdpSocket::bind("127.0.0.1:0").unwrap(),
+        &server.udp,
+        &datagrams(&frames, 1, KEY_HEX),
+        KEY_HEX,
+    );
+    settle(&rt, &c, "R1");
+    let all: Vec<_> = rt
+        .block_on(std::pin::pin!(c.track_all("R1", None, None, 1000)).try_collect::<Vec<_>>())
+        .unwrap();
+
+    // The stream over wss: the first four estimates, as stored.
+    let lines: Vec<Value> = ok_stdout(&watch.wait_with_output().unwrap())
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let lib: Vec<_> = (0..4)
+        .map(|_| {
+            rx.recv_timeout(Duration::from_secs(30))
+                .expect("an estimate over wss")
+                .expect("no stream error")
+        })
+        .collect();
+    assert_eq!(lines.len(), 4);
+    for (i, (l, e)) in lines.iter().zip(&lib).enumerate() {
+        assert_eq!(l["t"].as_f64().unwrap(), all[i].t);
+        assert_eq!(l["x"].as_f64().unwrap(), all[i].x);
+        assert_eq!((e.t, e.x), (all[i].t, all[i].x));
+    }
+
+    // REST over https, through BELFRY_CA_CERT this time: the same answers as plain HTTP.
+    let over_tls = |args: &[&str]| {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_belfry"));
+        cmd.args(args)
+            .env("BELFRY_URL", &https)
+            .env("BELFRY_TOKEN", READ)
+            .env("BELFRY_CA_CERT", ca)
+            .stdin(Stdio::null());
+        cmd.output().unwrap()
+    };
+    let tags = rt.block_on(c.tags()).unwrap();
+    assert_eq!(
+        json_of(&over_tls(&["tags", "--json"])),
+        serde_json::to_value(&tags).unwrap()
+    );
+    assert_eq!(
+        json_of(&over_tls(&["position", "R1", "--json"])),
+        serde_json::to_value(rt.block_on(c.position("R1")).unwrap()).unwrap()
+    );
+    let jsonl = ok_stdout(&over_tls(&["track", "R1", "--json", "--page-size", "3"]));
+    assert_eq!(jsonl.lines().count(), all.len());
+    assert_eq!(
+        json_of(&over_tls(&["anchors", "list", "--json"])),
+        serde_json::to_value(rt.block_on(c.anchors()).unwrap()).unwrap()
+    );
+    assert_eq!(
+        json_of(&over_tls(&["plan", "--at", "4.5,4.5,0", "--json"])),
+        serde_json::to_value(rt.block_on(c.geometry_at(4.5, 4.5, 0.0)).unwrap()).unwrap()
+    );
+    assert_eq!(
+        rt.block_on(tc.gateways()).unwrap(),
+        rt.block_on(c.gateways()).unwrap()
+    );
+    // Token errors still come through: the proxy is transparent.
+    let bad_token = belfry(&https, Some("nope"), &["--ca-cert", ca, "tags"]);
+    assert_eq!(bad_token.status.code(), Some(4), "{}", stderr(&bad_token));
+    // Only the private CA (no system roots) is enough.
+    let pinned = Client::builder(&https)
+        .token(READ)
+        .ca_cert_pem(pki.ca_pem.clone())
+        .system_roots(false)
+        .build()
+        .unwrap();
+    assert_eq!(rt.block_on(pinned.tags()).unwrap(), tags);
+
+    // Without the CA: refused, exit 6, a message naming the problem and the fix.
+    let untrusted = belfry(&https, Some(READ), &["tags"]);
+    assert_eq!(untrusted.status.code(), Some(6), "{}", stderr(&untrusted));
+    let msg = stderr(&untrusted);
+    assert!(msg.contains("TLS failure"), "{msg}");
+    assert!(msg.contains("certificate"), "{msg}");
+    assert!(msg.contains("--ca-cert"), "{msg}");
+    let lib_err = rt
+        .block_on(Client::builder(&https).token(READ).build().unwrap().tags())
+        .unwrap_err();
+    assert!(
+        matches!(&lib_err, Error::Tls(m) if m.contains("UnknownIssuer")),
+        "{lib_err:?}"
+    );
+    // The stream ends with the same error instead of retrying for ever.
+    let stream_err = rt.block_on(async {
+        let c = Client::builder(&https).token(READ).build().unwrap();
+        let mut s = std::pin::pin!(c.stream(&[]));
+        let first = s.next().await;
+        (first, s.next().await.is_none())
+    });
+    assert!(
+        matches!(&stream_err, (Some(Err(Error::Tls(_))), true)),
+        "{stream_err:?}"
+    );
+    // An https URL on the plain-HTTP port: not TLS.
+    let not_tls = belfry(
+        &format!("https://{}", server.http),
+        Some(READ),
+        &["--ca-cert", ca, "tags"],
+    );
+    assert_eq!(not_tls.status.code(), Some(6), "{}", stderr(&not_tls));
+    // A CA file that is missing or not PEM: a usage error.
+    let missing = belfry(
+        &https,
+        Some(READ),
+        &["--ca-cert", "/nonexistent.pem", "tags"],
+    );
+    assert_eq!(missing.status.code(), Some(2), "{}", stderr(&missing));
+    let not_pem = dir.join("not.pem");
+    std::fs::write(&not_pem, "hello").unwrap();
+    let bad_pem = belfry(
+        &https,
+        Some(READ),
+        &["--ca-cert", not_pem.to_str().unwrap(), "tags"],
+    );
+    assert_eq!(bad_pem.status.code(), Some(2), "{}", stderr(&bad_pem));
+}
