@@ -12,6 +12,8 @@
 //!
 //! # Examples
 //!
+//! List the tags:
+//!
 //! ```no_run
 //! # async fn run() -> Result<(), belfry_client::Error> {
 //! let client = belfry_client::Client::builder("http://127.0.0.1:8080")
@@ -22,6 +24,54 @@
 //! }
 //! # Ok(())
 //! # }
+//! ```
+//!
+//! Follow two tags live over `wss://` behind a reverse proxy with a private CA; the stream
+//! survives server restarts and never yields an estimate twice:
+//!
+//! ```no_run
+//! # async fn run() -> Result<(), Box<dyn std::error::Error>> {
+//! use futures_util::StreamExt;
+//! use std::time::Duration;
+//!
+//! let client = belfry_client::Client::builder("https://rtls.example.invalid")
+//!     .token("read-token-123")
+//!     .ca_cert_pem(std::fs::read("proxy-ca.pem")?)
+//!     .backoff(belfry_client::Backoff {
+//!         initial: Duration::from_millis(100),
+//!         max: Duration::from_secs(2),
+//!     })
+//!     .build()?;
+//! let tags = [belfry_proto::TagId::new("R1")?, belfry_proto::TagId::new("R2")?];
+//! let mut live = std::pin::pin!(client.stream(&tags));
+//! while let Some(estimate) = live.next().await {
+//!     let e = estimate?; // only errors retrying cannot fix: token, certificate
+//!     println!("{} {:.3} ({:.2}, {:.2}) {}", e.tag, e.t, e.x, e.y, e.status);
+//! }
+//! # Ok(())
+//! # }
+//! ```
+//!
+//! Errors say what went wrong, with the server's message (this one runs: nothing listens on
+//! the port):
+//!
+//! ```
+//! use belfry_client::{Client, Error};
+//!
+//! let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+//! let client = Client::builder(format!("http://127.0.0.1:{port}")).build()?;
+//! let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+//! match rt.block_on(client.position("R1")) {
+//!     Err(Error::Unreachable(why)) => assert!(why.contains("127.0.0.1")),
+//!     Err(Error::NotFound(message)) => println!("no such tag: {message}"),
+//!     Err(Error::Unauthorized(message)) => println!("token refused: {message}"),
+//!     other => panic!("unexpected {other:?}"),
+//! }
+//! assert!(matches!(
+//!     Client::builder("ftp://example.invalid").build(),
+//!     Err(Error::InvalidUrl(_))
+//! ));
+//! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 
 mod error;
