@@ -339,6 +339,38 @@ impl Default for StorageConfig {
     }
 }
 
+/// `[floorplan]`: the image the dashboard draws under the map. Core only holds and checks the
+/// keys; the server reads the file (and an image uploaded through its API wins over it).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FloorplanConfig {
+    /// PNG, JPEG or SVG file; a relative path is relative to the facility file's directory.
+    pub image: String,
+    /// The rectangle of the facility frame the image covers, `[xmin, ymin, xmax, ymax]`,
+    /// metres: the image's left edge is at `xmin`, its bottom edge at `ymin`.
+    pub bounds_m: [f64; 4],
+}
+
+/// Checks a floor plan's bounds: finite, `xmin < xmax`, `ymin < ymax`.
+///
+/// # Errors
+/// [`ConfigError::Invalid`] naming `key`.
+pub fn validate_floorplan_bounds(key: &str, b: [f64; 4]) -> Result<(), ConfigError> {
+    if b.iter().any(|v| !v.is_finite()) {
+        return Err(invalid(
+            key,
+            "must be 4 finite numbers [xmin, ymin, xmax, ymax]",
+        ));
+    }
+    if b[0] >= b[2] || b[1] >= b[3] {
+        return Err(invalid(
+            key,
+            format!("must have xmin < xmax and ymin < ymax, is {b:?}"),
+        ));
+    }
+    Ok(())
+}
+
 /// `[[gateways]]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -384,6 +416,9 @@ pub struct Facility {
     /// A simulated facility's tags and noise (scenario files); ignored by the tracker.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub simulation: Option<SimulationSpec>,
+    /// The dashboard's floor plan image; ignored by the tracker.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub floorplan: Option<FloorplanConfig>,
 }
 
 /// What is wrong with a facility file.
@@ -506,6 +541,12 @@ impl Facility {
         }
         if let Some(d) = self.storage.retention_days {
             positive("storage.retention_days", d)?;
+        }
+        if let Some(fp) = &self.floorplan {
+            if fp.image.is_empty() {
+                return Err(invalid("floorplan.image", "must not be empty"));
+            }
+            validate_floorplan_bounds("floorplan.bounds_m", fp.bounds_m)?;
         }
         let mut gw = HashSet::new();
         for (i, g) in self.gateways.iter().enumerate() {
@@ -636,6 +677,22 @@ admin_tokens = ["admintoken1"]
             f.auth.unwrap().admin_tokens,
             vec!["admintoken1".to_string()]
         );
+    }
+
+    #[test]
+    fn a_floorplan_table_is_parsed_and_its_bounds_checked() {
+        let text = format!(
+            "{DESIGN_EXAMPLE}\n[floorplan]\nimage = \"plan.png\"\nbounds_m = [0.0, 0.0, 9.0, 9.0]\n"
+        );
+        let f = Facility::from_toml(&text).unwrap();
+        let fp = f.floorplan.unwrap();
+        assert_eq!(fp.image, "plan.png");
+        assert_eq!(fp.bounds_m, [0.0, 0.0, 9.0, 9.0]);
+        let flipped = text.replace("[0.0, 0.0, 9.0, 9.0]", "[9.0, 0.0, 0.0, 9.0]");
+        let err = Facility::from_toml(&flipped).unwrap_err();
+        assert!(err.to_string().contains("floorplan.bounds_m"), "{err}");
+        let unknown = format!("{text}scale = 2\n");
+        assert!(Facility::from_toml(&unknown).is_err());
     }
 
     #[test]

@@ -21,6 +21,7 @@ use tokio::net::{TcpListener, UdpSocket};
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 
+use crate::floorplan::Floorplan;
 use crate::http::{self, ApiContext};
 use crate::ingest::{self, IngestOptions};
 use crate::pipeline::{Pipeline, PipelineOptions};
@@ -86,13 +87,18 @@ pub struct App {
     http: TcpListener,
     udp: UdpSocket,
     store: Store,
+    floorplan: Option<Arc<Floorplan>>,
 }
 
 impl App {
     /// Binds the sockets and opens the database.
     ///
+    /// A relative `[floorplan] image` is read relative to the working directory (`belfryd
+    /// serve` makes it relative to the facility file first).
+    ///
     /// # Errors
-    /// An address that cannot be bound or parsed, or a database that cannot be opened.
+    /// An address that cannot be bound or parsed, a database that cannot be opened, or a
+    /// configured floor plan that cannot be read or is not an accepted image.
     pub async fn build(mut facility: Facility, opts: ServeOptions) -> anyhow::Result<Self> {
         let http_addr: SocketAddr = facility.server.http_listen.parse().with_context(|| {
             format!(
@@ -111,6 +117,14 @@ impl App {
             .with_context(|| format!("cannot listen on {http_addr} (server.http_listen)"))?;
         let udp = ingest::bind(udp_addr)
             .with_context(|| format!("cannot bind {udp_addr} (server.udp_listen)"))?;
+        // Checked before the database is touched: a wrong path fails the start, naming it.
+        let floorplan = match &facility.floorplan {
+            Some(cfg) => Some(Arc::new(
+                Floorplan::load(cfg, std::path::Path::new(""), now_s())
+                    .context("floorplan.image")?,
+            )),
+            None => None,
+        };
         let store = Store::open(std::path::Path::new(&facility.storage.path)).await?;
         // The database wins after the first start, so anchors changed through the API survive
         // a restart; the first start seeds it from the facility file.
@@ -134,6 +148,7 @@ impl App {
             http,
             udp,
             store,
+            floorplan,
         })
     }
 
@@ -167,6 +182,7 @@ impl App {
             http,
             udp,
             store,
+            floorplan,
         } = self;
         let metrics = metrics_handle();
         let cancel = CancellationToken::new();
@@ -228,6 +244,7 @@ impl App {
             metrics,
             gateways: Arc::new(counters),
             cancel: cancel.clone(),
+            configured_floorplan: floorplan,
         };
         let app = http::router(ctx);
         let stop = cancel.clone();

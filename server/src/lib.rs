@@ -3,11 +3,13 @@
 //! - [`app`]: building and running `belfryd serve` (sockets, tasks, shutdown).
 //! - [`ingest`]: authenticated UDP datagrams in, acks out.
 //! - [`pipeline`]: per-tag trackers on N workers; latest view, stream, store queue.
+//! - [`floorplan`]: the dashboard's floor plan image: accepted types, limits, bounds.
 //! - [`store`]: SQLite through sqlx: migrations, batched writer, queries.
 //! - [`http`]: the REST and WebSocket API.
 //! - [`tools`]: the offline tools (`solve`, `plan`, `replay`, `simulate`, `accuracy`).
 
 pub mod app;
+pub mod floorplan;
 pub mod http;
 pub mod ingest;
 pub mod pipeline;

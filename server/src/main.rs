@@ -61,6 +61,11 @@ struct ServeArgs {
 
 fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let mut facility = tools::load_facility(&args.config)?;
+    // The floor plan's path is written relative to the facility file, like an include.
+    if let Some(fp) = &mut facility.floorplan {
+        let base = args.config.parent().unwrap_or(std::path::Path::new(""));
+        fp.image = base.join(&fp.image).to_string_lossy().into_owned();
+    }
     if let Some(v) = args.http_listen {
         facility.server.http_listen = v;
     }

@@ -3,7 +3,8 @@
 //! [`Store`] opens (creating and migrating) the file and holds the connection pool; its
 //! methods are the only SQL in the server: track rows (`positions`), raw frames (`frames`,
 //! with `store_frames = true`), tag and gateway bookkeeping, the anchor layout and retention.
-//! The schema and the meaning of every column are in `migrations/0001_initial.sql`.
+//! The schema and the meaning of every column are in `migrations/0001_initial.sql` and the
+//! later migrations beside it (`0002_floorplan.sql`: the uploaded floor plan).
 //!
 //! **Writing.** The pipeline never waits for the disk: it hands estimates and frames to the
 //! writer task ([`spawn_writer`]) over a bounded `tokio::sync::mpsc` channel. The channel's
@@ -38,6 +39,8 @@ use belfry_core::config::AnchorConfig;
 use belfry_core::filter::Fate;
 use belfry_core::tracker::{Estimate, RangeReport, Status};
 use belfry_proto::{AnchorId, Frame, TagId};
+
+use crate::floorplan::{Floorplan, ImageType};
 use serde::ser::SerializeSeq;
 use serde::{Serialize, Serializer};
 use sqlx::migrate::Migrator;
@@ -622,6 +625,70 @@ impl Store {
         .execute(&self.pool)
         .await?;
         Ok(())
+    }
+
+    // ---------------------------------------------------------------------------------------
+    // The floor plan
+
+    /// The uploaded floor plan, if any.
+    ///
+    /// # Errors
+    /// [`StoreError::Sql`] when the query fails, [`StoreError::Decode`] for a stored image
+    /// whose type this server does not know.
+    pub async fn floorplan(&self) -> Result<Option<Floorplan>, StoreError> {
+        let row = sqlx::query(
+            "SELECT content_type, image, xmin, ymin, xmax, ymax, updated_t FROM floorplan \
+             WHERE id = 1",
+        )
+        .fetch_optional(&self.pool)
+        .await?;
+        let Some(r) = row else { return Ok(None) };
+        let mime: String = r.try_get(0)?;
+        let image_type = ImageType::from_mime(&mime).ok_or_else(|| StoreError::Decode {
+            what: "floor plan",
+            detail: format!("unknown content type {mime:?}"),
+        })?;
+        let image: Vec<u8> = r.try_get(1)?;
+        Ok(Some(Floorplan {
+            image_type,
+            image: bytes::Bytes::from(image),
+            bounds_m: [r.try_get(2)?, r.try_get(3)?, r.try_get(4)?, r.try_get(5)?],
+            updated_t: r.try_get(6)?,
+        }))
+    }
+
+    /// Stores `fp` as the floor plan, replacing any earlier upload.
+    ///
+    /// # Errors
+    /// [`StoreError::Sql`] when the statement fails; the earlier floor plan stays then.
+    pub async fn put_floorplan(&self, fp: &Floorplan) -> Result<(), StoreError> {
+        let [xmin, ymin, xmax, ymax] = fp.bounds_m;
+        sqlx::query(
+            "INSERT OR REPLACE INTO floorplan \
+             (id, content_type, image, xmin, ymin, xmax, ymax, updated_t) \
+             VALUES (1, ?1, ?2, ?3, ?4, ?5, ?6, ?7)",
+        )
+        .bind(fp.image_type.mime())
+        .bind(fp.image.as_ref())
+        .bind(xmin)
+        .bind(ymin)
+        .bind(xmax)
+        .bind(ymax)
+        .bind(fp.updated_t)
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
+    /// Deletes the uploaded floor plan; returns whether there was one.
+    ///
+    /// # Errors
+    /// [`StoreError::Sql`] when the statement fails.
+    pub async fn delete_floorplan(&self) -> Result<bool, StoreError> {
+        let done = sqlx::query("DELETE FROM floorplan WHERE id = 1")
+            .execute(&self.pool)
+            .await?;
+        Ok(done.rows_affected() > 0)
     }
 
     /// Every gateway ever seen, by id.
@@ -1715,7 +1782,15 @@ mod tests {
         .unwrap();
         assert_eq!(
             tables,
-            ["anchors", "frames", "gateways", "meta", "positions", "tags"]
+            [
+                "anchors",
+                "floorplan",
+                "frames",
+                "gateways",
+                "meta",
+                "positions",
+                "tags"
+            ]
         );
         let mode: String = sqlx::query_scalar("PRAGMA journal_mode")
             .fetch_one(&store.pool)
@@ -1728,7 +1803,30 @@ mod tests {
         // Restart: the migration is recorded as applied, the data is still there.
         let store = Store::open(&dir.db()).await.unwrap();
         assert_eq!(count(&store, "positions").await, 10);
-        assert_eq!(count(&store, "_sqlx_migrations").await, 1);
+        assert_eq!(count(&store, "_sqlx_migrations").await, 2);
+        store.close().await;
+    }
+
+    #[tokio::test]
+    async fn the_floor_plan_is_replaced_deleted_and_survives_a_restart() {
+        let dir = TempDir::new("floorplan");
+        let store = Store::open(&dir.db()).await.unwrap();
+        assert_eq!(store.floorplan().await.unwrap(), None);
+        let svg = bytes::Bytes::from_static(b"<svg xmlns='http://www.w3.org/2000/svg'/>");
+        let png = bytes::Bytes::from_static(b"\x89PNG\r\n\x1a\n\0\x01\x02\xff");
+        let first = Floorplan::check(svg, None, [0.0, 0.0, 9.0, 9.0], 10.0).unwrap();
+        store.put_floorplan(&first).await.unwrap();
+        let second =
+            Floorplan::check(png, Some("image/png"), [-1.0, -2.0, 10.0, 8.5], 20.0).unwrap();
+        store.put_floorplan(&second).await.unwrap();
+        assert_eq!(count(&store, "floorplan").await, 1);
+        store.close().await;
+
+        let store = Store::open(&dir.db()).await.unwrap();
+        assert_eq!(store.floorplan().await.unwrap(), Some(second));
+        assert!(store.delete_floorplan().await.unwrap());
+        assert!(!store.delete_floorplan().await.unwrap());
+        assert_eq!(store.floorplan().await.unwrap(), None);
         store.close().await;
     }
 

@@ -18,7 +18,7 @@ use belfry_proto::AnchorId;
 use belfry_proto::api::{AnchorBody, ErrorBody};
 
 use super::openapi::Routes;
-use super::{ApiContext, ApiError, Path};
+use super::{ApiContext, ApiError, Path, now_s};
 
 /// The router of this resource.
 pub fn router() -> Routes {
@@ -73,12 +73,6 @@ async fn one(
         .cloned()
         .map(Json)
         .ok_or_else(|| ApiError::NotFound(format!("unknown anchor {id:?}")))
-}
-
-fn now_s() -> f64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0.0, |d| d.as_secs_f64())
 }
 
 /// Applies a changed facility: store first (so a change that cannot be kept is not applied),

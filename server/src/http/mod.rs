@@ -1,7 +1,8 @@
 //! The HTTP and WebSocket API (axum).
 //!
-//! One router per resource file (`tags`, `anchors`, `geometry`, `stream`, `system`, `openapi`),
-//! merged here with the authentication layer; the state is one [`ApiContext`]. Each handler is
+//! One router per resource file (`tags`, `anchors`, `geometry`, `floorplan`, `stream`,
+//! `system`, `openapi`, and `dashboard`, the web page at `/`), merged here with the
+//! authentication layer; the state is one [`ApiContext`]. Each handler is
 //! documented with `#[utoipa::path]` and routed through [`openapi::Routes`], which serves it
 //! where its documentation says, so the OpenAPI document (`/api/v1/openapi.json`) and the
 //! router cannot disagree. Bodies and query strings are `belfry_proto::api` types. Errors are
@@ -30,6 +31,8 @@ use crate::store::{Store, StoreHealth};
 use openapi::Routes;
 
 pub mod anchors;
+pub mod dashboard;
+pub mod floorplan;
 pub mod geometry;
 pub mod openapi;
 pub mod stream;
@@ -56,6 +59,8 @@ pub struct ApiContext {
     pub gateways: Arc<HashMap<GatewayId, Arc<GatewayCounters>>>,
     /// Server shutdown, handed to each WebSocket.
     pub cancel: CancellationToken,
+    /// The facility file's floor plan, read at start-up; an uploaded one wins over it.
+    pub configured_floorplan: Option<Arc<crate::floorplan::Floorplan>>,
 }
 
 impl std::fmt::Debug for ApiContext {
@@ -79,6 +84,12 @@ pub enum ApiError {
     /// 404.
     #[error("{0}")]
     NotFound(String),
+    /// 413: a body over the route's size limit.
+    #[error("{0}")]
+    TooLarge(String),
+    /// 415: a body of a media type the route does not take.
+    #[error("{0}")]
+    UnsupportedMediaType(String),
     /// 422: well-formed but invalid content.
     #[error("{0}")]
     Invalid(String),
@@ -97,6 +108,8 @@ impl IntoResponse for ApiError {
             ApiError::Unauthorized(_) => StatusCode::UNAUTHORIZED,
             ApiError::Forbidden(_) => StatusCode::FORBIDDEN,
             ApiError::NotFound(_) => StatusCode::NOT_FOUND,
+            ApiError::TooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
+            ApiError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ApiError::Invalid(_) => StatusCode::UNPROCESSABLE_ENTITY,
             ApiError::Internal(e) => {
                 tracing::error!(error = ?e, "request failed");
@@ -114,19 +127,30 @@ impl From<crate::store::StoreError> for ApiError {
     }
 }
 
+/// Now, Unix seconds (the server's clock).
+pub(crate) fn now_s() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
+}
+
 /// A JSON error response: `{"error": "..."}`.
 pub fn json_error(status: StatusCode, message: &str) -> Response {
     (status, axum::Json(ErrorBody::new(message))).into_response()
 }
 
 /// Every route the server serves, in two groups: `public` (no authentication: `/healthz`,
-/// `/metrics`, the OpenAPI document) and `api` (behind the token check).
+/// `/metrics`, the OpenAPI document, the dashboard page and its assets, which hold no data:
+/// the page's own API calls carry the token) and `api` (behind the token check).
 #[must_use]
 pub fn routes() -> (Routes, Routes) {
-    let public = system::router().merge(openapi::router());
+    let public = system::router()
+        .merge(openapi::router())
+        .merge(dashboard::router());
     let api = tags::router()
         .merge(anchors::router())
         .merge(geometry::router())
+        .merge(floorplan::router())
         .merge(stream::router())
         .merge(system::api_router());
     (public, api)

@@ -32,7 +32,7 @@ use utoipa::OpenApi;
 use utoipa::openapi::path::HttpMethod;
 use utoipa::openapi::security::{ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme};
 
-use super::{ApiContext, ApiError, anchors, geometry, stream, system, tags};
+use super::{ApiContext, ApiError, anchors, dashboard, floorplan, geometry, stream, system, tags};
 
 /// Name of the `Authorization: Bearer <token>` security scheme in the document.
 pub const BEARER: &str = "bearer";
@@ -154,11 +154,17 @@ fn method_filter(m: &HttpMethod) -> (MethodFilter, &'static str) {
         anchors::delete,
         geometry::point,
         geometry::grid,
+        floorplan::get,
+        floorplan::put,
+        floorplan::delete,
         stream::upgrade,
         system::gateways,
         system::healthz,
         system::metrics_text,
         openapi_json,
+        dashboard::index,
+        dashboard::script,
+        dashboard::style,
     ),
     components(schemas(
         TagSummary,
@@ -189,7 +195,10 @@ fn method_filter(m: &HttpMethod) -> (MethodFilter, &'static str) {
         (name = "anchors", description = "The anchor layout, changed without a restart"),
         (name = "geometry", description = "Geometry quality of the anchor layout"),
         (name = "stream", description = "Live estimates over a WebSocket"),
+        (name = "floorplan", description = "The floor plan image under the dashboard's map"),
         (name = "system", description = "Health, metrics, gateways and this document"),
+        (name = "dashboard", description = "The web dashboard (no token: the page's own API \
+            calls carry it)"),
     )
 )]
 pub struct ApiDoc;
@@ -343,8 +352,9 @@ mod tests {
             Vec::<&(String, String)>::new(),
             "served but not documented"
         );
-        // The fixed paths of the design (`GET /`, the dashboard, is not served yet).
+        // The fixed paths of the design.
         for (m, p) in [
+            ("get", "/"),
             ("get", "/api/v1/tags"),
             ("get", "/api/v1/tags/{id}/position"),
             ("get", "/api/v1/tags/{id}/track"),

@@ -1,0 +1,125 @@
+//! `GET /`: the web dashboard, a page of hand-written HTML, CSS and JavaScript embedded in the
+//! binary (no build step, no third-party code, nothing fetched from other hosts).
+//!
+//! This module owns serving the three files in `dashboard/`; what the page shows and how it
+//! computes anchor health, link fates and uncertainty ellipses is written in
+//! `docs/dashboard.md` and in `dashboard/app.js`. The page and its assets need no token: they
+//! hold no data, and the page's own API calls carry the token (from `?token=` or a prompt).
+//! A strict Content-Security-Policy keeps the page to its own origin, so it works on a
+//! closed network and an injected script from elsewhere cannot run.
+
+use axum::http::{HeaderValue, header};
+use axum::response::{IntoResponse, Response};
+
+use super::openapi::Routes;
+
+/// The page.
+const INDEX_HTML: &str = include_str!("dashboard/index.html");
+/// Its script.
+const APP_JS: &str = include_str!("dashboard/app.js");
+/// Its style sheet.
+const APP_CSS: &str = include_str!("dashboard/app.css");
+
+/// Same origin only; `blob:` for the floor plan (fetched with the token, shown from a blob
+/// URL) and `data:` for the geometry heat map (drawn on a canvas, shown as an image).
+const CSP: &str = "default-src 'none'; script-src 'self'; style-src 'self'; \
+    img-src 'self' blob: data:; connect-src 'self'; base-uri 'none'; form-action 'self'; \
+    frame-ancestors 'none'";
+
+/// The unauthenticated routes of the dashboard.
+pub fn router() -> Routes {
+    Routes::new()
+        .route(__path_index, index)
+        .route(__path_script, script)
+        .route(__path_style, style)
+}
+
+fn asset(content_type: &'static str, body: &'static str) -> Response {
+    let mut resp = body.into_response();
+    let h = resp.headers_mut();
+    h.insert(header::CONTENT_TYPE, HeaderValue::from_static(content_type));
+    // The assets change with the binary: revalidate rather than run an old script against
+    // a new API.
+    h.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-cache"));
+    h.insert(
+        header::CONTENT_SECURITY_POLICY,
+        HeaderValue::from_static(CSP),
+    );
+    h.insert(
+        header::X_CONTENT_TYPE_OPTIONS,
+        HeaderValue::from_static("nosniff"),
+    );
+    resp
+}
+
+/// The dashboard.
+///
+/// The web dashboard: live floor map, anchor and link quality, tag list, gateway health and
+/// history playback (docs/dashboard.md). Needs no token; pass it as `/?token=<token>` or
+/// enter it when the page asks.
+#[utoipa::path(
+    get,
+    path = "/",
+    operation_id = "dashboard",
+    tag = "dashboard",
+    responses(
+        (status = 200, description = "The page", body = String, content_type = "text/html; charset=utf-8"),
+    )
+)]
+pub(super) async fn index() -> Response {
+    asset("text/html; charset=utf-8", INDEX_HTML)
+}
+
+/// The dashboard's script.
+#[utoipa::path(
+    get,
+    path = "/dashboard/app.js",
+    operation_id = "dashboard_script",
+    tag = "dashboard",
+    responses(
+        (status = 200, description = "The script", body = String,
+            content_type = "text/javascript; charset=utf-8"),
+    )
+)]
+pub(super) async fn script() -> Response {
+    asset("text/javascript; charset=utf-8", APP_JS)
+}
+
+/// The dashboard's style sheet.
+#[utoipa::path(
+    get,
+    path = "/dashboard/app.css",
+    operation_id = "dashboard_style",
+    tag = "dashboard",
+    responses(
+        (status = 200, description = "The style sheet", body = String,
+            content_type = "text/css; charset=utf-8"),
+    )
+)]
+pub(super) async fn style() -> Response {
+    asset("text/css; charset=utf-8", APP_CSS)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The page loads only its own two assets, from the paths served here, and nothing from
+    /// another host (the dashboard must work on a closed network).
+    #[test]
+    fn the_page_refers_only_to_its_own_assets() {
+        assert!(INDEX_HTML.contains("src=\"/dashboard/app.js\""));
+        assert!(INDEX_HTML.contains("href=\"/dashboard/app.css\""));
+        for text in [INDEX_HTML, APP_JS, APP_CSS] {
+            for remote in ["http://", "https://", "//cdn", "@import"] {
+                let hits: Vec<_> = text
+                    .match_indices(remote)
+                    .map(|(i, _)| &text[i..(i + 60).min(text.len())])
+                    // The SVG namespace is a name, not a fetch.
+                    .filter(|s| !s.starts_with("http://www.w3.org/2000/svg"))
+                    .collect();
+                assert!(hits.is_empty(), "remote reference: {hits:?}");
+            }
+        }
+    }
+}
