@@ -2,6 +2,7 @@
 //! one module per tool or subsystem.
 
 mod common;
+mod dashboard;
 mod replay;
 mod server;
 mod simulate;

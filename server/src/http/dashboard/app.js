@@ -74,6 +74,8 @@ function main() {
     if (parent) parent.appendChild(el);
     return el;
   };
+  // SVG elements have no `hidden` property: `display="none"` is their way.
+  const showSvg = (el, on) => (on ? el.removeAttribute("display") : el.setAttribute("display", "none"));
   const fmt = (v, d = 2) => (Number.isFinite(v) ? v.toFixed(d) : "–");
   const nowS = () => Date.now() / 1000;
 
@@ -533,7 +535,6 @@ function main() {
     const linksLayer = $("layer-links");
     linksLayer.replaceChildren();
     const live = state.mode === "live";
-    tagsLayer.hidden = false;
     const allLinks = $("toggle-links").checked;
     if (live) {
       for (const rec of state.tags.values()) {
@@ -592,8 +593,7 @@ function main() {
     el.label.setAttribute("y", y + 4);
     const e = ellipse95(est && est.cov);
     if (e) {
-      el.ellipse.hidden = false;
-      el.ellipse.removeAttribute("display");
+      showSvg(el.ellipse, true);
       el.ellipse.setAttribute("cx", x);
       el.ellipse.setAttribute("cy", y);
       el.ellipse.setAttribute("rx", Math.max(e.a * view.k, 0.5));
@@ -604,7 +604,7 @@ function main() {
       el.ellipse.dataset.bM = e.b;
       el.ellipse.dataset.angleRad = e.angle;
     } else {
-      el.ellipse.setAttribute("display", "none");
+      showSvg(el.ellipse, false);
     }
     const pts = trail.map((p) => `${sx(p.x)},${sy(p.y)}`);
     pts.push(`${x},${y}`);
@@ -861,8 +861,8 @@ function main() {
     el.dataset.mode = mode;
     el.textContent = mode === "history" ? `history: ${history.tag}` : "live";
     // Live markers are hidden while playing back, the played-back one while live.
-    for (const rec of state.tags.values()) if (rec.el) { rec.el.g.hidden = mode !== "live"; rec.el.trail.hidden = mode !== "live"; }
-    if (histEl) { histEl.g.hidden = mode === "live"; histEl.trail.hidden = mode === "live"; }
+    for (const rec of state.tags.values()) if (rec.el) { showSvg(rec.el.g, mode === "live"); showSvg(rec.el.trail, mode === "live"); }
+    if (histEl) { showSvg(histEl.g, mode !== "live"); showSvg(histEl.trail, mode !== "live"); }
     if (mode === "live") { history.playing = false; $("history-controls").hidden = true; $("history-play").textContent = "play"; }
   }
 
