@@ -823,7 +823,9 @@ fn floor_plan_uploads_are_checked_stored_and_survive_a_restart() {
     assert!(body["error"].as_str().unwrap().contains("floor plan"));
 
     // Refused, each with a JSON error naming the problem.
-    let cases: [(&str, &str, Option<&str>, Vec<u8>, u16, &str); 7] = [
+    // (token, bounds, Content-Type, body, status, a phrase of the error)
+    type Case<'a> = (&'a str, &'a str, Option<&'a str>, Vec<u8>, u16, &'a str);
+    let cases: [Case; 7] = [
         (
             READ,
             "0,0,10,8",

@@ -348,9 +348,10 @@ function main() {
     rec.est = msg;
     rec.status = msg.status;
     moveTag(rec, msg.x, msg.y, true);
-    if (live) {
-      for (const r of msg.ranges || []) noteRange(r);
-    }
+    // Live: heard now. A first picture (the REST position at load): heard at the estimate's
+    // time, on the browser's clock as far as the two clocks agree.
+    const heardMs = live ? Date.now() : Math.min(Date.now(), msg.t * 1000);
+    for (const r of msg.ranges || []) noteRange(r, heardMs);
     renderTagListSoon();
     if (state.selected === msg.tag) renderDetailSoon();
   }
@@ -376,10 +377,10 @@ function main() {
   // Anchor health from the stream: when a range report last named the anchor (browser
   // clock, at reception), and which share of its last ANCHOR_WINDOW reports were replaced
   // (ETOA: NLOS suspected) or refused by the gate.
-  function noteRange(r) {
+  function noteRange(r, heardMs) {
     let s = state.anchorStats.get(r.anchor);
     if (!s) { s = { lastHeardMs: 0, fates: [] }; state.anchorStats.set(r.anchor, s); }
-    s.lastHeardMs = Date.now();
+    s.lastHeardMs = Math.max(s.lastHeardMs, heardMs);
     s.fates.push(r.fate);
     if (s.fates.length > ANCHOR_WINDOW) s.fates.shift();
     renderAnchorsSoon();
@@ -434,13 +435,29 @@ function main() {
     view.w = r.width;
     view.h = r.height;
   }
+  // Fits the facility beside the legend (bottom right), so no anchor hides under it: the
+  // legend's width is kept free on the right, or its height at the bottom, whichever leaves
+  // the larger scale.
   function fitView() {
     measure();
-    view.cx = (world.xmin + world.xmax) / 2;
-    view.cy = (world.ymin + world.ymax) / 2;
-    const kx = view.w / (world.xmax - world.xmin);
-    const ky = view.h / (world.ymax - world.ymin);
-    view.k = Math.max(1e-3, Math.min(kx, ky));
+    const lg = $("legend").getBoundingClientRect();
+    const ww = world.xmax - world.xmin;
+    const wh = world.ymax - world.ymin;
+    const kSide = Math.min((view.w - lg.width - 12) / ww, view.h / wh);
+    const kBelow = Math.min(view.w / ww, (view.h - lg.height - 12) / wh);
+    let padR = 0;
+    let padB = 0;
+    if (kSide >= kBelow) {
+      view.k = kSide;
+      padR = lg.width + 12;
+    } else {
+      view.k = kBelow;
+      padB = lg.height + 12;
+    }
+    view.k = Math.max(1e-3, view.k);
+    // The world's centre at the centre of what is left free.
+    view.cx = (world.xmin + world.xmax) / 2 + padR / (2 * view.k);
+    view.cy = (world.ymin + world.ymax) / 2 - padB / (2 * view.k);
   }
   const sx = (x) => view.w / 2 + (x - view.cx) * view.k;
   const sy = (y) => view.h / 2 - (y - view.cy) * view.k;
@@ -449,6 +466,12 @@ function main() {
   // Layers that change only with the view or the data: floor plan, heat map, grid, anchors.
   function renderStatic() {
     measure();
+    const showGeo = Boolean($("toggle-geometry").checked && state.geometry);
+    if ($("geometry-legend").hidden === showGeo) {
+      // The legend changes size: refit so that it still covers no part of the facility.
+      $("geometry-legend").hidden = !showGeo;
+      if (!view.userMoved) fitView();
+    }
     const fpLayer = $("layer-floorplan");
     fpLayer.replaceChildren();
     if (state.floorplan) {
@@ -460,8 +483,6 @@ function main() {
     }
     const geoLayer = $("layer-geometry");
     geoLayer.replaceChildren();
-    const showGeo = $("toggle-geometry").checked && state.geometry;
-    $("geometry-legend").hidden = !showGeo;
     if (showGeo) {
       const g = state.geometry.grid;
       // Cell centres are at xmin + i*step: the image reaches half a step beyond them.
@@ -859,7 +880,8 @@ function main() {
     state.mode = mode;
     const el = $("mode-label");
     el.dataset.mode = mode;
-    el.textContent = mode === "history" ? `history: ${history.tag}` : "live";
+    el.textContent = mode === "history" ? `history: ${history.tag}` : "";
+    el.hidden = mode !== "history";
     // Live markers are hidden while playing back, the played-back one while live.
     for (const rec of state.tags.values()) if (rec.el) { showSvg(rec.el.g, mode === "live"); showSvg(rec.el.trail, mode === "live"); }
     if (histEl) { showSvg(histEl.g, mode !== "live"); showSvg(histEl.trail, mode !== "live"); }
