@@ -162,7 +162,6 @@ function main() {
     }
     computeWorld();
     renderStatic();
-    renderAnchorList();
   }
 
   async function loadFloorplan() {
@@ -542,6 +541,8 @@ function main() {
       svgEl("title", {}, m).textContent = anchorTitle(a, h);
       svgEl("text", { class: "anchor-label", x: x + 9, y: y - 6 }, layer).textContent = a.id;
     }
+    // The list says what the map shows.
+    renderAnchorList();
   }
   function anchorTitle(a, h) {
     const heard = h.ago === null ? "not heard yet" : `last heard ${fmt(h.ago, 0)} s ago`;
@@ -750,7 +751,7 @@ function main() {
   function renderAnchorsSoon() {
     if (anchorsPending) return;
     anchorsPending = true;
-    setTimeout(() => { anchorsPending = false; renderAnchors(); renderAnchorList(); }, 500);
+    setTimeout(() => { anchorsPending = false; renderAnchors(); }, 500);
   }
   function renderAnchorList() {
     const ul = $("anchor-list");
@@ -1055,7 +1056,7 @@ function main() {
     timers.push(setInterval(() => { if (!asking) run("gateways", loadGateways()); }, 5000));
     // The server's view of who is lost (by its clock) and tags the stream has not named.
     timers.push(setInterval(() => { if (!asking) run("tags", loadTags()); }, 10000));
-    timers.push(setInterval(() => { renderAnchors(); renderAnchorList(); renderTagList(); }, 2000));
+    timers.push(setInterval(() => { renderAnchors(); renderTagList(); }, 2000));
   }
 
   function init() {
