@@ -19,6 +19,7 @@
 //!
 //! [udp]                      # for `belfry-gateway udp`
 //! listen = "0.0.0.0:7800"
+//! allow_from = ["10.0.0.21", "10.0.0.22"]   # optional: only these senders
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -65,6 +66,8 @@ pub struct SerialFile {
 pub struct UdpFile {
     /// Listen address.
     pub listen: Option<String>,
+    /// Sender addresses allowed (none: any).
+    pub allow_from: Option<Vec<std::net::IpAddr>>,
 }
 
 /// Why a settings file was refused.

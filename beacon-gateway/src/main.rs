@@ -51,6 +51,10 @@ enum Command {
         /// Listen address, e.g. 0.0.0.0:7800.
         #[arg(long, value_name = "ADDR")]
         listen: Option<String>,
+        /// Accept datagrams only from these sender IPs (repeat or comma-separate; default:
+        /// any). The hardware's lines carry no authentication.
+        #[arg(long, value_name = "IP", value_delimiter = ',')]
+        allow_from: Vec<std::net::IpAddr>,
         #[command(flatten)]
         common: Common,
     },
@@ -335,11 +339,21 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             .await;
             finish(up, &stats).await
         }
-        Command::Udp { listen, common } => {
+        Command::Udp {
+            listen,
+            allow_from,
+            common,
+        } => {
             let r = resolve(&common).await?;
+            let file_udp = r.file.udp.clone().unwrap_or_default();
             let listen = listen
-                .or_else(|| r.file.udp.clone().and_then(|u| u.listen))
+                .or(file_udp.listen)
                 .context("no listen address: give --listen ADDR (or [udp] listen)")?;
+            let allow = if allow_from.is_empty() {
+                file_udp.allow_from.unwrap_or_default()
+            } else {
+                allow_from
+            };
             let socket = tokio::net::UdpSocket::bind(&listen)
                 .await
                 .with_context(|| format!("cannot listen on {listen}"))?;
@@ -350,6 +364,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let (tx, up) = start(&r, &stats, &hard).await?;
             source::udp::run(
                 socket,
+                allow,
                 || Box::new(JsonLines),
                 stats.clone(),
                 tx,

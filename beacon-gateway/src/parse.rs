@@ -170,6 +170,73 @@ fn strip_cr(line: &[u8]) -> &[u8] {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use belfry_proto::codec::DatagramBuilder;
+    use proptest::prelude::*;
+
+    proptest! {
+        // What the fuzz target `lines` checks, on every CI run: arbitrary bytes in arbitrary
+        // chunks never panic, lines fit the bound, and the parser and the encoder agree.
+        #[test]
+        fn arbitrary_bytes_in_arbitrary_chunks(
+            bytes in prop::collection::vec(any::<u8>(), 0..6000),
+            chunk in 1usize..300,
+        ) {
+            let mut splitter = LineSplitter::new();
+            let mut parser = JsonLines;
+            let mut failures = Vec::new();
+            for piece in bytes.chunks(chunk) {
+                splitter.feed(piece, |line| {
+                    if let Line::Complete(l) = line {
+                        if l.len() > MAX_LINE_BYTES {
+                            failures.push("line over the bound");
+                        }
+                        if let Ok(Some(p)) = parser.parse(l, 1_800_000_000.0) {
+                            let mut b = DatagramBuilder::new("G1".parse().unwrap(), 1);
+                            if b.try_push(&p.frame).is_err() {
+                                failures.push("encoder refused a parsed frame");
+                            }
+                        }
+                    }
+                });
+            }
+            prop_assert!(failures.is_empty(), "{:?}", failures);
+        }
+
+        // Valid frames, split anywhere and mixed with noise lines, all come out, in order.
+        #[test]
+        fn valid_frames_survive_any_chunking(
+            ds in prop::collection::vec(0.0..100.0f64, 1..40),
+            chunk in 1usize..200,
+        ) {
+            let mut text = String::new();
+            for (i, d) in ds.iter().enumerate() {
+                text.push_str(&format!(
+                    "{{\"type\":\"range\",\"t\":{},\"tag\":\"R1\",\"anchor\":\"A1\",\"distance_m\":{d}}}\r\n",
+                    1_700_000_000.0 + i as f64
+                ));
+                if i % 3 == 0 {
+                    text.push_str("noise {\n");
+                }
+            }
+            let mut splitter = LineSplitter::new();
+            let mut parser = JsonLines;
+            let mut got = Vec::new();
+            for piece in text.as_bytes().chunks(chunk) {
+                splitter.feed(piece, |line| {
+                    if let Line::Complete(l) = line
+                        && let Ok(Some(p)) = parser.parse(l, 0.0)
+                    {
+                        got.push(p.frame);
+                    }
+                });
+            }
+            prop_assert_eq!(got.len(), ds.len());
+            for (f, d) in got.iter().zip(&ds) {
+                let same = matches!(f.body, belfry_proto::Body::Range { distance_m, .. } if distance_m == *d);
+                prop_assert!(same, "{:?} vs {}", f, d);
+            }
+        }
+    }
 
     fn split_all(chunks: &[&[u8]]) -> Vec<Result<String, usize>> {
         let mut s = LineSplitter::new();

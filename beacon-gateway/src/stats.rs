@@ -34,6 +34,8 @@ pub struct SourceCounters {
     pub gap_ms: AtomicU64,
     /// Datagrams received (UDP source).
     pub datagrams: AtomicU64,
+    /// Datagrams dropped because their sender is not allowed (UDP source).
+    pub refused_peers: AtomicU64,
 }
 
 /// Everything the gateway counts.
@@ -65,6 +67,8 @@ pub struct StatsSnapshot {
     pub gap_ms: u64,
     /// UDP datagrams received by the UDP source.
     pub datagrams_in: u64,
+    /// UDP datagrams from senders not allowed, dropped.
+    pub refused_peers: u64,
     /// The uplink's counters.
     pub uplink: UplinkCounters,
 }
@@ -102,6 +106,7 @@ impl Stats {
             reconnects: get(&s.reconnects),
             gap_ms: get(&s.gap_ms),
             datagrams_in: get(&s.datagrams),
+            refused_peers: get(&s.refused_peers),
             uplink: self.uplink.lock().map(|g| *g).unwrap_or_default(),
         }
     }

@@ -152,6 +152,13 @@ impl App {
         })
     }
 
+    /// Replaces the configured floor plan (what `[floorplan]` would give) with one the caller
+    /// already holds: `belfryd demo` serves the warehouse plan embedded in the binary. An
+    /// upload through the API still wins over it.
+    pub fn set_configured_floorplan(&mut self, floorplan: Floorplan) {
+        self.floorplan = Some(Arc::new(floorplan));
+    }
+
     /// The bound HTTP address.
     ///
     /// # Errors

@@ -386,7 +386,16 @@ fn udp_source_forwards_datagrams_and_counts_bad_lines() {
     let server = Server::start(&cfg);
     let (frames, _) = css_floor(15.0);
 
-    let gw = Gateway::start(&["udp", "--listen", "127.0.0.1:0"], &server.udp);
+    let gw = Gateway::start(
+        &[
+            "udp",
+            "--listen",
+            "127.0.0.1:0",
+            "--allow-from",
+            "127.0.0.1",
+        ],
+        &server.udp,
+    );
     let listen = gw
         .early
         .iter()
@@ -406,6 +415,16 @@ fn udp_source_forwards_datagrams_and_counts_bad_lines() {
         &listen,
     )
     .unwrap();
+    // Another host (127.0.0.2 is loopback too, but not on the allow list) cannot inject.
+    let stranger = std::net::UdpSocket::bind("127.0.0.2:0").unwrap();
+    let forged = Frame {
+        tag: "INTRUDER".parse().unwrap(),
+        ..frames[0].clone()
+    };
+    stranger
+        .send_to(forged.to_json().as_bytes(), &listen)
+        .unwrap();
+    gw.wait_status("the stranger refused", |s| s["refused_peers"] == 1);
     let s = gw.wait_status("everything acked and the bad lines seen", |s| {
         s["uplink"]["frames_acked"].as_u64() == Some(frames.len() as u64)
             && s["malformed"].as_u64() == Some(2)

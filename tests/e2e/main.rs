@@ -3,6 +3,7 @@
 
 mod common;
 mod dashboard;
+mod demo;
 mod gateway;
 mod replay;
 mod server;

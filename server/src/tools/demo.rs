@@ -25,6 +25,8 @@ use tokio_util::sync::CancellationToken;
 
 /// The scenario the demo runs, embedded so the binary needs no file.
 pub const WAREHOUSE: &str = include_str!("../../../scenarios/warehouse.toml");
+/// Its floor plan (the `[floorplan]` of the scenario), embedded too.
+pub const WAREHOUSE_FLOORPLAN: &[u8] = include_bytes!("../../../scenarios/warehouse-floorplan.svg");
 
 /// Arguments of `belfryd demo`.
 #[derive(clap::Args, Debug)]
@@ -100,7 +102,28 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         }
         None => WAREHOUSE.to_string(),
     };
-    let (facility, auth) = demo_facility(&text, args)?;
+    let (mut facility, auth) = demo_facility(&text, args)?;
+    // The embedded scenario's floor plan is embedded too; another scenario's is read from
+    // beside that file, as `belfryd serve` does.
+    let floorplan = match (&args.scenario, facility.floorplan.take()) {
+        (None, Some(cfg)) => Some(
+            crate::floorplan::Floorplan::check(
+                bytes::Bytes::from_static(WAREHOUSE_FLOORPLAN),
+                Some("image/svg+xml"),
+                cfg.bounds_m,
+                crate::app::now_s(),
+            )
+            .context("the embedded floor plan")?,
+        ),
+        (Some(path), Some(cfg)) => {
+            let base = path.parent().unwrap_or(std::path::Path::new(""));
+            Some(
+                crate::floorplan::Floorplan::load(&cfg, base, crate::app::now_s())
+                    .context("floorplan.image")?,
+            )
+        }
+        (_, None) => None,
+    };
     let rt = tokio::runtime::Runtime::new().context("tokio runtime")?;
     rt.block_on(async move {
         let gateway = facility.gateways[0].clone();
@@ -114,7 +137,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         )
         .context("invalid demo scenario")?;
         let tags = sim.tag_ids().count();
-        let app = crate::app::App::build(facility, crate::app::ServeOptions::default())
+        let mut app = crate::app::App::build(facility, crate::app::ServeOptions::default())
             .await
             .with_context(|| {
                 format!(
@@ -122,6 +145,9 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
                     args.listen
                 )
             })?;
+        if let Some(fp) = floorplan {
+            app.set_configured_floorplan(fp);
+        }
         let (http, udp) = (app.http_addr()?, app.udp_addr()?);
         let stop = CancellationToken::new();
         let server_stop = stop.clone();
@@ -172,13 +198,16 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         out.flush()?;
         drop(out);
 
-        let until = async {
-            match args.duration {
-                Some(d) => tokio::time::sleep(Duration::from_secs_f64(d)).await,
-                None => crate::app::shutdown_signal().await,
-            }
-        };
-        until.await;
+        let duration = args.duration.map(Duration::from_secs_f64);
+        tokio::select! {
+            () = crate::app::shutdown_signal() => {}
+            () = async {
+                match duration {
+                    Some(d) => tokio::time::sleep(d).await,
+                    None => std::future::pending().await,
+                }
+            } => {}
+        }
         tracing::info!("demo stopping");
         // Source first, then let the uplink deliver what it holds, then the server.
         sim_stop.cancel();
@@ -223,5 +252,15 @@ mod tests {
         assert_eq!(a.storage.path, "x.db");
         // The warehouse promise of the issue: at least 50 tags.
         assert!(a.simulation.as_ref().unwrap().tags.len() >= 50);
+        // The embedded floor plan is a valid SVG for the scenario's hall.
+        let cfg = a.floorplan.clone().unwrap();
+        let fp = crate::floorplan::Floorplan::check(
+            bytes::Bytes::from_static(WAREHOUSE_FLOORPLAN),
+            Some("image/svg+xml"),
+            cfg.bounds_m,
+            0.0,
+        )
+        .unwrap();
+        assert_eq!(fp.bounds_m, [0.0, 0.0, 40.0, 25.0]);
     }
 }

@@ -180,8 +180,16 @@ function main() {
     renderStatic();
   }
 
+  // Links of every tag are readable for a room, a web of lines for a hall: past this many
+  // tags the page starts with the selected tag's links only (the checkbox still says all).
+  const ALL_LINKS_UP_TO = 12;
+  let linksDefaulted = false;
   async function loadTags() {
     const list = await apiJson("/api/v1/tags");
+    if (!linksDefaulted) {
+      linksDefaulted = true;
+      if (list.length > ALL_LINKS_UP_TO) $("toggle-links").checked = false;
+    }
     for (const s of list) {
       const rec = tagRecord(s.id);
       // A summary never overrides a newer streamed estimate; it does carry the server's
