@@ -70,8 +70,12 @@ enum Command {
         #[arg(long)]
         fast: bool,
         /// Keep the recorded times instead of shifting the first frame to now.
-        #[arg(long)]
+        #[arg(long, conflicts_with = "end_now")]
         keep_time: bool,
+        /// Shift the times so that the last frame is now (for --fast or --speed above 1:
+        /// the server accepts frames up to an hour old but only 60 s ahead).
+        #[arg(long)]
+        end_now: bool,
         #[command(flatten)]
         common: Common,
     },
@@ -378,6 +382,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             speed,
             fast,
             keep_time,
+            end_now,
             common,
         } => {
             positive("--speed", speed)?;
@@ -392,6 +397,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     speed,
                     fast,
                     keep_time,
+                    end_now,
                 },
                 stats.clone(),
                 tx,

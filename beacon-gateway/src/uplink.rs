@@ -54,8 +54,8 @@ pub struct UplinkConfig {
 /// 10 ms: well below one epoch of the fastest tags (100 Hz) and far above loopback and LAN
 /// round trips, so batching costs little latency and saves many datagrams.
 pub const DEFAULT_MAX_DELAY: Duration = Duration::from_millis(10);
-/// 32 MiB. A warehouse of 56 tags sends about 2,500 frames/s (25 bytes each in a datagram):
-/// this holds about eight minutes of an outage, far beyond the 60 s the gateway promises.
+/// 32 MiB. The 56-tag demo warehouse sends 1,564 frames/s (23-25 bytes each in a datagram):
+/// this holds about 14 minutes of an outage, far beyond the 60 s the gateway promises.
 pub const DEFAULT_BUFFER_BYTES: usize = 32 << 20;
 
 impl Default for UplinkConfig {

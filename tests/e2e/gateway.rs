@@ -601,3 +601,47 @@ fn replay_streams_a_recording_and_exits_when_everything_is_acknowledged() {
     }
     server.stop();
 }
+
+#[test]
+fn replay_end_now_backfills_a_long_recording_without_running_into_the_future() {
+    let dir = temp_dir("gw-replay-end");
+    let cfg = css_floor_config(&dir);
+    let server = Server::start(&cfg);
+    // All 300 s of the shipped recording, as fast as possible: shifted to start now, four
+    // minutes of it would be beyond the server's 60 s future limit and dropped.
+    let input = repo_root().join("scenarios/recordings/css-floor.jsonl");
+    let frames: Vec<Frame> = std::fs::read_to_string(&input)
+        .unwrap()
+        .lines()
+        .map(|l| Frame::from_json(l).unwrap())
+        .collect();
+    let before = now();
+    let gw = Gateway::start(
+        &[
+            "replay",
+            "--input",
+            input.to_str().unwrap(),
+            "--fast",
+            "--end-now",
+        ],
+        &server.udp,
+    );
+    let (code, summary) = gw.wait_exit(Duration::from_secs(60));
+    assert_eq!(code, Some(0), "{summary}");
+    let stored = wait_stored(&dir.join("belfry.db"), frames.len());
+    assert_eq!(
+        stored.len(),
+        frames.len(),
+        "every frame stored, none in the future"
+    );
+    let want = sorted_keys(&frames);
+    let shift = stored.last().unwrap().0 - want.last().unwrap().0;
+    assert!(
+        (before - 1.0..=now()).contains(&(want.last().unwrap().0 + shift)),
+        "the last frame is now"
+    );
+    for (got, w) in stored.iter().zip(&want) {
+        assert!((got.0 - w.0 - shift).abs() < 1e-5, "{got:?} vs {w:?}");
+    }
+    server.stop();
+}

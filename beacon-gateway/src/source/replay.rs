@@ -3,7 +3,9 @@
 //! Owns the file. Frames keep their order and their spacing in time, scaled by `speed`
 //! (`fast`: as fast as the uplink takes them). Times are shifted so the first frame is now,
 //! unless `keep_time` (a server's trackers judge frames by `t`: an hour-old recording would
-//! otherwise be a tag lost an hour ago). Bad lines are counted, logged with their line
+//! otherwise be a tag lost an hour ago) or `end_now` (the last frame is now: a first pass
+//! over the file finds it; faster than real time the frames then stay in the server's past,
+//! which accepts an hour of it, rather than run more than 60 s into its future). Bad lines are counted, logged with their line
 //! number and skipped, as on a serial port.
 
 use std::path::PathBuf;
@@ -30,6 +32,32 @@ pub struct ReplaySettings {
     pub fast: bool,
     /// Keep the recorded `t` instead of shifting the first frame to now.
     pub keep_time: bool,
+    /// Shift so that the *last* frame is now (a backfill): replayed faster than real time,
+    /// frames then stay in the server's past instead of running into its future.
+    pub end_now: bool,
+}
+
+/// The latest `t` of the valid frames in the file (a first pass for `end_now`).
+async fn last_t(path: &std::path::Path) -> std::io::Result<Option<f64>> {
+    let mut file = tokio::fs::File::open(path).await?;
+    let mut splitter = crate::parse::LineSplitter::new();
+    let mut buf = vec![0_u8; 1 << 16];
+    let mut best: Option<f64> = None;
+    loop {
+        let n = file.read(&mut buf).await?;
+        let chunk: &[u8] = if n == 0 { b"\n" } else { &buf[..n] };
+        splitter.feed(chunk, |line| {
+            if let crate::parse::Line::Complete(l) = line
+                && let Ok(text) = std::str::from_utf8(l)
+                && let Ok(f) = Frame::from_json(text.trim())
+            {
+                best = Some(best.map_or(f.t, |b: f64| b.max(f.t)));
+            }
+        });
+        if n == 0 {
+            return Ok(best);
+        }
+    }
 }
 
 /// Streams the file, then returns (dropping the sender tells the uplink to drain).
@@ -42,6 +70,11 @@ pub async fn run(
     tx: mpsc::Sender<Frame>,
     cancel: CancellationToken,
 ) -> std::io::Result<()> {
+    let end_shift = if settings.end_now && !settings.keep_time {
+        last_t(&settings.input).await?.map(|t| unix_now() - t)
+    } else {
+        None
+    };
     let mut file = tokio::fs::File::open(&settings.input).await?;
     let mut ingest = LineIngest::new(
         Box::new(JsonLines),
@@ -73,7 +106,9 @@ pub async fn run(
                     () = tokio::time::sleep_until(at) => {}
                 }
             }
-            if !settings.keep_time {
+            if let Some(shift) = end_shift {
+                f.t += shift;
+            } else if !settings.keep_time {
                 f.t = now0 + offset;
             }
             let mut one = vec![f];
