@@ -15,7 +15,7 @@ use std::time::Duration;
 use anyhow::{Context, bail};
 use belfry_core::sim::{SimOptions, Simulator};
 use belfry_gateway::config::GatewayFile;
-use belfry_gateway::parse::JsonLines;
+use belfry_gateway::parse::{JsonLines, LineParser};
 use belfry_gateway::source::{self, replay, serial, simulate};
 use belfry_gateway::stats::Stats;
 use belfry_gateway::status;
@@ -43,6 +43,9 @@ enum Command {
         /// Baud rate.
         #[arg(long, value_name = "N")]
         baud: Option<u32>,
+        /// Line format of the hardware.
+        #[arg(long, value_enum, default_value_t = LineFormat::Json)]
+        format: LineFormat,
         #[command(flatten)]
         common: Common,
     },
@@ -55,6 +58,9 @@ enum Command {
         /// any). The hardware's lines carry no authentication.
         #[arg(long, value_name = "IP", value_delimiter = ',')]
         allow_from: Vec<std::net::IpAddr>,
+        /// Line format of the hardware.
+        #[arg(long, value_enum, default_value_t = LineFormat::Json)]
+        format: LineFormat,
         #[command(flatten)]
         common: Common,
     },
@@ -109,6 +115,22 @@ enum Command {
         #[command(flatten)]
         common: Common,
     },
+}
+
+/// Hardware line formats: one `LineParser` each (`belfry_gateway::parse`). Vendor formats
+/// are added here and in that module; everything downstream is the same.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+enum LineFormat {
+    /// The JSON form of frames, one object per line (docs/protocol.md).
+    Json,
+}
+
+impl LineFormat {
+    fn parser(self) -> Box<dyn LineParser> {
+        match self {
+            LineFormat::Json => Box::new(JsonLines),
+        }
+    }
 }
 
 /// Options every command takes (all but `--config` can also come from that file).
@@ -325,7 +347,12 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     let hard = CancellationToken::new();
     tokio::spawn(shutdown_signal(cancel.clone(), hard.clone()));
     match cli.command {
-        Command::Serial { port, baud, common } => {
+        Command::Serial {
+            port,
+            baud,
+            format,
+            common,
+        } => {
             let r = resolve(&common).await?;
             let file_serial = r.file.serial.clone().unwrap_or_default();
             let port = port
@@ -335,7 +362,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let (tx, up) = start(&r, &stats, &hard).await?;
             serial::run(
                 serial::SerialSettings { port, baud },
-                Box::new(JsonLines),
+                format.parser(),
                 stats.clone(),
                 tx,
                 cancel.clone(),
@@ -346,6 +373,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Udp {
             listen,
             allow_from,
+            format,
             common,
         } => {
             let r = resolve(&common).await?;
@@ -369,7 +397,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             source::udp::run(
                 socket,
                 allow,
-                || Box::new(JsonLines),
+                move || format.parser(),
                 stats.clone(),
                 tx,
                 cancel.clone(),

@@ -2,7 +2,9 @@
 //! differently, each carrying the server's `{"error": ...}` message where there is one.
 
 /// Why a request failed.
+// Non-exhaustive: a new failure class (as `Tls` was) must not break callers' matches.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[non_exhaustive]
 pub enum Error {
     /// The base URL is not usable.
     #[error("invalid server URL {0}")]

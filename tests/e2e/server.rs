@@ -14,7 +14,7 @@ use belfry_testkit::{
     ADMIN, KEY_HEX, READ, Server, css_floor_config, css_floor_frames, datagrams, now, send_paced,
 };
 
-use crate::common::{belfryd, stderr, stdout, temp_dir};
+use crate::common::{belfryd, repo_root, stderr, stdout, temp_dir};
 
 pub(crate) fn get(
     url: &str,
@@ -457,6 +457,16 @@ fn slow_subscriber_loses_oldest_and_shutdown_writes_everything_queued() {
         .replace(
             "path = \"warehouse.db\"",
             &format!("path = \"{}\"", dir.join("wh.db").display()),
+        )
+        // The copy lives elsewhere: its floor plan stays where the scenario is.
+        .replace(
+            "image = \"warehouse-floorplan.svg\"",
+            &format!(
+                "image = \"{}\"",
+                repo_root()
+                    .join("scenarios/warehouse-floorplan.svg")
+                    .display()
+            ),
         );
     assert_ne!(text, base);
     let cfg = dir.join("wh.toml");
