@@ -308,6 +308,17 @@ pub struct FloorplanQuery {
     pub bounds: String,
 }
 
+/// The query string of `GET /api/v1/floorplan`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::IntoParams))]
+#[cfg_attr(feature = "openapi", into_params(parameter_in = Query))]
+pub struct FloorplanGetQuery {
+    /// `true`: answer `204 No Content` instead of `404` when there is no floor plan (a page
+    /// that merely asks whether there is one, and browsers log every 404 as an error).
+    #[serde(default)]
+    pub optional: Option<bool>,
+}
+
 // -------------------------------------------------------------------------------------------
 // The WebSocket stream
 

@@ -821,6 +821,14 @@ fn floor_plan_uploads_are_checked_stored_and_survive_a_restart() {
     let (code, body) = http_get(&server.url("/api/v1/floorplan")).unwrap_err();
     assert_eq!(code, 404, "{body}");
     assert!(body["error"].as_str().unwrap().contains("floor plan"));
+    // What the page asks: "none" without an error status the browser would log.
+    let none = ureq::get(&server.url("/api/v1/floorplan?optional=true"))
+        .set("Authorization", &format!("Bearer {READ}"))
+        .call()
+        .unwrap();
+    assert_eq!(none.status(), 204);
+    let (code, _) = http_get(&server.url("/api/v1/floorplan?optional=maybe")).unwrap_err();
+    assert_eq!(code, 400);
 
     // Refused, each with a JSON error naming the problem.
     // (token, bounds, Content-Type, body, status, a phrase of the error)

@@ -22,11 +22,12 @@ fn demo_prints_a_dashboard_link_and_serves_moving_tags() {
         .spawn()
         .expect("spawn belfryd demo");
     let out = BufReader::new(child.stdout.take().unwrap());
-    let line = out
-        .lines()
-        .map_while(Result::ok)
+    let mut lines = out.lines().map_while(Result::ok);
+    let line = lines
         .find(|l| l.starts_with("dashboard: "))
         .expect("a dashboard line");
+    // Keep reading (a closed pipe must not be what the test exercises).
+    std::thread::spawn(move || for _ in lines {});
     // dashboard: http://ADDR/?token=TOKEN
     let url = line.trim_start_matches("dashboard: ");
     let (base, token) = url.split_once("/?token=").expect("URL with a token");

@@ -325,6 +325,7 @@ fn serial_frames_reach_the_server_intact_and_bad_lines_are_counted_and_skipped()
         }
     }
     let (rms, n) = rms_against_truth(&rows, &truth);
+    eprintln!("serial path, css floor: RMS error {rms:.3} m over {n} epochs");
     assert!(
         n + 2 >= rows.len() && n >= 70,
         "{n} of {} rows matched a truth epoch",
@@ -548,6 +549,9 @@ fn a_server_restart_mid_stream_loses_no_frame() {
         })
         .collect();
     let (rms, n) = rms_against_truth(&rows, &truth);
+    eprintln!(
+        "across a server restart, css floor: RMS error {rms:.3} m over {n} epochs, widest gap {widest:.3} s"
+    );
     assert!(n >= 110, "{n}");
     assert!(rms < 0.5, "RMS {rms} m");
     let _ = get(&server.url("/api/v1/tags"), Some(READ)).unwrap();

@@ -13,7 +13,9 @@ use axum::extract::{DefaultBodyLimit, State};
 use axum::handler::Handler;
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
-use belfry_proto::api::{BOUNDS_HEADER, ErrorBody, FLOORPLAN_SOURCE_HEADER, FloorplanQuery};
+use belfry_proto::api::{
+    BOUNDS_HEADER, ErrorBody, FLOORPLAN_SOURCE_HEADER, FloorplanGetQuery, FloorplanQuery,
+};
 
 use super::openapi::Routes;
 use super::{ApiContext, ApiError, Query};
@@ -55,6 +57,7 @@ impl From<FloorplanError> for ApiError {
     operation_id = "get_floorplan",
     tag = "floorplan",
     security(("bearer" = [])),
+    params(FloorplanGetQuery),
     responses(
         (status = 200, description = "The image",
             content(
@@ -67,16 +70,21 @@ impl From<FloorplanError> for ApiError {
                     description = "`xmin,ymin,xmax,ymax` of the facility frame, metres"),
                 ("x-belfry-floorplan-source" = String, description = "`api` or `config`"),
             )),
+        (status = 204, description = "No floor plan, and `optional=true`"),
         (status = 401, description = "Missing or invalid token", body = ErrorBody),
         (status = 404, description = "No floor plan is configured or uploaded", body = ErrorBody),
         (status = 500, description = "The database failed", body = ErrorBody),
     )
 )]
-async fn get(State(ctx): State<ApiContext>) -> Result<Response, ApiError> {
+async fn get(
+    State(ctx): State<ApiContext>,
+    Query(q): Query<FloorplanGetQuery>,
+) -> Result<Response, ApiError> {
     let (fp, source) = match ctx.store.floorplan().await? {
         Some(fp) => (fp, Source::Api),
         None => match &ctx.configured_floorplan {
             Some(fp) => ((**fp).clone(), Source::Config),
+            None if q.optional == Some(true) => return Ok(StatusCode::NO_CONTENT.into_response()),
             None => {
                 return Err(ApiError::NotFound(
                     "no floor plan: configure [floorplan] in the facility file or PUT one".into(),

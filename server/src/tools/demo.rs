@@ -183,19 +183,19 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         let read = &auth.read_tokens[0];
         let admin = &auth.admin_tokens[0];
         tracing::info!(%http, %udp, tags, db = %args.db.display(), "demo running");
-        let mut out = std::io::stdout().lock();
-        writeln!(
-            out,
-            "Belfry demo: {tags} simulated tags in a warehouse, stored in {}",
+        // One write, and a closed stdout (`belfryd demo | head -2`) is no reason to stop
+        // serving.
+        let banner = format!(
+            "Belfry demo: {tags} simulated tags in a warehouse, stored in {}\n\
+             dashboard: http://{http}/?token={admin}\n\
+             api: http://{http}/api/v1/tags  (Authorization: Bearer {read})\n\
+             Ctrl-C to stop.\n",
             args.db.display()
-        )?;
-        writeln!(out, "dashboard: http://{http}/?token={admin}")?;
-        writeln!(
-            out,
-            "api: http://{http}/api/v1/tags  (Authorization: Bearer {read})"
-        )?;
-        writeln!(out, "Ctrl-C to stop.")?;
-        out.flush()?;
+        );
+        let mut out = std::io::stdout().lock();
+        if let Err(e) = out.write_all(banner.as_bytes()).and_then(|()| out.flush()) {
+            tracing::warn!(error = %e, "cannot write the banner to stdout");
+        }
         drop(out);
 
         let duration = args.duration.map(Duration::from_secs_f64);

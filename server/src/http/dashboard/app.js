@@ -165,8 +165,9 @@ function main() {
   }
 
   async function loadFloorplan() {
-    const resp = await api("/api/v1/floorplan");
-    if (resp.status === 404) { setFloorplan(null); return; }
+    // optional=true: "none" is a 204, not a 404 the browser would log as an error.
+    const resp = await api("/api/v1/floorplan?optional=true");
+    if (resp.status === 204 || resp.status === 404) { setFloorplan(null); return; }
     if (!resp.ok) throw new Error(`floor plan: ${resp.status} ${await errorText(resp)}`);
     const bounds = (resp.headers.get("x-belfry-bounds") || "").split(",").map(Number);
     if (bounds.length !== 4 || bounds.some((v) => !Number.isFinite(v))) throw new Error("floor plan without bounds");
