@@ -913,9 +913,23 @@ fn floor_plan_uploads_are_checked_stored_and_survive_a_restart() {
     assert_eq!(resp.header("x-belfry-bounds"), Some("-1,-0.5,11,8.5"));
     assert_eq!(resp.header("x-belfry-floorplan-source"), Some("api"));
     assert_eq!(resp.header("x-content-type-options"), Some("nosniff"));
+    let etag = resp.header("etag").expect("an ETag").to_owned();
     let mut got = Vec::new();
     std::io::Read::read_to_end(&mut resp.into_reader(), &mut got).unwrap();
     assert_eq!(got, png);
+    // The page polls with the ETag: unchanged is a bodiless 304.
+    let again = ureq::get(&server.url("/api/v1/floorplan?optional=true"))
+        .set("Authorization", &format!("Bearer {READ}"))
+        .set("If-None-Match", &etag)
+        .call()
+        .expect("conditional GET");
+    assert_eq!(again.status(), 304);
+    let stale = ureq::get(&server.url("/api/v1/floorplan"))
+        .set("Authorization", &format!("Bearer {READ}"))
+        .set("If-None-Match", "\"api-0-0\"")
+        .call()
+        .expect("conditional GET");
+    assert_eq!(stale.status(), 200);
 
     // Deleted: 404 again (no [floorplan] in this facility), then 404 for a second delete.
     let del = |token: &str| match ureq::delete(&server.url("/api/v1/floorplan"))

@@ -71,6 +71,7 @@ impl From<FloorplanError> for ApiError {
                 ("x-belfry-floorplan-source" = String, description = "`api` or `config`"),
             )),
         (status = 204, description = "No floor plan, and `optional=true`"),
+        (status = 304, description = "Unchanged since the `ETag` given in `If-None-Match`"),
         (status = 401, description = "Missing or invalid token", body = ErrorBody),
         (status = 404, description = "No floor plan is configured or uploaded", body = ErrorBody),
         (status = 500, description = "The database failed", body = ErrorBody),
@@ -79,6 +80,7 @@ impl From<FloorplanError> for ApiError {
 async fn get(
     State(ctx): State<ApiContext>,
     Query(q): Query<FloorplanGetQuery>,
+    headers: HeaderMap,
 ) -> Result<Response, ApiError> {
     let (fp, source) = match ctx.store.floorplan().await? {
         Some(fp) => (fp, Source::Api),
@@ -92,8 +94,26 @@ async fn get(
             }
         },
     };
+    // Changes with every upload (its time) and between an upload and the configured plan.
+    let etag = format!(
+        "\"{}-{:x}-{}\"",
+        source.as_str(),
+        fp.updated_t.to_bits(),
+        fp.image.len()
+    );
+    let etag = HeaderValue::from_str(&etag).ok();
+    if let (Some(tag), Some(seen)) = (&etag, headers.get(header::IF_NONE_MATCH))
+        && seen == tag
+    {
+        let mut resp = StatusCode::NOT_MODIFIED.into_response();
+        resp.headers_mut().insert(header::ETAG, tag.clone());
+        return Ok(resp);
+    }
     let mut resp = fp.image.clone().into_response();
     let h = resp.headers_mut();
+    if let Some(tag) = etag {
+        h.insert(header::ETAG, tag);
+    }
     h.insert(
         header::CONTENT_TYPE,
         HeaderValue::from_static(fp.image_type.mime()),

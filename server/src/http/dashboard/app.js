@@ -164,10 +164,16 @@ function main() {
     renderStatic();
   }
 
+  // The floor plan is polled (an upload shows up without a reload); the ETag makes an
+  // unchanged one a bodiless 304.
+  let floorplanEtag = null;
   async function loadFloorplan() {
     // optional=true: "none" is a 204, not a 404 the browser would log as an error.
-    const resp = await api("/api/v1/floorplan?optional=true");
-    if (resp.status === 204 || resp.status === 404) { setFloorplan(null); return; }
+    const headers = floorplanEtag ? { "If-None-Match": floorplanEtag } : {};
+    const resp = await api("/api/v1/floorplan?optional=true", { headers });
+    if (resp.status === 304) return;
+    floorplanEtag = resp.headers.get("etag");
+    if (resp.status === 204 || resp.status === 404) { if (state.floorplan) setFloorplan(null); return; }
     if (!resp.ok) throw new Error(`floor plan: ${resp.status} ${await errorText(resp)}`);
     const bounds = (resp.headers.get("x-belfry-bounds") || "").split(",").map(Number);
     if (bounds.length !== 4 || bounds.some((v) => !Number.isFinite(v))) throw new Error("floor plan without bounds");
@@ -1063,6 +1069,7 @@ function main() {
     run("gateways", loadGateways());
     connectStream();
     timers.push(setInterval(() => { if (!asking) run("gateways", loadGateways()); }, 5000));
+    timers.push(setInterval(() => { if (!asking) run("floor plan", loadFloorplan()); }, 15000));
     // The server's view of who is lost (by its clock) and tags the stream has not named.
     timers.push(setInterval(() => { if (!asking) run("tags", loadTags()); }, 10000));
     timers.push(setInterval(() => { renderAnchors(); renderTagList(); }, 2000));
