@@ -139,6 +139,11 @@ pub struct Uplink {
     /// Set when a timer fired with nothing acknowledged since: the next progress resets the
     /// timers (the server is back).
     stalled: bool,
+    /// Bytes and frames of the queued and in-flight datagrams, kept as they change: the bound
+    /// is checked at every push, and summing a long outage's queue each time would cost
+    /// O(queue) per frame.
+    closed_bytes: usize,
+    closed_frames: u64,
     counters: UplinkCounters,
 }
 
@@ -158,6 +163,8 @@ impl Uplink {
             next_seq: 1,
             srtt: None,
             stalled: false,
+            closed_bytes: 0,
+            closed_frames: 0,
             counters: UplinkCounters::default(),
         }
     }
@@ -172,19 +179,9 @@ impl Uplink {
     #[must_use]
     pub fn counters(&self) -> UplinkCounters {
         let mut c = self.counters;
-        let open = self
-            .open
-            .as_ref()
-            .map_or((0, 0), |(b, _)| (b.len() as u64, b.encoded_len() as u64));
-        let queued = self.queue.iter().fold((0, 0), |(f, b), s| {
-            (f + s.builder.len() as u64, b + s.bytes as u64)
-        });
-        let flying = self
-            .in_flight
-            .values()
-            .fold((0, 0), |(f, b), d| (f + d.frames, b + d.bytes.len() as u64));
-        c.frames_buffered = open.0 + queued.0 + flying.0;
-        c.bytes_buffered = open.1 + queued.1 + flying.1;
+        let open_frames = self.open.as_ref().map_or(0, |(b, _)| b.len() as u64);
+        c.frames_buffered = self.closed_frames + open_frames;
+        c.bytes_buffered = self.held_bytes() as u64;
         c.srtt_us = self.srtt.map_or(0, |d| d.as_micros() as u64);
         c
     }
@@ -250,6 +247,8 @@ impl Uplink {
     fn seal(&mut self, builder: DatagramBuilder) {
         if !builder.is_empty() {
             let bytes = builder.encoded_len();
+            self.closed_bytes += bytes;
+            self.closed_frames += builder.len() as u64;
             self.queue.push_back(Sealed { builder, bytes });
         }
     }
@@ -263,39 +262,37 @@ impl Uplink {
     }
 
     fn held_bytes(&self) -> usize {
-        self.open.as_ref().map_or(0, |(b, _)| b.encoded_len())
-            + self.queue.iter().map(|s| s.bytes).sum::<usize>()
-            + self
-                .in_flight
-                .values()
-                .map(|d| d.bytes.len())
-                .sum::<usize>()
+        self.open.as_ref().map_or(0, |(b, _)| b.encoded_len()) + self.closed_bytes
+    }
+
+    /// The running totals recomputed from scratch (tests check them against each other).
+    #[cfg(test)]
+    fn recount(&self) -> (usize, u64) {
+        let q = self.queue.iter().map(|s| (s.bytes, s.builder.len() as u64));
+        let f = self.in_flight.values().map(|d| (d.bytes.len(), d.frames));
+        q.chain(f).fold((0, 0), |(b, n), (db, dn)| (b + db, n + dn))
+    }
+
+    /// Bookkeeping for a datagram that leaves the buffer (acknowledged or abandoned).
+    fn release(&mut self, bytes: usize, frames: u64) {
+        self.closed_bytes -= bytes;
+        self.closed_frames -= frames;
     }
 
     /// Abandons the oldest datagrams until what is held fits the bound. The open datagram is
     /// never abandoned: it holds the newest frames.
     fn enforce_bound(&mut self) {
-        // Cheap check first: the sum is only computed when the buffer could be full.
-        let max_held_open = codec::MAX_DATAGRAM_BYTES;
-        let rough = self.in_flight.len() * codec::MAX_DATAGRAM_BYTES
-            + self.queue.len() * codec::MAX_DATAGRAM_BYTES
-            + max_held_open;
-        if rough <= self.config.buffer_bytes {
-            return;
-        }
-        let mut held = self.held_bytes();
-        while held > self.config.buffer_bytes {
-            if let Some((_, d)) = self.in_flight.pop_first() {
-                held -= d.bytes.len();
-                self.counters.frames_dropped += d.frames;
-                self.counters.datagrams_dropped += 1;
+        while self.held_bytes() > self.config.buffer_bytes {
+            let (bytes, frames) = if let Some((_, d)) = self.in_flight.pop_first() {
+                (d.bytes.len(), d.frames)
             } else if let Some(s) = self.queue.pop_front() {
-                held -= s.bytes;
-                self.counters.frames_dropped += s.builder.len() as u64;
-                self.counters.datagrams_dropped += 1;
+                (s.bytes, s.builder.len() as u64)
             } else {
                 break;
-            }
+            };
+            self.release(bytes, frames);
+            self.counters.frames_dropped += frames;
+            self.counters.datagrams_dropped += 1;
         }
     }
 
@@ -361,6 +358,11 @@ impl Uplink {
         let seq = NonZeroU64::new(self.next_seq)?;
         let floor = NonZeroU64::new(self.floor())?;
         let bytes = sealed.builder.finish(seq, floor, &self.key);
+        debug_assert_eq!(
+            bytes.len(),
+            sealed.bytes,
+            "encoded_len is what finish returns"
+        );
         self.in_flight.insert(
             self.next_seq,
             InFlight {
@@ -463,6 +465,7 @@ impl Uplink {
     }
 
     fn acked(&mut self, d: &InFlight, now: Instant) {
+        self.release(d.bytes.len(), d.frames);
         self.counters.datagrams_acked += 1;
         self.counters.frames_acked += d.frames;
         if !d.resent {
@@ -663,7 +666,10 @@ mod tests {
     }
 
     fn drain(up: &mut Uplink, now: Instant) -> Vec<Vec<u8>> {
-        std::iter::from_fn(|| up.poll_transmit(now)).collect()
+        let out = std::iter::from_fn(|| up.poll_transmit(now)).collect();
+        // Every test checks the running totals on every step.
+        assert_eq!(up.recount(), (up.closed_bytes, up.closed_frames));
+        out
     }
 
     #[test]

@@ -73,7 +73,8 @@ pub fn demo_facility(
         .as_ref()
         .and_then(|s| s.gateway.clone())
         .or_else(|| facility.gateways.first().map(|g| g.id.clone()))
-        .unwrap_or_else(|| "demo".parse().expect("a valid id"));
+        .map_or_else(|| "demo".parse(), Ok)
+        .context("the demo gateway id")?;
     facility.gateways = vec![GatewayConfig {
         id: gateway,
         key_hex: random_hex(32)?,
