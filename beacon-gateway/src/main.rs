@@ -2,7 +2,7 @@
 //! and streams them to `belfryd` over authenticated UDP.
 //!
 //! Exit codes: 0 done (for `replay` and `simulate`: everything sent was acknowledged),
-//! 1 error (bad settings, unreadable input), 3 `replay`/`simulate` ended with frames still
+//! 1 error (bad settings, unreadable input), 2 usage (clap), 3 `replay`/`simulate` ended with frames still
 //! unacknowledged after the drain timeout.
 
 use std::io::Write;
@@ -91,7 +91,12 @@ enum Command {
         #[arg(long, value_name = "FILE")]
         scenario: PathBuf,
         /// Write frames here (JSONL) instead of sending them; needs --truth.
-        #[arg(long, value_name = "FRAMES.jsonl", requires = "truth")]
+        #[arg(
+            long,
+            value_name = "FRAMES.jsonl",
+            requires = "truth",
+            conflicts_with = "server"
+        )]
         out: Option<PathBuf>,
         /// Write the ground truth here (CSV t,x,y,z,tag); with --server, as it is sent.
         #[arg(long, value_name = "TRUTH.csv")]

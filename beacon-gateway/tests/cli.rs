@@ -76,6 +76,21 @@ fn missing_or_bad_settings_are_named_and_exit_1() {
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("key_hexx"));
 
+    // Files or a server, not both.
+    let o = gateway(&[
+        "simulate",
+        "--scenario",
+        "scenarios/css-floor.toml",
+        "--out",
+        "/tmp/x.jsonl",
+        "--truth",
+        "/tmp/x.csv",
+        "--server",
+        "127.0.0.1:9",
+    ]);
+    assert_eq!(o.status.code(), Some(2), "a usage error");
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--server"));
+
     let o = gateway(&[
         "replay",
         "--input",
