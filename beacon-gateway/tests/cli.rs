@@ -18,46 +18,26 @@ fn gateway(args: &[&str]) -> std::process::Output {
 
 #[test]
 fn missing_or_bad_settings_are_named_and_exit_1() {
-    let o = gateway(&[
-        "udp",
-        "--listen",
-        "127.0.0.1:0",
-        "--server",
-        "127.0.0.1:9",
-        "--gateway-id",
-        "G1",
-    ]);
-    assert_eq!(o.status.code(), Some(1));
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("no key"), "{err}");
-
-    let o = gateway(&[
-        "udp",
-        "--listen",
-        "127.0.0.1:0",
-        "--server",
-        "127.0.0.1:9",
-        "--gateway-id",
-        "G1",
-        "--key-hex",
-        "abc",
-    ]);
-    assert_eq!(o.status.code(), Some(1));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("invalid --key-hex"));
-
-    let o = gateway(&[
-        "udp",
-        "--listen",
-        "127.0.0.1:0",
-        "--server",
-        "127.0.0.1:9",
-        "--gateway-id",
-        "bad id!",
-        "--key-hex",
-        KEY_HEX,
-    ]);
-    assert_eq!(o.status.code(), Some(1));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("invalid gateway id"));
+    // (gateway id and key flags after `udp --listen ... --server ...`, what stderr must say)
+    let cases: [(&[&str], &str); 3] = [
+        (&["--gateway-id", "G1"], "no key"),
+        (
+            &["--gateway-id", "G1", "--key-hex", "abc"],
+            "invalid --key-hex",
+        ),
+        (
+            &["--gateway-id", "bad id!", "--key-hex", KEY_HEX],
+            "invalid gateway id",
+        ),
+    ];
+    for (tail, says) in cases {
+        let mut args = vec!["udp", "--listen", "127.0.0.1:0", "--server", "127.0.0.1:9"];
+        args.extend_from_slice(tail);
+        let o = gateway(&args);
+        assert_eq!(o.status.code(), Some(1), "{args:?}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(says), "{args:?}: {err}");
+    }
 
     let dir = temp_dir("gw-cli");
     let cfg = dir.join("gw.toml");
