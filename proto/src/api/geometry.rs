@@ -1,0 +1,98 @@
+//! The geometry quality of the anchor layout (`/api/v1/geometry`, `belfryd plan --json`):
+//! query strings and answers.
+
+use serde::{Deserialize, Serialize};
+
+/// The query string of `GET /api/v1/geometry`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::IntoParams))]
+#[cfg_attr(feature = "openapi", into_params(parameter_in = Query))]
+pub struct GeometryQuery {
+    /// The point `x,y,z`, metres (e.g. `4.5,4.5,0`).
+    #[cfg_attr(feature = "openapi", param(example = "4.5,4.5,0"))]
+    pub at: String,
+    /// Worst-case range error, metres (> 0); default: the largest of the anchors'.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub range_error: Option<f64>,
+    /// Estimated coordinates, 2 or 3; default: `tracking.dims`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", param(minimum = 2, maximum = 3))]
+    pub dims: Option<u8>,
+}
+
+/// The geometry quality of the anchor layout at one point (`GET /api/v1/geometry`; also what
+/// `belfryd plan --at X,Y,Z --json` prints).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct GeometryPoint {
+    /// Singular values of the line-of-sight matrix, descending.
+    pub singular_values: Vec<f64>,
+    /// Worst-case position error for the range error, metres.
+    pub max_position_error_m: f64,
+    /// Lower end of the position sensitivity interval; `null` at the facility origin, where
+    /// the relative position error is undefined.
+    pub sensitivity_min: Option<f64>,
+    /// Upper end of the position sensitivity interval; `null` at the facility origin.
+    pub sensitivity_max: Option<f64>,
+    /// Geometric dilution of precision.
+    pub gdop: f64,
+    /// Root trace of the Cramer-Rao bound with each anchor's configured range variance, metres.
+    pub crlb_rms_m: f64,
+    /// The Cramer-Rao bound itself (`dims` x `dims`), m^2.
+    pub crlb_covariance_m2: Vec<Vec<f64>>,
+    /// The point analysed `[x, y, z]`, metres.
+    #[cfg_attr(feature = "openapi", schema(min_items = 3, max_items = 3))]
+    pub at: [f64; 3],
+    /// Estimated coordinates (2 or 3).
+    pub dims: u64,
+    /// Anchors in the layout.
+    pub anchors: u64,
+    /// The range error the bound assumes, metres.
+    pub range_error_m: f64,
+}
+
+/// The query string of `GET /api/v1/geometry/grid`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::IntoParams))]
+#[cfg_attr(feature = "openapi", into_params(parameter_in = Query))]
+pub struct GridQuery {
+    /// Spacing, metres (> 0); default 0.5.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub step: Option<f64>,
+    /// Height of the grid plane, metres; default `tracking.tag_height_m`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub z: Option<f64>,
+    /// `xmin,ymin,xmax,ymax`, metres; default: the anchors' bounding box plus 1 m.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", param(example = "0,0,9,9"))]
+    pub bounds: Option<String>,
+    /// Worst-case range error, metres (> 0); default: the largest of the anchors'.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub range_error: Option<f64>,
+}
+
+/// A grid of the geometry bound over a plane (`GET /api/v1/geometry/grid`), for heat maps.
+/// Cells are row-major from (`xmin`, `ymin`): cell `i` is at
+/// `x = xmin + (i % nx) * step`, `y = ymin + (i / nx) * step`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct GeometryGrid {
+    /// First column's x, metres.
+    pub xmin: f64,
+    /// First row's y, metres.
+    pub ymin: f64,
+    /// Spacing, metres.
+    pub step: f64,
+    /// Columns.
+    pub nx: u64,
+    /// Rows.
+    pub ny: u64,
+    /// Height of the plane, metres.
+    pub z: f64,
+    /// The range error assumed, metres.
+    pub range_error_m: f64,
+    /// Worst-case position error per cell, metres; `null` where the geometry is singular.
+    pub max_position_error_m: Vec<Option<f64>>,
+    /// GDOP per cell; `null` where the geometry is singular.
+    pub gdop: Vec<Option<f64>>,
+}

@@ -1,0 +1,50 @@
+//! The serde types of the HTTP and WebSocket API (`/api/v1/...`, `/healthz`), and the
+//! vocabulary every Belfry crate shares.
+//!
+//! This module owns the JSON shape of every request and response body, query string and
+//! stream message of the API, so that the server (which serialises them) and clients (which
+//! deserialise them) cannot drift apart. `docs/api.md` describes the API for people; the
+//! server's OpenAPI document (`GET /api/v1/openapi.json`) is generated from these types: with
+//! the `openapi` feature each type derives `utoipa::ToSchema` (bodies) or `utoipa::IntoParams`
+//! (query strings), and the id newtypes get a string schema with the id pattern.
+//!
+//! The types are defined here once and used as they are by `belfry-core` and the server:
+//! the tracker emits an [`Estimate`], the facility file's `[[anchors]]` are [`Anchor`]s, a
+//! tag's state is a [`Status`], and the geometry tool reports a [`GeometryPoint`]. There are
+//! no mirrors to keep in step.
+//!
+//! Conventions: SI units, named in the field (`_m`, `_s`, `_m2`); times are Unix seconds
+//! (`f64`); a covariance is the upper triangle `[xx, xy, xz, yy, yz, zz]` in m^2. Optional
+//! fields are left out when absent unless a field's doc says it is `null`. Unknown fields are
+//! ignored when deserialising, so a client keeps working when the server adds fields; the one
+//! exception is [`Anchor`], the facility file's keys, where a typo must be an error.
+//!
+//! One concept per file: [`estimate`] (an estimate, its status and ranges, a track row),
+//! [`tags`] (the tag list and tracks), [`anchors`], [`geometry`], [`floorplan`], [`stream`]
+//! (the WebSocket), [`system`] (health, gateways, the error body).
+
+pub mod anchors;
+pub mod estimate;
+pub mod floorplan;
+pub mod geometry;
+#[cfg(feature = "openapi")]
+mod schema;
+pub mod stream;
+pub mod system;
+pub mod tags;
+
+pub use anchors::{Anchor, Ranging, TwrFormula};
+pub use estimate::{Estimate, Fate, RangeReport, Status, TrackRow, UnknownStatus};
+pub use floorplan::{BOUNDS_HEADER, FLOORPLAN_SOURCE_HEADER, FloorplanGetQuery, FloorplanQuery};
+pub use geometry::{GeometryGrid, GeometryPoint, GeometryQuery, GridQuery};
+#[cfg(feature = "openapi")]
+pub use schema::ID_PATTERN;
+pub use stream::{StreamMessage, StreamNotice, StreamQuery};
+pub use system::{ErrorBody, GatewayStatus, HealthBody, HealthStatus, StoreHealthBody};
+pub use tags::{
+    DEFAULT_TRACK_LIMIT, MAX_TRACK_LIMIT, NEXT_HEADER, PositionResponse, TRACK_CSV_HEADER,
+    TagSummary, TrackFormat, TrackPage, TrackQuery,
+};
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,255 @@
+//! Round trips of the API types through their JSON forms, with real `belfryd replay` lines.
+
+use serde::Serialize;
+use serde_json::{Value, json};
+
+use super::*;
+use crate::AnchorId;
+
+/// Lines of `belfryd replay` output (the tracker's `Estimate` serialised), copied verbatim:
+/// css-floor (scale factor), ceiling-room (snapshot acquisition in 3-D), ultrasonic-room
+/// (a range replaced as NLOS), css-floor with the constant-velocity model (velocity).
+const REPLAY_LINES: [&str; 4] = [
+    r#"{"tag":"R1","t":1767225600.0,"x":1.7886596059085278,"y":2.145364932611451,"z":0.0,"cov":[0.3078049269179422,-0.05086033673001726,0.0,0.3078049269179422,0.0,0.0],"status":"ok","scale_factor":0.8854798568497757,"ranges":[{"anchor":"A1","measured_m":2.89315703291704,"used_m":2.5618322753513025,"fate":"used"},{"anchor":"A2","measured_m":8.957944581867652,"used_m":7.932079486020393,"fate":"used"},{"anchor":"A3","measured_m":10.715948406015317,"used_m":9.488756460568025,"fate":"used"},{"anchor":"A4","measured_m":8.181428025106923,"used_m":7.244489716498421,"fate":"used"}]}"#,
+    r#"{"tag":"M1","t":1767225600.014234,"x":1.50383326853968,"y":1.5041491309149484,"z":0.7872772502760148,"cov":[4.0,0.0,0.0,4.0,0.0,4.0],"status":"ok","snapshot":true,"ranges":[{"anchor":"U1","measured_m":2.628311667402079,"used_m":2.628311667402079,"fate":"used"},{"anchor":"U2","measured_m":4.678336947458903,"used_m":4.678336947458903,"fate":"used"},{"anchor":"U3","measured_m":6.067155805501584,"used_m":6.067155805501584,"fate":"used"},{"anchor":"U4","measured_m":4.677999154399204,"used_m":4.677999154399204,"fate":"used"}]}"#,
+    r#"{"tag":"M1","t":1767225601.4,"x":0.8745318985880928,"y":0.804075151246332,"z":0.2,"cov":[0.00011909632617097712,3.7663083612219527e-6,0.0,0.00013549066190477545,0.0,0.0],"status":"ok","ranges":[{"anchor":"B1","measured_m":2.0867643659129747,"used_m":2.0867643659129747,"fate":"used"},{"anchor":"B2","measured_m":2.467025674657565,"used_m":2.467025674657565,"fate":"used"},{"anchor":"B3","measured_m":4.718490400071867,"used_m":3.6050757061512817,"fate":"replaced_nlos"}]}"#,
+    r#"{"tag":"R1","t":1767225602.0,"x":3.009850124358771,"y":2.2357365800340827,"z":0.0,"cov":[0.08528471486266784,-0.013619207884234104,0.0,0.08989066707469667,0.0,0.0],"velocity":[0.2936898270281845,0.003906631790316657,0.0],"status":"ok","scale_factor":0.847346724484555,"ranges":[{"anchor":"A1","measured_m":4.394445895864515,"used_m":3.7236193357853926,"fate":"used"},{"anchor":"A2","measured_m":7.739873496824225,"used_m":6.558356455458825,"fate":"used"},{"anchor":"A3","measured_m":11.581648067474935,"used_m":9.813671554107762,"fate":"used"},{"anchor":"A4","measured_m":7.292079420216046,"used_m":6.178919611401299,"fate":"used"}]}"#,
+];
+
+/// Deserialises `text` as `T`, serialises it again and checks that nothing was lost.
+fn roundtrip<T>(text: &str) -> T
+where
+    T: serde::de::DeserializeOwned + Serialize,
+{
+    let v: T = serde_json::from_str(text).expect("parses");
+    let back = serde_json::to_value(&v).expect("serialises");
+    let orig: Value = serde_json::from_str(text).expect("is JSON");
+    assert_eq!(back, orig, "round trip of {text}");
+    v
+}
+
+#[test]
+fn replay_lines_are_position_messages() {
+    let msgs: Vec<Estimate> = REPLAY_LINES.iter().map(|l| roundtrip(l)).collect();
+    assert_eq!(msgs[0].tag.as_str(), "R1");
+    assert_eq!(msgs[0].status, Status::Ok);
+    assert_eq!(msgs[0].scale_factor, Some(0.8854798568497757));
+    assert!(!msgs[0].snapshot && msgs[0].velocity.is_none());
+    assert_eq!(msgs[0].ranges[3].anchor.as_str(), "A4");
+    assert_eq!(msgs[0].ranges[3].used_m, 7.244489716498421);
+    assert!(msgs[1].snapshot);
+    assert_eq!(msgs[2].ranges[2].fate, Fate::ReplacedNlos);
+    assert_eq!(
+        msgs[3].velocity,
+        Some([0.2936898270281845, 0.003906631790316657, 0.0])
+    );
+    // Exactly equal, bit for bit (serde_json's float_roundtrip).
+    assert_eq!(msgs[2].cov[1], 3.7663083612219527e-6);
+}
+
+#[test]
+fn replay_lines_are_stream_positions() {
+    for line in REPLAY_LINES {
+        let m: StreamMessage = roundtrip(line);
+        assert!(matches!(m, StreamMessage::Position(_)), "{line}");
+    }
+}
+
+#[test]
+fn the_lagged_notice_has_its_fixed_form() {
+    let n = StreamNotice::Lagged { dropped: 12 };
+    assert_eq!(
+        serde_json::to_string(&n).unwrap(),
+        r#"{"type":"lagged","dropped":12}"#
+    );
+    let m: StreamMessage = roundtrip(r#"{"type":"lagged","dropped":3}"#);
+    assert_eq!(
+        m,
+        StreamMessage::Notice(StreamNotice::Lagged { dropped: 3 })
+    );
+}
+
+#[test]
+fn statuses_and_fates_have_snake_case_names() {
+    for s in Status::ALL {
+        assert_eq!(serde_json::to_value(s).unwrap(), json!(s.as_str()));
+        assert_eq!(s.as_str().parse::<Status>(), Ok(s));
+        assert_eq!(s.to_string(), s.as_str());
+    }
+    assert_eq!(
+        "running".parse::<Status>(),
+        Err(UnknownStatus("running".into()))
+    );
+    let fates: Vec<Fate> =
+        serde_json::from_value(json!(["used", "replaced_nlos", "gated"])).unwrap();
+    assert_eq!(fates, [Fate::Used, Fate::ReplacedNlos, Fate::Gated]);
+    assert!(serde_json::from_value::<Status>(json!("Ok")).is_err());
+}
+
+#[test]
+fn unknown_fields_are_ignored_and_bad_ids_refused() {
+    let mut v: Value = serde_json::from_str(REPLAY_LINES[0]).unwrap();
+    v["future_field"] = json!(1);
+    let m: Estimate = serde_json::from_value(v.clone()).unwrap();
+    assert_eq!(m.t, 1767225600.0);
+    v["tag"] = json!("bad id");
+    assert!(serde_json::from_value::<Estimate>(v).is_err());
+}
+
+#[test]
+fn position_response_is_an_estimate_or_a_stored_summary() {
+    let live: PositionResponse = roundtrip(REPLAY_LINES[0]);
+    assert!(matches!(live, PositionResponse::Estimate(_)));
+    let stored: PositionResponse =
+        roundtrip(r#"{"id":"R1","t":1767225899.5,"x":2.1,"y":6.9,"z":0.0,"status":"lost"}"#);
+    let PositionResponse::Stored(s) = stored else {
+        panic!("a summary")
+    };
+    assert_eq!(s.status, Status::Lost);
+}
+
+#[test]
+fn track_pages_round_trip_and_leave_out_the_last_cursor() {
+    let row = r#"{"t":1767225600.5,"x":2.3,"y":2.2,"z":0.0,"cov":[0.18,-0.03,0.0,0.18,0.0,0.0],"status":"ok","scale_factor":0.79,"ranges":[{"anchor":"A1","measured_m":5.3,"used_m":4.2,"fate":"used"}]}"#;
+    let page: TrackPage = roundtrip(&format!(
+        r#"{{"tag":"R1","rows":[{row},{row}],"next":1767225600.5}}"#
+    ));
+    assert_eq!(page.rows.len(), 2);
+    assert_eq!(page.next, Some(1767225600.5));
+    let last = TrackPage { next: None, ..page };
+    let v = serde_json::to_value(&last).unwrap();
+    assert!(v.get("next").is_none(), "{v}");
+    // A row is an estimate without its tag.
+    let mut est: Value = serde_json::from_str(REPLAY_LINES[1]).unwrap();
+    est.as_object_mut().unwrap().remove("tag");
+    let r: TrackRow = roundtrip(&est.to_string());
+    assert!(r.snapshot);
+}
+
+/// The one conversion between an estimate and its stored form loses nothing but the tag.
+#[test]
+fn estimates_convert_to_track_rows_and_back() {
+    for line in REPLAY_LINES {
+        let e: Estimate = serde_json::from_str(line).unwrap();
+        let row = TrackRow::from(e.clone());
+        let mut want: Value = serde_json::from_str(line).unwrap();
+        want.as_object_mut().unwrap().remove("tag");
+        assert_eq!(serde_json::to_value(&row).unwrap(), want);
+        assert_eq!(row.into_estimate(e.tag.clone()), e);
+    }
+}
+
+#[test]
+fn the_track_csv_header_names_the_columns() {
+    let cols: Vec<&str> = TRACK_CSV_HEADER.split(',').collect();
+    assert_eq!(cols[..5], ["t", "x", "y", "z", "status"]);
+    assert_eq!(cols.len(), 12);
+    assert!(!TRACK_CSV_HEADER.ends_with('\n'));
+}
+
+#[test]
+fn track_query_names_and_formats() {
+    let q = TrackQuery {
+        from: Some(1.5),
+        limit: Some(100),
+        format: Some(TrackFormat::Csv.as_str().into()),
+        ..TrackQuery::default()
+    };
+    assert_eq!(
+        serde_json::to_value(&q).unwrap(),
+        json!({"from": 1.5, "limit": 100, "format": "csv"})
+    );
+    for f in [TrackFormat::Json, TrackFormat::Csv, TrackFormat::Geojson] {
+        assert_eq!(serde_json::to_value(f).unwrap(), json!(f.as_str()));
+    }
+}
+
+#[test]
+fn anchor_bodies_are_facility_anchors() {
+    let a: Anchor = roundtrip(r#"{"id":"A1","position":[0.0,0.0,0.0],"ranging":"css"}"#);
+    assert_eq!(a.ranging, Ranging::Css);
+    let full: Anchor = roundtrip(
+        r#"{"id":"U1","position":[0.5,0.5,2.8],"ranging":"ultrasonic","range_variance":0.0004,"range_error_m":0.0137,"temperature_c":22.5,"frequency_hz":40000.0,"twr_formula":"symmetric","scale_correction":false}"#,
+    );
+    assert_eq!(full.twr_formula, Some(TwrFormula::Symmetric));
+    assert!(
+        serde_json::from_str::<Anchor>(r#"{"id":"A1","position":[0,0],"ranging":"css"}"#).is_err(),
+        "two coordinates"
+    );
+    assert!(
+        serde_json::from_str::<Anchor>(r#"{"id":"A1","position":[0,0,0],"ranging":"ir"}"#).is_err()
+    );
+    // The facility file's keys: a typo is an error, not a silently ignored setting (the
+    // anchors API's `PUT` refuses it with 400).
+    let err = serde_json::from_str::<Anchor>(
+        r#"{"id":"A1","position":[0,0,0],"ranging":"css","colour":"red"}"#,
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("colour"), "{err}");
+}
+
+/// Every key and every enum value of an anchor survives a round trip through its JSON.
+#[test]
+fn anchors_round_trip_with_every_key_and_value() {
+    let base = Anchor {
+        id: AnchorId::new("A1").unwrap(),
+        position: [0.0, 9.0, 2.75],
+        ranging: Ranging::Css,
+        range_variance: None,
+        range_error_m: None,
+        temperature_c: None,
+        frequency_hz: None,
+        twr_formula: None,
+        scale_correction: None,
+    };
+    let full = |ranging, twr| Anchor {
+        ranging,
+        range_variance: Some(0.0004),
+        range_error_m: Some(0.0137),
+        temperature_c: Some(22.5),
+        frequency_hz: Some(40_000.0),
+        twr_formula: Some(twr),
+        scale_correction: Some(false),
+        ..base.clone()
+    };
+    for a in [
+        base.clone(),
+        full(Ranging::Ultrasonic, TwrFormula::Asymmetric),
+        full(Ranging::Uwb, TwrFormula::Symmetric),
+        full(Ranging::Css, TwrFormula::Symmetric),
+    ] {
+        let text = serde_json::to_string(&a).unwrap();
+        let back: Anchor = roundtrip(&text);
+        assert_eq!(back, a);
+    }
+}
+
+#[test]
+fn geometry_bodies_round_trip() {
+    let p: GeometryPoint = roundtrip(
+        r#"{"singular_values":[1.3,1.1],"max_position_error_m":0.8,"sensitivity_min":0.7,"sensitivity_max":0.9,"gdop":1.2,"crlb_rms_m":0.6,"crlb_covariance_m2":[[0.2,0.0],[0.0,0.2]],"at":[4.5,4.5,0.0],"dims":2,"anchors":4,"range_error_m":2.77}"#,
+    );
+    assert_eq!(p.dims, 2);
+    let at_origin: GeometryPoint = roundtrip(
+        r#"{"singular_values":[1.0,0.5],"max_position_error_m":5.0,"sensitivity_min":null,"sensitivity_max":null,"gdop":2.0,"crlb_rms_m":1.0,"crlb_covariance_m2":[[1.0,0.0],[0.0,1.0]],"at":[0.0,0.0,0.0],"dims":2,"anchors":4,"range_error_m":2.77}"#,
+    );
+    assert_eq!(at_origin.sensitivity_min, None);
+    let g: GeometryGrid = roundtrip(
+        r#"{"xmin":-1.0,"ymin":-1.0,"step":5.5,"nx":3,"ny":1,"z":0.0,"range_error_m":2.77,"max_position_error_m":[4.1,null,3.9],"gdop":[1.6,null,1.5]}"#,
+    );
+    assert_eq!(g.max_position_error_m[1], None);
+}
+
+#[test]
+fn system_bodies_round_trip() {
+    let gw: GatewayStatus = roundtrip(
+        r#"{"id":"G1","last_seen_t":null,"datagrams":0,"frames":0,"duplicates":0,"refused":0,"acked":0}"#,
+    );
+    assert_eq!(gw.last_seen_t, None);
+    let h: HealthBody = roundtrip(
+        r#"{"status":"ok","store":{"healthy":true,"consecutive_failures":0,"failures":0,"dropped_rows":0,"last_error":null,"last_error_t":null},"tags":1,"queue_depth":0}"#,
+    );
+    assert_eq!(h.status, HealthStatus::Ok);
+    let e: ErrorBody = roundtrip(r#"{"error":"unknown tag \"NOPE\""}"#);
+    assert_eq!(e, ErrorBody::new("unknown tag \"NOPE\""));
+}
