@@ -4,10 +4,10 @@
 use std::hint::black_box;
 use std::sync::Arc;
 
-use belfry_core::Vector3;
 use belfry_core::config::{Facility, NlosMethod};
 use belfry_core::filter::{Ekf, EpochInput, EpochRange, FilterParams, RangeOutcome};
 use belfry_core::tracker::{Layout, TrackerSet};
+use belfry_core::{HasPosition, Vector3};
 use belfry_proto::Frame;
 use criterion::{Criterion, criterion_group, criterion_main};
 

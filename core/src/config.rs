@@ -5,121 +5,28 @@
 //! key (`anchors[2].position`, `tracking.dims`). Parsing takes text, never a path: reading the
 //! file is the binaries' business. Unknown keys are rejected so a typo (`proces_noise`) is an
 //! error rather than a silently ignored setting.
+//!
+//! An `[[anchors]]` entry is `belfry_proto::api::Anchor`, the same type the anchors API
+//! serves; what its keys mean for tracking (the default range variance and range error, the
+//! scale correction) is here, as methods of [`TrackingConfig`].
 
 use std::collections::HashSet;
 
-use belfry_proto::{AnchorId, GatewayId};
+use belfry_proto::GatewayId;
+use belfry_proto::api::Anchor;
+// merge: re-export for server/src/store.rs (AnchorConfig, Ranging) and core/src/sim.rs
+// (Ranging), removed after the merge (`Ranging` then becomes a private `use` here)
+pub use belfry_proto::api::{Anchor as AnchorConfig, Ranging};
 use serde::{Deserialize, Serialize};
 
 use crate::sim::SimulationSpec;
-use crate::{Dims, Vector3};
+use crate::{Dims, Vector3, ranging};
 
-/// Ranging technology of an anchor.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Ranging {
-    /// Ultrasonic time of arrival (RF pulse as time zero).
-    Ultrasonic,
-    /// IEEE 802.15.4a chirp spread spectrum two-way ranging.
-    Css,
-    /// Ultra-wideband two-way ranging.
-    Uwb,
-}
-
-impl Ranging {
-    /// Whether CSS scale correction applies to this technology by default.
-    #[must_use]
-    pub fn scale_corrected_by_default(self) -> bool {
-        matches!(self, Ranging::Css)
-    }
-}
-
-/// Which double-sided two-way ranging formula turns a `twr` frame into a time of flight.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum TwrFormula {
-    /// `(Tr1*Tr2 - Tp1*Tp2) / (Tr1 + Tr2 + Tp1 + Tp2)`: exact for any reply delays and, to
-    /// first order, under clock drift. The default (see `ranging`).
-    #[default]
-    Asymmetric,
-    /// `(Tr1 - Tp1 + Tr2 - Tp2) / 4`: the classic symmetric formula; its drift error grows
-    /// with the difference of the two reply delays.
-    Symmetric,
-}
-
-/// One anchor (beacon) of the facility.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct AnchorConfig {
-    /// The anchor's id, as frames name it.
-    pub id: AnchorId,
-    /// Position in the facility frame, metres.
-    pub position: [f64; 3],
-    /// Ranging technology.
-    pub ranging: Ranging,
-    /// Range variance of this anchor's measurements, m^2; default `tracking.range_variance`.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub range_variance: Option<f64>,
-    /// Worst-case range error for the geometry bound, metres; default one ultrasonic
-    /// wavelength (`c / 25 kHz`) for ultrasonic anchors, `3 * sqrt(range_variance)` otherwise.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub range_error_m: Option<f64>,
-    /// Air temperature at this anchor when frames carry none, degrees Celsius (default 20).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub temperature_c: Option<f64>,
-    /// Ultrasonic carrier frequency, Hz (default 25 kHz); sets the default range error.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub frequency_hz: Option<f64>,
-    /// Two-way ranging formula for `twr` frames (default asymmetric).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub twr_formula: Option<TwrFormula>,
-    /// Override of `tracking.scale_correction` for this anchor.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub scale_correction: Option<bool>,
-}
-
-impl AnchorConfig {
-    /// Position as a vector.
-    #[must_use]
-    pub fn position(&self) -> Vector3<f64> {
-        Vector3::from(self.position)
-    }
-
-    /// Speed of sound at this anchor's configured temperature.
-    #[must_use]
-    pub fn default_temperature_c(&self) -> f64 {
-        self.temperature_c
-            .unwrap_or(crate::ranging::DEFAULT_TEMPERATURE_C)
-    }
-
-    /// The range variance this anchor's measurements enter the filter with, m^2.
-    #[must_use]
-    pub fn range_variance_m2(&self, tracking: &TrackingConfig) -> f64 {
-        self.range_variance.unwrap_or(tracking.range_variance)
-    }
-
-    /// The worst-case range error used by the geometry bound, metres.
-    #[must_use]
-    pub fn range_error_m(&self, tracking: &TrackingConfig) -> f64 {
-        if let Some(e) = self.range_error_m {
-            return e;
-        }
-        match self.ranging {
-            Ranging::Ultrasonic => crate::ranging::ultrasonic_wavelength_m(
-                self.default_temperature_c(),
-                self.frequency_hz
-                    .unwrap_or(crate::ranging::DEFAULT_ULTRASONIC_FREQUENCY_HZ),
-            ),
-            Ranging::Css | Ranging::Uwb => 3.0 * self.range_variance_m2(tracking).sqrt(),
-        }
-    }
-
-    /// Whether CSS scale correction applies to this anchor's ranges.
-    #[must_use]
-    pub fn scale_corrected(&self, tracking: &TrackingConfig) -> bool {
-        self.scale_correction
-            .unwrap_or(tracking.scale_correction && self.ranging.scale_corrected_by_default())
-    }
+/// Whether CSS scale correction applies to anchors of this technology by default (CSS
+/// ranges carry a common scale error that the correction estimates; the others do not).
+#[must_use]
+pub fn scale_corrected_by_default(r: Ranging) -> bool {
+    matches!(r, Ranging::Css)
 }
 
 /// Motion model of the tracking filter.
@@ -282,6 +189,40 @@ impl TrackingConfig {
         }
     }
 
+    /// The range variance anchor `a`'s measurements enter the filter with, m^2: its own
+    /// `range_variance`, else `tracking.range_variance`.
+    #[must_use]
+    pub fn range_variance_m2(&self, a: &Anchor) -> f64 {
+        a.range_variance.unwrap_or(self.range_variance)
+    }
+
+    /// The worst-case range error of anchor `a` for the geometry bound, metres: its own
+    /// `range_error_m`, else one ultrasonic wavelength for an ultrasonic anchor (at its
+    /// temperature and carrier frequency) and `3 * sqrt(range variance)` for the others.
+    #[must_use]
+    pub fn range_error_m(&self, a: &Anchor) -> f64 {
+        if let Some(e) = a.range_error_m {
+            return e;
+        }
+        match a.ranging {
+            Ranging::Ultrasonic => ranging::ultrasonic_wavelength_m(
+                ranging::anchor_temperature_c(a),
+                a.frequency_hz
+                    .unwrap_or(ranging::DEFAULT_ULTRASONIC_FREQUENCY_HZ),
+            ),
+            Ranging::Css | Ranging::Uwb => 3.0 * self.range_variance_m2(a).sqrt(),
+        }
+    }
+
+    /// Whether CSS scale correction applies to anchor `a`'s ranges: its own
+    /// `scale_correction`, else `tracking.scale_correction` for the technologies it applies
+    /// to by default.
+    #[must_use]
+    pub fn scale_corrected(&self, a: &Anchor) -> bool {
+        a.scale_correction
+            .unwrap_or(self.scale_correction && scale_corrected_by_default(a.ranging))
+    }
+
     /// The initial position as a 3-vector (z = `tag_height_m` when 2-D or not given).
     #[must_use]
     pub fn initial_position(&self) -> Vector3<f64> {
@@ -397,7 +338,7 @@ pub struct AuthConfig {
 pub struct Facility {
     /// The anchors.
     #[serde(default)]
-    pub anchors: Vec<AnchorConfig>,
+    pub anchors: Vec<Anchor>,
     /// Tracking settings.
     #[serde(default)]
     pub tracking: TrackingConfig,
@@ -587,7 +528,7 @@ impl Facility {
 
     /// The anchor with this id.
     #[must_use]
-    pub fn anchor(&self, id: &str) -> Option<&AnchorConfig> {
+    pub fn anchor(&self, id: &str) -> Option<&Anchor> {
         self.anchors.iter().find(|a| a.id.as_str() == id)
     }
 }
@@ -596,7 +537,7 @@ impl Facility {
 ///
 /// # Errors
 /// [`ConfigError::Invalid`] naming the bad key.
-pub fn validate_anchor(a: &AnchorConfig, key: &str) -> Result<(), ConfigError> {
+pub fn validate_anchor(a: &Anchor, key: &str) -> Result<(), ConfigError> {
     if a.position.iter().any(|v| !v.is_finite() || v.abs() > 1e6) {
         return Err(invalid(
             format!("{key}.position"),
@@ -670,7 +611,7 @@ admin_tokens = ["admintoken1"]
         let f = Facility::from_toml(DESIGN_EXAMPLE).unwrap();
         assert_eq!(f.anchors.len(), 1);
         assert_eq!(f.anchors[0].ranging, Ranging::Css);
-        assert!(f.anchors[0].scale_corrected(&f.tracking));
+        assert!(f.tracking.scale_corrected(&f.anchors[0]));
         assert_eq!(f.tracking.dims(), Dims::Two { tag_height_m: 0.0 });
         assert_eq!(f.gateways[0].id.as_str(), "G1");
         assert_eq!(
@@ -738,6 +679,11 @@ admin_tokens = ["admintoken1"]
         }
         let e = Facility::from_toml("[tracking]\nproces_noise = 1.0").unwrap_err();
         assert!(e.to_string().contains("proces_noise"), "{e}");
+        let e = Facility::from_toml(
+            "[[anchors]]\nid='A'\nposition=[0,0,0]\nranging='css'\nrange_varaince=0.1",
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("range_varaince"), "{e}");
         let e = Facility::from_toml("[[anchors]]\nid='A'\nposition=[0,0,0]\nranging='sonar'")
             .unwrap_err();
         assert!(e.to_string().contains("sonar"), "{e}");

@@ -12,12 +12,16 @@
 //! **Update.** With a diagonal measurement covariance Q the batch update
 //! `K = P H^T (H P H^T + Q)^-1` equals a sequence of scalar updates, provided each scalar
 //! innovation is taken against the linearisation at the *prediction*:
-//! `e_k = y_k - h_k(x_pred) - H_k (x - x_pred)`. That is what [`Ekf::update`] does: it is the
-//! spec's batch EKF to rounding, needs no matrix inverse, and each scalar step uses the Joseph
-//! form `P = (I - K H) P (I - K H)^T + K r K^T`, then re-symmetrises, so P stays symmetric
-//! positive definite.
+//! `e_k = y_k - h_k(x_pred) - H_k (x - x_pred)`. That is what [`Ekf::epoch`] does (one
+//! [`Ekf::update_scalar`] per range): it is the spec's batch EKF to rounding, needs no matrix
+//! inverse, and each scalar step uses the Joseph form `P = (I - K H) P (I - K H)^T + K r K^T`,
+//! then re-symmetrises, so P stays symmetric positive definite.
 
 use nalgebra::{SMatrix, SVector};
+
+// merge: re-export for server/src/store.rs, removed after the merge (it then becomes a
+// private `use` here)
+pub use belfry_proto::api::Fate;
 
 use crate::Vector3;
 use crate::config::{NlosMethod, TrackingConfig};
@@ -73,18 +77,6 @@ pub struct EpochRange {
     pub scale_corrected: bool,
     /// The range last *used* for this anchor and its time (`(range_m, t)`), for ETOA.
     pub previous: Option<(f64, f64)>,
-}
-
-/// What happened to one range of an epoch.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Fate {
-    /// Measured and used.
-    Used,
-    /// Outside the ETOA window: replaced by the range to the dead-reckoned position.
-    ReplacedNlos,
-    /// Rejected by the chi-square gate.
-    Gated,
 }
 
 /// The outcome for one range: its fate and the value that entered the filter.

@@ -10,6 +10,10 @@
 //! - [`geometry`]: error bound, sensitivity, GDOP and the Cramer-Rao bound of a layout.
 //! - [`filter`]: the EKF models, CSS scale correction, ETOA and the innovation gate.
 //! - [`tracker`]: the per-tag state machine from frames to estimates.
+//!
+//! The data this crate takes and gives (anchors, estimates, statuses, fates) are
+//! `belfry_proto::api` types, the one vocabulary of every Belfry crate; [`HasPosition`] gives
+//! them the linear algebra that proto does without.
 //! - [`config`]: the facility file's types and validation.
 //! - [`sim`]: seeded scenarios with ground truth.
 //! - [`accuracy`]: errors against ground truth.
@@ -23,7 +27,26 @@ pub mod sim;
 pub mod solve;
 pub mod tracker;
 
+use belfry_proto::api::{Anchor, Estimate};
 pub use nalgebra::{Vector2, Vector3};
+
+/// The position of a vocabulary type as a vector (`belfry_proto` has no linear algebra).
+pub trait HasPosition {
+    /// The position in the facility frame, metres.
+    fn position(&self) -> Vector3<f64>;
+}
+
+impl HasPosition for Anchor {
+    fn position(&self) -> Vector3<f64> {
+        Vector3::from(self.position)
+    }
+}
+
+impl HasPosition for Estimate {
+    fn position(&self) -> Vector3<f64> {
+        Vector3::new(self.x, self.y, self.z)
+    }
+}
 
 /// How many coordinates of the tag are estimated.
 #[derive(Debug, Clone, Copy, PartialEq)]

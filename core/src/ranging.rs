@@ -10,8 +10,7 @@
 //! hardware reports only what the symmetric formula needs to be right.
 
 use belfry_proto::Body;
-
-use crate::config::{AnchorConfig, Ranging, TwrFormula};
+use belfry_proto::api::{Anchor, Ranging, TwrFormula};
 
 /// Temperature assumed when neither the frame nor the anchor gives one, degrees Celsius.
 pub const DEFAULT_TEMPERATURE_C: f64 = 20.0;
@@ -19,6 +18,13 @@ pub const DEFAULT_TEMPERATURE_C: f64 = 20.0;
 pub const DEFAULT_ULTRASONIC_FREQUENCY_HZ: f64 = 25_000.0;
 /// Speed of light in vacuum, m/s (the RF flight-time constant of the spec).
 pub const SPEED_OF_LIGHT_MPS: f64 = 299_792_458.0;
+
+/// The air temperature at `anchor` when a frame carries none, degrees Celsius: its
+/// configured `temperature_c`, else [`DEFAULT_TEMPERATURE_C`].
+#[must_use]
+pub fn anchor_temperature_c(anchor: &Anchor) -> f64 {
+    anchor.temperature_c.unwrap_or(DEFAULT_TEMPERATURE_C)
+}
 
 /// Why a frame gives no usable range.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -93,7 +99,7 @@ pub fn sds_twr_asymmetric_tof_s(
 /// # Errors
 /// [`RangingError`] when the frame carries no range, does not fit the anchor's technology,
 /// or its timings are impossible.
-pub fn range_m(body: &Body, anchor: &AnchorConfig) -> Result<f64, RangingError> {
+pub fn range_m(body: &Body, anchor: &Anchor) -> Result<f64, RangingError> {
     match *body {
         Body::Range { distance_m, .. } => Ok(distance_m),
         Body::Toa { tof_s, temp_c, .. } => {
@@ -105,7 +111,7 @@ pub fn range_m(body: &Body, anchor: &AnchorConfig) -> Result<f64, RangingError> 
             }
             Ok(toa_range_m(
                 tof_s,
-                temp_c.unwrap_or(anchor.default_temperature_c()),
+                temp_c.unwrap_or(anchor_temperature_c(anchor)),
             ))
         }
         Body::Twr {
@@ -215,7 +221,7 @@ mod tests {
 
     #[test]
     fn frames_to_ranges() {
-        let mut anchor: AnchorConfig =
+        let mut anchor: Anchor =
             toml::from_str("id='U1'\nposition=[0,0,2]\nranging='ultrasonic'\ntemperature_c=10.0")
                 .unwrap();
         let toa = |temp_c| Body::Toa {

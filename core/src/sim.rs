@@ -47,6 +47,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
+use crate::HasPosition;
 use crate::Vector3;
 use crate::config::{Facility, Ranging};
 use crate::ranging::{

@@ -20,14 +20,18 @@
 use std::collections::{HashMap, VecDeque};
 use std::sync::Arc;
 
+use belfry_proto::api::{Anchor, Fate};
+// merge: re-export for server/src/store.rs, removed after the merge (they then become a
+// private `use` here)
+pub use belfry_proto::api::{Estimate, RangeReport, Status};
 use belfry_proto::{AnchorId, Body, Frame, Odometry, TagId};
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
-use crate::config::{AnchorConfig, Facility, Init, Model, TrackingConfig};
-use crate::filter::{Ekf, EpochInput, EpochRange, EpochSummary, Fate, FilterParams, RangeOutcome};
+use crate::config::{Facility, Init, Model, TrackingConfig};
+use crate::filter::{Ekf, EpochInput, EpochRange, EpochSummary, FilterParams, RangeOutcome};
 use crate::ranging;
 use crate::solve::{self, Side};
-use crate::{Dims, Vector3};
+use crate::{Dims, HasPosition, Vector3};
 
 /// Most ranges one epoch holds; more anchors than this in one epoch are counted and ignored.
 pub const MAX_EPOCH_RANGES: usize = 32;
@@ -47,7 +51,7 @@ pub struct Layout {
 
 #[derive(Debug, Clone)]
 struct AnchorEntry {
-    config: AnchorConfig,
+    config: Anchor,
     position: Vector3<f64>,
     variance_m2: f64,
     scale_corrected: bool,
@@ -63,8 +67,8 @@ impl Layout {
             .iter()
             .map(|a| AnchorEntry {
                 position: a.position(),
-                variance_m2: a.range_variance_m2(t),
-                scale_corrected: a.scale_corrected(t),
+                variance_m2: t.range_variance_m2(a),
+                scale_corrected: t.scale_corrected(a),
                 config: a.clone(),
             })
             .collect();
@@ -100,73 +104,8 @@ impl Layout {
 
     /// The configuration of anchor `i`.
     #[must_use]
-    pub fn anchor(&self, i: usize) -> &AnchorConfig {
+    pub fn anchor(&self, i: usize) -> &Anchor {
         &self.anchors[i].config
-    }
-}
-
-/// A tag's tracking status.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Status {
-    /// The estimate used at least one measured range.
-    Ok,
-    /// No measured range was usable this epoch; the estimate coasts on odometry/prediction.
-    DeadReckoning,
-    /// No measured range was usable for `nlos.degraded_after_s`.
-    Degraded,
-    /// No measured range was usable for `lost_after_s`.
-    Lost,
-}
-
-/// One range of an estimate and what became of it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct RangeReport {
-    /// The anchor.
-    pub anchor: AnchorId,
-    /// The measured range, metres.
-    pub measured_m: f64,
-    /// The value that entered the filter (scale-corrected or replaced), metres.
-    pub used_m: f64,
-    /// Used, replaced as NLOS, or refused by the gate.
-    pub fate: Fate,
-}
-
-/// One position estimate of one tag.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Estimate {
-    /// The tag.
-    pub tag: TagId,
-    /// The epoch's time, Unix seconds.
-    pub t: f64,
-    /// Position, metres (z = the configured tag height in 2-D).
-    pub x: f64,
-    /// Position, metres.
-    pub y: f64,
-    /// Position, metres.
-    pub z: f64,
-    /// Position covariance, upper triangle `[xx, xy, xz, yy, yz, zz]`, m^2.
-    pub cov: [f64; 6],
-    /// Velocity (constant-velocity model), m/s.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub velocity: Option<[f64; 3]>,
-    /// Tracking status.
-    pub status: Status,
-    /// The CSS scale factor applied this epoch.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub scale_factor: Option<f64>,
-    /// Whether this estimate is a (re-)acquisition from a snapshot fix.
-    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
-    pub snapshot: bool,
-    /// The epoch's ranges.
-    pub ranges: Vec<RangeReport>,
-}
-
-impl Estimate {
-    /// The position as a vector.
-    #[must_use]
-    pub fn position(&self) -> Vector3<f64> {
-        Vector3::new(self.x, self.y, self.z)
     }
 }
 

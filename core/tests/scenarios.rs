@@ -6,11 +6,13 @@
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
+use belfry_core::HasPosition;
 use belfry_core::Vector3;
 use belfry_core::accuracy::{ErrorSummary, TruthTrack};
 use belfry_core::config::{Facility, NlosMethod};
 use belfry_core::sim;
-use belfry_core::tracker::{Layout, Status, TrackerSet};
+use belfry_core::tracker::{Layout, TrackerSet};
+use belfry_proto::api::Status;
 
 fn scenario(text: &str) -> Facility {
     Facility::from_toml(text).expect("scenario parses")

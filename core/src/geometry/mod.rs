@@ -9,11 +9,17 @@
 //! The point `at` is always a full 3-D position; [`Dims`] only selects which coordinates are
 //! estimated (for [`Dims::Two`] the x and y columns of A; its `tag_height_m` is not used, the
 //! height is `at.z`).
+//!
+//! [`plan`] applies these figures to a facility's layout (`belfryd plan`, `/api/v1/geometry`).
 
 use nalgebra::{DMatrix, Vector3};
 use serde::Serialize;
 
 use crate::Dims;
+
+pub mod plan;
+
+pub use plan::{Grid, PlanError, Planner};
 
 /// A tag closer to an anchor than this has no defined line of sight to it, metres.
 const MIN_RANGE_M: f64 = 1e-9;
