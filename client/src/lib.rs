@@ -83,7 +83,7 @@ use std::time::Duration;
 
 use belfry_proto::TagId;
 use belfry_proto::api::{
-    AnchorBody, ErrorBody, GatewayStatus, GeometryGrid, GeometryPoint, GeometryQuery, GridQuery,
+    Anchor, ErrorBody, GatewayStatus, GeometryGrid, GeometryPoint, GeometryQuery, GridQuery,
     HealthBody, NEXT_HEADER, PositionResponse, TagSummary, TrackPage, TrackQuery, TrackRow,
 };
 use futures_util::Stream;
@@ -468,7 +468,7 @@ impl Client {
     /// # Ok(())
     /// # }
     /// ```
-    pub async fn anchors(&self) -> Result<Vec<AnchorBody>, Error> {
+    pub async fn anchors(&self) -> Result<Vec<Anchor>, Error> {
         self.get_json("/api/v1/anchors").await
     }
 
@@ -477,7 +477,7 @@ impl Client {
     /// # Errors
     ///
     /// [`Error::NotFound`] for an unknown anchor, or any other [`Error`].
-    pub async fn anchor(&self, id: &str) -> Result<AnchorBody, Error> {
+    pub async fn anchor(&self, id: &str) -> Result<Anchor, Error> {
         self.get_json(&format!("/api/v1/anchors/{}", path_segment(id)))
             .await
     }
@@ -494,15 +494,15 @@ impl Client {
     ///
     /// ```no_run
     /// # async fn run(client: belfry_client::Client) -> Result<(), belfry_client::Error> {
-    /// use belfry_proto::api::{AnchorBody, Ranging};
-    /// let a: AnchorBody = serde_json::from_value(serde_json::json!(
+    /// use belfry_proto::api::{Anchor, Ranging};
+    /// let a: Anchor = serde_json::from_value(serde_json::json!(
     ///     {"id": "A5", "position": [4.5, 9.0, 0.0], "ranging": "css"}
     /// )).unwrap();
     /// client.put_anchor(&a).await?;
     /// # Ok(())
     /// # }
     /// ```
-    pub async fn put_anchor(&self, anchor: &AnchorBody) -> Result<AnchorBody, Error> {
+    pub async fn put_anchor(&self, anchor: &Anchor) -> Result<Anchor, Error> {
         let req = self
             .request(
                 Method::PUT,
@@ -691,8 +691,7 @@ impl Client {
     pub fn stream(
         &self,
         tags: &[TagId],
-    ) -> impl Stream<Item = Result<belfry_proto::api::PositionMessage, Error>> + Send + 'static
-    {
+    ) -> impl Stream<Item = Result<belfry_proto::api::Estimate, Error>> + Send + 'static {
         stream::follow(self.clone(), tags.to_vec())
     }
 

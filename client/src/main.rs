@@ -21,11 +21,11 @@ use std::process::ExitCode;
 use std::time::Duration;
 
 use belfry_client::{Client, Error};
-use belfry_proto::TagId;
 use belfry_proto::api::{
-    AnchorBody, GeometryGrid, GeometryQuery, GridQuery, PositionMessage, PositionResponse, Ranging,
-    TrackRow,
+    Anchor, Estimate, GeometryGrid, GeometryQuery, GridQuery, PositionResponse, Ranging,
+    TRACK_CSV_HEADER, TrackRow,
 };
+use belfry_proto::{Bounds, Point3, TagId};
 use clap::{Parser, Subcommand, ValueEnum};
 use futures_util::StreamExt;
 
@@ -112,8 +112,8 @@ enum Command {
     /// `x,y,max_position_error_m,gdop` (without --at).
     Plan {
         /// The point, `X,Y,Z` metres.
-        #[arg(long, value_parser = parse_point, allow_hyphen_values = true)]
-        at: Option<[f64; 3]>,
+        #[arg(long, allow_hyphen_values = true)]
+        at: Option<Point3>,
         /// Worst-case range error, metres (default: the largest of the anchors').
         #[arg(long)]
         range_error: Option<f64>,
@@ -128,9 +128,8 @@ enum Command {
         z: Option<f64>,
         /// Grid bounds `XMIN,YMIN,XMAX,YMAX`, metres (default: the anchors' bounding box
         /// plus 1 m).
-        #[arg(long, value_parser = parse_bounds, conflicts_with_all = ["at", "dims"],
-              allow_hyphen_values = true)]
-        bounds: Option<[f64; 4]>,
+        #[arg(long, conflicts_with_all = ["at", "dims"], allow_hyphen_values = true)]
+        bounds: Option<Bounds>,
     },
     /// Gateways and their counters.
     Gateways,
@@ -147,8 +146,8 @@ enum AnchorCommand {
         /// The anchor id.
         id: String,
         /// Position `X,Y,Z`, metres.
-        #[arg(long, value_parser = parse_point, allow_hyphen_values = true)]
-        at: [f64; 3],
+        #[arg(long, allow_hyphen_values = true)]
+        at: Point3,
         /// Ranging technology.
         #[arg(long, value_enum)]
         ranging: RangingArg,
@@ -191,36 +190,6 @@ impl From<RangingArg> for Ranging {
             RangingArg::Uwb => Ranging::Uwb,
         }
     }
-}
-
-/// `N` comma-separated finite numbers.
-fn parse_numbers<const N: usize>(s: &str, form: &str) -> Result<[f64; N], String> {
-    let parts: Vec<&str> = s.split(',').collect();
-    if parts.len() != N {
-        return Err(format!("expected {form}, got {s:?}"));
-    }
-    let mut out = [0.0; N];
-    for (o, v) in out.iter_mut().zip(parts) {
-        *o = v
-            .trim()
-            .parse::<f64>()
-            .ok()
-            .filter(|f| f.is_finite())
-            .ok_or_else(|| format!("{v:?} is not a finite number"))?;
-    }
-    Ok(out)
-}
-
-fn parse_point(s: &str) -> Result<[f64; 3], String> {
-    parse_numbers(s, "X,Y,Z")
-}
-
-fn parse_bounds(s: &str) -> Result<[f64; 4], String> {
-    let b = parse_numbers::<4>(s, "XMIN,YMIN,XMAX,YMAX")?;
-    if b[2] < b[0] || b[3] < b[1] {
-        return Err(format!("{s:?}: XMAX must be >= XMIN and YMAX >= YMIN"));
-    }
-    Ok(b)
 }
 
 /// A failure of a command: a client error (mapped to its exit code) or another one.
@@ -385,10 +354,7 @@ async fn run(cli: Cli) -> Result<(), Failure> {
             let mut points: Vec<[f64; 3]> = Vec::new();
             let mut features: Vec<serde_json::Value> = Vec::new();
             if matches!(format, Format::Csv) {
-                writeln!(
-                    out,
-                    "t,x,y,z,status,cov_xx,cov_xy,cov_xz,cov_yy,cov_yz,cov_zz,scale_factor"
-                )?;
+                writeln!(out, "{TRACK_CSV_HEADER}")?;
             }
             while let Some(row) = rows.next().await {
                 let row = row?;
@@ -484,13 +450,13 @@ async fn run(cli: Cli) -> Result<(), Failure> {
             } => {
                 let mut body = serde_json::json!({
                     "id": id,
-                    "position": at,
+                    "position": at.to_array(),
                     "ranging": Ranging::from(ranging),
                 });
                 if let Some(v) = range_variance {
                     body["range_variance"] = v.into();
                 }
-                let body: AnchorBody = serde_json::from_value(body)
+                let body: Anchor = serde_json::from_value(body)
                     .map_err(|e| Failure::Usage(format!("anchor {id:?}: {e}")))?;
                 let stored = client.put_anchor(&body).await?;
                 if json {
@@ -502,7 +468,7 @@ async fn run(cli: Cli) -> Result<(), Failure> {
             AnchorCommand::Import { file } => {
                 let text = std::fs::read_to_string(&file)
                     .map_err(|e| Failure::Usage(format!("cannot read {}: {e}", file.display())))?;
-                let anchors: Vec<AnchorBody> = serde_json::from_str(&text).map_err(|e| {
+                let anchors: Vec<Anchor> = serde_json::from_str(&text).map_err(|e| {
                     Failure::Usage(format!(
                         "{}: not a JSON array of anchors: {e}",
                         file.display()
@@ -538,7 +504,7 @@ async fn run(cli: Cli) -> Result<(), Failure> {
             let q = GridQuery {
                 step,
                 z,
-                bounds: bounds.map(|b| format!("{},{},{},{}", b[0], b[1], b[2], b[3])),
+                bounds: bounds.map(|b| b.to_string()),
                 range_error,
             };
             let g = client.geometry_grid(&q).await?;
@@ -555,7 +521,7 @@ async fn run(cli: Cli) -> Result<(), Failure> {
             ..
         } => {
             let q = GeometryQuery {
-                at: format!("{},{},{}", at[0], at[1], at[2]),
+                at: at.to_string(),
                 range_error,
                 dims,
             };
@@ -641,7 +607,7 @@ fn write_grid_csv(g: &GeometryGrid, out: &mut impl Write) -> std::io::Result<()>
 #[derive(Debug, Default)]
 struct WatchTable {
     /// Per tag (sorted by id): the latest estimate and the number received.
-    rows: BTreeMap<TagId, (PositionMessage, u64)>,
+    rows: BTreeMap<TagId, (Estimate, u64)>,
     /// Whether an estimate arrived since the table was last printed.
     dirty: bool,
     /// Lines drawn last time on the terminal (to move the cursor back over them).
@@ -649,7 +615,7 @@ struct WatchTable {
 }
 
 impl WatchTable {
-    fn update(&mut self, est: PositionMessage) {
+    fn update(&mut self, est: Estimate) {
         let n = self.rows.get(&est.tag).map_or(0, |(_, n)| *n) + 1;
         self.rows.insert(est.tag.clone(), (est, n));
         self.dirty = true;
@@ -687,7 +653,7 @@ impl WatchTable {
         }
         self.dirty = false;
         if json {
-            let latest: Vec<&PositionMessage> = self.rows.values().map(|(e, _)| e).collect();
+            let latest: Vec<&Estimate> = self.rows.values().map(|(e, _)| e).collect();
             writeln!(out, "{}", serde_json::to_string(&latest)?)?;
         } else {
             let lines = self.lines();

@@ -6,7 +6,7 @@ use std::collections::HashMap;
 use std::time::Duration;
 
 use belfry_proto::TagId;
-use belfry_proto::api::{ErrorBody, PositionMessage, StreamMessage};
+use belfry_proto::api::{ErrorBody, Estimate, StreamMessage};
 use futures_util::{SinkExt, Stream, StreamExt};
 use tokio::net::TcpStream;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
@@ -78,7 +78,7 @@ struct Follow {
 pub(crate) fn follow(
     client: Client,
     tags: Vec<TagId>,
-) -> impl Stream<Item = Result<PositionMessage, Error>> + Send + 'static {
+) -> impl Stream<Item = Result<Estimate, Error>> + Send + 'static {
     let wait = client.backoff_policy().initial;
     let state = Follow {
         client,

@@ -478,7 +478,7 @@ fn fixed_port_config(dir: &std::path::Path) -> std::path::PathBuf {
 /// after the restart that is newer than what was yielded before.
 #[test]
 fn the_stream_resumes_after_a_server_restart_without_duplicates() {
-    use belfry_proto::api::PositionMessage;
+    use belfry_proto::api::Estimate;
     use std::collections::BTreeMap;
 
     let dir = temp_dir("restart");
@@ -488,7 +488,7 @@ fn the_stream_resumes_after_a_server_restart_without_duplicates() {
     let rt = rt();
     let c = Client::builder(&url).token(READ).build().unwrap();
 
-    let (tx, rx) = std::sync::mpsc::channel::<Result<PositionMessage, Error>>();
+    let (tx, rx) = std::sync::mpsc::channel::<Result<Estimate, Error>>();
     let client = Client::builder(&url)
         .token(READ)
         .backoff(belfry_client::Backoff {

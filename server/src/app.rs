@@ -16,6 +16,7 @@ use std::time::Duration;
 use anyhow::Context;
 use belfry_core::config::Facility;
 use belfry_core::tracker::Layout;
+use belfry_proto::time::now_unix_s;
 use metrics_exporter_prometheus::{PrometheusBuilder, PrometheusHandle};
 use tokio::net::{TcpListener, UdpSocket};
 use tokio_util::sync::CancellationToken;
@@ -120,7 +121,7 @@ impl App {
         // Checked before the database is touched: a wrong path fails the start, naming it.
         let floorplan = match &facility.floorplan {
             Some(cfg) => Some(Arc::new(
-                Floorplan::load(cfg, std::path::Path::new(""), now_s())
+                Floorplan::load(cfg, std::path::Path::new(""), now_unix_s())
                     .context("floorplan.image")?,
             )),
             None => None,
@@ -128,7 +129,7 @@ impl App {
         let store = Store::open(std::path::Path::new(&facility.storage.path)).await?;
         // The database wins after the first start, so anchors changed through the API survive
         // a restart; the first start seeds it from the facility file.
-        if !store.seed_anchors(&facility.anchors, now_s()).await? {
+        if !store.seed_anchors(&facility.anchors, now_unix_s()).await? {
             let stored = store.load_anchors().await?;
             tracing::info!(
                 anchors = stored.len(),
@@ -300,7 +301,7 @@ async fn retention(store: Store, days: f64, cancel: CancellationToken) {
     loop {
         tokio::select! {
             _ = tick.tick() => {
-                let cutoff = now_s() - days * 86_400.0;
+                let cutoff = now_unix_s() - days * 86_400.0;
                 match store.delete_older_than(cutoff, 1_000).await {
                     Ok(n) if n > 0 => tracing::info!(rows = n, "retention deleted old rows"),
                     Ok(_) => {}
@@ -310,14 +311,6 @@ async fn retention(store: Store, days: f64, cancel: CancellationToken) {
             () = cancel.cancelled() => break,
         }
     }
-}
-
-/// Unix seconds now (the server clock).
-#[must_use]
-pub fn now_s() -> f64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0.0, |d| d.as_secs_f64())
 }
 
 /// Resolves at Ctrl-C or SIGTERM: the server's (and the demo's) signal to stop gracefully.

@@ -11,6 +11,7 @@
 use std::path::Path;
 
 use belfry_core::config::{FloorplanConfig, validate_floorplan_bounds};
+use belfry_proto::Bounds;
 use bytes::Bytes;
 
 /// Largest floor plan image accepted, bytes. A floor plan is drawn as one image in a browser
@@ -236,12 +237,8 @@ impl Floorplan {
                 "`bounds` must be 4 comma-separated numbers xmin,ymin,xmax,ymax (metres)".into(),
             )
         };
-        let parts: Vec<f64> = text
-            .split(',')
-            .map(|p| p.trim().parse::<f64>())
-            .collect::<Result<_, _>>()
-            .map_err(|_| bad())?;
-        let b: [f64; 4] = parts.try_into().map_err(|_| bad())?;
+        // In any order: the check below names what is wrong with a reversed rectangle.
+        let b = Bounds::parse_unordered(text).map_err(|_| bad())?.to_array();
         validate_floorplan_bounds("bounds", b)
             .map_err(|e| FloorplanError::BadBounds(e.to_string()))?;
         Ok(b)
@@ -250,8 +247,7 @@ impl Floorplan {
     /// `xmin,ymin,xmax,ymax`, the form of the `X-Belfry-Bounds` header.
     #[must_use]
     pub fn bounds_text(&self) -> String {
-        let [a, b, c, d] = self.bounds_m;
-        format!("{a},{b},{c},{d}")
+        Bounds::from(self.bounds_m).to_string()
     }
 }
 

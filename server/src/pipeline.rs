@@ -18,7 +18,8 @@ use std::hash::BuildHasher;
 use std::sync::{Arc, RwLock};
 use std::time::{Duration, Instant};
 
-use belfry_core::tracker::{Estimate, Layout, TrackerSet};
+use belfry_core::tracker::{Layout, TrackerSet};
+use belfry_proto::api::Estimate;
 use belfry_proto::{Frame, TagId};
 use bytes::Bytes;
 use tokio::sync::{broadcast, mpsc, watch};

@@ -10,7 +10,7 @@ use std::num::NonZeroU64;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::OnceLock;
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant, SystemTime};
 
 use belfry_core::config::Facility;
 use belfry_proto::codec::{self, DatagramBuilder, GatewayKey};
@@ -112,14 +112,8 @@ pub fn temp_dir(label: &str) -> PathBuf {
     dir
 }
 
-/// Now, Unix seconds.
-#[must_use]
-pub fn now() -> f64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .expect("clock after 1970")
-        .as_secs_f64()
-}
+// merge: re-export for tests/e2e (dashboard.rs, gateway.rs, server.rs), removed after the merge
+pub use belfry_proto::time::now_unix_s as now;
 
 /// A running `belfryd serve`, killed when dropped.
 #[derive(Debug)]
@@ -236,7 +230,7 @@ pub fn css_floor_frames(seconds: f64) -> Vec<Frame> {
     let (mut frames, _) = belfry_core::sim::run_all(&f, Some(7)).expect("simulate");
     let t0 = frames[0].t;
     frames.retain(|fr| fr.t < t0 + seconds);
-    let shift = now() - seconds - t0;
+    let shift = belfry_proto::time::now_unix_s() - seconds - t0;
     for fr in &mut frames {
         fr.t += shift;
     }

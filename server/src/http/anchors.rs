@@ -1,9 +1,8 @@
 //! `/api/v1/anchors`: list, read, create or replace, delete. A change is validated against the
 //! whole facility, stored, and applied to the running trackers without a restart.
 //!
-//! The bodies are core's [`AnchorConfig`] (the facility file's keys, parsed with its
-//! `deny_unknown_fields` and validated by core), documented as its mirror
-//! [`belfry_proto::api::AnchorBody`]; the tests check that the two read each other's JSON.
+//! The bodies are [`Anchor`]s, the facility file's `[[anchors]]` keys as JSON (parsed with
+//! its `deny_unknown_fields`, validated by core): the very type the facility holds.
 
 use std::sync::Arc;
 
@@ -12,21 +11,21 @@ use axum::extract::State;
 use axum::extract::rejection::JsonRejection;
 use axum::http::StatusCode;
 use axum::response::IntoResponse;
-use belfry_core::config::{AnchorConfig, Facility, validate_anchor};
+use belfry_core::config::{Facility, validate_anchor};
 use belfry_core::tracker::Layout;
 use belfry_proto::AnchorId;
-use belfry_proto::api::{AnchorBody, ErrorBody};
+use belfry_proto::api::{Anchor, ErrorBody};
+use belfry_proto::time::now_unix_s;
 
-use super::openapi::Routes;
-use super::{ApiContext, ApiError, Path, now_s};
+use super::{ApiContext, ApiError, Path};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
 /// The router of this resource.
-pub fn router() -> Routes {
-    Routes::new()
-        .route(__path_list, list)
-        .route(__path_one, one)
-        .route(__path_put, put)
-        .route(__path_delete, delete)
+pub fn router() -> OpenApiRouter<ApiContext> {
+    OpenApiRouter::default()
+        .routes(routes!(list))
+        .routes(routes!(one, put, delete))
 }
 
 /// List the anchors.
@@ -40,11 +39,11 @@ pub fn router() -> Routes {
     tag = "anchors",
     security(("bearer" = [])),
     responses(
-        (status = 200, description = "Every anchor", body = Vec<AnchorBody>),
+        (status = 200, description = "Every anchor", body = Vec<Anchor>),
         (status = 401, description = "Missing or invalid token", body = ErrorBody),
     )
 )]
-async fn list(State(ctx): State<ApiContext>) -> Json<Vec<AnchorConfig>> {
+async fn list(State(ctx): State<ApiContext>) -> Json<Vec<Anchor>> {
     Json(ctx.facility.lock().await.anchors.clone())
 }
 
@@ -57,7 +56,7 @@ async fn list(State(ctx): State<ApiContext>) -> Json<Vec<AnchorConfig>> {
     security(("bearer" = [])),
     params(("id" = AnchorId, Path, description = "The anchor")),
     responses(
-        (status = 200, description = "The anchor", body = AnchorBody),
+        (status = 200, description = "The anchor", body = Anchor),
         (status = 401, description = "Missing or invalid token", body = ErrorBody),
         (status = 404, description = "No such anchor", body = ErrorBody),
     )
@@ -65,7 +64,7 @@ async fn list(State(ctx): State<ApiContext>) -> Json<Vec<AnchorConfig>> {
 async fn one(
     State(ctx): State<ApiContext>,
     Path(id): Path<String>,
-) -> Result<Json<AnchorConfig>, ApiError> {
+) -> Result<Json<Anchor>, ApiError> {
     ctx.facility
         .lock()
         .await
@@ -93,10 +92,10 @@ fn publish(ctx: &ApiContext, facility: &Facility) {
     tag = "anchors",
     security(("bearer" = [])),
     params(("id" = AnchorId, Path, description = "The anchor")),
-    request_body(content = AnchorBody, description = "The anchor, `id` equal to the path's"),
+    request_body(content = Anchor, description = "The anchor, `id` equal to the path's"),
     responses(
-        (status = 200, description = "Replaced; the anchor as stored", body = AnchorBody),
-        (status = 201, description = "Created; the anchor as stored", body = AnchorBody),
+        (status = 200, description = "Replaced; the anchor as stored", body = Anchor),
+        (status = 201, description = "Created; the anchor as stored", body = Anchor),
         (status = 400, description = "Not JSON of the anchor's shape, an unknown key, or an \
             `id` other than the path's", body = ErrorBody),
         (status = 401, description = "Missing or invalid token", body = ErrorBody),
@@ -109,7 +108,7 @@ fn publish(ctx: &ApiContext, facility: &Facility) {
 async fn put(
     State(ctx): State<ApiContext>,
     Path(id): Path<String>,
-    body: Result<Json<AnchorConfig>, JsonRejection>,
+    body: Result<Json<Anchor>, JsonRejection>,
 ) -> Result<impl IntoResponse, ApiError> {
     let Json(anchor) = body.map_err(|e| ApiError::BadRequest(e.body_text()))?;
     if anchor.id.as_str() != id {
@@ -133,7 +132,7 @@ async fn put(
     };
     next.validate()
         .map_err(|e| ApiError::Invalid(e.to_string()))?;
-    ctx.store.put_anchor(&anchor, now_s()).await?;
+    ctx.store.put_anchor(&anchor, now_unix_s()).await?;
     publish(&ctx, &next);
     *facility = next;
     let status = if created {
@@ -177,64 +176,4 @@ async fn delete(
     publish(&ctx, &next);
     *facility = next;
     Ok(StatusCode::NO_CONTENT)
-}
-
-#[cfg(test)]
-mod tests {
-    use belfry_core::config::{Ranging, TwrFormula};
-    use serde_json::Value;
-
-    use super::*;
-
-    fn anchors() -> Vec<AnchorConfig> {
-        let base = AnchorConfig {
-            id: AnchorId::new("A1").unwrap(),
-            position: [0.0, 9.0, 2.75],
-            ranging: Ranging::Css,
-            range_variance: None,
-            range_error_m: None,
-            temperature_c: None,
-            frequency_hz: None,
-            twr_formula: None,
-            scale_correction: None,
-        };
-        let full = |ranging, twr| AnchorConfig {
-            ranging,
-            range_variance: Some(0.0004),
-            range_error_m: Some(0.0137),
-            temperature_c: Some(22.5),
-            frequency_hz: Some(40_000.0),
-            twr_formula: Some(twr),
-            scale_correction: Some(false),
-            ..base.clone()
-        };
-        vec![
-            base.clone(),
-            full(Ranging::Ultrasonic, TwrFormula::Asymmetric),
-            full(Ranging::Uwb, TwrFormula::Symmetric),
-            full(Ranging::Css, TwrFormula::Symmetric),
-        ]
-    }
-
-    /// The anchors API serves and parses core's `AnchorConfig`; its documented mirror
-    /// `AnchorBody` reads what it writes and writes what it reads (with its
-    /// `deny_unknown_fields`), for every key and every enum value.
-    #[test]
-    fn anchor_configs_are_anchor_bodies() {
-        for a in anchors() {
-            let served = serde_json::to_value(&a).unwrap();
-            let body: AnchorBody = serde_json::from_value(served.clone()).unwrap();
-            let written = serde_json::to_value(&body).unwrap();
-            assert_eq!(written, served);
-            let parsed: AnchorConfig = serde_json::from_value(written).unwrap();
-            assert_eq!(parsed, a);
-        }
-    }
-
-    #[test]
-    fn a_put_body_with_an_unknown_key_is_refused_by_core() {
-        let mut v: Value = serde_json::to_value(&anchors()[0]).unwrap();
-        v["colour"] = Value::from("red");
-        assert!(serde_json::from_value::<AnchorConfig>(v).is_err());
-    }
 }

@@ -11,7 +11,10 @@
 use axum::http::{HeaderValue, header};
 use axum::response::{IntoResponse, Response};
 
-use super::openapi::Routes;
+use utoipa_axum::router::OpenApiRouter;
+
+use super::ApiContext;
+use utoipa_axum::routes;
 
 /// The page.
 const INDEX_HTML: &str = include_str!("dashboard/index.html");
@@ -27,11 +30,11 @@ const CSP: &str = "default-src 'none'; script-src 'self'; style-src 'self'; \
     frame-ancestors 'none'";
 
 /// The unauthenticated routes of the dashboard.
-pub fn router() -> Routes {
-    Routes::new()
-        .route(__path_index, index)
-        .route(__path_script, script)
-        .route(__path_style, style)
+pub fn router() -> OpenApiRouter<ApiContext> {
+    OpenApiRouter::default()
+        .routes(routes!(index))
+        .routes(routes!(script))
+        .routes(routes!(style))
 }
 
 fn asset(content_type: &'static str, body: &'static str) -> Response {

@@ -10,25 +10,24 @@
 use axum::body::Bytes;
 use axum::extract::rejection::BytesRejection;
 use axum::extract::{DefaultBodyLimit, State};
-use axum::handler::Handler;
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use belfry_proto::api::{
     BOUNDS_HEADER, ErrorBody, FLOORPLAN_SOURCE_HEADER, FloorplanGetQuery, FloorplanQuery,
 };
 
-use super::openapi::Routes;
 use super::{ApiContext, ApiError, Query};
 use crate::floorplan::{Floorplan, FloorplanError, MAX_BYTES, Source};
+use utoipa_axum::router::{OpenApiRouter, UtoipaMethodRouterExt};
+use utoipa_axum::routes;
 
 /// The router of this resource.
-pub fn router() -> Routes {
-    Routes::new()
-        .route(__path_get, get)
+pub fn router() -> OpenApiRouter<ApiContext> {
+    OpenApiRouter::default()
+        .routes(routes!(get, delete))
         // One byte over the limit lets `Floorplan::check` name the limit in its message;
         // axum's own limit (2 MB by default) would refuse a valid plan with a bare 413.
-        .route(__path_put, put.layer(DefaultBodyLimit::max(MAX_BYTES + 1)))
-        .route(__path_delete, delete)
+        .routes(routes!(put).layer(DefaultBodyLimit::max(MAX_BYTES + 1)))
 }
 
 impl From<FloorplanError> for ApiError {
@@ -196,7 +195,12 @@ async fn put(
         }
     })?;
     let bounds = Floorplan::parse_bounds(&q.bounds)?;
-    let fp = Floorplan::check(body, Some(&declared), bounds, super::now_s())?;
+    let fp = Floorplan::check(
+        body,
+        Some(&declared),
+        bounds,
+        belfry_proto::time::now_unix_s(),
+    )?;
     ctx.store.put_floorplan(&fp).await?;
     tracing::info!(
         content_type = fp.image_type.mime(),

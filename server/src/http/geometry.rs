@@ -1,50 +1,44 @@
 //! `/api/v1/geometry`: the geometry quality of the current anchor layout (the `belfryd plan`
 //! computation), at one point or as a floor grid for the dashboard's heat map.
 //!
-//! The answers are `belfry_proto::api` types: a [`GeometryPoint`] is the same JSON as
-//! `belfryd plan --at .. --json` prints (the tests check it), a [`GeometryGrid`] the error
-//! bound and GDOP per cell.
+//! The computation is core's [`Planner`], the same as `belfryd plan`'s; the answers are
+//! `belfry_proto::api` types: a [`GeometryPoint`] is what `belfryd plan --at .. --json`
+//! prints, a [`GeometryGrid`] the error bound and GDOP per cell.
 
 use axum::Json;
 use axum::extract::State;
+use belfry_core::geometry::Planner;
 use belfry_proto::api::{ErrorBody, GeometryGrid, GeometryPoint, GeometryQuery, GridQuery};
+use belfry_proto::{Bounds, Point3};
 
-use super::openapi::Routes;
 use super::{ApiContext, ApiError, Query};
-use crate::tools::plan::{PointReport, Setup};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
 /// Grid points one request may ask for.
 pub const MAX_API_GRID_POINTS: usize = 40_000;
 
 /// The router of this resource.
-pub fn router() -> Routes {
-    Routes::new()
-        .route(__path_point, point)
-        .route(__path_grid, grid)
+pub fn router() -> OpenApiRouter<ApiContext> {
+    OpenApiRouter::default()
+        .routes(routes!(point))
+        .routes(routes!(grid))
 }
 
-fn numbers<const N: usize>(s: &str, what: &str) -> Result<[f64; N], ApiError> {
-    let v: Vec<f64> = s
-        .split(',')
-        .map(|p| p.trim().parse::<f64>())
-        .collect::<Result<_, _>>()
-        .map_err(|_| {
-            ApiError::BadRequest(format!("`{what}` must be {N} comma-separated numbers"))
-        })?;
-    let arr: [f64; N] = v.try_into().map_err(|_| {
-        ApiError::BadRequest(format!("`{what}` must be {N} comma-separated numbers"))
-    })?;
-    if arr.iter().any(|x| !x.is_finite()) {
-        return Err(ApiError::BadRequest(format!("`{what}` must be finite")));
-    }
-    Ok(arr)
+/// A query parameter in its text form (`at`, `bounds`): a 400 naming it.
+fn parse<T>(text: &str, what: &str) -> Result<T, ApiError>
+where
+    T: std::str::FromStr<Err = belfry_proto::GeomParseError>,
+{
+    text.parse()
+        .map_err(|e| ApiError::BadRequest(format!("`{what}`: {e}")))
 }
 
 async fn setup(
     ctx: &ApiContext,
     range_error: Option<f64>,
     dims: Option<u8>,
-) -> Result<Setup, ApiError> {
+) -> Result<Planner, ApiError> {
     if range_error.is_some_and(|e| !(e.is_finite() && e > 0.0)) {
         return Err(ApiError::BadRequest(
             "`range_error` must be a positive number".into(),
@@ -54,7 +48,7 @@ async fn setup(
         return Err(ApiError::BadRequest("`dims` must be 2 or 3".into()));
     }
     let facility = ctx.facility.lock().await.clone();
-    Setup::new(&facility, range_error, dims).map_err(|e| ApiError::Invalid(e.to_string()))
+    Planner::new(&facility, range_error, dims).map_err(|e| ApiError::Invalid(e.to_string()))
 }
 
 /// The geometry at one point.
@@ -81,28 +75,11 @@ async fn point(
     State(ctx): State<ApiContext>,
     Query(q): Query<GeometryQuery>,
 ) -> Result<Json<GeometryPoint>, ApiError> {
-    let at = numbers::<3>(&q.at, "at")?;
+    let at: Point3 = parse(&q.at, "at")?;
     let s = setup(&ctx, q.range_error, q.dims).await?;
-    s.report(at)
-        .map(|r| Json(point_body(r)))
-        .map_err(|e| ApiError::Invalid(format!("{e:#}")))
-}
-
-/// A report in the API's form (the same JSON).
-fn point_body(r: PointReport) -> GeometryPoint {
-    GeometryPoint {
-        singular_values: r.singular_values,
-        max_position_error_m: r.max_position_error_m,
-        sensitivity_min: r.sensitivity_min,
-        sensitivity_max: r.sensitivity_max,
-        gdop: r.gdop,
-        crlb_rms_m: r.crlb_rms_m,
-        crlb_covariance_m2: r.crlb_covariance_m2,
-        at: r.at,
-        dims: r.dims as u64,
-        anchors: r.anchors as u64,
-        range_error_m: r.range_error_m,
-    }
+    s.report(at.to_array())
+        .map(Json)
+        .map_err(|e| ApiError::Invalid(e.to_string()))
 }
 
 /// The geometry bound over a grid.
@@ -132,7 +109,7 @@ async fn grid(
 ) -> Result<Json<GeometryGrid>, ApiError> {
     let s = setup(&ctx, q.range_error, None).await?;
     let bounds = match &q.bounds {
-        Some(b) => numbers::<4>(b, "bounds")?,
+        Some(b) => parse::<Bounds>(b, "bounds")?,
         None => s.default_bounds(),
     };
     let step = q.step.unwrap_or(0.5);
@@ -140,7 +117,7 @@ async fn grid(
         Some(z) => z,
         None => ctx.facility.lock().await.tracking.tag_height_m,
     };
-    let (w, h) = (bounds[2] - bounds[0], bounds[3] - bounds[1]);
+    let (w, h) = (bounds.width_m(), bounds.height_m());
     if !(step.is_finite() && step > 0.0) || w < 0.0 || h < 0.0 {
         return Err(ApiError::BadRequest(
             "`step` must be positive and `bounds` ordered".into(),
@@ -156,7 +133,7 @@ async fn grid(
     let g = tokio::task::spawn_blocking(move || s.grid(bounds, step, z))
         .await
         .map_err(|e| ApiError::Internal(e.into()))?
-        .map_err(|e| ApiError::BadRequest(format!("{e:#}")))?;
+        .map_err(|e| ApiError::BadRequest(e.to_string()))?;
     Ok(Json(GeometryGrid {
         xmin: g.xmin,
         ymin: g.ymin,
@@ -180,10 +157,10 @@ mod tests {
 
     use super::*;
 
-    /// The endpoint's `GeometryPoint` is the same JSON as `belfryd plan --json` prints (the
-    /// `PointReport`), also at the facility origin (no sensitivity: `null`).
+    /// The endpoint's `GeometryPoint` reads back exactly, also at the facility origin (no
+    /// sensitivity: `null`).
     #[test]
-    fn point_bodies_are_plan_reports() {
+    fn point_bodies_round_trip() {
         // css-floor with its first anchor moved off the origin.
         let text = include_str!("../../../scenarios/css-floor.toml").replacen(
             "[0.0, 0.0, 0.0]",
@@ -191,14 +168,15 @@ mod tests {
             1,
         );
         let facility = Facility::from_toml(&text).unwrap();
-        let setup = Setup::new(&facility, None, None).unwrap();
+        let setup = Planner::new(&facility, None, None).unwrap();
         let origin = setup.report([0.0, 0.0, 0.0]).unwrap();
         assert_eq!(origin.sensitivity_min, None);
         for at in [[4.5, 4.5, 0.0], [0.0, 0.0, 0.0], [1.0, 7.5, 0.0]] {
-            let report = setup.report(at).unwrap();
-            let printed = serde_json::to_value(&report).unwrap();
-            let served = serde_json::to_value(point_body(report)).unwrap();
-            assert_eq!(served, printed, "at {at:?}");
+            let printed = serde_json::to_value(setup.report(at).unwrap()).unwrap();
+            assert!(
+                printed["sensitivity_min"].is_f64() || at == [0.0; 3],
+                "{printed}"
+            );
             let back: GeometryPoint = serde_json::from_value(printed.clone()).unwrap();
             assert_eq!(serde_json::to_value(back).unwrap(), printed);
         }
@@ -206,9 +184,12 @@ mod tests {
 
     #[test]
     fn numbers_are_parsed_or_refused() {
-        assert_eq!(numbers::<3>("1, 2.5,-3", "at").unwrap(), [1.0, 2.5, -3.0]);
+        assert_eq!(
+            parse::<Point3>("1, 2.5,-3", "at").unwrap(),
+            Point3::new(1.0, 2.5, -3.0)
+        );
         for bad in ["1,2", "1,2,3,4", "a,b,c", "1,2,inf", ""] {
-            assert!(numbers::<3>(bad, "at").is_err(), "{bad}");
+            assert!(parse::<Point3>(bad, "at").is_err(), "{bad}");
         }
     }
 }

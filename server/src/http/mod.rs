@@ -3,9 +3,10 @@
 //! One router per resource file (`tags`, `anchors`, `geometry`, `floorplan`, `stream`,
 //! `system`, `openapi`, and `dashboard`, the web page at `/`), merged here with the
 //! authentication layer; the state is one [`ApiContext`]. Each handler is
-//! documented with `#[utoipa::path]` and routed through [`openapi::Routes`], which serves it
-//! where its documentation says, so the OpenAPI document (`/api/v1/openapi.json`) and the
-//! router cannot disagree. Bodies and query strings are `belfry_proto::api` types. Errors are
+//! documented with `#[utoipa::path]` and added to its file's `utoipa-axum` [`OpenApiRouter`]
+//! with `routes!`, which serves it where its documentation says; [`router`] builds the
+//! OpenAPI document (`/api/v1/openapi.json`) from the same routers, so the two cannot
+//! disagree. Bodies and query strings are `belfry_proto::api` types. Errors are
 //! an [`ApiError`] that maps to a status and a JSON body `{"error": "..."}` (`ErrorBody`);
 //! internal details are logged, never sent.
 //! Request input is validated by the handlers (and axum's extractor rejections are turned into
@@ -28,7 +29,7 @@ use tokio_util::sync::CancellationToken;
 use crate::ingest::GatewayCounters;
 use crate::pipeline::Pipeline;
 use crate::store::{Store, StoreHealth};
-use openapi::Routes;
+use utoipa_axum::router::OpenApiRouter;
 
 pub mod anchors;
 pub mod dashboard;
@@ -127,13 +128,6 @@ impl From<crate::store::StoreError> for ApiError {
     }
 }
 
-/// Now, Unix seconds (the server's clock).
-pub(crate) fn now_s() -> f64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0.0, |d| d.as_secs_f64())
-}
-
 /// A JSON error response: `{"error": "..."}`.
 pub fn json_error(status: StatusCode, message: &str) -> Response {
     (status, axum::Json(ErrorBody::new(message))).into_response()
@@ -141,9 +135,10 @@ pub fn json_error(status: StatusCode, message: &str) -> Response {
 
 /// Every route the server serves, in two groups: `public` (no authentication: `/healthz`,
 /// `/metrics`, the OpenAPI document, the dashboard page and its assets, which hold no data:
-/// the page's own API calls carry the token) and `api` (behind the token check).
+/// the page's own API calls carry the token) and `api` (behind the token check). Each group
+/// carries its routes' part of the OpenAPI document.
 #[must_use]
-pub fn routes() -> (Routes, Routes) {
+pub fn routes() -> (OpenApiRouter<ApiContext>, OpenApiRouter<ApiContext>) {
     let public = system::router()
         .merge(openapi::router())
         .merge(dashboard::router());
@@ -156,19 +151,21 @@ pub fn routes() -> (Routes, Routes) {
     (public, api)
 }
 
-/// The whole application router.
+/// The whole application router, with the OpenAPI document of exactly its routes.
 pub fn router(ctx: ApiContext) -> Router {
     let (public, api) = routes();
-    let api = api
-        .into_router()
-        .route_layer(axum::middleware::from_fn_with_state(
-            ctx.clone(),
-            authenticate,
-        ));
+    let (public, public_doc) = public.split_for_parts();
+    let (api, api_doc) = api.split_for_parts();
+    let doc = openapi::document([public_doc, api_doc]);
+    let api = api.route_layer(axum::middleware::from_fn_with_state(
+        ctx.clone(),
+        authenticate,
+    ));
     Router::new()
-        .merge(public.into_router())
+        .merge(public)
         .merge(api)
         .fallback(|| async { json_error(StatusCode::NOT_FOUND, "no such path") })
+        .layer(openapi::Served::extension(doc))
         // axum answers a wrong method with an empty 405; every error here is JSON.
         .layer(axum::middleware::map_response(json_405))
         .layer(tower_http::trace::TraceLayer::new_for_http())

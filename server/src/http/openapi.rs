@@ -1,139 +1,47 @@
-//! The OpenAPI document of the HTTP API, served at `GET /api/v1/openapi.json`, and
-//! [`Routes`], the router builder that keeps that document and the served routes the same.
+//! The OpenAPI document of the HTTP API, served at `GET /api/v1/openapi.json`.
 //!
 //! Every handler carries a `#[utoipa::path(...)]` attribute (path, method, parameters, bodies,
-//! responses, security). The resource files add their handlers with [`Routes::route`], which
-//! takes the path and the methods from that attribute (the `__path_<handler>` type it
-//! generates), so a handler cannot be served anywhere but where it is documented. [`ApiDoc`]
-//! lists the documented handlers and the schemas; its tests check that the document's paths
-//! and methods are exactly those that [`super::routes`] serves, that exactly the routes behind
-//! the authentication layer declare a security requirement, and that the error responses are
-//! documented with [`ErrorBody`].
+//! responses, security), and the resource files add their handlers to a `utoipa-axum`
+//! [`OpenApiRouter`] with its `routes!` macro, which takes the path and the methods from
+//! that attribute: the axum route and the document's path item come from the same place, so
+//! a handler cannot be served anywhere but where it is documented, nor documented without
+//! being served. This module owns what is not a path: [`ApiDoc`] (the info, the schemas of
+//! the API's types, the tags and the security schemes) and [`document`], which joins it with
+//! the paths of the routers; `super::router` builds the document once from the very routers
+//! it serves and hands it to `openapi_json` as a request extension. This module imports no
+//! resource file and no resource file imports it. Its tests check that exactly the routes
+//! behind the authentication layer declare a security requirement and that the error
+//! responses are documented with [`ErrorBody`].
 //!
 //! The body and query types are `belfry_proto::api`'s (the `openapi` feature derives their
-//! schemas). Where a handler serialises a core or server type instead (an estimate, an anchor
-//! of the facility, a geometry report), the document shows its `belfry_proto::api` mirror,
-//! and the tests of those handlers check that the mirror reads exactly what the type writes.
+//! schemas), the very types the handlers serialise (an estimate, an anchor, a geometry
+//! report): there is no mirror to keep in step.
 
-use std::sync::OnceLock;
+use std::sync::{Arc, OnceLock};
 
-use axum::Router;
-use axum::handler::Handler;
+use axum::Extension;
 use axum::http::header;
 use axum::response::{IntoResponse, Response};
-use axum::routing::{MethodFilter, on};
 use belfry_proto::api::{
-    AnchorBody, ErrorBody, Fate, GatewayStatus, GeometryGrid, GeometryPoint, HealthBody,
-    HealthStatus, PositionMessage, PositionResponse, RangeReport, Ranging, Status, StoreHealthBody,
-    StreamMessage, StreamNotice, TagSummary, TrackFormat, TrackPage, TrackRow, TwrFormula,
+    Anchor, ErrorBody, Estimate, Fate, GatewayStatus, GeometryGrid, GeometryPoint, HealthBody,
+    HealthStatus, PositionResponse, RangeReport, Ranging, Status, StoreHealthBody, StreamMessage,
+    StreamNotice, TagSummary, TrackFormat, TrackPage, TrackRow, TwrFormula,
 };
 use bytes::Bytes;
 use utoipa::OpenApi;
-use utoipa::openapi::path::HttpMethod;
 use utoipa::openapi::security::{ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
-use super::{ApiContext, ApiError, anchors, dashboard, floorplan, geometry, stream, system, tags};
+use super::{ApiContext, ApiError};
 
 /// Name of the `Authorization: Bearer <token>` security scheme in the document.
 pub const BEARER: &str = "bearer";
 /// Name of the `?token=` security scheme (the WebSocket) in the document.
 pub const QUERY_TOKEN: &str = "token";
 
-/// A router that records what it serves: built only from documented handlers.
-pub struct Routes {
-    /// The axum routes.
-    router: Router<ApiContext>,
-    /// `(method, path)` of every route added, methods lower-case as in the document.
-    served: Vec<(&'static str, String)>,
-}
-
-impl std::fmt::Debug for Routes {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Routes")
-            .field("served", &self.served)
-            .finish_non_exhaustive()
-    }
-}
-
-impl Default for Routes {
-    fn default() -> Self {
-        Self::new()
-    }
-}
-
-impl Routes {
-    /// No routes.
-    #[must_use]
-    pub fn new() -> Self {
-        Self {
-            router: Router::new(),
-            served: Vec::new(),
-        }
-    }
-
-    /// Serves `handler` at the path and methods of its `#[utoipa::path]` attribute; `doc` is
-    /// the `__path_<handler>` type that attribute generates.
-    ///
-    /// # Panics
-    /// Like [`Router::route`], when the route overlaps one already added.
-    #[must_use]
-    pub fn route<P, H, T>(mut self, _doc: P, handler: H) -> Self
-    where
-        P: utoipa::Path,
-        H: Handler<T, ApiContext>,
-        T: 'static,
-    {
-        let path = P::path();
-        let mut filter: Option<MethodFilter> = None;
-        for method in P::methods() {
-            let (f, name) = method_filter(&method);
-            filter = Some(filter.map_or(f, |acc| acc.or(f)));
-            self.served.push((name, path.clone()));
-        }
-        if let Some(filter) = filter {
-            self.router = self.router.route(&path, on(filter, handler));
-        }
-        self
-    }
-
-    /// Both sets of routes.
-    ///
-    /// # Panics
-    /// Like [`Router::merge`], when routes overlap.
-    #[must_use]
-    pub fn merge(mut self, other: Routes) -> Self {
-        self.router = self.router.merge(other.router);
-        self.served.extend(other.served);
-        self
-    }
-
-    /// `(method, path)` of every route, methods lower-case (`get`, `put`, ...).
-    #[must_use]
-    pub fn served(&self) -> &[(&'static str, String)] {
-        &self.served
-    }
-
-    /// The axum router.
-    pub fn into_router(self) -> Router<ApiContext> {
-        self.router
-    }
-}
-
-/// The axum filter and the document's name of a method.
-fn method_filter(m: &HttpMethod) -> (MethodFilter, &'static str) {
-    match m {
-        HttpMethod::Get => (MethodFilter::GET, "get"),
-        HttpMethod::Post => (MethodFilter::POST, "post"),
-        HttpMethod::Put => (MethodFilter::PUT, "put"),
-        HttpMethod::Delete => (MethodFilter::DELETE, "delete"),
-        HttpMethod::Options => (MethodFilter::OPTIONS, "options"),
-        HttpMethod::Head => (MethodFilter::HEAD, "head"),
-        HttpMethod::Patch => (MethodFilter::PATCH, "patch"),
-        HttpMethod::Trace => (MethodFilter::TRACE, "trace"),
-    }
-}
-
-/// The OpenAPI document: every documented handler and the API's schemas.
+/// What the document holds besides its paths: the info, the API's schemas, the tags and
+/// (through `SecuritySchemes`) the security schemes.
 #[derive(Debug, OpenApi)]
 #[openapi(
     info(
@@ -144,31 +52,9 @@ fn method_filter(m: &HttpMethod) -> (MethodFilter, &'static str) {
             `?token=` instead); read-only tokens may only `GET`. Errors are \
             `{\"error\": \"...\"}` with a fitting status. See docs/api.md."
     ),
-    paths(
-        tags::list,
-        tags::position,
-        tags::track,
-        anchors::list,
-        anchors::one,
-        anchors::put,
-        anchors::delete,
-        geometry::point,
-        geometry::grid,
-        floorplan::get,
-        floorplan::put,
-        floorplan::delete,
-        stream::upgrade,
-        system::gateways,
-        system::healthz,
-        system::metrics_text,
-        openapi_json,
-        dashboard::index,
-        dashboard::script,
-        dashboard::style,
-    ),
     components(schemas(
         TagSummary,
-        PositionMessage,
+        Estimate,
         PositionResponse,
         RangeReport,
         Status,
@@ -178,7 +64,7 @@ fn method_filter(m: &HttpMethod) -> (MethodFilter, &'static str) {
         TrackFormat,
         StreamMessage,
         StreamNotice,
-        AnchorBody,
+        Anchor,
         Ranging,
         TwrFormula,
         GeometryPoint,
@@ -233,9 +119,47 @@ impl utoipa::Modify for SecuritySchemes {
     }
 }
 
+/// The paths of `routers` (their [`OpenApiRouter::into_openapi`] or the second half of
+/// `split_for_parts`) joined with [`ApiDoc`]: the whole document.
+#[must_use]
+pub fn document(
+    routers: impl IntoIterator<Item = utoipa::openapi::OpenApi>,
+) -> utoipa::openapi::OpenApi {
+    let mut doc = ApiDoc::openapi();
+    for paths in routers {
+        doc.merge(paths);
+    }
+    doc
+}
+
+/// The document as `openapi_json` serves it: built once at start-up from the routers
+/// served, serialised at the first request.
+pub struct Served {
+    /// The document.
+    doc: utoipa::openapi::OpenApi,
+    /// Its JSON, once serialised.
+    json: OnceLock<Bytes>,
+}
+
+impl std::fmt::Debug for Served {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Served").finish_non_exhaustive()
+    }
+}
+
+impl Served {
+    /// The request extension that serves `doc`.
+    pub fn extension(doc: utoipa::openapi::OpenApi) -> Extension<Arc<Served>> {
+        Extension(Arc::new(Served {
+            doc,
+            json: OnceLock::new(),
+        }))
+    }
+}
+
 /// The router of the document itself (unauthenticated).
-pub fn router() -> Routes {
-    Routes::new().route(__path_openapi_json, openapi_json)
+pub fn router() -> OpenApiRouter<ApiContext> {
+    OpenApiRouter::default().routes(routes!(openapi_json))
 }
 
 /// The OpenAPI document of this API.
@@ -252,14 +176,14 @@ pub fn router() -> Routes {
         (status = 500, description = "The document could not be serialised", body = ErrorBody),
     )
 )]
-pub(super) async fn openapi_json() -> Result<Response, ApiError> {
-    static JSON: OnceLock<Bytes> = OnceLock::new();
-    let bytes = match JSON.get() {
+pub(super) async fn openapi_json(
+    Extension(served): Extension<Arc<Served>>,
+) -> Result<Response, ApiError> {
+    let bytes = match served.json.get() {
         Some(b) => b.clone(),
         None => {
-            let v =
-                serde_json::to_vec(&ApiDoc::openapi()).map_err(|e| ApiError::Internal(e.into()))?;
-            JSON.get_or_init(|| Bytes::from(v)).clone()
+            let v = serde_json::to_vec(&served.doc).map_err(|e| ApiError::Internal(e.into()))?;
+            served.json.get_or_init(|| Bytes::from(v)).clone()
         }
     };
     Ok(([(header::CONTENT_TYPE, "application/json")], bytes).into_response())
@@ -278,8 +202,11 @@ mod tests {
         "get", "put", "post", "delete", "options", "head", "patch", "trace", "query",
     ];
 
+    /// The whole document, as `super::router` builds it.
     fn document() -> Value {
-        serde_json::to_value(ApiDoc::openapi()).expect("the document serialises")
+        let (public, api) = super::super::routes();
+        let doc = super::document([public.into_openapi(), api.into_openapi()]);
+        serde_json::to_value(doc).expect("the document serialises")
     }
 
     /// `(method, path)` -> operation, for every operation of the document.
@@ -304,17 +231,16 @@ mod tests {
         out
     }
 
-    fn set(routes: &Routes) -> BTreeSet<(String, String)> {
-        routes
-            .served()
-            .iter()
-            .map(|(m, p)| ((*m).to_owned(), p.clone()))
-            .collect()
+    /// `(method, path)` of every route a router serves: the paths its `routes!` calls added
+    /// (`OpenApiRouter` adds the axum route and the path item together).
+    fn set(routes: OpenApiRouter<ApiContext>) -> BTreeSet<(String, String)> {
+        let paths = serde_json::to_value(routes.into_openapi()).expect("serialises");
+        operations(&paths).into_iter().map(|(k, _)| k).collect()
     }
 
     #[test]
     fn the_document_is_openapi_3_json() {
-        let text = serde_json::to_string(&ApiDoc::openapi()).unwrap();
+        let text = document().to_string();
         let doc: Value = serde_json::from_str(&text).expect("parses as JSON");
         assert!(
             doc["openapi"].as_str().is_some_and(|v| v.starts_with("3.")),
@@ -330,16 +256,26 @@ mod tests {
         assert_eq!(schemes[QUERY_TOKEN]["name"], "token");
     }
 
-    /// The document lists exactly what the router serves: a route added with
-    /// [`Routes::route`] but left out of [`ApiDoc`]'s `paths(...)`, or a documented handler
-    /// that is not routed, fails here (and a route cannot be added without a
-    /// `#[utoipa::path]` attribute, which is where its documentation lives).
+    /// The document lists exactly what the routers serve, each route in one group only, and
+    /// [`ApiDoc`] adds no path of its own (a route cannot be added without a
+    /// `#[utoipa::path]` attribute, which is where its documentation lives; see also
+    /// `no_route_bypasses_the_documentation`).
     #[test]
     fn the_document_lists_exactly_the_served_routes() {
         let (public, api) = super::super::routes();
-        let served: BTreeSet<_> = set(&public).union(&set(&api)).cloned().collect();
-        let n_served = public.served().len() + api.served().len();
-        assert_eq!(served.len(), n_served, "a route is added twice");
+        let (public, api) = (set(public), set(api));
+        assert_eq!(
+            public.intersection(&api).collect::<Vec<_>>(),
+            Vec::<&(String, String)>::new(),
+            "a route is both public and authenticated"
+        );
+        let served: BTreeSet<_> = public.union(&api).cloned().collect();
+        assert!(
+            serde_json::to_value(ApiDoc::openapi()).unwrap()["paths"]
+                .as_object()
+                .is_none_or(serde_json::Map::is_empty),
+            "ApiDoc lists paths of its own"
+        );
         let doc = document();
         let documented: BTreeSet<_> = operations(&doc).into_iter().map(|(k, _)| k).collect();
         assert_eq!(
@@ -375,8 +311,8 @@ mod tests {
     }
 
     /// No route is added to an axum `Router` directly anywhere in the server's sources (which
-    /// would serve it undocumented): `Routes::route` takes a `__path_<handler>` type, axum's
-    /// `route` a string, so a call of `route` on a string literal (also split over lines) is
+    /// would serve it undocumented): `OpenApiRouter::routes` takes a `routes!(handler)`,
+    /// axum's (and `OpenApiRouter`'s pass-through) `route` a string, so a call of `route` on a string literal (also split over lines) is
     /// the tell; `route_service`, `nest` and `nest_service` are never needed. (The patterns
     /// are assembled at run time so that this file does not match itself.)
     #[test]
@@ -413,8 +349,7 @@ mod tests {
         assert!(
             found.is_empty(),
             "routes added with axum directly, undocumented: {found:?}; add them with \
-             `openapi::Routes::route` and a `#[utoipa::path]` attribute, and list the handler \
-             in `ApiDoc`"
+             `OpenApiRouter::routes(routes!(handler))` and a `#[utoipa::path]` attribute"
         );
     }
 
@@ -424,7 +359,7 @@ mod tests {
     #[test]
     fn security_and_errors_are_documented_as_served() {
         let (public, api) = super::super::routes();
-        let (public, api) = (set(&public), set(&api));
+        let (public, api) = (set(public), set(api));
         let mut ids = BTreeSet::new();
         for ((method, path), op) in operations(&document()) {
             let what = format!("{method} {path}");

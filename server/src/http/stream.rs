@@ -8,7 +8,7 @@
 //! and closes the socket cleanly (close frame "server shutting down") on shutdown.
 //!
 //! The messages are `belfry_proto::api::StreamMessage`s: an estimate (the pipeline's
-//! serialised `Estimate`, whose mirror is `PositionMessage`) or a `StreamNotice`.
+//! serialised `Estimate`, schema `PositionMessage`) or a `StreamNotice`.
 
 use std::collections::HashSet;
 use std::time::Duration;
@@ -28,12 +28,13 @@ use crate::pipeline::StreamItem;
 /// Most messages fed before one flush.
 const MAX_BATCH_MESSAGES: usize = 256;
 
-use super::openapi::Routes;
 use super::{ApiContext, ApiError, Query};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
 /// The router of this resource.
-pub fn router() -> Routes {
-    Routes::new().route(__path_upgrade, upgrade)
+pub fn router() -> OpenApiRouter<ApiContext> {
+    OpenApiRouter::default().routes(routes!(upgrade))
 }
 
 /// Live estimates (WebSocket).

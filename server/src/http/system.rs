@@ -9,18 +9,19 @@ use axum::response::IntoResponse;
 use belfry_proto::api::{ErrorBody, GatewayStatus, HealthBody, HealthStatus, StoreHealthBody};
 
 use super::ApiContext;
-use super::openapi::Routes;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
 /// Unauthenticated routes.
-pub fn router() -> Routes {
-    Routes::new()
-        .route(__path_healthz, healthz)
-        .route(__path_metrics_text, metrics_text)
+pub fn router() -> OpenApiRouter<ApiContext> {
+    OpenApiRouter::default()
+        .routes(routes!(healthz))
+        .routes(routes!(metrics_text))
 }
 
 /// Authenticated system routes.
-pub fn api_router() -> Routes {
-    Routes::new().route(__path_gateways, gateways)
+pub fn api_router() -> OpenApiRouter<ApiContext> {
+    OpenApiRouter::default().routes(routes!(gateways))
 }
 
 /// Health.
@@ -47,6 +48,8 @@ async fn healthz(State(ctx): State<ApiContext>) -> impl IntoResponse {
         } else {
             HealthStatus::Degraded
         },
+        // merge: once store.rs's `StoreHealth::report` returns `StoreHealthBody` (its
+        // `HealthReport` is the same fields), this is `store: report` and the test below goes.
         store: StoreHealthBody {
             healthy: report.healthy,
             consecutive_failures: report.consecutive_failures,

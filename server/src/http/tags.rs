@@ -5,21 +5,23 @@ use axum::extract::State;
 use axum::response::{IntoResponse, Response};
 use belfry_proto::TagId;
 use belfry_proto::api::{
-    self, ErrorBody, PositionResponse, TagSummary, TrackFormat, TrackPage, TrackQuery, TrackRow,
+    self, ErrorBody, PositionResponse, TRACK_CSV_HEADER, TagSummary, TrackFormat, TrackPage,
+    TrackQuery, TrackRow,
 };
 pub use belfry_proto::api::{DEFAULT_TRACK_LIMIT, MAX_TRACK_LIMIT};
 use belfry_proto::ids::validate_id;
 
-use super::openapi::Routes;
 use super::{ApiContext, ApiError, Path, Query};
 use crate::store::{PositionRow, TagRow};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
 /// The router of this resource.
-pub fn router() -> Routes {
-    Routes::new()
-        .route(__path_list, list)
-        .route(__path_position, position)
-        .route(__path_track, track)
+pub fn router() -> OpenApiRouter<ApiContext> {
+    OpenApiRouter::default()
+        .routes(routes!(list))
+        .routes(routes!(position))
+        .routes(routes!(track))
 }
 
 /// List the tags.
@@ -50,7 +52,7 @@ async fn list(State(ctx): State<ApiContext>) -> Result<Json<Vec<TagSummary>>, Ap
             x: e.x,
             y: e.y,
             z: e.z,
-            status: status_of(e.status),
+            status: e.status,
         })
         .collect();
     // Tags known from before a restart, not yet seen by this process.
@@ -67,9 +69,7 @@ async fn list(State(ctx): State<ApiContext>) -> Result<Json<Vec<TagSummary>>, Ap
     // A tag that has fallen silent has no epoch that could mark it lost: judge its last
     // estimate's age against the server's clock instead.
     let lost_after_s = ctx.facility.lock().await.tracking.lost_after_s;
-    let now = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0.0, |d| d.as_secs_f64());
+    let now = belfry_proto::time::now_unix_s();
     for s in &mut out {
         if now - s.t > lost_after_s {
             s.status = api::Status::Lost;
@@ -77,17 +77,6 @@ async fn list(State(ctx): State<ApiContext>) -> Result<Json<Vec<TagSummary>>, Ap
     }
     out.sort_by(|a, b| a.id.cmp(&b.id));
     Ok(Json(out))
-}
-
-/// The API's name of a tracker status.
-pub(crate) fn status_of(s: belfry_core::tracker::Status) -> api::Status {
-    use belfry_core::tracker::Status;
-    match s {
-        Status::Ok => api::Status::Ok,
-        Status::DeadReckoning => api::Status::DeadReckoning,
-        Status::Degraded => api::Status::Degraded,
-        Status::Lost => api::Status::Lost,
-    }
 }
 
 /// A tag's stored bookkeeping as a summary; fails only on a database row that this server
@@ -256,8 +245,7 @@ fn track_row(r: PositionRow) -> anyhow::Result<TrackRow> {
 /// A track as CSV: one row per estimate, the covariance's upper triangle in columns.
 fn track_csv(rows: &[PositionRow]) -> String {
     use std::fmt::Write;
-    let mut out =
-        String::from("t,x,y,z,status,cov_xx,cov_xy,cov_xz,cov_yy,cov_yz,cov_zz,scale_factor\n");
+    let mut out = format!("{TRACK_CSV_HEADER}\n");
     for r in rows {
         let c = r.cov;
         let sf = r.scale_factor.map(|v| v.to_string()).unwrap_or_default();
@@ -292,11 +280,8 @@ fn track_geojson(tag: &str, rows: &[PositionRow]) -> serde_json::Value {
 
 #[cfg(test)]
 mod tests {
-    use belfry_core::filter::Fate;
-    use belfry_core::tracker::{Estimate, RangeReport, Status};
     use belfry_proto::AnchorId;
-    use belfry_proto::api::{PositionMessage, StreamMessage};
-    use serde_json::Value;
+    use belfry_proto::api::{Estimate, Fate, RangeReport, Status, StreamMessage};
 
     use super::*;
 
@@ -341,27 +326,16 @@ mod tests {
             .collect()
     }
 
-    /// What `/position` and the stream send (core's `Estimate`) is exactly what the API's
-    /// `PositionMessage` reads and writes: a field added to one and not the other fails here.
+    /// What `/position` and the stream send (the tracker's `Estimate`) is told apart from the
+    /// stream's notices and from a stored summary by the untagged enums that carry it.
     #[test]
-    fn estimates_are_position_messages() {
+    fn estimates_are_stream_positions_and_live_answers() {
         for e in estimates() {
             let sent = serde_json::to_value(&e).unwrap();
-            let msg: PositionMessage = serde_json::from_value(sent.clone()).unwrap();
-            assert_eq!(serde_json::to_value(&msg).unwrap(), sent);
             let streamed: StreamMessage = serde_json::from_value(sent.clone()).unwrap();
-            assert_eq!(streamed, StreamMessage::Position(msg.clone()));
+            assert_eq!(streamed, StreamMessage::Position(e.clone()));
             let live: PositionResponse = serde_json::from_value(sent).unwrap();
-            assert_eq!(live, PositionResponse::Estimate(msg.clone()));
-            assert_eq!(msg.status, status_of(e.status));
-        }
-    }
-
-    #[test]
-    fn statuses_have_the_stored_names() {
-        for e in estimates() {
-            let core_name = serde_json::to_value(e.status).unwrap();
-            assert_eq!(core_name, Value::from(status_of(e.status).as_str()));
+            assert_eq!(live, PositionResponse::Estimate(e.clone()));
         }
     }
 
@@ -376,7 +350,7 @@ mod tests {
                 z: e.z,
                 cov: e.cov,
                 velocity: e.velocity,
-                status: status_of(e.status).as_str().to_owned(),
+                status: e.status.as_str().to_owned(),
                 scale_factor: e.scale_factor,
                 snapshot: e.snapshot,
                 ranges: serde_json::to_value(&e.ranges).unwrap(),

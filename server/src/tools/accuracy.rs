@@ -14,14 +14,15 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use anyhow::Context;
-use belfry_core::Vector3;
 use belfry_core::accuracy::{ErrorSummary, TruthTrack};
-use belfry_core::config::{Facility, NlosMethod, Ranging};
+use belfry_core::config::{Facility, NlosMethod};
 use belfry_core::geometry;
 use belfry_core::ranging;
 use belfry_core::sim;
 use belfry_core::solve::{self, Side};
-use belfry_core::tracker::{Estimate, Layout, TrackerSet};
+use belfry_core::tracker::{Layout, TrackerSet};
+use belfry_core::{HasPosition, Vector3};
+use belfry_proto::api::{Estimate, Ranging};
 use belfry_proto::{Frame, TagId};
 
 /// `belfryd accuracy` arguments.

@@ -112,14 +112,14 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
                 bytes::Bytes::from_static(WAREHOUSE_FLOORPLAN),
                 Some("image/svg+xml"),
                 cfg.bounds_m,
-                crate::app::now_s(),
+                belfry_proto::time::now_unix_s(),
             )
             .context("the embedded floor plan")?,
         ),
         (Some(path), Some(cfg)) => {
             let base = path.parent().unwrap_or(std::path::Path::new(""));
             Some(
-                crate::floorplan::Floorplan::load(&cfg, base, crate::app::now_s())
+                crate::floorplan::Floorplan::load(&cfg, base, belfry_proto::time::now_unix_s())
                     .context("floorplan.image")?,
             )
         }
@@ -133,7 +133,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
             &SimOptions {
                 seed: None,
                 duration_s: Some(args.duration.map_or(f64::INFINITY, |d| d * args.speed)),
-                start_t: Some(crate::app::now_s()),
+                start_t: Some(belfry_proto::time::now_unix_s()),
             },
         )
         .context("invalid demo scenario")?;

@@ -3,20 +3,18 @@
 //! This module owns the tool's outputs: the geometry figures at one point (`--at`, as JSON
 //! with `--json`, else as text), or a grid over the floor as CSV with an optional PNG heat
 //! map of the worst-case position error (`--png`). The figures themselves come from
-//! `belfry_core::geometry`, the same code the accuracy benchmarks use.
+//! `belfry_core::geometry` ([`Planner`]), the same code as `GET /api/v1/geometry` and the
+//! accuracy benchmarks.
 
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, bail};
+use anyhow::Context;
+use belfry_core::Vector3;
 use belfry_core::config::Facility;
-use belfry_core::geometry::{self, Geometry};
-use belfry_core::{Dims, Vector3};
-use serde::Serialize;
-
-/// Most grid points a run may analyse (a 250 m x 250 m floor at the default step).
-const MAX_GRID_POINTS: usize = 1_000_000;
+use belfry_core::geometry::{Geometry, Grid, Planner};
+use belfry_proto::{Bounds, Point3};
 /// The heat map is at least this wide when the grid allows, pixels.
 const MIN_IMAGE_WIDTH_PX: usize = 400;
 /// Most pixels of a heat map.
@@ -29,8 +27,8 @@ pub struct PlanArgs {
     #[arg(long, value_name = "FILE")]
     pub anchors: PathBuf,
     /// Analyse this tag position, metres; without it, a grid over the floor.
-    #[arg(long, value_name = "X,Y,Z", value_parser = parse_point, allow_hyphen_values = true)]
-    pub at: Option<[f64; 3]>,
+    #[arg(long, value_name = "X,Y,Z", allow_hyphen_values = true)]
+    pub at: Option<Point3>,
     /// Worst-case error of every range, metres; default: the largest configured
     /// `range_error_m` of the anchors (each anchor's own, or its technology's default), so the
     /// bound holds for every anchor.
@@ -56,148 +54,22 @@ pub struct PlanArgs {
     pub z: Option<f64>,
     /// Grid extent XMIN,YMIN,XMAX,YMAX, metres; default the anchors' x-y bounding box plus
     /// 1 m on every side.
-    #[arg(long, value_name = "XMIN,YMIN,XMAX,YMAX", value_parser = parse_bounds, allow_hyphen_values = true, conflicts_with = "at")]
-    pub bounds: Option<[f64; 4]>,
+    #[arg(
+        long,
+        value_name = "XMIN,YMIN,XMAX,YMAX",
+        allow_hyphen_values = true,
+        conflicts_with = "at"
+    )]
+    pub bounds: Option<Bounds>,
     /// Also write a PNG heat map of `max_position_error_m` over the grid to this file.
     #[arg(long, value_name = "FILE", conflicts_with = "at")]
     pub png: Option<PathBuf>,
-}
-
-fn parse_numbers<const N: usize>(s: &str, what: &str) -> Result<[f64; N], String> {
-    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
-    if parts.len() != N {
-        return Err(format!("expected {what}, got {s:?}"));
-    }
-    let mut out = [0.0; N];
-    for (o, p) in out.iter_mut().zip(parts) {
-        *o = p
-            .parse::<f64>()
-            .ok()
-            .filter(|v| v.is_finite())
-            .ok_or_else(|| format!("{p:?} is not a finite number (expected {what})"))?;
-    }
-    Ok(out)
-}
-
-fn parse_point(s: &str) -> Result<[f64; 3], String> {
-    parse_numbers(s, "X,Y,Z in metres")
-}
-
-fn parse_bounds(s: &str) -> Result<[f64; 4], String> {
-    let b = parse_numbers::<4>(s, "XMIN,YMIN,XMAX,YMAX in metres")?;
-    if b[0] > b[2] || b[1] > b[3] {
-        return Err(format!("XMIN must not exceed XMAX, nor YMIN YMAX: {s:?}"));
-    }
-    Ok(b)
 }
 
 fn parse_positive(s: &str) -> Result<f64, String> {
     match s.trim().parse::<f64>() {
         Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
         _ => Err(format!("expected a positive number of metres, got {s:?}")),
-    }
-}
-
-/// What one `--at` analysis reports (also the HTTP geometry endpoint's answer).
-#[derive(Debug, Serialize)]
-pub struct PointReport {
-    /// Singular values of the line-of-sight matrix, descending.
-    pub singular_values: Vec<f64>,
-    /// Worst-case position error for the range error, metres.
-    pub max_position_error_m: f64,
-    /// Lower end of the sensitivity interval (`None` at the origin).
-    pub sensitivity_min: Option<f64>,
-    /// Upper end of the sensitivity interval.
-    pub sensitivity_max: Option<f64>,
-    /// Geometric dilution of precision.
-    pub gdop: f64,
-    /// Root trace of the Cramer-Rao bound with each anchor's configured range variance.
-    pub crlb_rms_m: f64,
-    /// The Cramer-Rao bound itself, m^2.
-    pub crlb_covariance_m2: Vec<Vec<f64>>,
-    /// The point analysed.
-    pub at: [f64; 3],
-    /// Estimated coordinates (2 or 3).
-    pub dims: usize,
-    /// Anchors in the layout.
-    pub anchors: usize,
-    /// The range error the bound assumes, metres.
-    pub range_error_m: f64,
-}
-
-/// A grid of geometry reports over the floor.
-#[derive(Debug)]
-pub struct Grid {
-    /// First column's x, metres.
-    pub xmin: f64,
-    /// First row's y, metres.
-    pub ymin: f64,
-    /// Spacing, metres.
-    pub step: f64,
-    /// Columns.
-    pub nx: usize,
-    /// Rows.
-    pub ny: usize,
-    /// Height of the grid, metres.
-    pub z: f64,
-    /// Row-major cells; `None` where the geometry is singular.
-    pub cells: Vec<Option<Geometry>>,
-}
-
-/// The layout as the tool sees it.
-#[derive(Debug)]
-pub struct Setup {
-    anchors: Vec<Vector3<f64>>,
-    sigmas_m: Vec<f64>,
-    range_error_m: f64,
-    dims_count: usize,
-}
-
-impl Setup {
-    /// The layout of `facility`, with an optional range error and dimension override.
-    ///
-    /// # Errors
-    /// The facility has no anchors.
-    pub fn new(
-        facility: &Facility,
-        range_error: Option<f64>,
-        dims: Option<u8>,
-    ) -> anyhow::Result<Self> {
-        if facility.anchors.is_empty() {
-            bail!("the facility has no anchors");
-        }
-        let t = &facility.tracking;
-        let range_error_m = match range_error {
-            Some(e) => e,
-            None => facility
-                .anchors
-                .iter()
-                .map(|a| a.range_error_m(t))
-                .fold(0.0, f64::max),
-        };
-        Ok(Self {
-            anchors: facility.anchors.iter().map(|a| a.position()).collect(),
-            sigmas_m: facility
-                .anchors
-                .iter()
-                .map(|a| a.range_variance_m2(t).sqrt())
-                .collect(),
-            range_error_m,
-            dims_count: usize::from(dims.unwrap_or(t.dims)),
-        })
-    }
-
-    fn dims(&self, z: f64) -> Dims {
-        if self.dims_count == 3 {
-            Dims::Three
-        } else {
-            Dims::Two { tag_height_m: z }
-        }
-    }
-
-    fn analyze(&self, at: Vector3<f64>) -> Result<Geometry, geometry::GeometryError> {
-        // The uniform sigma is not reported (see `crlb_covariance_m2`); 0 skips nothing.
-        geometry::analyze(&self.anchors, at, self.dims(at.z), self.range_error_m, 0.0)
     }
 }
 
@@ -208,107 +80,14 @@ impl Setup {
 /// analysed (singular, tag at an anchor); the grid is too large; writing fails.
 pub fn run(args: &PlanArgs, out: impl Write) -> anyhow::Result<()> {
     let facility = super::load_facility(&args.anchors)?;
-    let setup = Setup::new(&facility, args.range_error, args.dims)?;
+    let setup = Planner::new(&facility, args.range_error, args.dims)?;
     match args.at {
-        Some(at) => point(&setup, at, args.json, out),
+        Some(at) => point(&setup, at.to_array(), args.json, out),
         None => grid(&setup, &facility, args, out),
     }
 }
 
-impl Setup {
-    /// The full report at one point.
-    ///
-    /// # Errors
-    /// The geometry there cannot be analysed (singular, tag at an anchor).
-    pub fn report(&self, at: [f64; 3]) -> anyhow::Result<PointReport> {
-        let x = Vector3::from(at);
-        let where_ = format!("at ({}, {}, {})", at[0], at[1], at[2]);
-        let g = self
-            .analyze(x)
-            .with_context(|| format!("cannot analyse the geometry {where_}"))?;
-        let crlb = geometry::crlb_covariance(&self.anchors, x, self.dims(x.z), &self.sigmas_m)
-            .with_context(|| format!("cannot compute the Cramer-Rao bound {where_}"))?;
-        let crlb_rms_m = crlb
-            .iter()
-            .enumerate()
-            .map(|(i, r)| r[i])
-            .sum::<f64>()
-            .sqrt();
-        Ok(PointReport {
-            singular_values: g.singular_values,
-            max_position_error_m: g.max_position_error_m,
-            sensitivity_min: g.sensitivity_min,
-            sensitivity_max: g.sensitivity_max,
-            gdop: g.gdop,
-            crlb_rms_m,
-            crlb_covariance_m2: crlb,
-            at,
-            dims: self.dims_count,
-            anchors: self.anchors.len(),
-            range_error_m: self.range_error_m,
-        })
-    }
-
-    /// The range error the bound assumes, metres.
-    #[must_use]
-    pub fn range_error_m(&self) -> f64 {
-        self.range_error_m
-    }
-
-    /// The anchors' xy bounding box plus 1 m: the default grid bounds.
-    #[must_use]
-    pub fn default_bounds(&self) -> [f64; 4] {
-        let (mut b0, mut b1, mut b2, mut b3) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
-        for a in &self.anchors {
-            (b0, b1, b2, b3) = (b0.min(a.x), b1.min(a.y), b2.max(a.x), b3.max(a.y));
-        }
-        [b0 - 1.0, b1 - 1.0, b2 + 1.0, b3 + 1.0]
-    }
-
-    /// Every grid point's geometry over `bounds` at height `z`, `step` apart.
-    ///
-    /// # Errors
-    /// A non-finite `z`, or more than `MAX_GRID_POINTS` points.
-    pub fn grid(&self, bounds: [f64; 4], step: f64, z: f64) -> anyhow::Result<Grid> {
-        if !z.is_finite() {
-            bail!("z must be a finite number");
-        }
-        if !(step.is_finite() && step > 0.0) {
-            bail!("step must be a positive number");
-        }
-        let [xmin, ymin, xmax, ymax] = bounds;
-        // The tolerance keeps a bound that is a whole number of steps away on the grid.
-        let count = |lo: f64, hi: f64| ((hi - lo) / step + 1e-9).floor() + 1.0;
-        let (nx, ny) = (count(xmin, xmax), count(ymin, ymax));
-        let points = nx * ny;
-        if !points.is_finite() || nx < 1.0 || ny < 1.0 || points > MAX_GRID_POINTS as f64 {
-            bail!(
-                "the grid would have {nx} x {ny} points, more than {MAX_GRID_POINTS} (or none): use a larger step or other bounds"
-            );
-        }
-        // Both are at least 1 and their product is bounded, so the conversion is exact.
-        let (nx, ny) = (nx as usize, ny as usize);
-        let mut cells = Vec::with_capacity(nx * ny);
-        for j in 0..ny {
-            let y = ymin + j as f64 * step;
-            for i in 0..nx {
-                let x = xmin + i as f64 * step;
-                cells.push(self.analyze(Vector3::new(x, y, z)).ok());
-            }
-        }
-        Ok(Grid {
-            xmin,
-            ymin,
-            step,
-            nx,
-            ny,
-            z,
-            cells,
-        })
-    }
-}
-
-fn point(setup: &Setup, at: [f64; 3], json: bool, mut out: impl Write) -> anyhow::Result<()> {
+fn point(setup: &Planner, at: [f64; 3], json: bool, mut out: impl Write) -> anyhow::Result<()> {
     let where_ = format!("at ({}, {}, {})", at[0], at[1], at[2]);
     let report = setup.report(at)?;
     if json {
@@ -349,7 +128,7 @@ fn cell(v: Option<f64>) -> String {
 }
 
 fn grid(
-    setup: &Setup,
+    setup: &Planner,
     facility: &Facility,
     args: &PlanArgs,
     out: impl Write,
@@ -393,7 +172,7 @@ fn grid(
             z,
             values: &values,
         };
-        map.write(path, &setup.anchors)
+        map.write(path, setup.anchors())
             .with_context(|| format!("cannot write {}", path.display()))?;
     }
     let mut out = BufWriter::new(out);

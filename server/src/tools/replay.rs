@@ -12,9 +12,10 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use anyhow::{Context, bail};
-use belfry_core::Vector3;
 use belfry_core::accuracy::{ErrorSummary, TruthTrack};
-use belfry_core::tracker::{Estimate, Layout, TrackerSet};
+use belfry_core::tracker::{Layout, TrackerSet};
+use belfry_core::{HasPosition, Vector3};
+use belfry_proto::api::Estimate;
 use belfry_proto::frame::FrameReader;
 
 /// How many bad lines are reported individually before only counting.

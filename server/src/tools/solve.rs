@@ -13,7 +13,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use belfry_core::config::Facility;
 use belfry_core::solve::{self, Side};
-use belfry_core::{Dims, Vector3};
+use belfry_core::{Dims, HasPosition, Vector3};
 use serde_json::{Value, json};
 
 /// Which solver `belfryd solve` runs.
@@ -138,7 +138,7 @@ fn solve_line(
         }
         anchors.push(anchor.position());
         ranges_m.push(range_m);
-        weights.push(1.0 / anchor.range_variance_m2(&facility.tracking));
+        weights.push(1.0 / facility.tracking.range_variance_m2(anchor));
     }
     let dims = facility.tracking.dims();
     let result = match (method, dims) {
