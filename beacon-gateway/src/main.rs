@@ -16,7 +16,9 @@ use anyhow::{Context, bail};
 use belfry_core::sim::{SimOptions, Simulator};
 use belfry_gateway::config::GatewayFile;
 use belfry_gateway::parse::{JsonLines, LineParser};
-use belfry_gateway::source::{self, replay, serial, simulate};
+#[cfg(feature = "serial")]
+use belfry_gateway::source::serial;
+use belfry_gateway::source::{self, replay, simulate};
 use belfry_gateway::stats::Stats;
 use belfry_gateway::status;
 use belfry_gateway::uplink::{self, UplinkConfig, UplinkOutcome, UplinkSettings};
@@ -36,6 +38,7 @@ struct Cli {
 #[derive(Subcommand, Debug)]
 enum Command {
     /// Read frames (one JSON object per line) from a serial port.
+    #[cfg(feature = "serial")]
     Serial {
         /// Serial device (a stable /dev/serial/by-id/... path survives re-plugging).
         #[arg(long, value_name = "PATH")]
@@ -352,6 +355,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     let hard = CancellationToken::new();
     tokio::spawn(shutdown_signal(cancel.clone(), hard.clone()));
     match cli.command {
+        #[cfg(feature = "serial")]
         Command::Serial {
             port,
             baud,
@@ -535,8 +539,9 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let json = match &cli.command {
-        Command::Serial { common, .. }
-        | Command::Udp { common, .. }
+        #[cfg(feature = "serial")]
+        Command::Serial { common, .. } => common.log_json,
+        Command::Udp { common, .. }
         | Command::Replay { common, .. }
         | Command::Simulate { common, .. } => common.log_json,
     };

@@ -16,6 +16,7 @@ use crate::parse::{Line, LineParser, LineSplitter, ParseError};
 use crate::stats::{SourceCounters, Stats};
 
 pub mod replay;
+#[cfg(feature = "serial")]
 pub mod serial;
 pub mod simulate;
 pub mod udp;

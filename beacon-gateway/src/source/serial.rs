@@ -6,6 +6,8 @@
 //! doubling to 2 s); the time without a port is counted (`gap_ms`) and each successful
 //! reopen (`reconnects`). Opening by a stable path (`/dev/serial/by-id/...`, a symlink that
 //! udev re-points at the new device node) is what makes a re-plug transparent.
+//!
+//! Behind the crate's default feature `serial` (the only user of `tokio-serial`).
 
 use std::path::PathBuf;
 use std::sync::Arc;
