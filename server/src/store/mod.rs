@@ -1,0 +1,273 @@
+//! The SQLite store: the one place that owns Belfry's database file and what is in it.
+//!
+//! [`Store`] opens (creating and migrating) the file and holds the connection pool; its
+//! methods are the only SQL in the server: track rows (`positions`), raw frames (`frames`,
+//! with `store_frames = true`), tag and gateway bookkeeping, the anchor layout and retention.
+//! The schema and the meaning of every column are in `migrations/0001_initial.sql` and the
+//! later migrations beside it (`0002_floorplan.sql`: the uploaded floor plan).
+//!
+//! **Writing.** The pipeline never waits for the disk: it hands estimates and frames to the
+//! writer task ([`spawn_writer`]) over a bounded `tokio::sync::mpsc` channel. The channel's
+//! capacity *is* the queue bound: senders use `try_send`, count what does not fit
+//! (`belfry_store_queue_dropped_total`) and set `belfry_store_queue_depth`; give it room for
+//! at least two batches, so that one batch can be collected while the previous one commits.
+//! The writer collects items for up to `max_delay` or `max_batch` items and writes them in
+//! one transaction of multi-row `INSERT`s of up to 1,000 rows, sorted by key: sqlx runs every
+//! statement through a worker thread, so one statement per row tops out around 15,000
+//! rows/s. Because `positions` is keyed on (tag, t), a commit rewrites about one B-tree page
+//! per tag in the batch; with thousands of tags, rows per transaction is what throughput
+//! scales with (see [`WriterConfig::default`]).
+//!
+//! **Failing.** Storing never stops silently. A failed batch is kept and retried with
+//! exponential backoff a bounded number of times; every failure is logged, counted in
+//! `belfry_store_errors_total` and turns [`StoreHealth`] (read by `/healthz`) unhealthy until
+//! a write succeeds again. A batch that still fails is dropped and counted
+//! (`belfry_store_rows_dropped_total`, [`WriterStats::dropped_rows`]), so a permanently bad
+//! batch cannot wedge the writer while the queue in front of it overflows.
+//!
+//! **Shutdown.** When the cancellation token fires the writer closes its channel, writes
+//! everything that was queued and returns its [`WriterStats`].
+//!
+//! **Layout.** One file per concept: this file opens and migrates the database and holds the
+//! helpers every table shares (multi-row statements, the write transaction); `positions`,
+//! `tags`, `frames`, `anchors`, `gateways` and `floorplan` each own one table family and its
+//! SQL; `retention` deletes old rows; `health` is what `/healthz` reads; `writer` is the
+//! batching writer task. The modules are private: everything public is re-exported here.
+
+use std::borrow::Borrow;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, OnceLock};
+use std::time::Duration;
+
+use belfry_core::tracker::Estimate;
+use belfry_proto::Frame;
+use sqlx::migrate::Migrator;
+use sqlx::sqlite::{
+    SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteRow, SqliteSynchronous,
+};
+use sqlx::{Row, SqlitePool};
+
+mod anchors;
+mod floorplan;
+mod frames;
+mod gateways;
+mod health;
+mod positions;
+mod retention;
+mod tags;
+#[cfg(test)]
+mod tests;
+mod writer;
+
+pub use frames::{FrameCursor, FramePage};
+pub use gateways::GatewayRow;
+pub use health::{HealthReport, StoreHealth};
+pub use positions::{PositionRow, TrackPage};
+pub use tags::TagRow;
+pub use writer::{WriteItem, WriterConfig, WriterStats, spawn_writer, spawn_writer_with};
+
+use frames::insert_frames_in;
+use positions::insert_positions_in;
+
+/// The migrations in `migrations/` at the repository root, embedded at compile time.
+static MIGRATOR: Migrator = sqlx::migrate!("../migrations");
+
+/// How long a statement waits for another connection's write lock before failing with
+/// `SQLITE_BUSY`. Writes are short batches, so a wait this long means something is wrong.
+const BUSY_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// Connections in the pool. SQLite has one writer at a time; in WAL mode readers do not block
+/// it, so a few connections let HTTP reads run beside the writer and retention.
+const POOL_CONNECTIONS: u32 = 4;
+
+/// Most bound parameters one SQLite statement takes (`SQLITE_MAX_VARIABLE_NUMBER`, 32,766
+/// since SQLite 3.32; the bundled library is newer).
+const MAX_BOUND_PARAMS: usize = 32_766;
+
+/// Rows per multi-row `INSERT` we aim for: measured as the knee of the throughput curve.
+const TARGET_ROWS_PER_STATEMENT: usize = 1_000;
+
+/// Rows per statement for a table of `columns` bound columns.
+const fn rows_per_statement(columns: usize) -> usize {
+    let fit = MAX_BOUND_PARAMS / columns;
+    if fit < TARGET_ROWS_PER_STATEMENT {
+        fit
+    } else {
+        TARGET_ROWS_PER_STATEMENT
+    }
+}
+
+/// What can go wrong in the store.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    /// The database file could not be opened or created.
+    #[error("cannot open database {}: {source}", path.display())]
+    Open {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        #[source]
+        source: sqlx::Error,
+    },
+    /// The embedded migrations could not be applied (or the file's history differs from them).
+    #[error("cannot migrate database {}: {source}", path.display())]
+    Migrate {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        #[source]
+        source: sqlx::migrate::MigrateError,
+    },
+    /// A statement failed (I/O error, full disk, lock timeout, ...).
+    #[error("database error: {0}")]
+    Sql(#[from] sqlx::Error),
+    /// A value could not be turned into JSON for storage.
+    #[error("cannot encode {what} as JSON: {source}")]
+    Encode {
+        /// What was being encoded.
+        what: &'static str,
+        /// Why.
+        #[source]
+        source: serde_json::Error,
+    },
+    /// A stored value does not decode (a corrupt row or a row written by other software).
+    #[error("invalid stored {what}: {detail}")]
+    Decode {
+        /// What was being read.
+        what: &'static str,
+        /// Why, naming the row.
+        detail: String,
+    },
+}
+
+/// The database: a cloneable handle on the connection pool and the writer's health.
+#[derive(Debug, Clone)]
+pub struct Store {
+    /// Connections to the one file; SQLite serialises the writers.
+    pool: SqlitePool,
+    /// The file, for messages.
+    path: Arc<PathBuf>,
+    /// Shared with the writer task, which reports into it, and with `/healthz`.
+    health: Arc<StoreHealth>,
+}
+
+impl Store {
+    /// Opens the database at `path`, creating the file if it is missing, and applies the
+    /// migrations. Connections use WAL (readers never block the writer), `synchronous =
+    /// NORMAL` (durable across process crashes; a power cut may lose the last transactions,
+    /// never corrupt the file), a busy timeout and foreign keys.
+    ///
+    /// # Errors
+    /// [`StoreError::Open`] when the file cannot be opened or created (e.g. its directory is
+    /// missing), [`StoreError::Migrate`] when the migrations fail; both name the file.
+    pub async fn open(path: &Path) -> Result<Store, StoreError> {
+        let options = SqliteConnectOptions::new()
+            .filename(path)
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            .synchronous(SqliteSynchronous::Normal)
+            .busy_timeout(BUSY_TIMEOUT)
+            .foreign_keys(true);
+        // `connect_with` opens a first connection, so a bad path fails here and not later.
+        let pool = SqlitePoolOptions::new()
+            .max_connections(POOL_CONNECTIONS)
+            .connect_with(options)
+            .await
+            .map_err(|source| StoreError::Open {
+                path: path.to_owned(),
+                source,
+            })?;
+        MIGRATOR
+            .run(&pool)
+            .await
+            .map_err(|source| StoreError::Migrate {
+                path: path.to_owned(),
+                source,
+            })?;
+        Ok(Store {
+            pool,
+            path: Arc::new(path.to_owned()),
+            health: Arc::new(StoreHealth::default()),
+        })
+    }
+
+    /// The database file.
+    #[must_use]
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The writer's health, for `/healthz` and metrics.
+    #[must_use]
+    pub fn health(&self) -> Arc<StoreHealth> {
+        Arc::clone(&self.health)
+    }
+
+    /// Closes every connection (checkpointing the WAL into the main file). Call it after the
+    /// writer task has returned; later calls on any clone fail.
+    pub async fn close(&self) {
+        self.pool.close().await;
+    }
+
+    /// Positions and frames in one transaction: the writer's unit of work.
+    async fn write_batch<E: Borrow<Estimate>>(
+        &self,
+        positions: &[E],
+        frames: &[Frame],
+    ) -> Result<Written, StoreError> {
+        // IMMEDIATE takes the write lock up front, so the busy timeout applies to it instead
+        // of a deferred transaction failing on a lock upgrade.
+        let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
+        let positions = insert_positions_in(&mut tx, positions).await?;
+        let frames = insert_frames_in(&mut tx, frames).await?;
+        tx.commit().await?;
+        Ok(Written { positions, frames })
+    }
+}
+
+/// What one write batch stored.
+#[derive(Debug, Clone, Copy, Default)]
+struct Written {
+    positions: u64,
+    frames: u64,
+}
+
+/// `INSERT OR REPLACE ... VALUES (..), (..), ..` for `rows` rows of `columns` placeholders.
+fn values_sql(head: &str, columns: usize, rows: usize, tail: &str) -> String {
+    let mut tuple = String::with_capacity(columns * 2 + 1);
+    tuple.push('(');
+    for c in 0..columns {
+        tuple.push_str(if c == 0 { "?" } else { ",?" });
+    }
+    tuple.push(')');
+    let mut sql = String::with_capacity(head.len() + rows * (tuple.len() + 1) + tail.len());
+    sql.push_str(head);
+    for r in 0..rows {
+        if r > 0 {
+            sql.push(',');
+        }
+        sql.push_str(&tuple);
+    }
+    sql.push_str(tail);
+    sql
+}
+
+/// The SQL of a statement of `rows` rows; full-size statements are built once and kept,
+/// because sqlx caches prepared statements by their text and reuses them.
+fn chunk_sql(
+    full: &'static OnceLock<String>,
+    full_rows: usize,
+    rows: usize,
+    build: impl Fn(usize) -> String,
+) -> std::borrow::Cow<'static, str> {
+    if rows == full_rows {
+        std::borrow::Cow::Borrowed(full.get_or_init(|| build(full_rows)).as_str())
+    } else {
+        std::borrow::Cow::Owned(build(rows))
+    }
+}
+
+/// A REAL that SQLite may hold as NULL (a NaN was bound): read back as NaN.
+fn real(r: &SqliteRow, i: usize) -> Result<f64, sqlx::Error> {
+    Ok(r.try_get::<Option<f64>, _>(i)?.unwrap_or(f64::NAN))
+}

@@ -1,0 +1,127 @@
+//! The `tags` table: one bookkeeping row per tag (first and last time seen, last position and
+//! status), upserted with every batch of positions.
+
+use std::collections::HashMap;
+use std::sync::OnceLock;
+
+use belfry_core::tracker::Estimate;
+use serde::Serialize;
+use sqlx::Row;
+use sqlx::sqlite::SqliteConnection;
+
+use super::positions::status_str;
+use super::{MAX_BOUND_PARAMS, Store, StoreError, chunk_sql, real, rows_per_statement, values_sql};
+
+const TAG_COLUMN_COUNT: usize = 7;
+const TAG_ROWS: usize = rows_per_statement(TAG_COLUMN_COUNT);
+
+// Checked at compile time: no statement binds more parameters than SQLite takes.
+const _: () = assert!(TAG_ROWS * TAG_COLUMN_COUNT <= MAX_BOUND_PARAMS);
+
+/// One tag's bookkeeping.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TagRow {
+    /// The tag.
+    pub id: String,
+    /// Time of the oldest estimate ever stored, Unix seconds.
+    pub first_seen_t: f64,
+    /// Time of the newest estimate stored, Unix seconds.
+    pub last_seen_t: f64,
+    /// Position at `last_seen_t`, metres.
+    pub x: f64,
+    /// Position at `last_seen_t`, metres.
+    pub y: f64,
+    /// Position at `last_seen_t`, metres.
+    pub z: f64,
+    /// Status at `last_seen_t`.
+    pub status: String,
+}
+
+impl Store {
+    /// Every tag ever stored, by id.
+    ///
+    /// # Errors
+    /// [`StoreError::Sql`] when the query fails.
+    pub async fn tags(&self) -> Result<Vec<TagRow>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT id, first_seen_t, last_seen_t, x, y, z, status FROM tags ORDER BY id",
+        )
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .map(|r| {
+                Ok(TagRow {
+                    id: r.try_get(0)?,
+                    first_seen_t: r.try_get(1)?,
+                    last_seen_t: r.try_get(2)?,
+                    x: real(r, 3)?,
+                    y: real(r, 4)?,
+                    z: real(r, 5)?,
+                    status: r.try_get(6)?,
+                })
+            })
+            .collect()
+    }
+}
+
+fn tags_sql(rows: usize) -> String {
+    // In `DO UPDATE SET` every right-hand side sees the row as it was, so the order of the
+    // assignments does not matter; the last position moves only forward in time.
+    values_sql(
+        "INSERT INTO tags (id, first_seen_t, last_seen_t, x, y, z, status) VALUES ",
+        TAG_COLUMN_COUNT,
+        rows,
+        " ON CONFLICT (id) DO UPDATE SET \
+           first_seen_t = min(tags.first_seen_t, excluded.first_seen_t), \
+           x = CASE WHEN excluded.last_seen_t >= tags.last_seen_t THEN excluded.x ELSE tags.x END, \
+           y = CASE WHEN excluded.last_seen_t >= tags.last_seen_t THEN excluded.y ELSE tags.y END, \
+           z = CASE WHEN excluded.last_seen_t >= tags.last_seen_t THEN excluded.z ELSE tags.z END, \
+           status = CASE WHEN excluded.last_seen_t >= tags.last_seen_t \
+                    THEN excluded.status ELSE tags.status END, \
+           last_seen_t = max(tags.last_seen_t, excluded.last_seen_t)",
+    )
+}
+
+/// One bookkeeping row per tag of the batch: its earliest time and its latest estimate.
+pub(super) async fn upsert_tags_in(
+    conn: &mut SqliteConnection,
+    batch: &[&Estimate],
+) -> Result<(), StoreError> {
+    static FULL: OnceLock<String> = OnceLock::new();
+    let mut by_tag: HashMap<&str, (f64, &Estimate)> = HashMap::new();
+    let mut order: Vec<&str> = Vec::new();
+    for e in batch {
+        by_tag
+            .entry(e.tag.as_str())
+            .and_modify(|(first, last)| {
+                *first = first.min(e.t);
+                // `>=`: of two estimates at the same t the later one is stored, as in positions.
+                if e.t >= last.t {
+                    *last = e;
+                }
+            })
+            .or_insert_with(|| {
+                order.push(e.tag.as_str());
+                (e.t, e)
+            });
+    }
+    for chunk in order.chunks(TAG_ROWS) {
+        let sql = chunk_sql(&FULL, TAG_ROWS, chunk.len(), tags_sql);
+        let mut q = sqlx::query(&sql).persistent(chunk.len() == TAG_ROWS);
+        for tag in chunk {
+            let Some((first, last)) = by_tag.get(tag) else {
+                continue; // unreachable: `order` holds exactly the keys of `by_tag`
+            };
+            q = q
+                .bind(*tag)
+                .bind(*first)
+                .bind(last.t)
+                .bind(last.x)
+                .bind(last.y)
+                .bind(last.z)
+                .bind(status_str(last.status));
+        }
+        q.execute(&mut *conn).await?;
+    }
+    Ok(())
+}

@@ -1,0 +1,262 @@
+//! The writer task: batches of estimates and frames from a bounded queue, one transaction
+//! each, retried with backoff a bounded number of times, drained on shutdown.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use belfry_core::tracker::Estimate;
+use belfry_proto::Frame;
+use serde::Serialize;
+use tokio::sync::mpsc;
+use tokio_util::sync::CancellationToken;
+
+use super::Store;
+
+/// What the pipeline hands to the writer.
+///
+/// An estimate travels as an `Arc` because the same estimate also goes to the latest-position
+/// view and the WebSocket broadcast: one allocation shared by all three instead of a clone of
+/// its ranges per consumer. A frame is owned (ingest decodes it fresh).
+#[derive(Debug, Clone)]
+pub enum WriteItem {
+    /// A position estimate, for `positions` (and `tags`).
+    Position(Arc<Estimate>),
+    /// A raw frame, for `frames` (only with `store_frames = true`).
+    Frame(Frame),
+}
+
+/// The writer task's settings.
+#[derive(Debug, Clone)]
+pub struct WriterConfig {
+    /// Most items per transaction.
+    pub max_batch: usize,
+    /// Longest an item waits for its batch to fill.
+    pub max_delay: Duration,
+    /// Attempts per batch (first try included) before it is dropped and counted.
+    pub max_attempts: u32,
+    /// Wait after the first failed attempt; doubled after each further one.
+    pub retry_backoff: Duration,
+    /// Longest wait between attempts.
+    pub max_backoff: Duration,
+}
+
+impl Default for WriterConfig {
+    /// 50,000 items or 1 s per batch. With thousands of tags every commit rewrites about one
+    /// B-tree page per tag, so throughput scales with rows per commit (measured on 2 cores,
+    /// 5,000 tags interleaved, database growing to 1 M rows: ~25,000 rows/s with 5,000-row
+    /// batches, ~50,000 with 20,000, ~90,000 with 50,000). 6 attempts over about 3 s (0.1,
+    /// 0.2, .. 1.6 s apart): long enough to ride out a lock held by a backup, short enough
+    /// that the queue behind a dead disk keeps moving.
+    fn default() -> Self {
+        Self {
+            max_batch: 50_000,
+            max_delay: Duration::from_secs(1),
+            max_attempts: 6,
+            retry_backoff: Duration::from_millis(100),
+            max_backoff: Duration::from_secs(5),
+        }
+    }
+}
+
+/// What the writer did, returned when it stops.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct WriterStats {
+    /// Transactions committed.
+    pub batches: u64,
+    /// Position rows written.
+    pub positions: u64,
+    /// Frame rows written.
+    pub frames: u64,
+    /// Write attempts that failed (each retried or, the last one, dropped).
+    pub failed_attempts: u64,
+    /// Rows dropped after the last attempt failed.
+    pub dropped_rows: u64,
+}
+
+/// Spawns the writer task with [`WriterConfig::default`]'s retry policy. See
+/// [`spawn_writer_with`].
+#[must_use]
+pub fn spawn_writer(
+    store: Store,
+    rx: mpsc::Receiver<WriteItem>,
+    cancel: CancellationToken,
+    max_batch: usize,
+    max_delay: Duration,
+) -> tokio::task::JoinHandle<WriterStats> {
+    spawn_writer_with(
+        store,
+        rx,
+        cancel,
+        WriterConfig {
+            max_batch,
+            max_delay,
+            ..WriterConfig::default()
+        },
+    )
+}
+
+/// Spawns the writer task: it collects items from `rx` until `max_batch` items or
+/// `max_delay` after the first, writes them in one transaction and reports into
+/// [`Store::health`] and metrics (`belfry_store_rows_written_total{table}`,
+/// `belfry_store_batch_rows`, `belfry_store_batch_seconds`, `belfry_store_errors_total`,
+/// `belfry_store_rows_dropped_total`, `belfry_store_healthy`).
+///
+/// It returns its stats when `cancel` fires, after closing `rx` (later `try_send`s fail and
+/// are the sender's drops) and writing everything that was queued, or when every sender is
+/// gone. While shutting down, once a batch has been given up the rest get one attempt each,
+/// so a dead disk cannot hold shutdown for the whole retry schedule of every batch.
+#[must_use]
+pub fn spawn_writer_with(
+    store: Store,
+    rx: mpsc::Receiver<WriteItem>,
+    cancel: CancellationToken,
+    config: WriterConfig,
+) -> tokio::task::JoinHandle<WriterStats> {
+    tokio::spawn(Writer::new(store, config).run(rx, cancel))
+}
+
+/// The writer task's state.
+struct Writer {
+    store: Store,
+    config: WriterConfig,
+    stats: WriterStats,
+    /// Items of the batch being collected.
+    items: Vec<WriteItem>,
+    /// Shutting down: the channel is closed and what is left in it is being written.
+    draining: bool,
+    /// Shutting down and a batch was already given up: no more retries.
+    fail_fast: bool,
+}
+
+impl Writer {
+    fn new(store: Store, mut config: WriterConfig) -> Self {
+        // `recv_many` with a limit of 0 returns at once; a batch holds at least one item.
+        config.max_batch = config.max_batch.max(1);
+        config.max_attempts = config.max_attempts.max(1);
+        Self {
+            store,
+            items: Vec::with_capacity(config.max_batch),
+            config,
+            stats: WriterStats::default(),
+            draining: false,
+            fail_fast: false,
+        }
+    }
+
+    async fn run(
+        mut self,
+        mut rx: mpsc::Receiver<WriteItem>,
+        cancel: CancellationToken,
+    ) -> WriterStats {
+        let max = self.config.max_batch;
+        'run: loop {
+            // `recv_many` is cancel-safe: in a select that loses, it has taken nothing.
+            let n = tokio::select! {
+                biased;
+                () = cancel.cancelled() => break 'run,
+                n = rx.recv_many(&mut self.items, max) => n,
+            };
+            if n == 0 {
+                break 'run; // every sender is gone and the channel is empty
+            }
+            let deadline = tokio::time::Instant::now() + self.config.max_delay;
+            let mut stop = false;
+            while self.items.len() < max {
+                let room = max - self.items.len();
+                tokio::select! {
+                    biased;
+                    () = cancel.cancelled() => { stop = true; break; }
+                    () = tokio::time::sleep_until(deadline) => break,
+                    n = rx.recv_many(&mut self.items, room) => if n == 0 { stop = true; break; },
+                }
+            }
+            self.flush().await;
+            if stop {
+                break 'run;
+            }
+        }
+        // Shutdown: no new items; write what is queued.
+        rx.close();
+        self.draining = true;
+        while rx.recv_many(&mut self.items, max).await > 0 {
+            if self.items.len() >= max || rx.is_empty() {
+                self.flush().await;
+            }
+        }
+        self.flush().await;
+        if cancel.is_cancelled() {
+            tracing::info!(stats = ?self.stats, "store writer drained and stopped");
+        }
+        self.stats
+    }
+
+    /// Writes the collected items in one transaction, retrying; on return they are gone
+    /// (written or counted as dropped).
+    async fn flush(&mut self) {
+        if self.items.is_empty() {
+            return;
+        }
+        let mut positions = Vec::new();
+        let mut frames = Vec::new();
+        for item in self.items.drain(..) {
+            match item {
+                WriteItem::Position(e) => positions.push(e),
+                WriteItem::Frame(f) => frames.push(f),
+            }
+        }
+        let rows = (positions.len() + frames.len()) as u64;
+        let health = &self.store.health;
+        let attempts = if self.fail_fast {
+            1
+        } else {
+            self.config.max_attempts
+        };
+        let mut backoff = self.config.retry_backoff;
+        for attempt in 1..=attempts {
+            let started = Instant::now();
+            match self.store.write_batch(&positions, &frames).await {
+                Ok(w) => {
+                    metrics::counter!("belfry_store_rows_written_total", "table" => "positions")
+                        .increment(w.positions);
+                    metrics::counter!("belfry_store_rows_written_total", "table" => "frames")
+                        .increment(w.frames);
+                    metrics::histogram!("belfry_store_batch_rows").record(rows as f64);
+                    metrics::histogram!("belfry_store_batch_seconds")
+                        .record(started.elapsed().as_secs_f64());
+                    if !health.is_healthy() {
+                        tracing::info!(rows, attempt, "store writes succeed again");
+                    }
+                    health.record_ok();
+                    self.stats.batches += 1;
+                    self.stats.positions += w.positions;
+                    self.stats.frames += w.frames;
+                    return;
+                }
+                Err(e) => {
+                    metrics::counter!("belfry_store_errors_total").increment(1);
+                    self.stats.failed_attempts += 1;
+                    let first = health.is_healthy();
+                    health.record_failure(&e);
+                    if attempt == attempts {
+                        break;
+                    }
+                    if first {
+                        tracing::error!(error = %e, rows, db = %self.store.path.display(),
+                            "store write failed; retrying");
+                    } else {
+                        tracing::warn!(error = %e, rows, attempt, "store write failed again");
+                    }
+                    tokio::time::sleep(backoff).await;
+                    backoff = (backoff * 2).min(self.config.max_backoff);
+                }
+            }
+        }
+        // While draining for shutdown the disk has shown it is not coming back in time.
+        self.fail_fast = self.draining;
+        tracing::error!(rows, attempts, db = %self.store.path.display(),
+            last_error = ?health.last_error(), "store write given up; rows dropped");
+        metrics::counter!("belfry_store_rows_dropped_total").increment(rows);
+        health.record_dropped(rows);
+        self.stats.dropped_rows += rows;
+    }
+}
