@@ -1,13 +1,20 @@
 //! UDP ingest: authenticated datagrams in, frames to the pipeline, acks out.
 //!
-//! This task owns the UDP socket and each gateway's receive window (sequence bookkeeping and
-//! duplicate detection, `belfry_proto::codec::ReceiveWindow`). Every datagram is checked in
-//! the codec's order (size, header, gateway, MAC, then frames); anything refused is counted
-//! by reason in `belfry_datagrams_dropped_total{reason=..}` and logged at most once per
-//! second per reason, so a flood of garbage cannot flood the log either. Authentic datagrams
-//! are acknowledged (also when their frames were refused, so the gateway does not resend the
-//! same bad bytes forever). Frames whose time is far from the server's clock are dropped and
-//! counted: a gateway with a broken clock must not write tracks into another day.
+//! Sans-IO in the middle, a thin task around it. [`Ingest`] owns each gateway's key and
+//! receive window (sequence bookkeeping and duplicate detection,
+//! `belfry_proto::codec::ReceiveWindow`) and decides about one datagram at a time:
+//! [`Ingest::handle`] takes the bytes and the time and returns the frames and the ack to send,
+//! or the [`DropReason`]; it reads no clock and touches no socket, so its decisions are unit
+//! tested. Every datagram is checked in the codec's order (size, header, gateway, MAC, then
+//! frames). Authentic datagrams are acknowledged (also when their frames were refused, so the
+//! gateway does not resend the same bad bytes forever). Frames whose time is far from the
+//! server's clock are dropped and counted: a gateway with a broken clock must not write
+//! tracks into another day.
+//!
+//! [`run`] owns the UDP socket: it reads the clock once per datagram, hands the datagram to
+//! [`Ingest::handle`], sends the ack, routes the frames and counts: anything refused by its
+//! [`DropReason::label`] in `belfry_datagrams_dropped_total{reason=..}`, logged at most once
+//! per second per reason, so a flood of garbage cannot flood the log either.
 
 use std::collections::HashMap;
 use std::net::SocketAddr;
@@ -20,7 +27,12 @@ use belfry_proto::{Frame, GatewayId};
 use tokio::net::UdpSocket;
 use tokio_util::sync::CancellationToken;
 
+use crate::metrics::{
+    DATAGRAMS_DROPPED_TOTAL, DATAGRAMS_RECEIVED_TOTAL, FRAMES_DROPPED_TOTAL, FRAMES_RECEIVED_TOTAL,
+    REASON, STORE_DROPPED_TOTAL,
+};
 use crate::pipeline::Pipeline;
+use crate::store::WriteItem;
 
 /// Receive buffer asked of the kernel: measured here, the default 208 KB lost ~5 % of
 /// datagrams under a blast, 4 MB lost none.
@@ -122,6 +134,159 @@ pub fn gateways(
         .collect()
 }
 
+/// Why a datagram was dropped. [`DropReason::label`] is the `reason` label of
+/// `belfry_datagrams_dropped_total` and of the drop log; the labels are part of the
+/// operations contract (`docs/operations.md`, `docs/protocol.md`).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DropReason {
+    /// It does not decode, or its MAC does not match (forged, corrupted, wrong key), or (then
+    /// acknowledged) a frame of an authentic datagram is bad: the codec's reason.
+    #[error(transparent)]
+    Decode(DecodeError),
+    /// Its gateway id is not in the facility's `[[gateways]]`.
+    #[error("unknown gateway {0}")]
+    UnknownGateway(GatewayId),
+    /// Authentic, but from a session older than the gateway's current one (a replay, or a
+    /// straggler from before a restart). Not acknowledged.
+    #[error("stale session")]
+    StaleSession,
+    /// Authentic, but too far ahead of what is acknowledged to be remembered; the gateway
+    /// resends it later. Not acknowledged.
+    #[error("sequence out of the receive window")]
+    OutOfWindow,
+    /// Authentic and already received (a resend whose ack was lost, or a network duplicate):
+    /// acknowledged again, its frames dropped.
+    #[error("duplicate datagram")]
+    Duplicate,
+}
+
+impl DropReason {
+    /// The stable label for metrics and logs.
+    #[must_use]
+    pub fn label(&self) -> &'static str {
+        match self {
+            Self::Decode(e) => e.reason(),
+            Self::UnknownGateway(_) => "unknown_gateway",
+            Self::StaleSession => "stale_session",
+            Self::OutOfWindow => "out_of_window",
+            Self::Duplicate => "duplicate",
+        }
+    }
+}
+
+/// What to do with an accepted (authentic) datagram.
+#[derive(Debug, Default, PartialEq)]
+pub struct Handled {
+    /// Its frames within the accepted time range, for the pipeline.
+    pub frames: Vec<Frame>,
+    /// The ack to send back to the sender.
+    pub ack: Option<Vec<u8>>,
+    /// Authentic and acknowledged, yet refused as a whole (`duplicate`, `bad_frame`): to be
+    /// counted as dropped; `frames` is empty then.
+    pub refused: Option<DropReason>,
+    /// Frames dropped because their time is too far in the future of `now`.
+    pub frames_time_future: u64,
+    /// Frames dropped because their time is too far in the past of `now`.
+    pub frames_time_past: u64,
+}
+
+/// The sans-IO ingest state: every gateway's key and receive window, and the time checks.
+#[derive(Debug)]
+pub struct Ingest {
+    gateways: HashMap<GatewayId, GatewayState>,
+    opts: IngestOptions,
+}
+
+impl Ingest {
+    /// Ingest for the gateways of [`gateways`].
+    #[must_use]
+    pub fn new(gateways: HashMap<GatewayId, GatewayState>, opts: IngestOptions) -> Self {
+        Self { gateways, opts }
+    }
+
+    /// Verifies and decodes one datagram received at `now` (Unix seconds): the frames to
+    /// route and the ack to send, or why it is dropped without an ack.
+    ///
+    /// # Errors
+    /// The [`DropReason`] of a datagram that is not acknowledged.
+    pub fn handle(&mut self, bytes: &[u8], now: f64) -> Result<Handled, DropReason> {
+        let header = codec::peek_gateway(bytes).map_err(DropReason::Decode)?;
+        let Some(gw) = self.gateways.get_mut(&header.gateway) else {
+            return Err(DropReason::UnknownGateway(header.gateway));
+        };
+        let (frames, bad_frames) = match codec::decode_data(bytes, &gw.key) {
+            Ok(d) => (d.frames, None),
+            // The MAC was good (the header is authentic) but a frame is not: acknowledge the
+            // datagram so it is not resent, drop its frames.
+            Err(e @ DecodeError::BadFrame { .. }) if e.is_authentic() => (Vec::new(), Some(e)),
+            Err(e) => return Err(DropReason::Decode(e)),
+        };
+        let c = &gw.counters;
+        let verdict = gw
+            .window
+            .on_datagram(header.session, header.seq, header.floor);
+        #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+        c.last_seen_ms
+            .store((now * 1000.0) as u64, Ordering::Relaxed);
+        c.session
+            .store(gw.window.session().unwrap_or(0), Ordering::Relaxed);
+        let ack = gw.window.ack(header.gateway.clone()).map(|a| {
+            c.acked.store(a.cumulative, Ordering::Relaxed);
+            codec::encode_ack(&a, &gw.key)
+        });
+        match verdict {
+            Verdict::Accept => {}
+            Verdict::Duplicate => {
+                c.duplicates.fetch_add(1, Ordering::Relaxed);
+                return Ok(Handled {
+                    ack,
+                    refused: Some(DropReason::Duplicate),
+                    ..Handled::default()
+                });
+            }
+            Verdict::StaleSession => {
+                c.refused.fetch_add(1, Ordering::Relaxed);
+                return Err(DropReason::StaleSession);
+            }
+            Verdict::OutOfWindow => {
+                c.refused.fetch_add(1, Ordering::Relaxed);
+                return Err(DropReason::OutOfWindow);
+            }
+        }
+        c.datagrams.fetch_add(1, Ordering::Relaxed);
+        if let Some(e) = bad_frames {
+            c.refused.fetch_add(1, Ordering::Relaxed);
+            return Ok(Handled {
+                ack,
+                refused: Some(DropReason::Decode(e)),
+                ..Handled::default()
+            });
+        }
+        let mut handled = Handled {
+            ack,
+            ..Handled::default()
+        };
+        let opts = &self.opts;
+        handled.frames = frames
+            .into_iter()
+            .filter(|f| {
+                if f.t > now + opts.max_future_s {
+                    handled.frames_time_future += 1;
+                    false
+                } else if f.t < now - opts.max_age_s {
+                    handled.frames_time_past += 1;
+                    false
+                } else {
+                    true
+                }
+            })
+            .collect();
+        c.frames
+            .fetch_add(handled.frames.len() as u64, Ordering::Relaxed);
+        Ok(handled)
+    }
+}
+
 /// Rate limit for drop logs: one line per reason per second.
 #[derive(Default)]
 struct LogLimiter {
@@ -151,12 +316,13 @@ fn unix_now() -> f64 {
 #[tracing::instrument(name = "ingest", skip_all, fields(addr = ?socket.local_addr().ok()))]
 pub async fn run(
     socket: UdpSocket,
-    mut gateways: HashMap<GatewayId, GatewayState>,
+    gateways: HashMap<GatewayId, GatewayState>,
     pipeline: Pipeline,
     opts: IngestOptions,
-    raw_frames: Option<tokio::sync::mpsc::Sender<crate::store::WriteItem>>,
+    raw_frames: Option<tokio::sync::mpsc::Sender<WriteItem>>,
     cancel: CancellationToken,
 ) {
+    let mut ingest = Ingest::new(gateways, opts);
     let mut buf = vec![0u8; 65_536];
     let mut limiter = LogLimiter::default();
     loop {
@@ -171,21 +337,18 @@ pub async fn run(
             },
             () = cancel.cancelled() => break,
         };
-        metrics::counter!("belfry_datagrams_received_total").increment(1);
-        let bytes = &buf[..len];
-        match handle(bytes, &mut gateways, &opts) {
-            Ok(Handled { frames, ack }) => {
+        metrics::counter!(DATAGRAMS_RECEIVED_TOTAL).increment(1);
+        match ingest.handle(&buf[..len], unix_now()) {
+            Ok(handled) => {
+                count_handled(&handled);
+                let Handled { frames, ack, .. } = handled;
                 if !frames.is_empty() {
-                    metrics::counter!("belfry_frames_received_total")
-                        .increment(frames.len() as u64);
+                    metrics::counter!(FRAMES_RECEIVED_TOTAL).increment(frames.len() as u64);
                     // `store_frames = true`: keep the raw frames for re-processing.
                     if let Some(tx) = &raw_frames {
                         for f in &frames {
-                            if tx
-                                .try_send(crate::store::WriteItem::Frame(f.clone()))
-                                .is_err()
-                            {
-                                metrics::counter!("belfry_store_dropped_total", "reason" => "queue_full")
+                            if tx.try_send(WriteItem::Frame(f.clone())).is_err() {
+                                metrics::counter!(STORE_DROPPED_TOTAL, REASON => "queue_full")
                                     .increment(1);
                             }
                         }
@@ -199,97 +362,298 @@ pub async fn run(
                 }
             }
             Err(reason) => {
-                metrics::counter!("belfry_datagrams_dropped_total", "reason" => reason)
-                    .increment(1);
-                if limiter.allow(reason) {
-                    tracing::warn!(%peer, reason, "datagram dropped");
+                let label = reason.label();
+                metrics::counter!(DATAGRAMS_DROPPED_TOTAL, REASON => label).increment(1);
+                if limiter.allow(label) {
+                    tracing::warn!(%peer, reason = label, error = %reason, "datagram dropped");
                 }
             }
         }
     }
 }
 
-struct Handled {
-    frames: Vec<Frame>,
-    ack: Option<Vec<u8>>,
+/// Counts what an accepted datagram lost: the datagram itself when it was refused after the
+/// ack, frames outside the time range.
+fn count_handled(h: &Handled) {
+    if let Some(reason) = &h.refused {
+        metrics::counter!(DATAGRAMS_DROPPED_TOTAL, REASON => reason.label()).increment(1);
+    }
+    if h.frames_time_future > 0 {
+        metrics::counter!(FRAMES_DROPPED_TOTAL, REASON => "time_future")
+            .increment(h.frames_time_future);
+    }
+    if h.frames_time_past > 0 {
+        metrics::counter!(FRAMES_DROPPED_TOTAL, REASON => "time_past")
+            .increment(h.frames_time_past);
+    }
 }
 
-/// Verifies and decodes one datagram; `Err` is the drop reason.
-fn handle(
-    bytes: &[u8],
-    gateways: &mut HashMap<GatewayId, GatewayState>,
-    opts: &IngestOptions,
-) -> Result<Handled, &'static str> {
-    let header = codec::peek_gateway(bytes).map_err(|e| e.reason())?;
-    let Some(gw) = gateways.get_mut(&header.gateway) else {
-        return Err("unknown_gateway");
-    };
-    let (frames, bad_frames) = match codec::decode_data(bytes, &gw.key) {
-        Ok(d) => (d.frames, false),
-        // The MAC was good (the header is authentic) but a frame is not: acknowledge the
-        // datagram so it is not resent, drop its frames.
-        Err(e @ DecodeError::BadFrame { .. }) if e.is_authentic() => (Vec::new(), true),
-        Err(e) => return Err(e.reason()),
-    };
-    let c = &gw.counters;
-    let verdict = gw
-        .window
-        .on_datagram(header.session, header.seq, header.floor);
-    let now = unix_now();
-    #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
-    c.last_seen_ms
-        .store((now * 1000.0) as u64, Ordering::Relaxed);
-    c.session
-        .store(gw.window.session().unwrap_or(0), Ordering::Relaxed);
-    let ack = gw.window.ack(header.gateway.clone()).map(|a| {
-        c.acked.store(a.cumulative, Ordering::Relaxed);
-        codec::encode_ack(&a, &gw.key)
-    });
-    match verdict {
-        Verdict::Accept => {}
-        Verdict::Duplicate => {
-            c.duplicates.fetch_add(1, Ordering::Relaxed);
-            metrics::counter!("belfry_datagrams_dropped_total", "reason" => "duplicate")
-                .increment(1);
-            return Ok(Handled {
-                frames: Vec::new(),
-                ack,
-            });
+#[cfg(test)]
+mod tests {
+    use std::num::NonZeroU64;
+
+    use belfry_proto::codec::{DatagramBuilder, FrameFault, MAC_LEN};
+
+    use super::*;
+
+    const KEY_HEX: &str = "00112233445566778899aabbccddeeff";
+    const NOW: f64 = 1_700_000_000.0;
+
+    fn key() -> GatewayKey {
+        GatewayKey::from_hex(KEY_HEX).unwrap()
+    }
+
+    fn gw(id: &str) -> GatewayId {
+        GatewayId::new(id).unwrap()
+    }
+
+    /// Ingest knowing gateway G1 (key [`KEY_HEX`]), with the default time range.
+    fn ingest() -> Ingest {
+        let list = [belfry_core::config::GatewayConfig {
+            id: gw("G1"),
+            key_hex: KEY_HEX.to_owned(),
+        }];
+        Ingest::new(gateways(&list).unwrap(), IngestOptions::default())
+    }
+
+    fn counters(ingest: &Ingest) -> &GatewayCounters {
+        &ingest.gateways[&gw("G1")].counters
+    }
+
+    fn range(t: f64) -> Frame {
+        Frame::from_json(&format!(
+            r#"{{"type":"range","t":{t},"tag":"R1","anchor":"A1","distance_m":3.21}}"#
+        ))
+        .unwrap()
+    }
+
+    fn seq(n: u64) -> NonZeroU64 {
+        NonZeroU64::new(n).unwrap()
+    }
+
+    /// A data datagram of `gateway` sealed with `key`.
+    fn datagram(
+        gateway: &str,
+        session: u64,
+        n: u64,
+        floor: u64,
+        frames: &[Frame],
+        key: &GatewayKey,
+    ) -> Vec<u8> {
+        let mut b = DatagramBuilder::new(gw(gateway), session);
+        for f in frames {
+            b.try_push(f).unwrap();
         }
-        Verdict::StaleSession => {
-            c.refused.fetch_add(1, Ordering::Relaxed);
-            return Err("stale_session");
+        b.finish(seq(n), seq(floor), key)
+    }
+
+    fn ack_of(h: &Handled) -> codec::Ack {
+        codec::decode_ack(h.ack.as_deref().expect("an ack"), &key()).unwrap()
+    }
+
+    #[test]
+    fn an_authentic_datagram_gives_its_frames_and_an_ack() {
+        let mut ingest = ingest();
+        let frames = [range(NOW - 1.0), range(NOW)];
+        let h = ingest
+            .handle(&datagram("G1", 7, 1, 1, &frames, &key()), NOW)
+            .unwrap();
+        assert_eq!(h.refused, None);
+        assert_eq!(h.frames.len(), 2);
+        assert!(h.frames.iter().all(|f| f.gateway == Some(gw("G1"))));
+        assert_eq!((h.frames_time_future, h.frames_time_past), (0, 0));
+        let ack = ack_of(&h);
+        assert_eq!((ack.gateway, ack.session, ack.cumulative), (gw("G1"), 7, 1));
+        let c = counters(&ingest);
+        assert_eq!(c.datagrams.load(Ordering::Relaxed), 1);
+        assert_eq!(c.frames.load(Ordering::Relaxed), 2);
+        assert_eq!(c.acked.load(Ordering::Relaxed), 1);
+        assert_eq!(c.session.load(Ordering::Relaxed), 7);
+        // The time is the one passed in, not a clock's.
+        assert_eq!(
+            c.last_seen_ms.load(Ordering::Relaxed),
+            1_700_000_000_000,
+            "ms of NOW"
+        );
+    }
+
+    #[test]
+    fn a_forged_mac_is_dropped_unacknowledged_and_leaves_no_trace() {
+        let mut ingest = ingest();
+        let other = GatewayKey::from_hex("ffeeddccbbaa99887766554433221100").unwrap();
+        let bytes = datagram("G1", 7, 1, 1, &[range(NOW)], &other);
+        let e = ingest.handle(&bytes, NOW).unwrap_err();
+        assert_eq!(e, DropReason::Decode(DecodeError::BadMac));
+        assert_eq!(e.label(), "bad_mac");
+        let c = counters(&ingest);
+        assert_eq!(c.datagrams.load(Ordering::Relaxed), 0);
+        assert_eq!(c.last_seen_ms.load(Ordering::Relaxed), 0);
+        // The window did not move: the genuine datagram with the same seq is accepted.
+        let genuine = datagram("G1", 7, 1, 1, &[range(NOW)], &key());
+        assert_eq!(ingest.handle(&genuine, NOW).unwrap().frames.len(), 1);
+    }
+
+    #[test]
+    fn an_unknown_gateway_is_dropped_and_named() {
+        let mut ingest = ingest();
+        let e = ingest
+            .handle(&datagram("G9", 7, 1, 1, &[range(NOW)], &key()), NOW)
+            .unwrap_err();
+        assert_eq!(e, DropReason::UnknownGateway(gw("G9")));
+        assert_eq!(e.label(), "unknown_gateway");
+        assert!(e.to_string().contains("G9"), "{e}");
+    }
+
+    #[test]
+    fn malformed_datagrams_are_dropped_with_the_codecs_reason() {
+        let mut ingest = ingest();
+        let good = datagram("G1", 7, 1, 1, &[range(NOW)], &key());
+        let mut bad_version = good.clone();
+        bad_version[0] = 0x7f;
+        let mut trailing = good.clone();
+        trailing.push(0);
+        let cases: [(&[u8], &str); 5] = [
+            (&[], "truncated"),
+            (&good[..good.len() - 1], "truncated"),
+            (&bad_version, "bad_version"),
+            (&trailing, "trailing_bytes"),
+            (&[0u8; 1_401], "too_large"),
+        ];
+        for (bytes, label) in cases {
+            let e = ingest.handle(bytes, NOW).unwrap_err();
+            assert!(matches!(e, DropReason::Decode(_)), "{e:?}");
+            assert_eq!(e.label(), label, "{e:?}");
         }
-        Verdict::OutOfWindow => {
-            c.refused.fetch_add(1, Ordering::Relaxed);
-            return Err("out_of_window");
+        assert_eq!(counters(&ingest).datagrams.load(Ordering::Relaxed), 0);
+    }
+
+    #[test]
+    fn a_duplicate_is_acknowledged_again_and_its_frames_dropped() {
+        let mut ingest = ingest();
+        let bytes = datagram("G1", 7, 1, 1, &[range(NOW)], &key());
+        assert_eq!(ingest.handle(&bytes, NOW).unwrap().frames.len(), 1);
+        let h = ingest.handle(&bytes, NOW + 0.5).unwrap();
+        assert_eq!(h.refused, Some(DropReason::Duplicate));
+        assert_eq!(h.refused.as_ref().map(DropReason::label), Some("duplicate"));
+        assert!(h.frames.is_empty());
+        assert_eq!(ack_of(&h).cumulative, 1);
+        let c = counters(&ingest);
+        assert_eq!(c.duplicates.load(Ordering::Relaxed), 1);
+        assert_eq!(c.datagrams.load(Ordering::Relaxed), 1);
+        assert_eq!(c.frames.load(Ordering::Relaxed), 1);
+    }
+
+    #[test]
+    fn a_stale_session_is_refused_without_an_ack() {
+        let mut ingest = ingest();
+        ingest
+            .handle(&datagram("G1", 8, 1, 1, &[range(NOW)], &key()), NOW)
+            .unwrap();
+        // A straggler of the run before the gateway restarted.
+        let e = ingest
+            .handle(&datagram("G1", 7, 5, 1, &[range(NOW)], &key()), NOW)
+            .unwrap_err();
+        assert_eq!(e, DropReason::StaleSession);
+        assert_eq!(e.label(), "stale_session");
+        let c = counters(&ingest);
+        assert_eq!(c.refused.load(Ordering::Relaxed), 1);
+        assert_eq!(c.session.load(Ordering::Relaxed), 8);
+    }
+
+    #[test]
+    fn a_sequence_beyond_the_window_is_refused() {
+        let mut ingest = ingest();
+        let e = ingest
+            .handle(&datagram("G1", 7, 100, 1, &[range(NOW)], &key()), NOW)
+            .unwrap_err();
+        assert_eq!(e, DropReason::OutOfWindow);
+        assert_eq!(e.label(), "out_of_window");
+        assert_eq!(counters(&ingest).refused.load(Ordering::Relaxed), 1);
+    }
+
+    #[test]
+    fn an_authentic_datagram_with_a_bad_frame_is_acknowledged_and_dropped() {
+        let mut ingest = ingest();
+        // One byte after the last frame, inside the declared length and under a valid MAC.
+        let good = datagram("G1", 7, 1, 1, &[range(NOW)], &key());
+        let mut bytes = good[..good.len() - MAC_LEN].to_vec();
+        bytes.push(0);
+        let total = u16::try_from(bytes.len() + MAC_LEN).unwrap();
+        bytes[2..4].copy_from_slice(&total.to_le_bytes());
+        let mac = key().mac(&bytes);
+        bytes.extend_from_slice(&mac);
+
+        let h = ingest.handle(&bytes, NOW).unwrap();
+        assert_eq!(
+            h.refused,
+            Some(DropReason::Decode(DecodeError::BadFrame {
+                index: 1,
+                reason: FrameFault::TrailingBytes(1),
+            }))
+        );
+        assert_eq!(h.refused.as_ref().map(DropReason::label), Some("bad_frame"));
+        assert!(h.frames.is_empty());
+        assert_eq!(ack_of(&h).cumulative, 1, "acknowledged so it is not resent");
+        let c = counters(&ingest);
+        assert_eq!(c.datagrams.load(Ordering::Relaxed), 1);
+        assert_eq!(c.refused.load(Ordering::Relaxed), 1);
+        assert_eq!(c.frames.load(Ordering::Relaxed), 0);
+    }
+
+    #[test]
+    fn frames_far_from_now_are_dropped_and_counted() {
+        let mut ingest = ingest();
+        let frames = [
+            range(NOW + 61.0),
+            range(NOW + 59.0),
+            range(NOW - 3_599.0),
+            range(NOW - 3_601.0),
+            range(NOW - 7_200.0),
+        ];
+        let h = ingest
+            .handle(&datagram("G1", 7, 1, 1, &frames, &key()), NOW)
+            .unwrap();
+        let kept: Vec<f64> = h.frames.iter().map(|f| f.t).collect();
+        assert_eq!(kept, [NOW + 59.0, NOW - 3_599.0]);
+        assert_eq!((h.frames_time_future, h.frames_time_past), (1, 2));
+        assert!(h.ack.is_some());
+        assert_eq!(counters(&ingest).frames.load(Ordering::Relaxed), 2);
+    }
+
+    /// The labels are the operations contract: each one is in the table of
+    /// `docs/operations.md`.
+    #[test]
+    fn every_drop_label_is_documented() {
+        let doc = include_str!("../../docs/operations.md");
+        let row = doc
+            .lines()
+            .find(|l| l.starts_with("| `belfry_datagrams_dropped_total"))
+            .expect("the datagrams_dropped row");
+        let id_error = GatewayId::new("").unwrap_err();
+        let decode = [
+            DecodeError::TooLarge { len: 1_401 },
+            DecodeError::Truncated { len: 1, need: 2 },
+            DecodeError::TrailingBytes { extra: 1 },
+            DecodeError::BadVersion(2),
+            DecodeError::BadKind(3),
+            DecodeError::BadLength(4),
+            DecodeError::BadId(id_error),
+            DecodeError::BadSequence("seq 0"),
+            DecodeError::BadMac,
+            DecodeError::BadFrame {
+                index: 0,
+                reason: FrameFault::Truncated,
+            },
+        ];
+        let reasons = decode.into_iter().map(DropReason::Decode).chain([
+            DropReason::UnknownGateway(gw("G1")),
+            DropReason::StaleSession,
+            DropReason::OutOfWindow,
+            DropReason::Duplicate,
+        ]);
+        for r in reasons {
+            let label = format!("`{}`", r.label());
+            assert!(row.contains(&label), "{label} is missing from {row}");
         }
     }
-    c.datagrams.fetch_add(1, Ordering::Relaxed);
-    if bad_frames {
-        c.refused.fetch_add(1, Ordering::Relaxed);
-        metrics::counter!("belfry_datagrams_dropped_total", "reason" => "bad_frame").increment(1);
-        return Ok(Handled {
-            frames: Vec::new(),
-            ack,
-        });
-    }
-    let frames: Vec<Frame> = frames
-        .into_iter()
-        .filter(|f| {
-            if f.t > now + opts.max_future_s {
-                metrics::counter!("belfry_frames_dropped_total", "reason" => "time_future")
-                    .increment(1);
-                false
-            } else if f.t < now - opts.max_age_s {
-                metrics::counter!("belfry_frames_dropped_total", "reason" => "time_past")
-                    .increment(1);
-                false
-            } else {
-                true
-            }
-        })
-        .collect();
-    c.frames.fetch_add(frames.len() as u64, Ordering::Relaxed);
-    Ok(Handled { frames, ack })
 }

@@ -2,6 +2,7 @@
 //!
 //! - [`app`]: building and running `belfryd serve` (sockets, tasks, shutdown).
 //! - [`ingest`]: authenticated UDP datagrams in, acks out.
+//! - [`metrics`]: the name, kind and help text of every metric the server emits.
 //! - [`pipeline`]: per-tag trackers on N workers; latest view, stream, store queue.
 //! - [`floorplan`]: the dashboard's floor plan image: accepted types, limits, bounds.
 //! - [`store`]: SQLite through sqlx: migrations, batched writer, queries.
@@ -12,6 +13,7 @@ pub mod app;
 pub mod floorplan;
 pub mod http;
 pub mod ingest;
+pub mod metrics;
 pub mod pipeline;
 pub mod store;
 pub mod tools;

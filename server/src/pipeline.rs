@@ -24,6 +24,10 @@ use bytes::Bytes;
 use tokio::sync::{broadcast, mpsc, watch};
 use tokio_util::sync::CancellationToken;
 
+use crate::metrics::{
+    EPOCHS_TOTAL, ESTIMATES_TOTAL, FRAMES_DROPPED_TOTAL, FRAMES_TRACKED_TOTAL, RANGES_GATED_TOTAL,
+    RANGES_REPLACED_TOTAL, REACQUISITIONS_TOTAL, REASON, STORE_DROPPED_TOTAL,
+};
 use crate::store::WriteItem;
 
 /// One estimate, serialised once, for every WebSocket subscriber.
@@ -172,8 +176,7 @@ impl Pipeline {
     fn send(&self, i: usize, batch: Vec<Frame>) {
         let len = batch.len() as u64;
         if self.senders[i].try_send(batch).is_err() {
-            metrics::counter!("belfry_frames_dropped_total", "reason" => "queue_full")
-                .increment(len);
+            metrics::counter!(FRAMES_DROPPED_TOTAL, REASON => "queue_full").increment(len);
         }
     }
 
@@ -257,7 +260,7 @@ impl Worker {
         if out.is_empty() {
             return;
         }
-        metrics::counter!("belfry_estimates_total").increment(out.len() as u64);
+        metrics::counter!(ESTIMATES_TOTAL).increment(out.len() as u64);
         for est in out.drain(..) {
             let est = Arc::new(est);
             if self.stream.receiver_count() > 0 {
@@ -276,8 +279,7 @@ impl Worker {
                 .try_send(WriteItem::Position(Arc::clone(&est)))
                 .is_err()
             {
-                metrics::counter!("belfry_store_dropped_total", "reason" => "queue_full")
-                    .increment(1);
+                metrics::counter!(STORE_DROPPED_TOTAL, REASON => "queue_full").increment(1);
             }
             self.latest.put(self.shard, est);
         }
@@ -288,16 +290,15 @@ impl Worker {
 fn export_stats(set: &TrackerSet, seen: &mut belfry_core::tracker::TrackerStats) {
     let now = set.stats();
     let d = |a: u64, b: u64| a.saturating_sub(b);
-    metrics::counter!("belfry_frames_tracked_total").increment(d(now.frames, seen.frames));
-    metrics::counter!("belfry_frames_dropped_total", "reason" => "late")
-        .increment(d(now.late, seen.late));
-    metrics::counter!("belfry_frames_dropped_total", "reason" => "unknown_anchor")
+    metrics::counter!(FRAMES_TRACKED_TOTAL).increment(d(now.frames, seen.frames));
+    metrics::counter!(FRAMES_DROPPED_TOTAL, REASON => "late").increment(d(now.late, seen.late));
+    metrics::counter!(FRAMES_DROPPED_TOTAL, REASON => "unknown_anchor")
         .increment(d(now.unknown_anchor, seen.unknown_anchor));
-    metrics::counter!("belfry_frames_dropped_total", "reason" => "bad_range")
+    metrics::counter!(FRAMES_DROPPED_TOTAL, REASON => "bad_range")
         .increment(d(now.bad_range, seen.bad_range));
-    metrics::counter!("belfry_epochs_total").increment(d(now.epochs, seen.epochs));
-    metrics::counter!("belfry_ranges_replaced_total").increment(d(now.replaced, seen.replaced));
-    metrics::counter!("belfry_ranges_gated_total").increment(d(now.gated, seen.gated));
-    metrics::counter!("belfry_reacquisitions_total").increment(d(now.reacquired, seen.reacquired));
+    metrics::counter!(EPOCHS_TOTAL).increment(d(now.epochs, seen.epochs));
+    metrics::counter!(RANGES_REPLACED_TOTAL).increment(d(now.replaced, seen.replaced));
+    metrics::counter!(RANGES_GATED_TOTAL).increment(d(now.gated, seen.gated));
+    metrics::counter!(REACQUISITIONS_TOTAL).increment(d(now.reacquired, seen.reacquired));
     *seen = now;
 }

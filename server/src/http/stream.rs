@@ -96,7 +96,7 @@ async fn serve(
     use futures_util::{SinkExt, StreamExt};
     let mut ping = tokio::time::interval(Duration::from_secs(15));
     ping.tick().await;
-    metrics::counter!("belfry_ws_connections_total").increment(1);
+    metrics::counter!(crate::metrics::WS_CONNECTIONS_TOTAL).increment(1);
     // The client's side is read by its own task: polling the read half in the send loop
     // zero-filled tungstenite's read buffer on every message (7.6 % of the server's CPU under
     // load, measured).
@@ -125,7 +125,7 @@ async fn serve(
                         }
                         Ok(_) => None,
                         Err(RecvError::Lagged(k)) => {
-                            metrics::counter!("belfry_ws_dropped_total").increment(k);
+                            metrics::counter!(crate::metrics::WS_DROPPED_TOTAL).increment(k);
                             serde_json::to_string(&StreamNotice::Lagged { dropped: k })
                                 .ok()
                                 .map(|n| Message::Text(n.into()))

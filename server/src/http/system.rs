@@ -80,8 +80,9 @@ async fn healthz(State(ctx): State<ApiContext>) -> impl IntoResponse {
     )
 )]
 async fn metrics_text(State(ctx): State<ApiContext>) -> impl IntoResponse {
-    metrics::gauge!("belfry_pipeline_queue_batches").set(ctx.pipeline.queue_depth() as f64);
-    metrics::gauge!("belfry_ws_subscribers").set(ctx.pipeline.stream.receiver_count() as f64);
+    metrics::gauge!(crate::metrics::PIPELINE_QUEUE_BATCHES).set(ctx.pipeline.queue_depth() as f64);
+    metrics::gauge!(crate::metrics::WS_SUBSCRIBERS)
+        .set(ctx.pipeline.stream.receiver_count() as f64);
     (
         [(
             axum::http::header::CONTENT_TYPE,

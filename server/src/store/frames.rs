@@ -9,6 +9,7 @@ use sqlx::Row;
 use sqlx::sqlite::SqliteConnection;
 
 use super::{MAX_BOUND_PARAMS, Store, StoreError, chunk_sql, rows_per_statement, values_sql};
+use crate::metrics::STORE_ROWS_REJECTED_TOTAL;
 
 const FRAME_COLUMN_COUNT: usize = 5;
 const FRAME_ROWS: usize = rows_per_statement(FRAME_COLUMN_COUNT);
@@ -127,7 +128,7 @@ pub(super) async fn insert_frames_in(
             let ok = f.t.is_finite();
             if !ok {
                 tracing::warn!(tag = %f.tag, t = f.t, "frame with non-finite t not stored");
-                metrics::counter!("belfry_store_rows_rejected_total").increment(1);
+                metrics::counter!(STORE_ROWS_REJECTED_TOTAL).increment(1);
             }
             ok
         })

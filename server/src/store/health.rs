@@ -7,6 +7,7 @@ use std::time::{SystemTime, UNIX_EPOCH};
 use serde::Serialize;
 
 use super::StoreError;
+use crate::metrics::STORE_HEALTHY;
 
 fn unix_now() -> f64 {
     SystemTime::now()
@@ -86,7 +87,7 @@ impl StoreHealth {
     pub(super) fn record_ok(&self) {
         self.consecutive_failures.store(0, Ordering::Relaxed);
         self.failing.store(false, Ordering::Relaxed);
-        metrics::gauge!("belfry_store_healthy").set(1.0);
+        metrics::gauge!(STORE_HEALTHY).set(1.0);
     }
 
     pub(super) fn record_failure(&self, e: &StoreError) {
@@ -94,7 +95,7 @@ impl StoreHealth {
         self.failures.fetch_add(1, Ordering::Relaxed);
         self.consecutive_failures.fetch_add(1, Ordering::Relaxed);
         self.failing.store(true, Ordering::Relaxed);
-        metrics::gauge!("belfry_store_healthy").set(0.0);
+        metrics::gauge!(STORE_HEALTHY).set(0.0);
     }
 
     pub(super) fn record_dropped(&self, rows: u64) {

@@ -8,9 +8,10 @@
 //!
 //! **Writing.** The pipeline never waits for the disk: it hands estimates and frames to the
 //! writer task ([`spawn_writer`]) over a bounded `tokio::sync::mpsc` channel. The channel's
-//! capacity *is* the queue bound: senders use `try_send`, count what does not fit
-//! (`belfry_store_queue_dropped_total`) and set `belfry_store_queue_depth`; give it room for
-//! at least two batches, so that one batch can be collected while the previous one commits.
+//! capacity *is* the queue bound: senders use `try_send` and count what does not fit
+//! (`belfry_store_dropped_total{reason="queue_full"}`: the pipeline's workers for estimates,
+//! ingest for raw frames); give it room for at least two batches, so that one batch can be
+//! collected while the previous one commits.
 //! The writer collects items for up to `max_delay` or `max_batch` items and writes them in
 //! one transaction of multi-row `INSERT`s of up to 1,000 rows, sorted by key: sqlx runs every
 //! statement through a worker thread, so one statement per row tops out around 15,000

@@ -15,6 +15,7 @@ use sqlx::sqlite::{SqliteConnection, SqliteRow};
 
 use super::tags::upsert_tags_in;
 use super::{MAX_BOUND_PARAMS, Store, StoreError, chunk_sql, real, rows_per_statement, values_sql};
+use crate::metrics::STORE_ROWS_REJECTED_TOTAL;
 
 pub(super) const POSITION_COLUMNS: &str = "tag, t, x, y, z, cov_xx, cov_xy, cov_xz, cov_yy, cov_yz, \
      cov_zz, status, scale_factor, vx, vy, vz, snapshot, ranges";
@@ -165,7 +166,7 @@ pub(super) async fn insert_positions_in<E: Borrow<Estimate>>(
             let ok = e.t.is_finite();
             if !ok {
                 tracing::warn!(tag = %e.tag, t = e.t, "estimate with non-finite t not stored");
-                metrics::counter!("belfry_store_rows_rejected_total").increment(1);
+                metrics::counter!(STORE_ROWS_REJECTED_TOTAL).increment(1);
             }
             ok
         })

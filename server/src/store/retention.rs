@@ -2,6 +2,7 @@
 //! hold the writer off for long.
 
 use super::{Store, StoreError};
+use crate::metrics::STORE_ROWS_DELETED_TOTAL;
 
 impl Store {
     /// Deletes positions and frames with `t` older than `t`, at most `batch_rows` rows per
@@ -52,7 +53,7 @@ impl Store {
             }
             tokio::task::yield_now().await;
         }
-        metrics::counter!("belfry_store_rows_deleted_total").increment(deleted);
+        metrics::counter!(STORE_ROWS_DELETED_TOTAL).increment(deleted);
         Ok(deleted)
     }
 }

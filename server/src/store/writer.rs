@@ -11,6 +11,10 @@ use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
 use super::Store;
+use crate::metrics::{
+    STORE_BATCH_ROWS, STORE_BATCH_SECONDS, STORE_ERRORS_TOTAL, STORE_ROWS_DROPPED_TOTAL,
+    STORE_ROWS_WRITTEN_TOTAL, TABLE,
+};
 
 /// What the pipeline hands to the writer.
 ///
@@ -216,12 +220,12 @@ impl Writer {
             let started = Instant::now();
             match self.store.write_batch(&positions, &frames).await {
                 Ok(w) => {
-                    metrics::counter!("belfry_store_rows_written_total", "table" => "positions")
+                    metrics::counter!(STORE_ROWS_WRITTEN_TOTAL, TABLE => "positions")
                         .increment(w.positions);
-                    metrics::counter!("belfry_store_rows_written_total", "table" => "frames")
+                    metrics::counter!(STORE_ROWS_WRITTEN_TOTAL, TABLE => "frames")
                         .increment(w.frames);
-                    metrics::histogram!("belfry_store_batch_rows").record(rows as f64);
-                    metrics::histogram!("belfry_store_batch_seconds")
+                    metrics::histogram!(STORE_BATCH_ROWS).record(rows as f64);
+                    metrics::histogram!(STORE_BATCH_SECONDS)
                         .record(started.elapsed().as_secs_f64());
                     if !health.is_healthy() {
                         tracing::info!(rows, attempt, "store writes succeed again");
@@ -233,7 +237,7 @@ impl Writer {
                     return;
                 }
                 Err(e) => {
-                    metrics::counter!("belfry_store_errors_total").increment(1);
+                    metrics::counter!(STORE_ERRORS_TOTAL).increment(1);
                     self.stats.failed_attempts += 1;
                     let first = health.is_healthy();
                     health.record_failure(&e);
@@ -255,7 +259,7 @@ impl Writer {
         self.fail_fast = self.draining;
         tracing::error!(rows, attempts, db = %self.store.path.display(),
             last_error = ?health.last_error(), "store write given up; rows dropped");
-        metrics::counter!("belfry_store_rows_dropped_total").increment(rows);
+        metrics::counter!(STORE_ROWS_DROPPED_TOTAL).increment(rows);
         health.record_dropped(rows);
         self.stats.dropped_rows += rows;
     }
