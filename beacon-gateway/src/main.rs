@@ -459,7 +459,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             }
             let text = std::fs::read_to_string(&scenario)
                 .with_context(|| format!("cannot read {}", scenario.display()))?;
-            let facility = belfry_core::config::Facility::from_toml(&text)
+            let loaded = belfry_core::sim::Scenario::from_toml(&text)
                 .with_context(|| format!("invalid scenario {}", scenario.display()))?;
             let sending = out.is_none();
             // Real time starts now. Faster than real time ends now (a backfill): the frames'
@@ -469,7 +469,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 None
             } else {
                 let span = duration
-                    .or(facility.simulation.as_ref().map(|s| s.duration_s))
+                    .or(loaded.simulation.as_ref().map(|s| s.duration_s))
                     .unwrap_or(f64::INFINITY);
                 let real_time = !fast && (speed - 1.0).abs() < 1e-9;
                 Some(if real_time || !span.is_finite() {
@@ -483,7 +483,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 duration_s: duration,
                 start_t,
             };
-            let sim = Simulator::with_options(&facility, &options)
+            let sim = Simulator::with_options(&loaded, &options)
                 .with_context(|| format!("invalid scenario {}", scenario.display()))?;
             let truth_file = |p: &PathBuf| {
                 std::fs::File::create(p).with_context(|| format!("cannot create {}", p.display()))

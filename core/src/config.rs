@@ -11,7 +11,6 @@ use std::collections::HashSet;
 use belfry_proto::{AnchorId, GatewayId};
 use serde::{Deserialize, Serialize};
 
-use crate::sim::SimulationSpec;
 use crate::{Dims, Vector3};
 
 /// Ranging technology of an anchor.
@@ -413,9 +412,11 @@ pub struct Facility {
     /// API tokens; absent: the API is open.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub auth: Option<AuthConfig>,
-    /// A simulated facility's tags and noise (scenario files); ignored by the tracker.
+    /// A simulated facility's tags and noise (scenario files), unparsed: the simulator owns
+    /// its meaning and its validation (`sim::Scenario` parses it from the same text). Kept
+    /// here so that a scenario file is a valid facility file; ignored by the tracker.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub simulation: Option<SimulationSpec>,
+    pub simulation: Option<toml::Table>,
     /// The dashboard's floor plan image; ignored by the tracker.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub floorplan: Option<FloorplanConfig>,
@@ -461,7 +462,8 @@ fn non_negative(key: &str, v: f64) -> Result<(), ConfigError> {
 }
 
 impl Facility {
-    /// Parses and validates a facility file.
+    /// Parses and validates a facility file. A `[simulation]` table is kept unparsed and
+    /// unchecked; `sim::Scenario::from_toml` parses and validates a scenario file.
     ///
     /// # Errors
     /// [`ConfigError::Parse`] with TOML's location for syntax and type errors,
@@ -561,14 +563,6 @@ impl Facility {
                 return Err(invalid(format!("gateways[{i}].id"), "duplicate gateway id"));
             }
         }
-        if let Some(sim) = &self.simulation {
-            sim.validate(self).map_err(|e| match e {
-                crate::sim::SimError::Invalid { key, reason } => {
-                    ConfigError::Invalid { key, reason }
-                }
-                other => invalid("simulation", other.to_string()),
-            })?;
-        }
         if let Some(auth) = &self.auth {
             for (name, list) in [
                 ("read_tokens", &auth.read_tokens),
@@ -621,6 +615,18 @@ pub fn validate_anchor(a: &AnchorConfig, key: &str) -> Result<(), ConfigError> {
         positive(&format!("{key}.frequency_hz"), v)?;
     }
     Ok(())
+}
+
+/// The values frame-to-range conversion needs, with this file's defaults applied (`ranging`
+/// takes plain values, so that it depends on no configuration type).
+impl From<&AnchorConfig> for crate::ranging::AnchorRanging {
+    fn from(a: &AnchorConfig) -> Self {
+        Self {
+            ranging: a.ranging,
+            temperature_c: a.default_temperature_c(),
+            twr_formula: a.twr_formula.unwrap_or_default(),
+        }
+    }
 }
 
 #[cfg(test)]

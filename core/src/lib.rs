@@ -13,6 +13,11 @@
 //! - [`config`]: the facility file's types and validation.
 //! - [`sim`]: seeded scenarios with ground truth.
 //! - [`accuracy`]: errors against ground truth.
+//!
+//! Inside the crate the dependencies point one way: [`ranging`] is a leaf (it takes an anchor's
+//! plain values, [`ranging::AnchorRanging`]); [`config`] uses it; [`sim`] uses both and owns the
+//! `[simulation]` table of a scenario file, which [`config`] keeps unparsed
+//! ([`sim::Scenario`] parses and validates it).
 
 pub mod accuracy;
 pub mod config;

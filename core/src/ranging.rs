@@ -11,7 +11,9 @@
 
 use belfry_proto::Body;
 
-use crate::config::{AnchorConfig, Ranging, TwrFormula};
+// Only the two enums: the anchor's configuration comes in as the plain values below, so that
+// this module is a leaf that `config` and `sim` can both depend on.
+use crate::config::{Ranging, TwrFormula};
 
 /// Temperature assumed when neither the frame nor the anchor gives one, degrees Celsius.
 pub const DEFAULT_TEMPERATURE_C: f64 = 20.0;
@@ -88,12 +90,26 @@ pub fn sds_twr_asymmetric_tof_s(
     (round_a_s * round_b_s - reply_a_s * reply_b_s) / den
 }
 
+/// What turning a frame into a range needs to know about its anchor. The facility's anchor
+/// converts into it (`From<&AnchorConfig>`, with the defaults applied), so
+/// [`range_m`] takes either.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AnchorRanging {
+    /// The anchor's technology: which frame types it can give.
+    pub ranging: Ranging,
+    /// Air temperature at the anchor when a `toa` frame carries none, degrees Celsius.
+    pub temperature_c: f64,
+    /// The formula that turns a `twr` frame into a time of flight.
+    pub twr_formula: TwrFormula,
+}
+
 /// The range a frame measures against `anchor`, metres.
 ///
 /// # Errors
 /// [`RangingError`] when the frame carries no range, does not fit the anchor's technology,
 /// or its timings are impossible.
-pub fn range_m(body: &Body, anchor: &AnchorConfig) -> Result<f64, RangingError> {
+pub fn range_m(body: &Body, anchor: impl Into<AnchorRanging>) -> Result<f64, RangingError> {
+    let anchor = anchor.into();
     match *body {
         Body::Range { distance_m, .. } => Ok(distance_m),
         Body::Toa { tof_s, temp_c, .. } => {
@@ -103,10 +119,7 @@ pub fn range_m(body: &Body, anchor: &AnchorConfig) -> Result<f64, RangingError> 
                     ranging: anchor.ranging,
                 });
             }
-            Ok(toa_range_m(
-                tof_s,
-                temp_c.unwrap_or(anchor.default_temperature_c()),
-            ))
+            Ok(toa_range_m(tof_s, temp_c.unwrap_or(anchor.temperature_c)))
         }
         Body::Twr {
             round_a_s,
@@ -121,7 +134,7 @@ pub fn range_m(body: &Body, anchor: &AnchorConfig) -> Result<f64, RangingError> 
                     ranging: anchor.ranging,
                 });
             }
-            let tof_s = match anchor.twr_formula.unwrap_or_default() {
+            let tof_s = match anchor.twr_formula {
                 TwrFormula::Asymmetric => {
                     sds_twr_asymmetric_tof_s(round_a_s, reply_a_s, round_b_s, reply_b_s)
                 }
@@ -162,6 +175,7 @@ pub fn twr_timings(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::AnchorConfig;
     use approx::assert_relative_eq;
 
     #[test]

@@ -9,11 +9,11 @@ use std::sync::Arc;
 use belfry_core::Vector3;
 use belfry_core::accuracy::{ErrorSummary, TruthTrack};
 use belfry_core::config::{Facility, NlosMethod};
-use belfry_core::sim;
+use belfry_core::sim::{self, Scenario};
 use belfry_core::tracker::{Layout, Status, TrackerSet};
 
-fn scenario(text: &str) -> Facility {
-    Facility::from_toml(text).expect("scenario parses")
+fn scenario(text: &str) -> Scenario {
+    Scenario::from_toml(text).expect("scenario parses")
 }
 
 /// Tracks the scenario's frames with `facility`'s settings and summarises the error.
@@ -55,9 +55,10 @@ fn track(
 
 #[test]
 fn css_floor_scale_correction_removes_the_proportional_bias() {
-    let base = scenario(include_str!("../../scenarios/css-floor.toml"));
+    let sc = scenario(include_str!("../../scenarios/css-floor.toml"));
+    let base = sc.facility.clone();
     for seed in 1..=3 {
-        let (frames, truth) = sim::run_all(&base, Some(seed)).expect("simulate");
+        let (frames, truth) = sim::run_all(&sc, Some(seed)).expect("simulate");
         let mut plain = base.clone();
         plain.tracking.scale_correction = false;
         let (p, _) = track(&plain, &frames, &truth);
@@ -80,10 +81,11 @@ fn css_floor_scale_correction_removes_the_proportional_bias() {
 
 #[test]
 fn ultrasonic_room_etoa_survives_nlos_where_plain_toa_fails() {
-    let base = scenario(include_str!("../../scenarios/ultrasonic-room.toml"));
+    let sc = scenario(include_str!("../../scenarios/ultrasonic-room.toml"));
+    let base = sc.facility.clone();
     assert_eq!(base.tracking.nlos.method, NlosMethod::Etoa);
     for seed in 1..=3 {
-        let (frames, truth) = sim::run_all(&base, Some(seed)).expect("simulate");
+        let (frames, truth) = sim::run_all(&sc, Some(seed)).expect("simulate");
         let mut plain = base.clone();
         plain.tracking.nlos.method = NlosMethod::None;
         let (p, _) = track(&plain, &frames, &truth);
@@ -108,9 +110,10 @@ fn ultrasonic_room_etoa_survives_nlos_where_plain_toa_fails() {
 
 #[test]
 fn ceiling_room_tracks_in_3d_to_the_wavelength() {
-    let base = scenario(include_str!("../../scenarios/ceiling-room.toml"));
+    let sc = scenario(include_str!("../../scenarios/ceiling-room.toml"));
+    let base = sc.facility.clone();
     for seed in 1..=3 {
-        let (frames, truth) = sim::run_all(&base, Some(seed)).expect("simulate");
+        let (frames, truth) = sim::run_all(&sc, Some(seed)).expect("simulate");
         let (e, _) = track(&base, &frames, &truth);
         // Ranges are late by up to one wavelength (1.4 cm); the 3-D position error stays at
         // that scale under the ceiling.

@@ -12,7 +12,7 @@ use std::process::{Child, Command, Stdio};
 use std::sync::OnceLock;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use belfry_core::config::Facility;
+use belfry_core::sim::Scenario;
 use belfry_proto::codec::{self, DatagramBuilder, GatewayKey};
 use belfry_proto::{Frame, GatewayId};
 
@@ -232,7 +232,7 @@ pub fn css_floor_config(dir: &Path) -> PathBuf {
 pub fn css_floor_frames(seconds: f64) -> Vec<Frame> {
     let text = std::fs::read_to_string(repo_root().join("scenarios/css-floor.toml"))
         .expect("scenarios/css-floor.toml");
-    let f = Facility::from_toml(&text).expect("scenario parses");
+    let f = Scenario::from_toml(&text).expect("scenario parses");
     let (mut frames, _) = belfry_core::sim::run_all(&f, Some(7)).expect("simulate");
     let t0 = frames[0].t;
     frames.retain(|fr| fr.t < t0 + seconds);

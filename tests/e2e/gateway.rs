@@ -11,8 +11,7 @@ use std::process::{Child, Command, Stdio};
 use std::sync::mpsc::Receiver;
 use std::time::{Duration, Instant};
 
-use belfry_core::config::Facility;
-use belfry_core::sim::{SimOptions, Simulator, TruthSample};
+use belfry_core::sim::{Scenario, SimOptions, Simulator, TruthSample};
 use belfry_proto::Frame;
 use belfry_testkit::{KEY_HEX, READ, Server, bin, css_floor_config, now, repo_root, temp_dir};
 use nix::fcntl::OFlag;
@@ -178,7 +177,7 @@ fn sorted_keys(frames: &[Frame]) -> Vec<(f64, String, String, String)> {
 /// `seconds` of the css-floor scenario (seed 11) ending about now, with its truth.
 fn css_floor(seconds: f64) -> (Vec<Frame>, Vec<TruthSample>) {
     let text = std::fs::read_to_string(repo_root().join("scenarios/css-floor.toml")).unwrap();
-    let f = Facility::from_toml(&text).unwrap();
+    let f = Scenario::from_toml(&text).unwrap();
     let sim = Simulator::with_options(
         &f,
         &SimOptions {

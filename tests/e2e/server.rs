@@ -7,7 +7,7 @@ use std::num::NonZeroU64;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use belfry_core::config::Facility;
+use belfry_core::sim::Scenario;
 use belfry_proto::codec::{self, DatagramBuilder, GatewayKey};
 use belfry_proto::{Frame, GatewayId};
 use belfry_testkit::{
@@ -471,10 +471,11 @@ fn slow_subscriber_loses_oldest_and_shutdown_writes_everything_queued() {
     assert_ne!(text, base);
     let cfg = dir.join("wh.toml");
     std::fs::write(&cfg, &text).unwrap();
-    let facility = Facility::from_toml(&text).unwrap();
+    let scenario = Scenario::from_toml(&text).unwrap();
+    let facility = &scenario.facility;
     let (mut frames, _) = belfry_core::sim::run_all(
         &{
-            let mut f = facility.clone();
+            let mut f = scenario.clone();
             f.simulation.as_mut().unwrap().duration_s = 40.0;
             f
         },

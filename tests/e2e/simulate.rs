@@ -5,7 +5,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use belfry_core::config::Facility;
-use belfry_core::sim::{OdometrySpec, SimulationSpec};
+use belfry_core::sim::{OdometrySpec, Scenario, SimulationSpec};
 use belfry_proto::{Body, Frame};
 
 use crate::common::{belfryd, repo_root, stderr, temp_dir};
@@ -41,9 +41,9 @@ fn scenario_path(name: &str) -> PathBuf {
 
 fn spec(name: &str) -> (Facility, SimulationSpec) {
     let text = std::fs::read_to_string(scenario_path(name)).unwrap();
-    let f = Facility::from_toml(&text).unwrap();
-    let s = f.simulation.clone().expect("a [simulation] table");
-    (f, s)
+    let sc = Scenario::from_toml(&text).unwrap();
+    let s = sc.simulation.clone().expect("a [simulation] table");
+    (sc.facility, s)
 }
 
 /// Truth rows: (t, [x, y, z], tag).

@@ -82,10 +82,11 @@ fn variants(base: &Facility) -> Vec<(&'static str, Facility)> {
 /// The scenario cannot be simulated.
 pub fn scenario_rows(
     name: &str,
-    facility: &Facility,
+    scenario: &sim::Scenario,
     seed: Option<u64>,
 ) -> anyhow::Result<Vec<Row>> {
-    let (frames, truth) = sim::run_all(facility, seed).context("simulation")?;
+    let (frames, truth) = sim::run_all(scenario, seed).context("simulation")?;
+    let facility = &scenario.facility;
     let mut tracks: BTreeMap<String, Vec<(f64, Vector3<f64>)>> = BTreeMap::new();
     for s in &truth {
         tracks
@@ -291,12 +292,12 @@ pub fn run(args: &AccuracyArgs, mut out: impl Write) -> anyhow::Result<()> {
     )?;
     writeln!(out, "|---|---|---:|---:|---:|---:|---:|")?;
     for path in &args.scenarios {
-        let facility = super::load_facility(path)?;
+        let scenario = super::load_scenario(path)?;
         let name = path.file_name().map_or_else(
             || path.display().to_string(),
             |n| n.to_string_lossy().into_owned(),
         );
-        let rows = scenario_rows(&name, &facility, args.seed)?;
+        let rows = scenario_rows(&name, &scenario, args.seed)?;
         for r in &rows {
             match &r.errors {
                 Some(s) => writeln!(

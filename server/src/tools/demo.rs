@@ -15,8 +15,8 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
-use belfry_core::config::{AuthConfig, Facility, GatewayConfig};
-use belfry_core::sim::{SimOptions, Simulator};
+use belfry_core::config::{AuthConfig, GatewayConfig};
+use belfry_core::sim::{Scenario, SimOptions, Simulator};
 use belfry_gateway::source::simulate::{self, Pace};
 use belfry_gateway::stats::Stats;
 use belfry_gateway::uplink::{self, UplinkConfig, UplinkSettings};
@@ -54,21 +54,22 @@ fn random_hex(bytes: usize) -> anyhow::Result<String> {
     Ok(buf.iter().map(|b| format!("{b:02x}")).collect())
 }
 
-/// The facility the demo serves: the scenario with this run's listen address, database,
-/// fresh gateway key and fresh tokens.
+/// The scenario the demo runs, its facility the one the demo serves: with this run's listen
+/// address, database, fresh gateway key and fresh tokens.
 ///
 /// # Errors
 /// The scenario is invalid, or no randomness is available.
 pub fn demo_facility(
     scenario_text: &str,
     args: &DemoArgs,
-) -> anyhow::Result<(Facility, AuthConfig)> {
-    let mut facility = Facility::from_toml(scenario_text).context("invalid demo scenario")?;
+) -> anyhow::Result<(Scenario, AuthConfig)> {
+    let mut scenario = Scenario::from_toml(scenario_text).context("invalid demo scenario")?;
+    let facility = &mut scenario.facility;
     facility.server.http_listen = args.listen.clone();
     // Loopback and an ephemeral port: only the in-process gateway sends here.
     facility.server.udp_listen = "127.0.0.1:0".into();
     facility.storage.path = args.db.display().to_string();
-    let gateway = facility
+    let gateway = scenario
         .simulation
         .as_ref()
         .and_then(|s| s.gateway.clone())
@@ -84,8 +85,8 @@ pub fn demo_facility(
         admin_tokens: vec![format!("admin-{}", random_hex(12)?)],
     };
     facility.auth = Some(auth.clone());
-    facility.validate().context("demo settings")?;
-    Ok((facility, auth))
+    scenario.validate().context("demo settings")?;
+    Ok((scenario, auth))
 }
 
 /// Runs the demo until Ctrl-C (or `--duration`).
@@ -103,10 +104,10 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         }
         None => WAREHOUSE.to_string(),
     };
-    let (mut facility, auth) = demo_facility(&text, args)?;
+    let (mut scenario, auth) = demo_facility(&text, args)?;
     // The embedded scenario's floor plan is embedded too; another scenario's is read from
     // beside that file, as `belfryd serve` does.
-    let floorplan = match (&args.scenario, facility.floorplan.take()) {
+    let floorplan = match (&args.scenario, scenario.facility.floorplan.take()) {
         (None, Some(cfg)) => Some(
             crate::floorplan::Floorplan::check(
                 bytes::Bytes::from_static(WAREHOUSE_FLOORPLAN),
@@ -127,9 +128,9 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
     };
     let rt = tokio::runtime::Runtime::new().context("tokio runtime")?;
     rt.block_on(async move {
-        let gateway = facility.gateways[0].clone();
+        let gateway = scenario.facility.gateways[0].clone();
         let sim = Simulator::with_options(
-            &facility,
+            &scenario,
             &SimOptions {
                 seed: None,
                 duration_s: Some(args.duration.map_or(f64::INFINITY, |d| d * args.speed)),
@@ -138,14 +139,15 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         )
         .context("invalid demo scenario")?;
         let tags = sim.tag_ids().count();
-        let mut app = crate::app::App::build(facility, crate::app::ServeOptions::default())
-            .await
-            .with_context(|| {
-                format!(
-                    "cannot start the demo server (is {} in use? try --listen 127.0.0.1:0)",
-                    args.listen
-                )
-            })?;
+        let mut app =
+            crate::app::App::build(scenario.facility, crate::app::ServeOptions::default())
+                .await
+                .with_context(|| {
+                    format!(
+                        "cannot start the demo server (is {} in use? try --listen 127.0.0.1:0)",
+                        args.listen
+                    )
+                })?;
         if let Some(fp) = floorplan {
             app.set_configured_floorplan(fp);
         }
@@ -241,18 +243,19 @@ mod tests {
 
     #[test]
     fn each_run_gets_its_own_key_and_tokens() {
-        let (a, auth_a) = demo_facility(WAREHOUSE, &args()).unwrap();
-        let (b, auth_b) = demo_facility(WAREHOUSE, &args()).unwrap();
+        let (sa, auth_a) = demo_facility(WAREHOUSE, &args()).unwrap();
+        let (sb, auth_b) = demo_facility(WAREHOUSE, &args()).unwrap();
+        let (a, b) = (&sa.facility, &sb.facility);
         assert_ne!(a.gateways[0].key_hex, b.gateways[0].key_hex);
         assert_ne!(auth_a, auth_b);
         // The repository's demo key is not used: it is public.
-        let shipped = Facility::from_toml(WAREHOUSE).unwrap();
+        let shipped = belfry_core::config::Facility::from_toml(WAREHOUSE).unwrap();
         assert_ne!(a.gateways[0].key_hex, shipped.gateways[0].key_hex);
         assert_eq!(a.gateways[0].key_hex.len(), 64);
         assert!(a.server.udp_listen.starts_with("127.0.0.1:"));
         assert_eq!(a.storage.path, "x.db");
         // The warehouse promise of the issue: at least 50 tags.
-        assert!(a.simulation.as_ref().unwrap().tags.len() >= 50);
+        assert!(sa.simulation.as_ref().unwrap().tags.len() >= 50);
         // The embedded floor plan is a valid SVG for the scenario's hall.
         let cfg = a.floorplan.clone().unwrap();
         let fp = crate::floorplan::Floorplan::check(

@@ -45,13 +45,13 @@ pub fn run(args: &SimulateArgs) -> anyhow::Result<()> {
     {
         bail!("--duration must be a positive number of seconds, is {d}");
     }
-    let facility = super::load_facility(&args.scenario)?;
+    let scenario = super::load_scenario(&args.scenario)?;
     let options = SimOptions {
         seed: args.seed,
         duration_s: args.duration,
         start_t: None,
     };
-    let sim = Simulator::with_options(&facility, &options)
+    let sim = Simulator::with_options(&scenario, &options)
         .with_context(|| format!("invalid scenario {}", args.scenario.display()))?;
     if !sim.end_t().is_finite() {
         bail!(

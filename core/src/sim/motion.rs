@@ -1,0 +1,257 @@
+//! A tag's true motion: the paths of `[[simulation.tags]]` (stationary, waypoint loops,
+//! back-and-forth lines, random walks) as positions over time, and the geometry the simulator
+//! needs (polylines walked at constant speed, the segment-box test of NLOS obstacles, angle
+//! wrapping).
+
+use std::f64::consts::PI;
+
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+
+use super::spec::{PathSpec, TagSpec};
+use crate::Vector3;
+
+pub(super) fn to_point(p: &[f64], z: f64) -> Vector3<f64> {
+    Vector3::new(
+        p.first().copied().unwrap_or(0.0),
+        p.get(1).copied().unwrap_or(0.0),
+        p.get(2).copied().unwrap_or(z),
+    )
+}
+
+/// Whether the segment from `a` to `b` passes through the interior of the axis-aligned box
+/// `[min, max]`.
+///
+/// A segment that only touches the box (grazes a face, an edge or a corner, runs along a
+/// face, or ends on its surface) does not count: a ray along a shelf's face is not blocked by
+/// it. A segment that ends inside the box does.
+#[must_use]
+pub fn segment_crosses_box(a: [f64; 3], b: [f64; 3], min: [f64; 3], max: [f64; 3]) -> bool {
+    // Slab method on the open box: the parameter interval (t_in, t_out) of the segment
+    // a + t (b - a), t in [0, 1], inside every open slab min < x < max must be non-empty.
+    let mut t_in = 0.0_f64;
+    let mut t_out = 1.0_f64;
+    for axis in 0..3 {
+        let d = b[axis] - a[axis];
+        if d == 0.0 {
+            if !(min[axis] < a[axis] && a[axis] < max[axis]) {
+                return false;
+            }
+            continue;
+        }
+        let t1 = (min[axis] - a[axis]) / d;
+        let t2 = (max[axis] - a[axis]) / d;
+        t_in = t_in.max(t1.min(t2));
+        t_out = t_out.min(t1.max(t2));
+        if t_in >= t_out {
+            return false;
+        }
+    }
+    t_in < t_out
+}
+
+/// Wraps an angle into `[-pi, pi]`.
+pub(super) fn wrap_rad(a: f64) -> f64 {
+    a - 2.0 * PI * (a / (2.0 * PI)).round()
+}
+
+/// A polyline with its cumulative lengths, walked at constant speed.
+#[derive(Debug, Clone)]
+pub(super) struct Polyline {
+    pub(super) points: Vec<Vector3<f64>>,
+    /// `cum_m[i]`: distance from the first point to point `i`; one more entry than segments.
+    cum_m: Vec<f64>,
+    pub(super) length_m: f64,
+}
+
+impl Polyline {
+    pub(super) fn new(mut points: Vec<Vector3<f64>>, closed: bool) -> Self {
+        if closed && let Some(&first) = points.first() {
+            points.push(first);
+        }
+        let mut cum_m = Vec::with_capacity(points.len());
+        let mut total = 0.0;
+        cum_m.push(0.0);
+        for w in points.windows(2) {
+            total += (w[1] - w[0]).norm();
+            cum_m.push(total);
+        }
+        Self {
+            points,
+            cum_m,
+            length_m: total,
+        }
+    }
+
+    /// The point at distance `s_m` along the polyline, clamped to its ends.
+    fn at(&self, s_m: f64) -> Vector3<f64> {
+        let last = self.points.len() - 1;
+        if s_m <= 0.0 || last == 0 {
+            return self.points[0];
+        }
+        if s_m >= self.length_m {
+            return self.points[last];
+        }
+        // First point strictly beyond s: the segment ends there.
+        let end = self.cum_m.partition_point(|&c| c <= s_m).clamp(1, last);
+        let (s0, s1) = (self.cum_m[end - 1], self.cum_m[end]);
+        let f = if s1 > s0 { (s_m - s0) / (s1 - s0) } else { 0.0 };
+        self.points[end - 1] + (self.points[end] - self.points[end - 1]) * f
+    }
+}
+
+/// A tag's true motion: position as a function of time since the start, queried at
+/// non-decreasing times (the random walk draws its legs as time goes on).
+#[derive(Debug)]
+pub(super) enum Motion {
+    Still(Vector3<f64>),
+    Loop {
+        line: Polyline,
+        speed_mps: f64,
+        start_m: f64,
+    },
+    Shuttle {
+        line: Polyline,
+        speed_mps: f64,
+        pause_s: f64,
+        /// Time offset into the out-and-back cycle at the start.
+        start_s: f64,
+    },
+    Walk(Box<Walk>),
+}
+
+#[derive(Debug)]
+pub(super) struct Walk {
+    rng: ChaCha8Rng,
+    min: [f64; 2],
+    max: [f64; 2],
+    z: f64,
+    speed_mps: f64,
+    pause_max_s: f64,
+    from: Vector3<f64>,
+    to: Vector3<f64>,
+    depart_s: f64,
+    arrive_s: f64,
+    leave_s: f64,
+}
+
+impl Walk {
+    fn draw(&mut self) -> Vector3<f64> {
+        let x = self.min[0] + (self.max[0] - self.min[0]) * self.rng.random::<f64>();
+        let y = self.min[1] + (self.max[1] - self.min[1]) * self.rng.random::<f64>();
+        Vector3::new(x, y, self.z)
+    }
+
+    fn next_leg(&mut self) {
+        self.from = self.to;
+        self.to = self.draw();
+        self.depart_s = self.leave_s;
+        self.arrive_s = self.depart_s + (self.to - self.from).norm() / self.speed_mps;
+        self.leave_s = self.arrive_s + self.pause_max_s * self.rng.random::<f64>();
+    }
+
+    fn at(&mut self, t_s: f64) -> Vector3<f64> {
+        // Each leg is at least as long as a draw's distance; a leg of zero length and zero
+        // pause (probability zero) still advances by drawing the next one.
+        let mut guard = 0;
+        while t_s >= self.leave_s && guard < 1_000_000 {
+            self.next_leg();
+            guard += 1;
+        }
+        if t_s >= self.arrive_s {
+            return self.to;
+        }
+        let f = ((t_s - self.depart_s) / (self.arrive_s - self.depart_s)).clamp(0.0, 1.0);
+        self.from + (self.to - self.from) * f
+    }
+}
+
+impl Motion {
+    pub(super) fn new(tag: &TagSpec, z: f64, rng: ChaCha8Rng) -> Self {
+        let v = tag.speed_mps;
+        match &tag.path {
+            PathSpec::Stationary { position } => Motion::Still(to_point(position, z)),
+            PathSpec::Loop { waypoints, start_m } => Motion::Loop {
+                line: Polyline::new(waypoints.iter().map(|w| to_point(w, z)).collect(), true),
+                speed_mps: v,
+                start_m: *start_m,
+            },
+            PathSpec::Line {
+                from,
+                to,
+                pause_s,
+                start_m,
+            } => {
+                let line = Polyline::new(vec![to_point(from, z), to_point(to, z)], false);
+                if line.length_m == 0.0 {
+                    return Motion::Still(line.points[0]);
+                }
+                Motion::Shuttle {
+                    start_s: start_m / v,
+                    line,
+                    speed_mps: v,
+                    pause_s: *pause_s,
+                }
+            }
+            PathSpec::RandomWalk {
+                min,
+                max,
+                start,
+                pause_max_s,
+            } => {
+                let mut walk = Walk {
+                    rng,
+                    min: *min,
+                    max: *max,
+                    z,
+                    speed_mps: v,
+                    pause_max_s: *pause_max_s,
+                    from: Vector3::zeros(),
+                    to: Vector3::zeros(),
+                    depart_s: 0.0,
+                    arrive_s: 0.0,
+                    leave_s: 0.0,
+                };
+                let first = match start {
+                    Some(p) => Vector3::new(p[0], p[1], z),
+                    None => walk.draw(),
+                };
+                walk.to = first;
+                walk.next_leg();
+                Motion::Walk(Box::new(walk))
+            }
+        }
+    }
+
+    pub(super) fn at(&mut self, t_s: f64) -> Vector3<f64> {
+        match self {
+            Motion::Still(p) => *p,
+            Motion::Loop {
+                line,
+                speed_mps,
+                start_m,
+            } => line.at((*start_m + *speed_mps * t_s).rem_euclid(line.length_m)),
+            Motion::Shuttle {
+                line,
+                speed_mps,
+                pause_s,
+                start_s,
+            } => {
+                let travel_s = line.length_m / *speed_mps;
+                let cycle_s = 2.0 * (travel_s + *pause_s);
+                let u = (*start_s + t_s).rem_euclid(cycle_s);
+                let s_m = if u < travel_s {
+                    *speed_mps * u
+                } else if u < travel_s + *pause_s {
+                    line.length_m
+                } else if u < 2.0 * travel_s + *pause_s {
+                    line.length_m - *speed_mps * (u - travel_s - *pause_s)
+                } else {
+                    0.0
+                };
+                line.at(s_m)
+            }
+            Motion::Walk(w) => w.at(t_s),
+        }
+    }
+}

@@ -1,0 +1,917 @@
+//! Tests of the simulator: determinism, noise statistics per technology, NLOS, odometry, the
+//! event stream and batches, validation errors, and what the shipped scenarios promise.
+
+use super::*;
+use crate::ranging::range_m;
+use belfry_proto::{AnchorId, Body, Odometry};
+
+fn facility(text: &str) -> Scenario {
+    Scenario::from_toml(text).unwrap_or_else(|e| panic!("{e}\n{text}"))
+}
+
+fn run(f: &Scenario, seed: Option<u64>) -> (Vec<Frame>, Vec<TruthSample>) {
+    run_all(f, seed).unwrap()
+}
+
+fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+/// Pairs every ranging frame with the truth of its epoch (the latest truth sample of its
+/// tag before it) and its measured and true range.
+fn ranges(f: &Scenario, seed: Option<u64>) -> Vec<(Frame, TruthSample, f64, f64)> {
+    let mut last: HashMap<TagId, TruthSample> = HashMap::new();
+    let mut out = Vec::new();
+    for e in Simulator::new(f, seed).unwrap() {
+        match e {
+            Event::Truth(s) => {
+                last.insert(s.tag.clone(), s);
+            }
+            Event::Frame(fr) => {
+                let Some(id) = fr.anchor() else { continue };
+                let a = f.facility.anchor(id.as_str()).unwrap();
+                let truth = last[&fr.tag].clone();
+                let measured = range_m(&fr.body, a).unwrap();
+                let true_m = dist(a.position, truth.position);
+                out.push((fr, truth, measured, true_m));
+            }
+        }
+    }
+    out
+}
+
+const MIXED: &str = r#"
+[[anchors]]
+id = "U1"
+position = [0.0, 0.0, 3.0]
+ranging = "ultrasonic"
+
+[[anchors]]
+id = "C1"
+position = [8.0, 0.0, 3.0]
+ranging = "css"
+
+[[anchors]]
+id = "W1"
+position = [8.0, 6.0, 3.0]
+ranging = "uwb"
+
+[[anchors]]
+id = "C2"
+position = [0.0, 6.0, 2.5]
+ranging = "css"
+twr_formula = "symmetric"
+
+[tracking]
+tag_height_m = 1.0
+
+[simulation]
+seed = 42
+duration_s = 20.0
+temperature_c = 27.0
+
+[[simulation.tags]]
+id = "L1"
+rate_hz = 5.0
+speed_mps = 0.7
+odometry = { form = "displacement", rate_hz = 10.0, scale_error = 0.02, heading_bias_rad_per_s = 0.001, noise_m = 0.003 }
+[simulation.tags.path]
+kind = "loop"
+waypoints = [[1.0, 1.0], [7.0, 1.0, 1.5], [7.0, 5.0], [1.0, 5.0, 0.5]]
+
+[[simulation.tags]]
+id = "S1"
+rate_hz = 4.0
+speed_mps = 1.0
+odometry = { form = "velocity", rate_hz = 8.0, speed_noise_mps = 0.01, heading_noise_rad = 0.02 }
+path = { kind = "line", from = [1.0, 3.0], to = [7.0, 3.0], pause_s = 2.0, start_m = 1.0 }
+
+[[simulation.tags]]
+id = "P1"
+rate_hz = 2.0
+speed_mps = 1.2
+path = { kind = "random_walk", min = [0.5, 0.5], max = [7.5, 5.5], pause_max_s = 3.0 }
+
+[[simulation.tags]]
+id = "X1"
+rate_hz = 3.0
+height_m = 0.2
+path = { kind = "stationary", position = [4.0, 2.0] }
+"#;
+
+fn noiseless(text: &str) -> Scenario {
+    let mut f = facility(text);
+    let sim = f.simulation.as_mut().unwrap();
+    sim.noise = NoiseSpec::noiseless();
+    sim.twr.clock_drift_ppm = 0.0;
+    f
+}
+
+#[test]
+fn same_seed_same_bytes_other_seed_other_noise() {
+    let f = facility(MIXED);
+    let text = |(frames, truth): (Vec<Frame>, Vec<TruthSample>)| {
+        let mut s = String::new();
+        for fr in frames {
+            s.push_str(&fr.to_json());
+            s.push('\n');
+        }
+        for t in truth {
+            s.push_str(&format!("{:?}\n", t));
+        }
+        s
+    };
+    let a = text(run(&f, None));
+    assert_eq!(a, text(run(&f, None)));
+    assert_eq!(a, text(run(&f, Some(42))), "the file's seed is 42");
+    assert_ne!(a, text(run(&f, Some(43))));
+    assert!(a.len() > 10_000);
+}
+
+#[test]
+fn adding_a_tag_leaves_the_others_unchanged() {
+    let f = facility(MIXED);
+    let mut g = f.clone();
+    let sim = g.simulation.as_mut().unwrap();
+    let mut extra = sim.tags[2].clone();
+    extra.id = TagId::new("NEW").unwrap();
+    sim.tags.insert(0, extra);
+    let of = |frames: Vec<Frame>, tag: &str| -> Vec<Frame> {
+        frames
+            .into_iter()
+            .filter(|fr| fr.tag.as_str() == tag)
+            .collect()
+    };
+    let (a, _) = run(&f, None);
+    let (b, _) = run(&g, None);
+    for tag in ["L1", "S1", "P1", "X1"] {
+        let (x, y) = (of(a.clone(), tag), of(b.clone(), tag));
+        assert!(!x.is_empty());
+        assert_eq!(x, y, "{tag}");
+    }
+    assert!(!of(b, "NEW").is_empty());
+}
+
+#[test]
+fn noiseless_ranges_are_the_true_distances() {
+    for form in [RfFrames::Twr, RfFrames::Range] {
+        let mut f = noiseless(MIXED);
+        f.simulation.as_mut().unwrap().rf_frames = form;
+        let all = ranges(&f, None);
+        assert!(all.len() > 500, "{}", all.len());
+        let mut kinds = HashMap::new();
+        for (fr, _, measured, true_m) in &all {
+            *kinds.entry(fr.type_name()).or_insert(0) += 1;
+            assert!(
+                ((measured - true_m) / true_m).abs() < 1e-9,
+                "{form:?} {}: {measured} vs {true_m}",
+                fr.to_json()
+            );
+            if let Body::Toa { temp_c, .. } = fr.body {
+                assert_eq!(temp_c, Some(27.0));
+            }
+        }
+        let rf = if form == RfFrames::Twr {
+            "twr"
+        } else {
+            "range"
+        };
+        assert!(kinds["toa"] > 100 && kinds[rf] > 300, "{kinds:?}");
+        assert_eq!(kinds.len(), 2, "{kinds:?}");
+    }
+}
+
+#[test]
+fn ultrasonic_error_is_within_one_wavelength_mean_half() {
+    let f = facility(
+        r#"
+[[anchors]]
+id = "U1"
+position = [1.0, 2.0, 2.5]
+ranging = "ultrasonic"
+frequency_hz = 40000.0
+[simulation]
+duration_s = 40.0
+temperature_c = 10.0
+[[simulation.tags]]
+id = "M1"
+rate_hz = 100.0
+path = { kind = "stationary", position = [2.0, 0.5, 0.2] }
+"#,
+    );
+    // lambda = (331.5 + 0.607 * 10) / 40 kHz = 337.57 / 40000 = 8.43925 mm.
+    let lambda = 337.57 / 40_000.0;
+    let errors: Vec<f64> = ranges(&f, None).iter().map(|r| r.2 - r.3).collect();
+    assert_eq!(errors.len(), 4000);
+    let (lo, hi) = errors
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(l, h), &e| (l.min(e), h.max(e)));
+    assert!(
+        lo >= -1e-12 && hi < lambda + 1e-12,
+        "[{lo}, {hi}] vs lambda {lambda}"
+    );
+    // The draws fill the interval.
+    assert!(lo < 0.01 * lambda && hi > 0.99 * lambda, "[{lo}, {hi}]");
+    // Mean of U[0, lambda): lambda/2, standard error lambda / sqrt(12 * 4000) = 0.0046 lambda.
+    let mean = errors.iter().sum::<f64>() / errors.len() as f64;
+    assert!(
+        (mean - lambda / 2.0).abs() < 0.02 * lambda,
+        "mean {mean}, lambda {lambda}"
+    );
+}
+
+#[test]
+fn css_ranges_carry_the_proportional_bias_and_variance() {
+    let f = facility(
+        r#"
+[[anchors]]
+id = "A1"
+position = [0.0, 0.0, 0.0]
+ranging = "css"
+[[anchors]]
+id = "A2"
+position = [9.0, 0.0, 0.0]
+ranging = "css"
+[[anchors]]
+id = "A3"
+position = [9.0, 9.0, 0.0]
+ranging = "css"
+[[anchors]]
+id = "A4"
+position = [0.0, 9.0, 0.0]
+ranging = "css"
+[simulation]
+duration_s = 20.0
+[[simulation.tags]]
+id = "R1"
+rate_hz = 100.0
+path = { kind = "stationary", position = [3.0, 2.0] }
+"#,
+    );
+    let all = ranges(&f, Some(5));
+    assert_eq!(all.len(), 8000);
+    let (sum_r, sum_d) = all.iter().fold((0.0, 0.0), |(r, d), x| (r + x.2, d + x.3));
+    // Standard error of the ratio: 0.92 m / (sqrt(8000) * 7.2 m mean distance) = 0.0014.
+    let bias = sum_r / sum_d - 1.0;
+    assert!((bias - 0.18).abs() < 0.008, "bias {bias}");
+    // Residual variance around 1.18 d: standard error 0.85 * sqrt(2 / 8000) = 0.013.
+    let var = all.iter().map(|x| (x.2 - 1.18 * x.3).powi(2)).sum::<f64>() / all.len() as f64;
+    assert!((var - 0.85).abs() < 0.06, "variance {var}");
+}
+
+#[test]
+fn box_intersection_by_hand() {
+    let (min, max) = ([1.0, 1.0, 0.0], [2.0, 2.0, 1.0]);
+    let cases = [
+        // Straight through the middle, and diagonally through.
+        ([0.0, 1.5, 0.5], [3.0, 1.5, 0.5], true),
+        ([0.0, 0.0, 0.5], [3.0, 3.0, 0.5], true),
+        // From the ceiling straight down through the top.
+        ([1.5, 1.5, 3.0], [1.5, 1.5, 0.2], true),
+        // Ends inside; starts inside.
+        ([0.0, 1.5, 0.5], [1.5, 1.5, 0.5], true),
+        ([1.5, 1.5, 0.5], [5.0, 9.0, 3.0], true),
+        // Beside, above, short of it.
+        ([0.0, 2.5, 0.5], [3.0, 2.5, 0.5], false),
+        ([0.0, 1.5, 1.5], [3.0, 1.5, 1.5], false),
+        ([0.0, 1.5, 0.5], [0.9, 1.5, 0.5], false),
+        // Touching: along the face y = 2, through the corner (1, 1) only, ending on the
+        // face x = 1, grazing the top edge (x = 2, z = 1) from a ceiling anchor.
+        ([0.0, 2.0, 0.5], [3.0, 2.0, 0.5], false),
+        ([0.0, 2.0, 0.5], [2.0, 0.0, 0.5], false),
+        ([0.0, 1.5, 0.5], [1.0, 1.5, 0.5], false),
+        ([0.0, 1.5, 3.0], [3.0, 1.5, 0.0], false),
+        // Slightly lower than the grazing line: through the top edge region.
+        ([0.0, 1.5, 2.9], [3.0, 1.5, 0.0], true),
+    ];
+    for (a, b, expected) in cases {
+        assert_eq!(
+            segment_crosses_box(a, b, min, max),
+            expected,
+            "{a:?} -> {b:?}"
+        );
+        assert_eq!(
+            segment_crosses_box(b, a, min, max),
+            expected,
+            "{b:?} -> {a:?}"
+        );
+    }
+}
+
+const TWO_ANCHORS: &str = r#"
+[[anchors]]
+id = "A"
+position = [0.0, 0.0, 2.0]
+ranging = "uwb"
+[[anchors]]
+id = "B"
+position = [10.0, 0.0, 2.0]
+ranging = "uwb"
+[tracking]
+tag_height_m = 1.0
+[simulation]
+duration_s = 30.0
+rf_frames = "range"
+[[simulation.tags]]
+id = "T1"
+rate_hz = 10.0
+phase_s = 0.0
+path = { kind = "stationary", position = [5.0, 0.0] }
+[[simulation.tags]]
+id = "T2"
+rate_hz = 10.0
+phase_s = 0.05
+path = { kind = "stationary", position = [5.0, 0.5] }
+"#;
+
+#[test]
+fn obstacles_make_crossing_links_nlos() {
+    let base = format!(
+        "{TWO_ANCHORS}\n[[simulation.obstacles]]\nmin = [2.0, -1.0, 0.0]\nmax = [3.0, 0.2, 3.0]\n"
+    );
+    // T1's link to A (y = 0) crosses the box; T2's (y from 0 to 0.5, through y <= 0.2
+    // only for x < 2) passes beside it: at x = 2 the link is at y = 0.2 exactly, so it
+    // touches the box's edge, for x in (2, 3] it is above y = 0.2.
+    let f = noiseless(&format!("{base}excess_m = [0.5, 1.0]\n"));
+    let all = ranges(&f, None);
+    let mut n = HashMap::new();
+    for (fr, _, measured, true_m) in &all {
+        let key = (
+            fr.tag.as_str().to_owned(),
+            fr.anchor().unwrap().as_str().to_owned(),
+        );
+        *n.entry(key.clone()).or_insert(0) += 1;
+        let e = measured - true_m;
+        if key == ("T1".into(), "A".into()) {
+            assert!((0.5..=1.0).contains(&e), "{e}");
+        } else {
+            assert!(e.abs() < 1e-9, "{key:?} {e}");
+        }
+    }
+    assert_eq!(n.len(), 4);
+    assert!(n.values().all(|&c| c == 300), "{n:?}");
+    let f = noiseless(&format!("{base}drop = true\n"));
+    let all = ranges(&f, None);
+    assert!(
+        all.iter()
+            .all(|(fr, ..)| !(fr.tag.as_str() == "T1" && fr.anchor().unwrap().as_str() == "A"))
+    );
+    assert_eq!(all.len(), 900);
+}
+
+#[test]
+fn timed_windows_apply_only_within_their_time() {
+    let f = noiseless(&format!(
+        "{TWO_ANCHORS}
+[[simulation.nlos]]
+anchor = \"A\"
+tag = \"T1\"
+from_s = 10.0
+to_s = 20.0
+drop = true
+[[simulation.nlos]]
+anchor = \"B\"
+from_s = 5.0
+to_s = 7.0
+excess_m = [1.0, 2.0]
+"
+    ));
+    let start = f.simulation.as_ref().unwrap().start_t;
+    let all = ranges(&f, None);
+    let mut a_t1 = 0;
+    for (fr, truth, measured, true_m) in &all {
+        let rel = truth.t - start;
+        let e = measured - true_m;
+        match (fr.tag.as_str(), fr.anchor().unwrap().as_str()) {
+            ("T1", "A") => {
+                assert!(!(10.0..20.0).contains(&rel), "{rel}");
+                a_t1 += 1;
+            }
+            (_, "B") if (5.0..7.0).contains(&rel) => assert!((1.0..=2.0).contains(&e), "{e}"),
+            _ => assert!(e.abs() < 1e-9, "{} at {rel}: {e}", fr.to_json()),
+        }
+    }
+    // Epochs at k / 10 s: those in [10, 20) are k = 100..=199 (k / 10 computed exactly
+    // enough for these boundaries: 100 / 10 = 10 and 200 / 10 = 20 are exact).
+    assert_eq!(a_t1, 300 - 100);
+    // T2 keeps all of A; B keeps all frames of both tags.
+    assert_eq!(all.len(), 1200 - 100);
+}
+
+#[test]
+fn max_range_removes_far_anchors() {
+    let mut f = noiseless(TWO_ANCHORS);
+    let sim = f.simulation.as_mut().unwrap();
+    sim.tags[0].path = PathSpec::Stationary {
+        position: vec![1.0, 0.0],
+    };
+    sim.max_range_m = Some(8.0);
+    // T1 at 1.41 m from A and 9.06 m from B; T2 at 5.15 m from both.
+    let all = ranges(&f, None);
+    assert!(all.iter().all(|(_, _, _, d)| *d <= 8.0));
+    assert_eq!(all.len(), 900);
+    // A per-anchor override wins.
+    f.simulation.as_mut().unwrap().anchors.push(AnchorSimSpec {
+        id: AnchorId::new("A").unwrap(),
+        max_range_m: Some(2.0),
+        bias: None,
+    });
+    // T1 keeps A (1.41 m), T2 keeps only B.
+    assert_eq!(ranges(&f, None).len(), 600);
+}
+
+fn one_tag(path: &str, odometry: &str, extra: &str) -> Scenario {
+    noiseless(&format!(
+        r#"
+[[anchors]]
+id = "A"
+position = [0.0, 0.0, 3.0]
+ranging = "uwb"
+[simulation]
+duration_s = 8.0
+[[simulation.tags]]
+id = "R1"
+rate_hz = 2.0
+phase_s = 0.0
+speed_mps = 0.5
+path = {path}
+odometry = {odometry}
+{extra}
+"#
+    ))
+}
+
+fn odometry(f: &Scenario) -> (Vec<(f64, Odometry)>, Vec<TruthSample>) {
+    let (frames, truth) = run(f, None);
+    let start = f.simulation.as_ref().unwrap().start_t;
+    let odo = frames
+        .into_iter()
+        .filter_map(|fr| match fr.body {
+            Body::Odom(o) => Some((fr.t - start, o)),
+            _ => None,
+        })
+        .collect();
+    (odo, truth)
+}
+
+const LINE: &str = r#"{ kind = "line", from = [1.0, 1.0], to = [5.0, 4.0] }"#;
+const SQUARE: &str =
+    r#"{ kind = "loop", waypoints = [[1.0, 1.0], [3.0, 1.0], [3.0, 2.5], [1.0, 2.5]] }"#;
+
+#[test]
+fn displacement_odometry_without_drift_integrates_to_the_true_motion() {
+    let f = one_tag(LINE, r#"{ form = "displacement", rate_hz = 10.0 }"#, "");
+    let (odo, _) = odometry(&f);
+    // Frames at j / 10 s for j = 1..=79 (8.0 is the end); the line (length 5 m, direction
+    // (0.8, 0.6)) takes 10 s one way, so the tag is still on its way out at 7.9 s.
+    assert_eq!(odo.len(), 79);
+    let (sx, sy) = odo.iter().fold((0.0, 0.0), |(x, y), (_, o)| match o {
+        Odometry::Displacement {
+            dx_m,
+            dy_m,
+            dz_m: None,
+        } => (x + dx_m, y + dy_m),
+        other => panic!("{other:?}"),
+    });
+    assert!(
+        (sx - 0.5 * 7.9 * 0.8).abs() < 1e-9 && (sy - 0.5 * 7.9 * 0.6).abs() < 1e-9,
+        "{sx} {sy}"
+    );
+
+    // Round the corners of a loop: at every epoch, the odometry so far equals the truth's
+    // displacement since the first epoch.
+    let f = one_tag(SQUARE, r#"{ form = "displacement", rate_hz = 10.0 }"#, "");
+    let (odo, truth) = odometry(&f);
+    let start = f.simulation.as_ref().unwrap().start_t;
+    let p0 = truth[0].position;
+    for s in &truth {
+        let (sx, sy) = odo.iter().filter(|(t, _)| *t <= s.t - start + 1e-6).fold(
+            (0.0, 0.0),
+            |(x, y), (_, o)| match o {
+                Odometry::Displacement { dx_m, dy_m, .. } => (x + dx_m, y + dy_m),
+                Odometry::Velocity { .. } => unreachable!(),
+            },
+        );
+        assert!((p0[0] + sx - s.position[0]).abs() < 1e-9, "{s:?}");
+        assert!((p0[1] + sy - s.position[1]).abs() < 1e-9, "{s:?}");
+    }
+    assert_eq!(truth.len(), 16);
+}
+
+#[test]
+fn velocity_odometry_speed_times_dt_is_the_motion() {
+    let f = one_tag(LINE, r#"{ form = "velocity", rate_hz = 10.0 }"#, "");
+    let (odo, _) = odometry(&f);
+    assert_eq!(odo.len(), 79);
+    for (_, o) in &odo {
+        let Odometry::Velocity {
+            speed_mps,
+            heading_rad,
+        } = *o
+        else {
+            panic!("{o:?}")
+        };
+        assert!((speed_mps - 0.5).abs() < 1e-9, "{speed_mps}");
+        assert!(
+            (heading_rad - 0.6_f64.atan2(0.8)).abs() < 1e-9,
+            "{heading_rad}"
+        );
+    }
+    let f = one_tag(SQUARE, r#"{ form = "velocity", rate_hz = 10.0 }"#, "");
+    let (odo, truth) = odometry(&f);
+    let (mut x, mut y, mut prev) = (truth[0].position[0], truth[0].position[1], 0.0);
+    let start = f.simulation.as_ref().unwrap().start_t;
+    let mut k = 1;
+    for (t, o) in &odo {
+        let Odometry::Velocity {
+            speed_mps,
+            heading_rad,
+        } = *o
+        else {
+            panic!("{o:?}")
+        };
+        let dt = t - prev;
+        prev = *t;
+        x += speed_mps * dt * heading_rad.cos();
+        y += speed_mps * dt * heading_rad.sin();
+        if k < truth.len() && (truth[k].t - start - t).abs() < 1e-6 {
+            assert!(
+                (x - truth[k].position[0]).abs() < 1e-9,
+                "{t}: {x} vs {:?}",
+                truth[k]
+            );
+            assert!(
+                (y - truth[k].position[1]).abs() < 1e-9,
+                "{t}: {y} vs {:?}",
+                truth[k]
+            );
+            k += 1;
+        }
+    }
+    assert_eq!(k, truth.len());
+}
+
+#[test]
+fn odometry_drift_scales_and_turns() {
+    let f = one_tag(
+        LINE,
+        r#"{ form = "displacement", rate_hz = 10.0, scale_error = 0.1 }"#,
+        "",
+    );
+    let (odo, _) = odometry(&f);
+    let sx: f64 = odo
+        .iter()
+        .map(|(_, o)| {
+            if let Odometry::Displacement { dx_m, .. } = o {
+                *dx_m
+            } else {
+                0.0
+            }
+        })
+        .sum();
+    assert!((sx - 1.1 * 0.5 * 7.9 * 0.8).abs() < 1e-9, "{sx}");
+    let f = one_tag(
+        r#"{ kind = "line", from = [0.0, 0.0], to = [9.0, 0.0] }"#,
+        r#"{ form = "velocity", rate_hz = 10.0, heading_bias_rad_per_s = 0.01 }"#,
+        "",
+    );
+    for (t, o) in odometry(&f).0 {
+        let Odometry::Velocity { heading_rad, .. } = o else {
+            panic!()
+        };
+        assert!((heading_rad - 0.01 * t).abs() < 1e-9, "{t}: {heading_rad}");
+    }
+}
+
+#[test]
+fn stream_is_time_ordered_and_epochs_are_counted() {
+    let f = facility(MIXED);
+    let (frames, truth) = run(&f, None);
+    assert!(frames.windows(2).all(|w| w[0].t <= w[1].t));
+    assert!(truth.windows(2).all(|w| w[0].t <= w[1].t));
+    for fr in &frames {
+        // Every frame is valid input; values come back to within an ulp (serde_json's
+        // default float parser is not exactly round-trip).
+        let back = Frame::from_json(&fr.to_json()).unwrap_or_else(|e| panic!("{e}"));
+        let (a, b): (serde_json::Value, serde_json::Value) = (
+            serde_json::from_str(&fr.to_json()).unwrap(),
+            serde_json::from_str(&back.to_json()).unwrap(),
+        );
+        for (key, va) in a.as_object().unwrap() {
+            let vb = &b[key];
+            match (va.as_f64(), vb.as_f64()) {
+                (Some(x), Some(y)) => assert!((x - y).abs() <= 4.0 * f64::EPSILON * x.abs()),
+                _ => assert_eq!(va, vb),
+            }
+        }
+    }
+    let sim = f.simulation.as_ref().unwrap();
+    for tag in &sim.tags {
+        let n = truth.iter().filter(|s| s.tag == tag.id).count();
+        // 20 s at rate_hz, one more or less depending on the phase.
+        let expected = sim.duration_s * tag.rate_hz;
+        assert!((n as f64 - expected).abs() <= 1.0, "{}: {n}", tag.id);
+        let ranging = frames
+            .iter()
+            .filter(|fr| fr.tag == tag.id && fr.anchor().is_some())
+            .count();
+        assert_eq!(ranging, 4 * n, "{}: one frame per anchor and epoch", tag.id);
+    }
+    // The frames of one epoch are 1 ms apart, within the epoch window.
+    let l1: Vec<_> = frames
+        .iter()
+        .filter(|fr| fr.tag.as_str() == "L1" && fr.anchor().is_some())
+        .collect();
+    for chunk in l1.chunks(4) {
+        assert!((chunk[3].t - chunk[0].t - 0.003).abs() < 1e-6);
+    }
+}
+
+#[test]
+fn batches_cover_the_same_stream() {
+    let f = facility(MIXED);
+    let (frames, truth) = run(&f, None);
+    let mut sim = Simulator::new(&f, None).unwrap();
+    sim.set_batch_s(0.25);
+    let (mut bf, mut bt) = (Vec::new(), Vec::new());
+    let mut n = 0;
+    while let Some(b) = sim.next_batch() {
+        n += 1;
+        assert!(b.frames.iter().all(|fr| fr.t < b.until_t));
+        assert!(
+            b.truth
+                .iter()
+                .all(|s| s.t < b.until_t && s.t >= b.until_t - 0.25 - 1e-6)
+        );
+        bf.extend(b.frames);
+        bt.extend(b.truth);
+    }
+    assert!((80..=81).contains(&n), "{n}");
+    assert_eq!(bf, frames);
+    assert_eq!(bt, truth);
+    assert!(sim.next_batch().is_none());
+}
+
+#[test]
+fn validation_names_the_key() {
+    let cases: &[(&str, &str, &str)] = &[
+        (
+            "speed_mps = 0.7",
+            "speed_mps = 0.0",
+            "simulation.tags[0].speed_mps",
+        ),
+        (
+            "rate_hz = 4.0",
+            "rate_hz = 0.0",
+            "simulation.tags[1].rate_hz",
+        ),
+        (
+            "waypoints = [[1.0, 1.0], [7.0, 1.0, 1.5], [7.0, 5.0], [1.0, 5.0, 0.5]]",
+            "waypoints = [[1.0, 1.0]]",
+            "simulation.tags[0].path.waypoints",
+        ),
+        (
+            "[7.0, 5.0]",
+            "[7.0]",
+            "simulation.tags[0].path.waypoints[2]",
+        ),
+        (
+            "max = [7.5, 5.5]",
+            "max = [0.5, 5.5]",
+            "simulation.tags[2].path.max",
+        ),
+        ("id = \"S1\"", "id = \"L1\"", "simulation.tags[1].id"),
+        (
+            "duration_s = 20.0",
+            "duration_s = -1.0",
+            "simulation.duration_s",
+        ),
+        (
+            "noise_m = 0.003",
+            "noise_m = -0.003",
+            "simulation.tags[0].odometry.noise_m",
+        ),
+    ];
+    for (from, to, key) in cases {
+        assert!(MIXED.contains(from), "{from}");
+        // Loading the facility file validates its [simulation] table too.
+        match Scenario::from_toml(&MIXED.replacen(from, to, 1)) {
+            Err(crate::config::ConfigError::Invalid { key: k, .. }) => {
+                assert_eq!(&k, key, "{to}");
+            }
+            other => panic!("{to}: {other:?}"),
+        }
+    }
+    let appended: &[(&str, &str)] = &[
+        (
+            "[[simulation.nlos]]\nanchor = \"Q\"\nfrom_s = 1.0\nto_s = 2.0\ndrop = true",
+            "simulation.nlos[0].anchor",
+        ),
+        (
+            "[[simulation.nlos]]\nanchor = \"U1\"\nfrom_s = 3.0\nto_s = 2.0\ndrop = true",
+            "simulation.nlos[0].to_s",
+        ),
+        (
+            "[[simulation.nlos]]\nanchor = \"U1\"\ntag = \"ZZ\"\nfrom_s = 1.0\nto_s = 2.0\ndrop = true",
+            "simulation.nlos[0].tag",
+        ),
+        (
+            "[[simulation.obstacles]]\nmin = [0, 0, 0]\nmax = [1, 0, 1]\ndrop = true",
+            "simulation.obstacles[0].max",
+        ),
+        (
+            "[[simulation.obstacles]]\nmin = [0, 0, 0]\nmax = [1, 1, 1]",
+            "simulation.obstacles[0]",
+        ),
+        (
+            "[[simulation.obstacles]]\nmin = [0, 0, 0]\nmax = [1, 1, 1]\ndrop = true\nexcess_m = [0.1, 0.2]",
+            "simulation.obstacles[0].drop",
+        ),
+        (
+            "[[simulation.obstacles]]\nmin = [0, 0, 0]\nmax = [1, 1, 1]\nexcess_m = [0.3, 0.2]",
+            "simulation.obstacles[0].excess_m",
+        ),
+        (
+            "[[simulation.anchors]]\nid = \"Q\"\nmax_range_m = 3.0",
+            "simulation.anchors[0].id",
+        ),
+        (
+            "[simulation.noise.css]\nbias = -1.5",
+            "simulation.noise.css.bias",
+        ),
+        (
+            "[simulation.twr]\nreply_max_s = 1e-6",
+            "simulation.twr.reply_max_s",
+        ),
+    ];
+    for (text, key) in appended {
+        match Scenario::from_toml(&format!("{MIXED}\n{text}\n")) {
+            Err(crate::config::ConfigError::Invalid { key: k, .. }) => {
+                assert_eq!(&k, key, "{text}");
+            }
+            other => panic!("{text}: {other:?}"),
+        }
+    }
+    // Stagger beyond the epoch window.
+    let text = MIXED.replacen("temperature_c = 27.0", "anchor_stagger_s = 0.02", 1);
+    assert!(matches!(
+        Scenario::from_toml(&text),
+        Err(crate::config::ConfigError::Invalid { key, .. }) if key == "simulation.anchor_stagger_s"
+    ));
+    // Unknown keys are parse errors that name the key, also inside paths and odometry.
+    for (from, to, word) in [
+        ("pause_s = 2.0", "pause = 2.0", "pause"),
+        ("speed_noise_mps", "speed_noise", "speed_noise"),
+        (
+            "temperature_c = 27.0",
+            "temprature_c = 27.0",
+            "temprature_c",
+        ),
+        ("kind = \"loop\"", "kind = \"circle\"", "circle"),
+    ] {
+        let e = Scenario::from_toml(&MIXED.replacen(from, to, 1)).unwrap_err();
+        assert!(e.to_string().contains(word), "{word}: {e}");
+    }
+    assert_eq!(
+        Simulator::new(&Scenario::default(), None).unwrap_err(),
+        SimError::NoSimulation
+    );
+}
+
+/// Statistics of a shipped scenario's first `duration_s` seconds.
+struct Stats {
+    tags: usize,
+    epochs: usize,
+    ranging: usize,
+    odom: usize,
+    /// Per epoch: how many of its ranges are more than `nlos_m` long.
+    nlos_per_epoch: Vec<usize>,
+    /// Per epoch: how many ranges it has.
+    ranges_per_epoch: Vec<usize>,
+    /// Sum of measured and of true ranges per technology.
+    sums: HashMap<Ranging, (f64, f64, usize)>,
+}
+
+fn scenario(text: &str, duration_s: f64, nlos_m: f64) -> (Scenario, Stats) {
+    let f = facility(text);
+    let options = SimOptions {
+        duration_s: Some(duration_s),
+        ..SimOptions::default()
+    };
+    let sim = Simulator::with_options(&f, &options).unwrap();
+    let tags = sim.tag_ids().count();
+    let mut st = Stats {
+        tags,
+        epochs: 0,
+        ranging: 0,
+        odom: 0,
+        nlos_per_epoch: Vec::new(),
+        ranges_per_epoch: Vec::new(),
+        sums: HashMap::new(),
+    };
+    let mut last: HashMap<TagId, (TruthSample, usize)> = HashMap::new();
+    let mut prev_t = 0.0;
+    for e in sim {
+        assert!(e.t() >= prev_t);
+        prev_t = e.t();
+        match e {
+            Event::Truth(s) => {
+                st.epochs += 1;
+                st.nlos_per_epoch.push(0);
+                st.ranges_per_epoch.push(0);
+                last.insert(s.tag.clone(), (s, st.epochs - 1));
+            }
+            Event::Frame(fr) => {
+                Frame::from_json(&fr.to_json()).unwrap();
+                let Some(id) = fr.anchor() else {
+                    st.odom += 1;
+                    continue;
+                };
+                st.ranging += 1;
+                let a = f.facility.anchor(id.as_str()).unwrap();
+                let (truth, epoch) = &last[&fr.tag];
+                let measured = range_m(&fr.body, a).unwrap();
+                let true_m = dist(a.position, truth.position);
+                st.ranges_per_epoch[*epoch] += 1;
+                if a.ranging != Ranging::Css && measured - true_m > nlos_m {
+                    st.nlos_per_epoch[*epoch] += 1;
+                }
+                let e = st.sums.entry(a.ranging).or_insert((0.0, 0.0, 0));
+                *e = (e.0 + measured, e.1 + true_m, e.2 + 1);
+            }
+        }
+    }
+    (f, st)
+}
+
+fn share(st: &Stats, pred: impl Fn(usize) -> bool) -> f64 {
+    st.nlos_per_epoch.iter().filter(|&&n| pred(n)).count() as f64 / st.epochs as f64
+}
+
+#[test]
+fn shipped_scenarios_have_what_they_promise() {
+    let (f, st) = scenario(
+        include_str!("../../../scenarios/ceiling-room.toml"),
+        120.0,
+        0.1,
+    );
+    assert_eq!(f.facility.tracking.dims, 3);
+    assert!(
+        f.facility
+            .anchors
+            .iter()
+            .all(|a| a.position[2] == 3.0 && a.ranging == Ranging::Ultrasonic)
+    );
+    assert_eq!((st.tags, st.epochs, st.ranging), (1, 1200, 4800));
+    assert_eq!(share(&st, |n| n > 0), 0.0);
+
+    let (f, st) = scenario(
+        include_str!("../../../scenarios/css-floor.toml"),
+        300.0,
+        1.0,
+    );
+    assert_eq!(
+        (f.facility.tracking.dims, f.facility.tracking.tag_height_m),
+        (2, 0.0)
+    );
+    assert!(
+        f.facility
+            .anchors
+            .iter()
+            .all(|a| a.position[2] == 0.0 && a.ranging == Ranging::Css)
+    );
+    assert_eq!((st.epochs, st.ranging, st.odom), (600, 2400, 2999));
+    let (m, t, _) = st.sums[&Ranging::Css];
+    assert!((m / t - 1.18).abs() < 0.02, "CSS ratio {}", m / t);
+
+    let (f, st) = scenario(
+        include_str!("../../../scenarios/ultrasonic-room.toml"),
+        120.0,
+        0.2,
+    );
+    assert_eq!(f.facility.anchors.len(), 3);
+    assert_eq!((st.epochs, st.ranging, st.odom), (600, 1800, 1199));
+    let (one, two, three) = (
+        share(&st, |n| n >= 1),
+        share(&st, |n| n == 2),
+        share(&st, |n| n == 3),
+    );
+    println!("ultrasonic room: NLOS >= 1: {one:.2}, 2: {two:.2}, 3: {three:.2}");
+    assert!(one > 0.6 && (0.1..0.3).contains(&two) && three == 0.0);
+
+    let (f, st) = scenario(include_str!("../../../scenarios/warehouse.toml"), 20.0, 0.4);
+    assert!(st.tags >= 50 && f.facility.anchors.len() >= 12);
+    let per_epoch = st.ranging as f64 / st.epochs as f64;
+    let nlos = st.nlos_per_epoch.iter().sum::<usize>() as f64 / st.sums[&Ranging::Uwb].2 as f64;
+    println!(
+        "warehouse: {} epochs, {per_epoch:.2} anchors per epoch, UWB NLOS share {nlos:.2}",
+        st.epochs
+    );
+    assert!((4.0..=8.0).contains(&per_epoch), "{per_epoch}");
+    let few = st.ranges_per_epoch.iter().filter(|&&n| n < 4).count() as f64 / st.epochs as f64;
+    let many = st.ranges_per_epoch.iter().max().copied().unwrap_or(0);
+    println!("warehouse: {few:.3} of epochs with fewer than 4 ranges, at most {many}");
+    assert!(few < 0.05 && many <= 8, "{few} {many}");
+    assert!((0.1..0.4).contains(&nlos), "{nlos}");
+    assert!(!f.facility.gateways.is_empty());
+}

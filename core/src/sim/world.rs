@@ -1,0 +1,406 @@
+//! The simulated world and its tags: the anchors with their drawn clock drift and bias, the
+//! obstacles and NLOS windows, the measurement physics (noise per technology, TWR timings), and
+//! each tag's state (motion, the pending frames of its current epoch, odometry). The
+//! [`super::Simulator`] merges the tags' events in time order.
+
+use std::collections::VecDeque;
+
+use belfry_proto::frame::{MAX_DISTANCE_M, MAX_DURATION_S};
+use belfry_proto::{AnchorId, Body, Frame, GatewayId, Odometry, TagId};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+
+use super::motion::{Motion, segment_crosses_box, wrap_rad};
+use super::spec::{NoiseSpec, OdometrySpec, RfFrames, TagSpec, TwrSpec, ranged_anchors};
+use super::streams::{Purpose, fnv1a, normal, stream};
+use super::validate::Effect;
+use crate::Vector3;
+use crate::config::{Facility, Ranging};
+use crate::ranging::{SPEED_OF_LIGHT_MPS, twr_timings};
+
+/// The true position of a tag at one of its ranging epochs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TruthSample {
+    /// The tag.
+    pub tag: TagId,
+    /// The epoch's time, Unix seconds (the `t` of the epoch's first frame).
+    pub t: f64,
+    /// True position in the facility frame, metres.
+    pub position: [f64; 3],
+}
+
+#[derive(Debug)]
+pub(super) struct Obstacle {
+    pub(super) min: [f64; 3],
+    pub(super) max: [f64; 3],
+    pub(super) effect: Effect,
+}
+
+#[derive(Debug)]
+pub(super) struct Window {
+    pub(super) anchor: usize,
+    pub(super) tag: Option<usize>,
+    pub(super) from_s: f64,
+    pub(super) to_s: f64,
+    pub(super) effect: Effect,
+}
+
+#[derive(Debug)]
+pub(super) struct SimAnchor {
+    pub(super) id: AnchorId,
+    pub(super) position: Vector3<f64>,
+    pub(super) ranging: Ranging,
+    /// Ultrasonic carrier wavelength in the simulated air, metres.
+    pub(super) wavelength_m: f64,
+    /// Proportional bias of RF ranges.
+    pub(super) bias: f64,
+    /// Clock rate error (node A of TWR).
+    pub(super) drift: f64,
+    pub(super) max_range_m: f64,
+}
+
+/// Everything shared by the tags: anchors, obstacles, physics.
+#[derive(Debug)]
+pub(super) struct World {
+    pub(super) start_t: f64,
+    pub(super) duration_s: f64,
+    pub(super) stagger_s: f64,
+    pub(super) gateway: Option<GatewayId>,
+    pub(super) anchors: Vec<SimAnchor>,
+    pub(super) obstacles: Vec<Obstacle>,
+    pub(super) windows: Vec<Window>,
+    pub(super) speed_of_sound_mps: f64,
+    pub(super) temp_c: Option<f64>,
+    pub(super) rf_frames: RfFrames,
+    pub(super) twr: TwrSpec,
+    pub(super) noise: NoiseSpec,
+}
+
+#[derive(Debug, Clone, Copy)]
+pub(super) enum OdomForm {
+    Displacement {
+        noise_m: f64,
+    },
+    Velocity {
+        speed_noise_mps: f64,
+        heading_noise_rad: f64,
+    },
+}
+
+#[derive(Debug)]
+pub(super) struct OdomState {
+    form: OdomForm,
+    rate_hz: f64,
+    scale: f64,
+    heading_bias_rad_per_s: f64,
+    rng: ChaCha8Rng,
+    /// Index of the next odom frame (1-based: frame j at `phase + j / rate`).
+    next_j: u64,
+    prev_s: f64,
+    prev_pos: Vector3<f64>,
+    /// Last heading of real motion (a stopped robot keeps its heading).
+    heading_rad: f64,
+}
+
+#[derive(Debug)]
+pub(super) struct TagState {
+    pub(super) id: TagId,
+    pub(super) rate_hz: f64,
+    pub(super) phase_s: f64,
+    pub(super) next_k: u64,
+    pub(super) motion: Motion,
+    pub(super) rng: ChaCha8Rng,
+    pub(super) clock_drift: f64,
+    /// Anchors (indices into `World::anchors`) this tag ranges with, in stagger order.
+    pub(super) slots: Vec<usize>,
+    /// Frames of the current epoch not yet emitted, with their time since the start.
+    pub(super) pending: VecDeque<(f64, Frame)>,
+    pub(super) odom: Option<OdomState>,
+}
+
+#[derive(Debug, Clone, Copy)]
+pub(super) enum Next {
+    Odom,
+    Pending,
+    Epoch,
+}
+
+impl TagState {
+    pub(super) fn epoch_s(&self) -> f64 {
+        // Multiply rather than accumulate, so long runs do not drift.
+        self.phase_s + self.next_k as f64 / self.rate_hz
+    }
+
+    /// The tag's next event and its time since the start. On equal times odometry comes
+    /// first (it applies to the epoch at that time), then the frames of the current epoch.
+    pub(super) fn next(&self, duration_s: f64) -> Option<(f64, Next)> {
+        let mut best: Option<(f64, Next)> = None;
+        if let Some(o) = &self.odom {
+            let t = self.phase_s + o.next_j as f64 / o.rate_hz;
+            if t < duration_s {
+                best = Some((t, Next::Odom));
+            }
+        }
+        if let Some(&(t, _)) = self.pending.front()
+            && best.is_none_or(|(b, _)| t < b)
+        {
+            best = Some((t, Next::Pending));
+        }
+        let t = self.epoch_s();
+        if t < duration_s && best.is_none_or(|(b, _)| t < b) {
+            best = Some((t, Next::Epoch));
+        }
+        best
+    }
+
+    pub(super) fn epoch(&mut self, world: &World, tag_index: usize, t_s: f64) -> TruthSample {
+        self.next_k += 1;
+        let p = self.motion.at(t_s);
+        for (slot, &ai) in self.slots.iter().enumerate() {
+            let a = &world.anchors[ai];
+            let d_m = (a.position - p).norm();
+            if d_m > a.max_range_m {
+                continue;
+            }
+            let Some(excess_m) = world.nlos(ai, tag_index, t_s, a, &p, &mut self.rng) else {
+                continue;
+            };
+            let Some(body) = world.measure(a, d_m + excess_m, self.clock_drift, &mut self.rng)
+            else {
+                continue;
+            };
+            let frame_s = t_s + slot as f64 * world.stagger_s;
+            self.pending.push_back((
+                frame_s,
+                Frame {
+                    t: world.start_t + frame_s,
+                    tag: self.id.clone(),
+                    gateway: world.gateway.clone(),
+                    body,
+                },
+            ));
+        }
+        TruthSample {
+            tag: self.id.clone(),
+            t: world.start_t + t_s,
+            position: p.into(),
+        }
+    }
+
+    pub(super) fn odometry(&mut self, world: &World) -> Option<Frame> {
+        let o = self.odom.as_mut()?;
+        let t_s = self.phase_s + o.next_j as f64 / o.rate_hz;
+        o.next_j += 1;
+        let p = self.motion.at(t_s);
+        let d = p - o.prev_pos;
+        let dt_s = t_s - o.prev_s;
+        o.prev_pos = p;
+        o.prev_s = t_s;
+        // The odometry's frame is rotated by the accumulated heading error.
+        let (sin, cos) = (o.heading_bias_rad_per_s * (t_s - self.phase_s)).sin_cos();
+        let mx = o.scale * (cos * d.x - sin * d.y);
+        let my = o.scale * (sin * d.x + cos * d.y);
+        let odom = match o.form {
+            OdomForm::Displacement { noise_m } => Odometry::Displacement {
+                dx_m: mx + noise_m * normal(&mut o.rng),
+                dy_m: my + noise_m * normal(&mut o.rng),
+                dz_m: None,
+            },
+            OdomForm::Velocity {
+                speed_noise_mps,
+                heading_noise_rad,
+            } => {
+                let dist_m = mx.hypot(my);
+                if dist_m > 1e-12 {
+                    o.heading_rad = my.atan2(mx);
+                }
+                let speed_mps = if dt_s > 0.0 { dist_m / dt_s } else { 0.0 };
+                Odometry::Velocity {
+                    speed_mps: speed_mps + speed_noise_mps * normal(&mut o.rng),
+                    heading_rad: wrap_rad(o.heading_rad + heading_noise_rad * normal(&mut o.rng)),
+                }
+            }
+        };
+        Some(Frame {
+            t: world.start_t + t_s,
+            tag: self.id.clone(),
+            gateway: world.gateway.clone(),
+            body: Body::Odom(odom),
+        })
+    }
+}
+
+impl World {
+    /// The extra path length of the link between anchor `ai` and the tag at `p`, or `None`
+    /// when the frame is lost. A drop wins over any excess; of several excesses the largest
+    /// counts (one reflected path is measured, the longest-delayed detection dominates).
+    fn nlos(
+        &self,
+        ai: usize,
+        tag_index: usize,
+        t_s: f64,
+        a: &SimAnchor,
+        p: &Vector3<f64>,
+        rng: &mut ChaCha8Rng,
+    ) -> Option<f64> {
+        let mut excess_m = 0.0_f64;
+        let mut apply = |e: Effect, rng: &mut ChaCha8Rng| match e {
+            Effect::Drop => false,
+            Effect::Excess { lo_m, hi_m } => {
+                excess_m = excess_m.max(lo_m + (hi_m - lo_m) * rng.random::<f64>());
+                true
+            }
+        };
+        for w in &self.windows {
+            if w.anchor == ai
+                && w.tag.is_none_or(|t| t == tag_index)
+                && (w.from_s..w.to_s).contains(&t_s)
+                && !apply(w.effect, rng)
+            {
+                return None;
+            }
+        }
+        let (a3, p3): ([f64; 3], [f64; 3]) = (a.position.into(), (*p).into());
+        for o in &self.obstacles {
+            if segment_crosses_box(a3, p3, o.min, o.max) && !apply(o.effect, rng) {
+                return None;
+            }
+        }
+        Some(excess_m)
+    }
+
+    /// The frame body for a path of length `path_m` to anchor `a`, with the technology's
+    /// noise; `None` when the value would not be a valid frame.
+    fn measure(
+        &self,
+        a: &SimAnchor,
+        path_m: f64,
+        tag_drift: f64,
+        rng: &mut ChaCha8Rng,
+    ) -> Option<Body> {
+        // Draw the same number of variates whatever the settings, so that one setting does
+        // not shift the random sequence of the others.
+        let u: f64 = rng.random();
+        let z = normal(rng);
+        match a.ranging {
+            Ranging::Ultrasonic => {
+                let n = &self.noise.ultrasonic;
+                let range_m =
+                    (path_m + n.threshold_wavelengths * a.wavelength_m * u + n.sigma_m * z)
+                        .max(0.0);
+                let tof_s = range_m / self.speed_of_sound_mps;
+                (tof_s <= MAX_DURATION_S).then(|| Body::Toa {
+                    anchor: a.id.clone(),
+                    tof_s,
+                    temp_c: self.temp_c,
+                })
+            }
+            Ranging::Css | Ranging::Uwb => {
+                let var = match a.ranging {
+                    Ranging::Css => self.noise.css.variance_m2,
+                    _ => self.noise.uwb.variance_m2,
+                };
+                let range_m = (path_m * (1.0 + a.bias) + var.sqrt() * z).max(0.0);
+                let reply_a_s = self.reply_s(rng);
+                let reply_b_s = self.reply_s(rng);
+                if range_m > MAX_DISTANCE_M {
+                    return None;
+                }
+                Some(match self.rf_frames {
+                    RfFrames::Range => Body::Range {
+                        anchor: a.id.clone(),
+                        distance_m: range_m,
+                    },
+                    RfFrames::Twr => {
+                        let [round_a_s, reply_a_s, round_b_s, reply_b_s] = twr_timings(
+                            range_m / SPEED_OF_LIGHT_MPS,
+                            reply_a_s,
+                            reply_b_s,
+                            a.drift,
+                            tag_drift,
+                        );
+                        Body::Twr {
+                            anchor: a.id.clone(),
+                            round_a_s,
+                            reply_a_s,
+                            round_b_s,
+                            reply_b_s,
+                        }
+                    }
+                })
+            }
+        }
+    }
+
+    fn reply_s(&self, rng: &mut ChaCha8Rng) -> f64 {
+        self.twr.reply_min_s + (self.twr.reply_max_s - self.twr.reply_min_s) * rng.random::<f64>()
+    }
+}
+
+pub(super) fn tag_state(t: &TagSpec, seed: u64, facility: &Facility, drift_ppm: f64) -> TagState {
+    let id = t.id.as_str();
+    let z = t.height_m.unwrap_or(facility.tracking.tag_height_m);
+    let mut motion = Motion::new(t, z, stream(seed, "tag", id, Purpose::Motion));
+    // Default phase from the id (not the seed): spreads many tags' epochs evenly over the
+    // period and keeps the time grid when only the seed changes.
+    let phase_s = t.phase_s.unwrap_or_else(|| {
+        (fnv1a(&[b"phase", id.as_bytes()]) >> 11) as f64 / (1u64 << 53) as f64 / t.rate_hz
+    });
+    let mut clock = stream(seed, "tag", id, Purpose::Clock);
+    let clock_drift = drift_ppm * 1e-6 * (2.0 * clock.random::<f64>() - 1.0);
+    let odom = match t.odometry {
+        OdometrySpec::None => None,
+        OdometrySpec::Displacement {
+            rate_hz,
+            scale_error,
+            heading_bias_rad_per_s,
+            noise_m,
+        } => Some((
+            OdomForm::Displacement { noise_m },
+            rate_hz,
+            scale_error,
+            heading_bias_rad_per_s,
+        )),
+        OdometrySpec::Velocity {
+            rate_hz,
+            scale_error,
+            heading_bias_rad_per_s,
+            speed_noise_mps,
+            heading_noise_rad,
+        } => Some((
+            OdomForm::Velocity {
+                speed_noise_mps,
+                heading_noise_rad,
+            },
+            rate_hz,
+            scale_error,
+            heading_bias_rad_per_s,
+        )),
+    }
+    .map(
+        |(form, rate_hz, scale_error, heading_bias_rad_per_s)| OdomState {
+            form,
+            rate_hz,
+            scale: 1.0 + scale_error,
+            heading_bias_rad_per_s,
+            rng: stream(seed, "tag", id, Purpose::Odometry),
+            next_j: 1,
+            prev_s: phase_s,
+            // The odometry counts from the tag's first epoch; the motion is queried there first.
+            prev_pos: motion.at(phase_s),
+            heading_rad: 0.0,
+        },
+    );
+    TagState {
+        id: t.id.clone(),
+        rate_hz: t.rate_hz,
+        phase_s,
+        next_k: 0,
+        motion,
+        rng: stream(seed, "tag", id, Purpose::Ranging),
+        clock_drift,
+        slots: ranged_anchors(t, facility).collect(),
+        pending: VecDeque::with_capacity(facility.anchors.len()),
+        odom,
+    }
+}
