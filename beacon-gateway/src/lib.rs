@@ -7,8 +7,8 @@
 //! - [`parse`]: hardware lines to frames (sans-IO, fuzzed), behind the [`parse::LineParser`]
 //!   trait that vendor formats implement;
 //! - [`source`]: the sources — serial port, UDP, a recorded file, a simulated facility;
-//! - [`uplink`]: batching, the in-flight window, acks and resends (a sans-IO state machine
-//!   and its async shell);
+//! - [`uplink`]: the async shell (one UDP socket, one task) around `belfry-uplink`'s sans-IO
+//!   state machine: batching, the in-flight window, acks and resends;
 //! - [`stats`] and [`status`]: the gateway's own counters, a status endpoint and log line;
 //! - [`config`]: the settings file.
 //!

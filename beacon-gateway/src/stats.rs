@@ -11,7 +11,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use serde::Serialize;
 
-use crate::uplink::UplinkCounters;
+use belfry_uplink::UplinkCounters;
 
 /// Counters of the source side.
 #[derive(Debug, Default)]

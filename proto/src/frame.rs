@@ -921,59 +921,8 @@ mod tests {
 
     mod prop {
         use super::*;
+        use crate::testing::frame;
         use proptest::prelude::*;
-
-        fn id() -> impl Strategy<Value = String> {
-            "[A-Za-z0-9._:-]{1,64}"
-        }
-
-        fn frame() -> impl Strategy<Value = Frame> {
-            let dur = 0.0..1.0f64;
-            let body = prop_oneof![
-                (id(), dur.clone(), proptest::option::of(-50.0..80.0f64)).prop_map(
-                    |(a, tof_s, temp_c)| Body::Toa {
-                        anchor: AnchorId::new(&a).unwrap(),
-                        tof_s,
-                        temp_c
-                    }
-                ),
-                (id(), dur.clone(), dur.clone(), dur.clone(), dur).prop_map(|(a, w, x, y, z)| {
-                    Body::Twr {
-                        anchor: AnchorId::new(&a).unwrap(),
-                        round_a_s: w,
-                        reply_a_s: x,
-                        round_b_s: y,
-                        reply_b_s: z,
-                    }
-                }),
-                (id(), 0.0..1e4f64).prop_map(|(a, d)| Body::Range {
-                    anchor: AnchorId::new(&a).unwrap(),
-                    distance_m: d
-                }),
-                (
-                    -1e3..1e3f64,
-                    -1e3..1e3f64,
-                    proptest::option::of(-1e3..1e3f64)
-                )
-                    .prop_map(|(dx_m, dy_m, dz_m)| Body::Odom(
-                        Odometry::Displacement { dx_m, dy_m, dz_m }
-                    )),
-                (-100.0..100.0f64, -7.0..7.0f64).prop_map(|(speed_mps, heading_rad)| {
-                    Body::Odom(Odometry::Velocity {
-                        speed_mps,
-                        heading_rad,
-                    })
-                }),
-            ];
-            (0.0..4e9f64, id(), proptest::option::of(id()), body).prop_map(|(t, tag, gw, body)| {
-                Frame {
-                    t,
-                    tag: TagId::new(&tag).unwrap(),
-                    gateway: gw.map(|g| GatewayId::new(&g).unwrap()),
-                    body,
-                }
-            })
-        }
 
         proptest! {
             #[test]

@@ -10,6 +10,8 @@ pub mod api;
 pub mod codec;
 pub mod frame;
 pub mod ids;
+#[cfg(any(test, feature = "testing"))]
+pub mod testing;
 pub mod time;
 
 pub use frame::{Body, Frame, FrameError, Odometry};

@@ -15,8 +15,9 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use belfry_proto::codec::{self, DecodeError, GatewayKey, ReceiveWindow, Verdict};
+use belfry_proto::codec::{self, DecodeError, GatewayKey};
 use belfry_proto::{Frame, GatewayId};
+use belfry_uplink::{ReceiveWindow, Verdict};
 use tokio::net::UdpSocket;
 use tokio_util::sync::CancellationToken;
 

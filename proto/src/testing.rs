@@ -1,0 +1,145 @@
+//! Proptest strategies for frames, shared by the tests of every crate that handles them.
+//!
+//! Compiled for this crate's own tests and, behind the `testing` feature, for other crates'
+//! dev-dependencies (`belfry-proto = { workspace = true, features = ["testing"] }`), so that
+//! the JSON parser's tests (`frame.rs`) and the codec's tests draw from the same frames.
+//! [`frame`] and [`frame_with`] build valid frames only (valid by construction, so a failed
+//! round trip is a bug, never bad luck); [`any_frame`] and [`num`] probe the plausibility
+//! limits with any number at all, valid or not.
+
+use proptest::prelude::*;
+
+use crate::frame::{Body, Frame, Odometry};
+use crate::ids::{AnchorId, GatewayId, TagId};
+
+/// Valid ids of any allowed length (1 to 64 characters of `[A-Za-z0-9._:-]`).
+pub fn id() -> impl Strategy<Value = String> {
+    "[A-Za-z0-9._:-]{1,64}"
+}
+
+/// Valid ids of at most 6 characters, so that many frames fit into one datagram.
+pub fn short_id() -> impl Strategy<Value = String> {
+    "[A-Za-z0-9._:-]{1,6}"
+}
+
+/// Valid frames (every value within its plausibility limits) with ids from `ids`.
+pub fn frame_with(ids: BoxedStrategy<String>) -> impl Strategy<Value = Frame> {
+    let dur = 0.0..1.0f64;
+    let body = prop_oneof![
+        (
+            ids.clone(),
+            dur.clone(),
+            proptest::option::of(-50.0..80.0f64)
+        )
+            .prop_map(|(a, tof_s, temp_c)| Body::Toa {
+                anchor: AnchorId::new(&a).unwrap(),
+                tof_s,
+                temp_c
+            }),
+        (ids.clone(), dur.clone(), dur.clone(), dur.clone(), dur).prop_map(|(a, w, x, y, z)| {
+            Body::Twr {
+                anchor: AnchorId::new(&a).unwrap(),
+                round_a_s: w,
+                reply_a_s: x,
+                round_b_s: y,
+                reply_b_s: z,
+            }
+        }),
+        (ids.clone(), 0.0..1e4f64).prop_map(|(a, d)| Body::Range {
+            anchor: AnchorId::new(&a).unwrap(),
+            distance_m: d
+        }),
+        (
+            -1e3..1e3f64,
+            -1e3..1e3f64,
+            proptest::option::of(-1e3..1e3f64)
+        )
+            .prop_map(|(dx_m, dy_m, dz_m)| Body::Odom(Odometry::Displacement {
+                dx_m,
+                dy_m,
+                dz_m
+            })),
+        (-100.0..100.0f64, -7.0..7.0f64).prop_map(|(speed_mps, heading_rad)| {
+            Body::Odom(Odometry::Velocity {
+                speed_mps,
+                heading_rad,
+            })
+        }),
+    ];
+    (0.0..4e9f64, ids.clone(), proptest::option::of(ids), body).prop_map(|(t, tag, g, body)| {
+        Frame {
+            t,
+            tag: TagId::new(&tag).unwrap(),
+            gateway: g.map(|g| GatewayId::new(&g).unwrap()),
+            body,
+        }
+    })
+}
+
+/// Valid frames with ids of any allowed length.
+pub fn frame() -> impl Strategy<Value = Frame> {
+    frame_with(id().boxed())
+}
+
+/// Numbers that probe the plausibility limits: anything, and the edges.
+pub fn num() -> impl Strategy<Value = f64> {
+    prop_oneof![
+        any::<f64>(),
+        -2e4..2e4f64,
+        prop::sample::select(vec![
+            0.0,
+            -0.0,
+            1.0,
+            1.000_000_000_000_000_2,
+            -1e-300,
+            1e3,
+            -1e3,
+            1e4,
+            90.0,
+            -60.0,
+            100.0,
+            -100.0,
+            7_258_118_400.0,
+            7_258_118_401.0,
+            f64::INFINITY,
+            f64::NAN,
+        ]),
+    ]
+}
+
+/// Frames whose numbers are anything, valid or not.
+pub fn any_frame() -> impl Strategy<Value = Frame> {
+    let body = prop_oneof![
+        (num(), proptest::option::of(num())).prop_map(|(tof_s, temp_c)| Body::Toa {
+            anchor: AnchorId::new("U1").unwrap(),
+            tof_s,
+            temp_c
+        }),
+        (num(), num(), num(), num()).prop_map(|(w, x, y, z)| Body::Twr {
+            anchor: AnchorId::new("A1").unwrap(),
+            round_a_s: w,
+            reply_a_s: x,
+            round_b_s: y,
+            reply_b_s: z
+        }),
+        num().prop_map(|d| Body::Range {
+            anchor: AnchorId::new("A1").unwrap(),
+            distance_m: d
+        }),
+        (num(), num(), proptest::option::of(num())).prop_map(|(dx_m, dy_m, dz_m)| {
+            Body::Odom(Odometry::Displacement { dx_m, dy_m, dz_m })
+        }),
+        (num(), num()).prop_map(|(speed_mps, heading_rad)| {
+            Body::Odom(Odometry::Velocity {
+                speed_mps,
+                heading_rad,
+            })
+        }),
+    ];
+    (prop_oneof![num(), 0.0..8e9f64], body).prop_map(|(t, body)| Frame {
+        t,
+        tag: TagId::new("T1").unwrap(),
+        gateway: None,
+        body,
+    })
+}

@@ -1,0 +1,128 @@
+//! The server's side of the link: which datagrams of each gateway session have arrived, and
+//! the ack that says so.
+//!
+//! [`ReceiveWindow`] is sans-IO like [`Uplink`](crate::Uplink): the server's ingest task feeds
+//! it the header of every authentic datagram and sends the ack it returns. Kept next to the
+//! uplink because the two are one protocol (`docs/protocol.md`, "Reliability"): the uplink's
+//! tests run against this window, so the ends cannot drift apart.
+
+use std::num::NonZeroU64;
+
+use belfry_proto::GatewayId;
+use belfry_proto::codec::Ack;
+
+/// What the server does with an authentic data datagram, per [`ReceiveWindow::on_datagram`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Verdict {
+    /// New: process its frames.
+    Accept,
+    /// Already received (a resend whose ack was lost, or a network duplicate): drop it, count
+    /// it, acknowledge again.
+    Duplicate,
+    /// From a session older than the gateway's current one: a replay or a straggler from
+    /// before a restart. Drop it, count it, do not acknowledge.
+    StaleSession,
+    /// More than [`MAX_IN_FLIGHT`](belfry_proto::codec::MAX_IN_FLIGHT) ahead of what is acknowledged, so it cannot be remembered:
+    /// drop it (the gateway resends it later) and acknowledge what is known.
+    OutOfWindow,
+}
+
+/// The server's record of which datagrams of a gateway's current session have arrived; the
+/// source of its acks. One per gateway. No clock, no I/O: the ingest task feeds it.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct ReceiveWindow {
+    /// The current session; `None` until the first authentic datagram.
+    session: Option<u64>,
+    /// Every `seq` up to here was received or abandoned.
+    cumulative: u64,
+    /// Bit `i` set: `cumulative + 2 + i` received (the same layout as [`Ack::selective`]).
+    selective: u64,
+}
+
+impl ReceiveWindow {
+    /// A window that has seen nothing.
+    #[must_use]
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// The current session, if any datagram has been seen.
+    #[must_use]
+    pub fn session(&self) -> Option<u64> {
+        self.session
+    }
+
+    /// Highest `n` with every `seq` in `1..=n` received or abandoned.
+    #[must_use]
+    pub fn cumulative(&self) -> u64 {
+        self.cumulative
+    }
+
+    /// Records an authentic datagram's header and says what to do with it. A greater session
+    /// than the current one is a gateway restart and starts a fresh window.
+    pub fn on_datagram(&mut self, session: u64, seq: NonZeroU64, floor: NonZeroU64) -> Verdict {
+        match self.session {
+            Some(current) if session < current => return Verdict::StaleSession,
+            Some(current) if session == current => {}
+            _ => {
+                *self = Self {
+                    session: Some(session),
+                    cumulative: 0,
+                    selective: 0,
+                };
+            }
+        }
+        let seq = seq.get();
+        self.advance_to(floor.get().min(seq) - 1);
+        if seq <= self.cumulative {
+            return Verdict::Duplicate;
+        }
+        let ahead = seq - self.cumulative;
+        if ahead == 1 {
+            self.advance_to(seq);
+            return Verdict::Accept;
+        }
+        let bit = ahead - 2;
+        if bit >= 64 {
+            return Verdict::OutOfWindow;
+        }
+        if self.selective >> bit & 1 == 1 {
+            return Verdict::Duplicate;
+        }
+        self.selective |= 1 << bit;
+        Verdict::Accept
+    }
+
+    /// The ack to send for the current session; `None` before any datagram.
+    #[must_use]
+    pub fn ack(&self, gateway: GatewayId) -> Option<Ack> {
+        Some(Ack {
+            gateway,
+            session: self.session?,
+            cumulative: self.cumulative,
+            selective: self.selective,
+        })
+    }
+
+    /// Marks every `seq` up to `n` as received and absorbs the run of received ones above it.
+    fn advance_to(&mut self, n: u64) {
+        if n <= self.cumulative {
+            return;
+        }
+        // Re-base the bitmap from `cumulative + 2 + i` to `n + 1 + i`: a shift by the
+        // distance minus one, which keeps the bit for `n + 1`.
+        let shift = u32::try_from(n - self.cumulative - 1).unwrap_or(u32::MAX);
+        self.selective = self.selective.checked_shr(shift).unwrap_or(0);
+        self.cumulative = n;
+        loop {
+            let next_received = self.selective & 1 == 1;
+            // From `cumulative + 1 + i` to `cumulative + 2 + i` ...
+            self.selective >>= 1;
+            if !next_received {
+                break;
+            }
+            // ... and back, one higher.
+            self.cumulative = self.cumulative.saturating_add(1);
+        }
+    }
+}
