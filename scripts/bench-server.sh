@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Server benchmark: `belfryd serve` under `belfryd loadgen` over loopback, every position
+# Server benchmark: `belfryd serve` under `belfry-loadgen` over loopback, every position
 # stored and 10 WebSocket subscribers. Usage:
 #
 #   scripts/bench-server.sh [DURATION_S]        (whole seconds, default 20)
@@ -44,9 +44,10 @@ stop_server() {
 }
 trap 'stop_server; rm -rf "$dir"' EXIT
 
-cargo build --release -q -p belfry-server
+cargo build --release -q -p belfry-server -p belfry-loadgen
 bin=target/release/belfryd
-"$bin" loadgen --write-facility "$dir/facility.toml" --anchors 4 --gateways "$gateways" \
+loadgen=target/release/belfry-loadgen
+"$loadgen" --write-facility "$dir/facility.toml" --anchors 4 --gateways "$gateways" \
   --db "$dir/unused.db" > /dev/null
 
 # Starts a server with a fresh database; sets pid, http and udp.
@@ -67,7 +68,7 @@ start_server() {
 run() {
   local name=$1 tags=$2 rate=$3
   start_server
-  "$bin" loadgen --server "$udp" --http "$http" --server-pid "$pid" --tags "$tags" \
+  "$loadgen" --server "$udp" --http "$http" --server-pid "$pid" --tags "$tags" \
     --rate-hz "$rate" --anchors 4 --duration "$duration" --gateways "$gateways" \
     --subscribers "$subscribers" > "$out/$name.json" 2> "$dir/loadgen.err" || {
       cat "$dir/loadgen.err" >&2; stop_server; return 1; }
@@ -88,7 +89,7 @@ run "memory-1" 10000 1
 
 if [ "${PERF:-1}" != 0 ]; then
   start_server
-  "$bin" loadgen --server "$udp" --http "$http" --server-pid "$pid" --tags 5000 --rate-hz 10 \
+  "$loadgen" --server "$udp" --http "$http" --server-pid "$pid" --tags 5000 --rate-hz 10 \
     --anchors 4 --duration "$duration" --gateways "$gateways" --subscribers "$subscribers" \
     > "$out/profile.json" 2> /dev/null &
   lg=$!

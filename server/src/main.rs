@@ -28,8 +28,6 @@ enum Command {
     Simulate(tools::simulate::SimulateArgs),
     /// Accuracy of every method on simulated scenarios against ground truth (Markdown table).
     Accuracy(tools::accuracy::AccuracyArgs),
-    /// Load generator: authenticated datagrams for many tags, WebSocket subscribers, a report.
-    Loadgen(tools::loadgen::LoadgenArgs),
     /// The whole system at once: the server and a simulated 56-tag warehouse gateway.
     Demo(tools::demo::DemoArgs),
 }
@@ -131,8 +129,6 @@ fn main() -> anyhow::Result<()> {
         }
         Command::Simulate(args) => tools::simulate::run(&args),
         Command::Accuracy(args) => tools::accuracy::run(&args, std::io::stdout().lock()),
-        // It prints its JSON report and a summary line itself.
-        Command::Loadgen(args) => tools::loadgen::run(&args).map(|_| ()),
         Command::Demo(args) => tools::demo::run(&args),
     }
 }

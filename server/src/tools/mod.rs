@@ -1,6 +1,7 @@
 //! Tools of `belfryd` besides `serve`: the offline ones (`solve`, `plan`, `replay`,
 //! `simulate`, `accuracy`), which read files and standard input, run the same `belfry-core`
-//! code the server runs and write plain text; the load generator; and `demo`.
+//! code the server runs and write plain text; and `demo`. (The load generator is its own
+//! binary, `belfry-loadgen`, outside the production server.)
 
 use std::path::Path;
 
@@ -9,7 +10,6 @@ use belfry_core::config::Facility;
 
 pub mod accuracy;
 pub mod demo;
-pub mod loadgen;
 pub mod plan;
 pub mod replay;
 pub mod simulate;
