@@ -2,7 +2,7 @@
 //!
 //! Sans-IO in the middle, a thin task around it. [`Ingest`] owns each gateway's key and
 //! receive window (sequence bookkeeping and duplicate detection,
-//! `belfry_proto::codec::ReceiveWindow`) and decides about one datagram at a time:
+//! `belfry_uplink::ReceiveWindow`) and decides about one datagram at a time:
 //! [`Ingest::handle`] takes the bytes and the time and returns the frames and the ack to send,
 //! or the [`DropReason`]; it reads no clock and touches no socket, so its decisions are unit
 //! tested. Every datagram is checked in the codec's order (size, header, gateway, MAC, then
@@ -22,8 +22,9 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use belfry_proto::codec::{self, DecodeError, GatewayKey, ReceiveWindow, Verdict};
+use belfry_proto::codec::{self, DecodeError, GatewayKey};
 use belfry_proto::{Frame, GatewayId};
+use belfry_uplink::{ReceiveWindow, Verdict};
 use tokio::net::UdpSocket;
 use tokio_util::sync::CancellationToken;
 
