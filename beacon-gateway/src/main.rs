@@ -16,7 +16,9 @@ use anyhow::{Context, bail};
 use belfry_core::sim::{SimOptions, Simulator};
 use belfry_gateway::config::GatewayFile;
 use belfry_gateway::parse::{JsonLines, LineParser};
-use belfry_gateway::source::{self, replay, serial, simulate};
+#[cfg(feature = "serial")]
+use belfry_gateway::source::serial;
+use belfry_gateway::source::{self, replay, simulate};
 use belfry_gateway::stats::Stats;
 use belfry_gateway::status;
 use belfry_gateway::uplink::{self, UplinkConfig, UplinkOutcome, UplinkSettings};
@@ -36,6 +38,7 @@ struct Cli {
 #[derive(Subcommand, Debug)]
 enum Command {
     /// Read frames (one JSON object per line) from a serial port.
+    #[cfg(feature = "serial")]
     Serial {
         /// Serial device (a stable /dev/serial/by-id/... path survives re-plugging).
         #[arg(long, value_name = "PATH")]
@@ -352,6 +355,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     let hard = CancellationToken::new();
     tokio::spawn(shutdown_signal(cancel.clone(), hard.clone()));
     match cli.command {
+        #[cfg(feature = "serial")]
         Command::Serial {
             port,
             baud,
@@ -459,7 +463,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             }
             let text = std::fs::read_to_string(&scenario)
                 .with_context(|| format!("cannot read {}", scenario.display()))?;
-            let facility = belfry_core::config::Facility::from_toml(&text)
+            let loaded = belfry_core::sim::Scenario::from_toml(&text)
                 .with_context(|| format!("invalid scenario {}", scenario.display()))?;
             let sending = out.is_none();
             // Real time starts now. Faster than real time ends now (a backfill): the frames'
@@ -469,13 +473,13 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 None
             } else {
                 let span = duration
-                    .or(facility.simulation.as_ref().map(|s| s.duration_s))
+                    .or(loaded.simulation.as_ref().map(|s| s.duration_s))
                     .unwrap_or(f64::INFINITY);
                 let real_time = !fast && (speed - 1.0).abs() < 1e-9;
                 Some(if real_time || !span.is_finite() {
-                    source::unix_now()
+                    belfry_proto::time::now_unix_s()
                 } else {
-                    source::unix_now() - span
+                    belfry_proto::time::now_unix_s() - span
                 })
             };
             let options = SimOptions {
@@ -483,7 +487,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 duration_s: duration,
                 start_t,
             };
-            let sim = Simulator::with_options(&facility, &options)
+            let sim = Simulator::with_options(&loaded, &options)
                 .with_context(|| format!("invalid scenario {}", scenario.display()))?;
             let truth_file = |p: &PathBuf| {
                 std::fs::File::create(p).with_context(|| format!("cannot create {}", p.display()))
@@ -535,8 +539,9 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let json = match &cli.command {
-        Command::Serial { common, .. }
-        | Command::Udp { common, .. }
+        #[cfg(feature = "serial")]
+        Command::Serial { common, .. } => common.log_json,
+        Command::Udp { common, .. }
         | Command::Replay { common, .. }
         | Command::Simulate { common, .. } => common.log_json,
     };

@@ -14,12 +14,9 @@ use std::collections::HashSet;
 
 use belfry_proto::GatewayId;
 use belfry_proto::api::Anchor;
-// merge: re-export for server/src/store.rs (AnchorConfig, Ranging) and core/src/sim.rs
-// (Ranging), removed after the merge (`Ranging` then becomes a private `use` here)
-pub use belfry_proto::api::{Anchor as AnchorConfig, Ranging};
+use belfry_proto::api::Ranging;
 use serde::{Deserialize, Serialize};
 
-use crate::sim::SimulationSpec;
 use crate::{Dims, Vector3, ranging};
 
 /// Whether CSS scale correction applies to anchors of this technology by default (CSS
@@ -354,9 +351,11 @@ pub struct Facility {
     /// API tokens; absent: the API is open.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub auth: Option<AuthConfig>,
-    /// A simulated facility's tags and noise (scenario files); ignored by the tracker.
+    /// A simulated facility's tags and noise (scenario files), unparsed: the simulator owns
+    /// its meaning and its validation (`sim::Scenario` parses it from the same text). Kept
+    /// here so that a scenario file is a valid facility file; ignored by the tracker.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub simulation: Option<SimulationSpec>,
+    pub simulation: Option<toml::Table>,
     /// The dashboard's floor plan image; ignored by the tracker.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub floorplan: Option<FloorplanConfig>,
@@ -402,7 +401,8 @@ fn non_negative(key: &str, v: f64) -> Result<(), ConfigError> {
 }
 
 impl Facility {
-    /// Parses and validates a facility file.
+    /// Parses and validates a facility file. A `[simulation]` table is kept unparsed and
+    /// unchecked; `sim::Scenario::from_toml` parses and validates a scenario file.
     ///
     /// # Errors
     /// [`ConfigError::Parse`] with TOML's location for syntax and type errors,
@@ -501,14 +501,6 @@ impl Facility {
             if !gw.insert(g.id.as_str()) {
                 return Err(invalid(format!("gateways[{i}].id"), "duplicate gateway id"));
             }
-        }
-        if let Some(sim) = &self.simulation {
-            sim.validate(self).map_err(|e| match e {
-                crate::sim::SimError::Invalid { key, reason } => {
-                    ConfigError::Invalid { key, reason }
-                }
-                other => invalid("simulation", other.to_string()),
-            })?;
         }
         if let Some(auth) = &self.auth {
             for (name, list) in [

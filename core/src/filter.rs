@@ -19,9 +19,7 @@
 
 use nalgebra::{SMatrix, SVector};
 
-// merge: re-export for server/src/store.rs, removed after the merge (it then becomes a
-// private `use` here)
-pub use belfry_proto::api::Fate;
+use belfry_proto::api::Fate;
 
 use crate::Vector3;
 use crate::config::{NlosMethod, TrackingConfig};

@@ -20,10 +20,7 @@
 use std::collections::{HashMap, VecDeque};
 use std::sync::Arc;
 
-use belfry_proto::api::{Anchor, Fate};
-// merge: re-export for server/src/store.rs, removed after the merge (they then become a
-// private `use` here)
-pub use belfry_proto::api::{Estimate, RangeReport, Status};
+use belfry_proto::api::{Anchor, Estimate, Fate, RangeReport, Status};
 use belfry_proto::{AnchorId, Body, Frame, Odometry, TagId};
 use serde::Serialize;
 

@@ -13,6 +13,8 @@ pub mod codec;
 pub mod frame;
 pub mod geom;
 pub mod ids;
+#[cfg(any(test, feature = "testing"))]
+pub mod testing;
 pub mod time;
 
 pub use frame::{Body, Frame, FrameError, Odometry};

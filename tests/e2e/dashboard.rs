@@ -21,7 +21,8 @@ use std::time::{Duration, Instant};
 
 use base64::Engine as _;
 use belfry_proto::Frame;
-use belfry_testkit::{ADMIN, KEY_HEX, READ, Server, datagrams, now, repo_root, send_paced};
+use belfry_proto::time::now_unix_s as now;
+use belfry_testkit::{ADMIN, KEY_HEX, READ, Server, datagrams, repo_root, send_paced};
 use serde_json::{Value, json};
 
 use crate::common::temp_dir;

@@ -7,11 +7,12 @@ use std::num::NonZeroU64;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use belfry_core::config::Facility;
+use belfry_core::sim::Scenario;
 use belfry_proto::codec::{self, DatagramBuilder, GatewayKey};
+use belfry_proto::time::now_unix_s as now;
 use belfry_proto::{Frame, GatewayId};
 use belfry_testkit::{
-    ADMIN, KEY_HEX, READ, Server, css_floor_config, css_floor_frames, datagrams, now, send_paced,
+    ADMIN, KEY_HEX, READ, Server, css_floor_config, css_floor_frames, datagrams, send_paced,
 };
 
 use crate::common::{belfryd, repo_root, stderr, stdout, temp_dir};
@@ -471,10 +472,11 @@ fn slow_subscriber_loses_oldest_and_shutdown_writes_everything_queued() {
     assert_ne!(text, base);
     let cfg = dir.join("wh.toml");
     std::fs::write(&cfg, &text).unwrap();
-    let facility = Facility::from_toml(&text).unwrap();
+    let scenario = Scenario::from_toml(&text).unwrap();
+    let facility = &scenario.facility;
     let (mut frames, _) = belfry_core::sim::run_all(
         &{
-            let mut f = facility.clone();
+            let mut f = scenario.clone();
             f.simulation.as_mut().unwrap().duration_s = 40.0;
             f
         },

@@ -16,17 +16,10 @@ use crate::parse::{Line, LineParser, LineSplitter, ParseError};
 use crate::stats::{SourceCounters, Stats};
 
 pub mod replay;
+#[cfg(feature = "serial")]
 pub mod serial;
 pub mod simulate;
 pub mod udp;
-
-/// The gateway clock: Unix seconds now. Used only to stamp frames that arrive without `t`.
-#[must_use]
-pub fn unix_now() -> f64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0.0, |d| d.as_secs_f64())
-}
 
 /// Lines to frames for one stream of bytes, with the counting.
 #[derive(Debug)]

@@ -17,7 +17,9 @@ use tokio::io::AsyncReadExt;
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
-use super::{LineIngest, forward, unix_now};
+use belfry_proto::time::now_unix_s;
+
+use super::{LineIngest, forward};
 use crate::parse::JsonLines;
 use crate::stats::Stats;
 
@@ -71,7 +73,7 @@ pub async fn run(
     cancel: CancellationToken,
 ) -> std::io::Result<()> {
     let end_shift = if settings.end_now && !settings.keep_time {
-        last_t(&settings.input).await?.map(|t| unix_now() - t)
+        last_t(&settings.input).await?.map(|t| now_unix_s() - t)
     } else {
         None
     };
@@ -91,13 +93,13 @@ pub async fn run(
             r = file.read(&mut buf) => r?,
         };
         if n == 0 {
-            ingest.feed(b"\n", unix_now(), &mut frames);
+            ingest.feed(b"\n", now_unix_s(), &mut frames);
         } else {
-            ingest.feed(&buf[..n], unix_now(), &mut frames);
+            ingest.feed(&buf[..n], now_unix_s(), &mut frames);
         }
         for mut f in std::mem::take(&mut frames) {
             let (t0, wall0, now0) =
-                *origin.get_or_insert_with(|| (f.t, tokio::time::Instant::now(), unix_now()));
+                *origin.get_or_insert_with(|| (f.t, tokio::time::Instant::now(), now_unix_s()));
             let offset = f.t - t0;
             if !settings.fast && offset > 0.0 {
                 let at = wall0 + Duration::from_secs_f64(offset / settings.speed);

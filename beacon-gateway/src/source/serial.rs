@@ -6,6 +6,8 @@
 //! doubling to 2 s); the time without a port is counted (`gap_ms`) and each successful
 //! reopen (`reconnects`). Opening by a stable path (`/dev/serial/by-id/...`, a symlink that
 //! udev re-points at the new device node) is what makes a re-plug transparent.
+//!
+//! Behind the crate's default feature `serial` (the only user of `tokio-serial`).
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -17,7 +19,9 @@ use tokio::sync::mpsc;
 use tokio_serial::SerialPortBuilderExt;
 use tokio_util::sync::CancellationToken;
 
-use super::{LineIngest, forward, unix_now};
+use belfry_proto::time::now_unix_s;
+
+use super::{LineIngest, forward};
 use crate::parse::LineParser;
 use crate::stats::{SourceCounters, Stats};
 
@@ -89,7 +93,7 @@ pub async fn run(
                     break;
                 }
                 Ok(n) => {
-                    ingest.feed(&buf[..n], unix_now(), &mut frames);
+                    ingest.feed(&buf[..n], now_unix_s(), &mut frames);
                     if !forward(&tx, &mut frames).await {
                         return;
                     }

@@ -15,7 +15,9 @@ use tokio::net::UdpSocket;
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
-use super::{LineIngest, forward, unix_now};
+use belfry_proto::time::now_unix_s;
+
+use super::{LineIngest, forward};
 use crate::parse::LineParser;
 use crate::stats::{SourceCounters, Stats};
 
@@ -55,7 +57,7 @@ pub async fn run(
         }
         SourceCounters::add(&stats.source.datagrams, 1);
         let mut ingest = LineIngest::new(parser(), stats.clone(), peer.to_string());
-        let now = unix_now();
+        let now = now_unix_s();
         ingest.feed(&buf[..n], now, &mut frames);
         if !buf[..n].ends_with(b"\n") {
             ingest.feed(b"\n", now, &mut frames);

@@ -6,7 +6,7 @@ use axum::Json;
 use axum::extract::State;
 use axum::http::StatusCode;
 use axum::response::IntoResponse;
-use belfry_proto::api::{ErrorBody, GatewayStatus, HealthBody, HealthStatus, StoreHealthBody};
+use belfry_proto::api::{ErrorBody, GatewayStatus, HealthBody, HealthStatus};
 
 use super::ApiContext;
 use utoipa_axum::router::OpenApiRouter;
@@ -48,16 +48,7 @@ async fn healthz(State(ctx): State<ApiContext>) -> impl IntoResponse {
         } else {
             HealthStatus::Degraded
         },
-        // merge: once store.rs's `StoreHealth::report` returns `StoreHealthBody` (its
-        // `HealthReport` is the same fields), this is `store: report` and the test below goes.
-        store: StoreHealthBody {
-            healthy: report.healthy,
-            consecutive_failures: report.consecutive_failures,
-            failures: report.failures,
-            dropped_rows: report.dropped_rows,
-            last_error: report.last_error,
-            last_error_t: report.last_error_t,
-        },
+        store: report,
         tags: ctx.pipeline.latest.all().len() as u64,
         queue_depth: ctx.pipeline.queue_depth() as u64,
     };
@@ -83,8 +74,9 @@ async fn healthz(State(ctx): State<ApiContext>) -> impl IntoResponse {
     )
 )]
 async fn metrics_text(State(ctx): State<ApiContext>) -> impl IntoResponse {
-    metrics::gauge!("belfry_pipeline_queue_batches").set(ctx.pipeline.queue_depth() as f64);
-    metrics::gauge!("belfry_ws_subscribers").set(ctx.pipeline.stream.receiver_count() as f64);
+    metrics::gauge!(crate::metrics::PIPELINE_QUEUE_BATCHES).set(ctx.pipeline.queue_depth() as f64);
+    metrics::gauge!(crate::metrics::WS_SUBSCRIBERS)
+        .set(ctx.pipeline.stream.receiver_count() as f64);
     (
         [(
             axum::http::header::CONTENT_TYPE,
@@ -129,32 +121,4 @@ async fn gateways(State(ctx): State<ApiContext>) -> Json<Vec<GatewayStatus>> {
         .collect();
     out.sort_by(|a, b| a.id.cmp(&b.id));
     Json(out)
-}
-
-#[cfg(test)]
-mod tests {
-    use belfry_proto::api::StoreHealthBody;
-
-    use crate::store::StoreHealth;
-
-    /// `/healthz`'s `store` is the store's own report, field for field.
-    #[test]
-    fn store_health_is_the_store_report() {
-        let report = StoreHealth::default().report();
-        let own = serde_json::to_value(&report).unwrap();
-        let body = StoreHealthBody {
-            healthy: report.healthy,
-            consecutive_failures: report.consecutive_failures,
-            failures: report.failures,
-            dropped_rows: report.dropped_rows,
-            last_error: report.last_error,
-            last_error_t: report.last_error_t,
-        };
-        assert_eq!(serde_json::to_value(&body).unwrap(), own);
-        let mut failed = own.clone();
-        failed["last_error"] = "disk full".into();
-        failed["last_error_t"] = 1_767_225_600.5.into();
-        let back: StoreHealthBody = serde_json::from_value(failed.clone()).unwrap();
-        assert_eq!(serde_json::to_value(back).unwrap(), failed);
-    }
 }
