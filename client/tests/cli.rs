@@ -570,6 +570,13 @@ fn the_stream_resumes_after_a_server_restart_without_duplicates() {
         let tags = rt.block_on(c.tags()).unwrap();
         tags.len() == 2 && tags.iter().all(|t| t.t > before[t.id.as_str()].1)
     });
+    // The pipeline may still be working through the frames just sent: catching up with the
+    // latest estimate *now* would leave later ones unread (seen under load: the stream had
+    // yielded 16 of R1's estimates, the store then held 18). Wait until the server has
+    // settled, then catch up with its final estimates.
+    for tag in ["R1", "R2"] {
+        settle(&rt, &c, tag);
+    }
     caught_up(&mut seen, 2);
 
     for (tag, ts) in &seen {
