@@ -4,11 +4,13 @@
 use std::hint::black_box;
 use std::sync::Arc;
 
-use belfry_core::config::{Facility, NlosMethod};
+use belfry_core::config::NlosMethod;
 use belfry_core::filter::{Ekf, EpochInput, EpochRange, FilterParams, RangeOutcome};
+use belfry_core::testing::{Corners, FourAnchors};
 use belfry_core::tracker::{Layout, TrackerSet};
 use belfry_core::{HasPosition, Vector3};
 use belfry_proto::Frame;
+use belfry_proto::api::Ranging;
 use criterion::{Criterion, criterion_group, criterion_main};
 
 fn params(nlos: NlosMethod, gate: Option<f64>) -> FilterParams {
@@ -68,29 +70,14 @@ fn epoch_2d(c: &mut Criterion) {
 }
 
 fn tracker_frames(c: &mut Criterion) {
-    let facility = Facility::from_toml(
-        r#"
-[[anchors]]
-id = "A1"
-position = [0.0, 0.0, 0.0]
-ranging = "css"
-[[anchors]]
-id = "A2"
-position = [9.0, 0.0, 0.0]
-ranging = "css"
-[[anchors]]
-id = "A3"
-position = [9.0, 9.0, 0.0]
-ranging = "css"
-[[anchors]]
-id = "A4"
-position = [0.0, 9.0, 0.0]
-ranging = "css"
-[tracking]
-initial_position = [4.5, 4.5]
-"#,
-    )
-    .expect("facility");
+    let facility = FourAnchors {
+        width_m: 9.0,
+        depth_m: 9.0,
+        z_m: 0.0,
+        ranging: Ranging::Css,
+        corners: Corners::Around,
+    }
+    .facility("[tracking]\ninitial_position = [4.5, 4.5]");
     let layout = Arc::new(Layout::new(&facility));
     let lines: Vec<String> = (0..1000)
         .flat_map(|i| {

@@ -17,6 +17,7 @@
 //! - [`config`]: the facility file's types and validation.
 //! - [`sim`]: seeded scenarios with ground truth.
 //! - [`accuracy`]: errors against ground truth.
+//! - `testing` (tests, and the `testing` feature): the shared test fixtures and strategies.
 //!
 //! Inside the crate the dependencies point one way: [`ranging`] is a leaf (it needs only the
 //! proto vocabulary); [`config`] uses it; [`sim`] uses both and owns the
@@ -30,6 +31,8 @@ pub mod geometry;
 pub mod ranging;
 pub mod sim;
 pub mod solve;
+#[cfg(any(test, feature = "testing"))]
+pub mod testing;
 pub mod tracker;
 
 use belfry_proto::api::{Anchor, Estimate};

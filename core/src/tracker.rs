@@ -698,34 +698,23 @@ impl TrackerSet {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::testing::{Corners, FourAnchors};
     use approx::assert_relative_eq;
     use belfry_proto::AnchorId;
+    use belfry_proto::api::Ranging;
 
     const T0: f64 = 1_767_225_600.0;
 
+    /// A 9 m square of CSS floor anchors, A1 (0,0) A2 (9,0) A3 (9,9) A4 (0,9), and `extra`.
     fn facility(extra: &str) -> Facility {
-        let text = format!(
-            r#"
-[[anchors]]
-id = "A1"
-position = [0.0, 0.0, 0.0]
-ranging = "css"
-[[anchors]]
-id = "A2"
-position = [9.0, 0.0, 0.0]
-ranging = "css"
-[[anchors]]
-id = "A3"
-position = [9.0, 9.0, 0.0]
-ranging = "css"
-[[anchors]]
-id = "A4"
-position = [0.0, 9.0, 0.0]
-ranging = "css"
-{extra}
-"#
-        );
-        Facility::from_toml(&text).unwrap()
+        FourAnchors {
+            width_m: 9.0,
+            depth_m: 9.0,
+            z_m: 0.0,
+            ranging: Ranging::Css,
+            corners: Corners::Around,
+        }
+        .facility(extra)
     }
 
     fn tracker(f: &Facility) -> Tracker {

@@ -20,7 +20,9 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use base64::Engine as _;
+use belfry_core::testing::{Corners, FourAnchors};
 use belfry_proto::Frame;
+use belfry_proto::api::Ranging;
 use belfry_proto::time::now_unix_s as now;
 use belfry_testkit::{ADMIN, KEY_HEX, READ, Server, datagrams, repo_root, send_paced};
 use serde_json::{Value, json};
@@ -223,27 +225,16 @@ fn call(method: &str, url: &str, body: Option<Value>) -> Result<Value, String> {
 // -------------------------------------------------------------------------------------------
 // The facility and its frames
 
-const ROOM: &str = r#"
-[[anchors]]
-id = "A1"
-position = [0.0, 0.0, 0.0]
-ranging = "uwb"
+/// A 10 m x 8 m room, UWB anchors on the floor: A1 (0,0) A2 (10,0) A3 (10,8) A4 (0,8).
+const ROOM: FourAnchors = FourAnchors {
+    width_m: 10.0,
+    depth_m: 8.0,
+    z_m: 0.0,
+    ranging: Ranging::Uwb,
+    corners: Corners::Around,
+};
 
-[[anchors]]
-id = "A2"
-position = [10.0, 0.0, 0.0]
-ranging = "uwb"
-
-[[anchors]]
-id = "A3"
-position = [10.0, 8.0, 0.0]
-ranging = "uwb"
-
-[[anchors]]
-id = "A4"
-position = [0.0, 8.0, 0.0]
-ranging = "uwb"
-
+const TRACKING: &str = r#"
 [tracking]
 model = "position"
 dims = 2
@@ -260,18 +251,12 @@ method = "etoa"
 max_speed_mps = 0.5
 "#;
 
-const ANCHORS: [(&str, f64, f64); 4] = [
-    ("A1", 0.0, 0.0),
-    ("A2", 10.0, 0.0),
-    ("A3", 10.0, 8.0),
-    ("A4", 0.0, 8.0),
-];
-
 /// The room as a server facility file in `dir` (ephemeral ports, a fresh database, gateway
 /// `G1`, the testkit's tokens), with a floor plan file configured when `floorplan` is given.
 fn room_config(dir: &Path) -> PathBuf {
     let text = format!(
-        "{ROOM}\n[server]\nhttp_listen = \"127.0.0.1:0\"\nudp_listen = \"127.0.0.1:0\"\n\n[storage]\npath = \"{}\"\n\n[[gateways]]\nid = \"G1\"\nkey_hex = \"{KEY_HEX}\"\n\n[auth]\nread_tokens = [\"{READ}\"]\nadmin_tokens = [\"{ADMIN}\"]\n",
+        "{}\n{TRACKING}\n[server]\nhttp_listen = \"127.0.0.1:0\"\nudp_listen = \"127.0.0.1:0\"\n\n[storage]\npath = \"{}\"\n\n[[gateways]]\nid = \"G1\"\nkey_hex = \"{KEY_HEX}\"\n\n[auth]\nread_tokens = [\"{READ}\"]\nadmin_tokens = [\"{ADMIN}\"]\n",
+        ROOM.toml(),
         dir.join("belfry.db").display()
     );
     let path = dir.join("facility.toml");
@@ -283,6 +268,7 @@ fn room_config(dir: &Path) -> PathBuf {
 /// (2, 2) towards (8, 6) at 0.45 m/s from `t0`; `N1` stands at (6, 3), its range to A3 3 m
 /// long from `nlos_from` on.
 fn frames(t0: f64, t_from: f64, t_to: f64, nlos_from: f64) -> Vec<Frame> {
+    let anchors = ROOM.anchors();
     let mut out = Vec::new();
     let mut k = ((t_from - t0) / 0.5).ceil().max(0.0) as i64;
     loop {
@@ -293,7 +279,8 @@ fn frames(t0: f64, t_from: f64, t_to: f64, nlos_from: f64) -> Vec<Frame> {
         let s = (0.45 * (t - t0)).min(7.2);
         let r1 = (2.0 + s * 0.8, 2.0 + s * 0.6);
         for (tag, (x, y), dt) in [("R1", r1, 0.0), ("N1", (6.0, 3.0), 0.2)] {
-            for (id, ax, ay) in ANCHORS {
+            for a in &anchors {
+                let (id, [ax, ay, _]) = (a.id.as_str(), a.position);
                 let mut d = ((x - ax).powi(2) + (y - ay).powi(2)).sqrt();
                 if tag == "N1" && id == "A3" && t >= nlos_from {
                     d += 3.0;

@@ -3,29 +3,20 @@
 
 use std::path::PathBuf;
 
+use belfry_core::testing::{Corners, FourAnchors};
+use belfry_proto::api::Ranging;
 use serde_json::Value;
 
 use crate::common::{belfryd, stderr, stdout, temp_dir};
 
-/// Four ceiling anchors at z = 3 over a 4 m square, UWB.
-const CEILING: &str = r#"
-[[anchors]]
-id = "A1"
-position = [0.0, 0.0, 3.0]
-ranging = "uwb"
-[[anchors]]
-id = "A2"
-position = [4.0, 0.0, 3.0]
-ranging = "uwb"
-[[anchors]]
-id = "A3"
-position = [0.0, 4.0, 3.0]
-ranging = "uwb"
-[[anchors]]
-id = "A4"
-position = [4.0, 4.0, 3.0]
-ranging = "uwb"
-"#;
+/// Four ceiling anchors at z = 3 over a 4 m square, UWB: A1 (0,0) A2 (4,0) A3 (0,4) A4 (4,4).
+const CEILING: FourAnchors = FourAnchors {
+    width_m: 4.0,
+    depth_m: 4.0,
+    z_m: 3.0,
+    ranging: Ranging::Uwb,
+    corners: Corners::Rows,
+};
 
 /// Tag at (1, 2, 1): squared distances 1+4+4 = 9 to A1 and A3, 9+4+4 = 17 to A2 and A4.
 /// Its mirror image across the anchors' plane z = 3 is (1, 2, 5).
@@ -33,7 +24,11 @@ const EPOCH: &str = r#"{"A1":3.0,"A2":4.123105625617661,"A3":3.0,"A4":4.12310562
 
 fn facility(label: &str, tracking: &str) -> PathBuf {
     let path = temp_dir(label).join("facility.toml");
-    std::fs::write(&path, format!("{CEILING}\n[tracking]\n{tracking}\n")).expect("write");
+    std::fs::write(
+        &path,
+        format!("{}\n[tracking]\n{tracking}\n", CEILING.toml()),
+    )
+    .expect("write");
     path
 }
 

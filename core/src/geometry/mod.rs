@@ -289,6 +289,7 @@ pub fn crlb_rms_m(
 mod tests {
     use super::*;
     use crate::solve::nlls;
+    use crate::testing::{point_in, points_in};
     use approx::assert_relative_eq;
     use proptest::prelude::*;
 
@@ -445,19 +446,10 @@ mod tests {
     /// stay small next to the bound.
     fn scenario() -> impl Strategy<Value = (Vec<Vector3<f64>>, Vector3<f64>, bool)> {
         (
-            prop::collection::vec((-10.0..10.0f64, -10.0..10.0f64, 0.0..4.0f64), 3..8),
-            (-6.0..6.0f64, -6.0..6.0f64, 0.0..2.0f64),
+            points_in(-10.0..10.0, -10.0..10.0, 0.0..4.0, 3..8),
+            point_in(-6.0..6.0, -6.0..6.0, 0.0..2.0),
             any::<bool>(),
         )
-            .prop_map(|(a, (x, y, z), three)| {
-                (
-                    a.into_iter()
-                        .map(|(x, y, z)| v(x, y, z))
-                        .collect::<Vec<_>>(),
-                    v(x, y, z),
-                    three,
-                )
-            })
             .prop_filter(
                 "well conditioned, tag away from anchors",
                 |(a, at, three)| {

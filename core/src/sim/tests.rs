@@ -3,6 +3,7 @@
 
 use super::*;
 use crate::ranging::range_m;
+use crate::testing::{Corners, FourAnchors};
 use belfry_proto::{AnchorId, Body, Odometry};
 
 fn facility(text: &str) -> Scenario {
@@ -222,32 +223,24 @@ path = { kind = "stationary", position = [2.0, 0.5, 0.2] }
 
 #[test]
 fn css_ranges_carry_the_proportional_bias_and_variance() {
-    let f = facility(
-        r#"
-[[anchors]]
-id = "A1"
-position = [0.0, 0.0, 0.0]
-ranging = "css"
-[[anchors]]
-id = "A2"
-position = [9.0, 0.0, 0.0]
-ranging = "css"
-[[anchors]]
-id = "A3"
-position = [9.0, 9.0, 0.0]
-ranging = "css"
-[[anchors]]
-id = "A4"
-position = [0.0, 9.0, 0.0]
-ranging = "css"
+    let floor = FourAnchors {
+        width_m: 9.0,
+        depth_m: 9.0,
+        z_m: 0.0,
+        ranging: Ranging::Css,
+        corners: Corners::Around,
+    };
+    let f = facility(&format!(
+        r#"{}
 [simulation]
 duration_s = 20.0
 [[simulation.tags]]
 id = "R1"
 rate_hz = 100.0
-path = { kind = "stationary", position = [3.0, 2.0] }
+path = {{ kind = "stationary", position = [3.0, 2.0] }}
 "#,
-    );
+        floor.toml()
+    ));
     let all = ranges(&f, Some(5));
     assert_eq!(all.len(), 8000);
     let (sum_r, sum_d) = all.iter().fold((0.0, 0.0), |(r, d), x| (r + x.2, d + x.3));

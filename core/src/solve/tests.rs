@@ -2,6 +2,7 @@
 //! (noise-free ranges give back the true position).
 
 use super::*;
+use crate::testing::{point_in, points_in};
 use approx::assert_relative_eq;
 use proptest::prelude::*;
 
@@ -409,15 +410,9 @@ fn degenerate_inputs_return_their_errors() {
 /// Anchor layouts spanning three dimensions (thickness at least 10 % of the extent, so
 /// the residual test is not at the edge of the thin tolerance) and well conditioned.
 fn solid_layout() -> impl Strategy<Value = Vec<Vector3<f64>>> {
-    prop::collection::vec((-10.0..10.0f64, -10.0..10.0f64, 0.0..6.0f64), 4..9)
-        .prop_map(|ps| {
-            ps.into_iter()
-                .map(|(x, y, z)| v(x, y, z))
-                .collect::<Vec<_>>()
-        })
-        .prop_filter("solid", |a| {
-            Layout::of(a).is_ok_and(|l| l.variance[2] >= 0.01 * l.variance[0])
-        })
+    points_in(-10.0..10.0, -10.0..10.0, 0.0..6.0, 4..9).prop_filter("solid", |a| {
+        Layout::of(a).is_ok_and(|l| l.variance[2] >= 0.01 * l.variance[0])
+    })
 }
 
 /// Ceiling layouts: every anchor at the same height, well spread in x-y.
@@ -439,7 +434,7 @@ fn ceiling_layout() -> impl Strategy<Value = (Vec<Vector3<f64>>, f64)> {
 }
 
 fn tag() -> impl Strategy<Value = Vector3<f64>> {
-    (-8.0..8.0f64, -8.0..8.0f64, 0.0..6.0f64).prop_map(|(x, y, z)| v(x, y, z))
+    point_in(-8.0..8.0, -8.0..8.0, 0.0..6.0)
 }
 
 proptest! {

@@ -334,6 +334,8 @@ impl HeatMap<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use belfry_core::testing::{Corners, FourAnchors, anchors_toml};
+    use belfry_proto::api::Ranging;
     use clap::Parser;
 
     #[derive(Parser, Debug)]
@@ -344,36 +346,27 @@ mod tests {
 
     /// A 2 m square of floor anchors at z = 0, UWB with range_error 0.1 m on A1 and the
     /// default 3 sqrt(variance) = 3 * 0.1 = 0.3 m on the others (range_variance 0.01).
-    const FACILITY: &str = r#"
-[[anchors]]
-id = "A1"
-position = [0.0, 0.0, 0.0]
-ranging = "uwb"
-range_error_m = 0.1
-[[anchors]]
-id = "A2"
-position = [2.0, 0.0, 0.0]
-ranging = "uwb"
-[[anchors]]
-id = "A3"
-position = [0.0, 2.0, 0.0]
-ranging = "uwb"
-[[anchors]]
-id = "A4"
-position = [2.0, 2.0, 0.0]
-ranging = "uwb"
-
-[tracking]
-dims = 2
-tag_height_m = 0.0
-range_variance = 0.01
-"#;
+    fn facility_text() -> String {
+        let mut anchors = FourAnchors {
+            width_m: 2.0,
+            depth_m: 2.0,
+            z_m: 0.0,
+            ranging: Ranging::Uwb,
+            corners: Corners::Rows,
+        }
+        .anchors();
+        anchors[0].range_error_m = Some(0.1);
+        format!(
+            "{}\n[tracking]\ndims = 2\ntag_height_m = 0.0\nrange_variance = 0.01\n",
+            anchors_toml(&anchors)
+        )
+    }
 
     fn facility_file(label: &str) -> PathBuf {
         let dir = std::env::temp_dir().join(format!("belfry-plan-{}-{label}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("facility.toml");
-        std::fs::write(&path, FACILITY).unwrap();
+        std::fs::write(&path, facility_text()).unwrap();
         path
     }
 

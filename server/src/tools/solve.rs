@@ -157,34 +157,24 @@ fn solve_line(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use belfry_core::testing::{Corners, FourAnchors};
+    use belfry_proto::api::Ranging;
 
     /// A 4 m square of ceiling anchors at 3 m; tag height 1 m in 2-D.
-    const FACILITY: &str = r#"
-[[anchors]]
-id = "A1"
-position = [0.0, 0.0, 3.0]
-ranging = "uwb"
-[[anchors]]
-id = "A2"
-position = [4.0, 0.0, 3.0]
-ranging = "uwb"
-[[anchors]]
-id = "A3"
-position = [0.0, 4.0, 3.0]
-ranging = "uwb"
-[[anchors]]
-id = "A4"
-position = [4.0, 4.0, 3.0]
-ranging = "uwb"
-"#;
+    const CEILING: FourAnchors = FourAnchors {
+        width_m: 4.0,
+        depth_m: 4.0,
+        z_m: 3.0,
+        ranging: Ranging::Uwb,
+        corners: Corners::Rows,
+    };
 
     fn facility(dims: u8) -> Facility {
         // (A 3-D facility needs a 3-D initial position: the default has two coordinates.)
-        let text = format!(
-            "{FACILITY}\n[tracking]\ndims = {dims}\ntag_height_m = 1.0\n\
+        CEILING.facility(&format!(
+            "[tracking]\ndims = {dims}\ntag_height_m = 1.0\n\
              initial_position = [0.0, 0.0, 1.0]\n"
-        );
-        Facility::from_toml(&text).unwrap()
+        ))
     }
 
     fn lines(f: &Facility, method: Method, side: Side, input: &str) -> Vec<Value> {
