@@ -6,9 +6,8 @@
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
-use belfry_core::HasPosition;
 use belfry_core::Vector3;
-use belfry_core::accuracy::{ErrorSummary, TruthTrack};
+use belfry_core::accuracy::{ErrorSummary, Tally, TruthTrack};
 use belfry_core::config::{Facility, NlosMethod};
 use belfry_core::sim::{self, Scenario};
 use belfry_core::tracker::{Layout, TrackerSet};
@@ -41,16 +40,19 @@ fn track(
         set.push(f.clone(), &mut out);
     }
     set.flush(&mut out);
-    let errors: Vec<f64> = out
-        .iter()
-        .filter_map(|e| Some((e.position() - tracks.get(e.tag.as_str())?.at(e.t)?).norm()))
-        .collect();
+    // The same scoring as `belfryd accuracy` and `belfryd replay --truth`.
+    let mut tally = Tally::new();
+    for e in &out {
+        if let Some(p) = tracks.get(e.tag.as_str()).and_then(|t| t.at(e.t)) {
+            tally.push(e, p);
+        }
+    }
     assert!(
-        errors.len() > out.len() * 9 / 10,
+        tally.len() > out.len() * 9 / 10,
         "most estimates fall within the truth span"
     );
     (
-        ErrorSummary::of(&errors).expect("errors"),
+        tally.errors().expect("errors"),
         out.iter().map(|e| e.status).collect(),
     )
 }

@@ -21,6 +21,9 @@
 //! - **NLOS**: axis-aligned boxes that block any anchor-tag segment through their interior,
 //!   and timed windows per anchor (and tag); either adds a uniform excess range (a reflected
 //!   path) or drops the frame (no echo). Anchors can have a maximum range.
+//! - **Link truth**: [`Simulator::link_truth`] tells, for any anchor-tag link at an epoch,
+//!   whether it is LOS, NLOS (with the mean and variance of the excess) or lost, from the
+//!   same list of effects the frames are drawn from; the accuracy tools use it for bounds.
 //! - **Odometry**: the true motion since the previous odom frame, distorted by a scale error,
 //!   an accumulating heading bias and per-frame noise, in displacement or velocity form.
 //!
@@ -68,10 +71,11 @@ pub use spec::{
 use streams::{Purpose, stream};
 pub use validate::{MAX_RATE_HZ, SimError};
 use validate::{effect, invalid};
-pub use world::TruthSample;
+pub use world::{LinkTruth, TruthSample};
 use world::{Next, Obstacle, SimAnchor, TagState, Window, World, tag_state};
 
 use crate::HasPosition;
+use crate::Vector3;
 use crate::ranging::{DEFAULT_ULTRASONIC_FREQUENCY_HZ, speed_of_sound_mps};
 use belfry_proto::api::Ranging;
 
@@ -345,6 +349,30 @@ impl Simulator {
     /// The simulated tags' ids, in scenario order.
     pub fn tag_ids(&self) -> impl Iterator<Item = &TagId> {
         self.tags.iter().map(|t| &t.id)
+    }
+
+    /// The ground truth of the link between anchor `anchor` (index into the facility's
+    /// anchors) and tag `tag` (index in [`Simulator::tag_ids`]) for a ranging epoch at `t`
+    /// (Unix seconds) with the tag at `position`: LOS, NLOS with the mean and variance of
+    /// the excess its range carries, or lost. `None` for an index out of range.
+    ///
+    /// A side channel for the accuracy tools: it reads the scenario only (it draws nothing),
+    /// so asking it never changes the frames. The answer is exact for the epoch's truth
+    /// sample (its `t` and `position`), the instant the simulator measures all of the epoch's
+    /// ranges (up to the rounding of `t` minus the start time right at a window's edge).
+    #[must_use]
+    pub fn link_truth(
+        &self,
+        anchor: usize,
+        tag: usize,
+        t: f64,
+        position: [f64; 3],
+    ) -> Option<LinkTruth> {
+        if tag >= self.tags.len() {
+            return None;
+        }
+        self.world
+            .link_truth(anchor, tag, t - self.world.start_t, Vector3::from(position))
     }
 
     /// Time of the next event, Unix seconds; `None` when the simulation is over.

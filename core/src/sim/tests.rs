@@ -324,6 +324,90 @@ phase_s = 0.05
 path = { kind = "stationary", position = [5.0, 0.5] }
 "#;
 
+/// The moments of the largest of uniform draws, by hand: one draw on [0.3, 2] has mean 1.15
+/// and variance 1.7^2 / 12; the larger of two on [0, 1] has density 2x, so mean 2/3 and
+/// E[X^2] = 1/2, variance 1/2 - 4/9 = 1/18; of [0, 1] and [2, 3] the second always wins.
+#[test]
+fn excess_moments_by_hand() {
+    let close = |a: f64, b: f64| (a - b).abs() < 1e-12;
+    let (m, v) = world::max_uniform_moments(&[(0.3, 2.0)]);
+    assert!(close(m, 1.15) && close(v, 1.7 * 1.7 / 12.0), "{m} {v}");
+    let (m, v) = world::max_uniform_moments(&[(0.0, 1.0), (0.0, 1.0)]);
+    assert!(close(m, 2.0 / 3.0) && close(v, 1.0 / 18.0), "{m} {v}");
+    let (m, v) = world::max_uniform_moments(&[(0.0, 1.0), (2.0, 3.0)]);
+    assert!(close(m, 2.5) && close(v, 1.0 / 12.0), "{m} {v}");
+    // Three draws on [0, 1]: mean 3/4, variance 3/80 (Simpson is no longer exact).
+    let (m, v) = world::max_uniform_moments(&[(0.0, 1.0); 3]);
+    assert!(
+        (m - 0.75).abs() < 1e-9 && (v - 3.0 / 80.0).abs() < 1e-6,
+        "{m} {v}"
+    );
+    let (m, v) = world::max_uniform_moments(&[(0.5, 0.5)]);
+    assert!(close(m, 0.5) && close(v, 0.0), "{m} {v}");
+}
+
+/// The link truth names exactly the links whose frames carry an excess (or are missing), and
+/// asking it leaves the frames as they were.
+#[test]
+fn link_truth_matches_the_frames() {
+    let base = format!(
+        "{TWO_ANCHORS}\n[[simulation.obstacles]]\nmin = [2.0, -1.0, 0.0]\nmax = [3.0, 0.2, 3.0]\n"
+    );
+    let f = noiseless(&format!("{base}excess_m = [0.5, 1.0]\n"));
+    let before = run(&f, None);
+    let sim = Simulator::new(&f, None).unwrap();
+    let truth_of = |anchor: usize, tag: usize| {
+        let s = &before.1[tag];
+        sim.link_truth(anchor, tag, s.t, s.position).unwrap()
+    };
+    // Truth samples alternate T1, T2 (phases 0 and 0.05 s); anchor 0 is A, 1 is B.
+    assert_eq!(before.1[0].tag.as_str(), "T1");
+    let LinkTruth::Nlos {
+        excess_mean_m,
+        excess_variance_m2,
+    } = truth_of(0, 0)
+    else {
+        panic!("T1-A crosses the box");
+    };
+    assert!((excess_mean_m - 0.75).abs() < 1e-12, "{excess_mean_m}");
+    assert!((excess_variance_m2 - 0.25 / 12.0).abs() < 1e-12);
+    assert_eq!(truth_of(1, 0), LinkTruth::Los);
+    assert_eq!(truth_of(0, 1), LinkTruth::Los);
+    assert_eq!(
+        sim.link_truth(2, 0, before.1[0].t, before.1[0].position),
+        None
+    );
+    assert_eq!(
+        sim.link_truth(0, 2, before.1[0].t, before.1[0].position),
+        None
+    );
+    assert_eq!(run(&f, None), before);
+
+    // A dropping obstacle and the range limit both make the link lost.
+    let f = noiseless(&format!("{base}drop = true\n"));
+    let sim = Simulator::new(&f, None).unwrap();
+    let s = &before.1[0];
+    assert_eq!(sim.link_truth(0, 0, s.t, s.position), Some(LinkTruth::Lost));
+    let mut f = noiseless(&format!("{base}excess_m = [0.5, 1.0]\n"));
+    f.simulation.as_mut().unwrap().max_range_m = Some(4.0);
+    let sim = Simulator::new(&f, None).unwrap();
+    assert_eq!(sim.link_truth(1, 0, s.t, s.position), Some(LinkTruth::Lost));
+
+    // An RF anchor's proportional bias scales the excess like the rest of the path.
+    let mut f = noiseless(&format!("{base}excess_m = [0.5, 1.0]\n"));
+    f.simulation.as_mut().unwrap().noise.uwb.bias = 0.1;
+    let sim = Simulator::new(&f, None).unwrap();
+    let Some(LinkTruth::Nlos {
+        excess_mean_m,
+        excess_variance_m2,
+    }) = sim.link_truth(0, 0, s.t, s.position)
+    else {
+        panic!("NLOS expected");
+    };
+    assert!((excess_mean_m - 1.1 * 0.75).abs() < 1e-12);
+    assert!((excess_variance_m2 - 1.21 * 0.25 / 12.0).abs() < 1e-12);
+}
+
 #[test]
 fn obstacles_make_crossing_links_nlos() {
     let base = format!(

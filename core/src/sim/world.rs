@@ -31,6 +31,79 @@ pub struct TruthSample {
     pub position: [f64; 3],
 }
 
+/// What the simulator does to one anchor-tag link at one ranging epoch: the ground truth the
+/// accuracy tools need to tell LOS from NLOS ranges and to weight NLOS links by their excess
+/// spread. It is computed from the scenario alone (geometry, windows, range limit), draws
+/// nothing from the random streams, and so leaves the frames of every seed unchanged.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum LinkTruth {
+    /// A direct path: the range is the distance plus the technology's noise.
+    Los,
+    /// A reflected path: the range carries a positive excess drawn per epoch, the largest of
+    /// one uniform draw per window or obstacle on the link.
+    Nlos {
+        /// Mean of the excess in the range, metres (RF: scaled by the anchor's bias).
+        excess_mean_m: f64,
+        /// Variance of the excess in the range, m^2.
+        excess_variance_m2: f64,
+    },
+    /// No frame: out of the anchor's range, or an obstacle or window drops it.
+    Lost,
+}
+
+/// Mean and variance of the largest of independent uniform draws on `[lo_i, hi_i]`
+/// (`0 <= lo_i <= hi_i`, at least one), by integrating its distribution function
+/// `F(x) = prod_i F_i(x)`: `E[X] = L + int_L^H (1 - F)`, `E[(X - L)^2] = int_L^H 2 (x - L) (1 - F)`
+/// with `L = max lo_i`, `H = max hi_i`. `F` is a polynomial between the interval ends, so
+/// Simpson's rule on each piece is exact up to rounding for up to two draws (the second moment's
+/// integrand is then cubic) and within a fraction of a per mille for more.
+pub(super) fn max_uniform_moments(intervals: &[(f64, f64)]) -> (f64, f64) {
+    let lo = intervals.iter().map(|i| i.0).fold(0.0, f64::max);
+    let hi = intervals.iter().map(|i| i.1).fold(lo, f64::max);
+    let cdf = |x: f64| -> f64 {
+        intervals
+            .iter()
+            .map(|&(l, h)| {
+                if x >= h {
+                    1.0
+                } else if x <= l {
+                    0.0
+                } else {
+                    (x - l) / (h - l)
+                }
+            })
+            .product()
+    };
+    let mut cuts: Vec<f64> = intervals
+        .iter()
+        .flat_map(|&(l, h)| [l, h])
+        .filter(|&x| x > lo && x < hi)
+        .collect();
+    cuts.push(lo);
+    cuts.push(hi);
+    cuts.sort_by(f64::total_cmp);
+    cuts.dedup();
+    const STEPS: usize = 64;
+    let (mut m1, mut m2) = (0.0, 0.0);
+    for w in cuts.windows(2) {
+        let h = (w[1] - w[0]) / STEPS as f64;
+        for k in 0..=STEPS {
+            let x = w[0] + h * k as f64;
+            let c = if k == 0 || k == STEPS {
+                1.0
+            } else if k % 2 == 1 {
+                4.0
+            } else {
+                2.0
+            };
+            let s = 1.0 - cdf(x);
+            m1 += c * h / 3.0 * s;
+            m2 += c * h / 3.0 * 2.0 * (x - lo) * s;
+        }
+    }
+    (lo + m1, (m2 - m1 * m1).max(0.0))
+}
+
 #[derive(Debug)]
 pub(super) struct Obstacle {
     pub(super) min: [f64; 3],
@@ -233,6 +306,36 @@ impl TagState {
 }
 
 impl World {
+    /// The NLOS effects on the link between anchor `ai` (at `a_m`) and tag `tag_index` at
+    /// `p` at `t_s` seconds since the start, in the order [`World::nlos`] draws them: the
+    /// timed windows first, then the obstacles. One list serves both the frames and the
+    /// ground truth ([`World::link_truth`]), so the two cannot disagree.
+    fn effects(
+        &self,
+        ai: usize,
+        tag_index: usize,
+        t_s: f64,
+        a_m: Vector3<f64>,
+        p: Vector3<f64>,
+    ) -> impl Iterator<Item = Effect> + '_ {
+        let (a3, p3): ([f64; 3], [f64; 3]) = (a_m.into(), p.into());
+        let windows = self
+            .windows
+            .iter()
+            .filter(move |w| {
+                w.anchor == ai
+                    && w.tag.is_none_or(|t| t == tag_index)
+                    && (w.from_s..w.to_s).contains(&t_s)
+            })
+            .map(|w| w.effect);
+        let obstacles = self
+            .obstacles
+            .iter()
+            .filter(move |o| segment_crosses_box(a3, p3, o.min, o.max))
+            .map(|o| o.effect);
+        windows.chain(obstacles)
+    }
+
     /// The extra path length of the link between anchor `ai` and the tag at `p`, or `None`
     /// when the frame is lost. A drop wins over any excess; of several excesses the largest
     /// counts (one reflected path is measured, the longest-delayed detection dominates).
@@ -246,29 +349,52 @@ impl World {
         rng: &mut ChaCha8Rng,
     ) -> Option<f64> {
         let mut excess_m = 0.0_f64;
-        let mut apply = |e: Effect, rng: &mut ChaCha8Rng| match e {
-            Effect::Drop => false,
-            Effect::Excess { lo_m, hi_m } => {
-                excess_m = excess_m.max(lo_m + (hi_m - lo_m) * rng.random::<f64>());
-                true
-            }
-        };
-        for w in &self.windows {
-            if w.anchor == ai
-                && w.tag.is_none_or(|t| t == tag_index)
-                && (w.from_s..w.to_s).contains(&t_s)
-                && !apply(w.effect, rng)
-            {
-                return None;
-            }
-        }
-        let (a3, p3): ([f64; 3], [f64; 3]) = (a.position.into(), (*p).into());
-        for o in &self.obstacles {
-            if segment_crosses_box(a3, p3, o.min, o.max) && !apply(o.effect, rng) {
-                return None;
+        // One draw per excess, in effect order, stopping at the first drop: the random
+        // sequence (and so every frame of a seed) depends on this order.
+        for e in self.effects(ai, tag_index, t_s, a.position, *p) {
+            match e {
+                Effect::Drop => return None,
+                Effect::Excess { lo_m, hi_m } => {
+                    excess_m = excess_m.max(lo_m + (hi_m - lo_m) * rng.random::<f64>());
+                }
             }
         }
         Some(excess_m)
+    }
+
+    /// The truth of one link (see [`LinkTruth`]); `None` for an index out of range.
+    pub(super) fn link_truth(
+        &self,
+        ai: usize,
+        tag_index: usize,
+        t_s: f64,
+        p: Vector3<f64>,
+    ) -> Option<LinkTruth> {
+        let a = self.anchors.get(ai)?;
+        if (a.position - p).norm() > a.max_range_m {
+            return Some(LinkTruth::Lost);
+        }
+        let mut intervals = Vec::new();
+        for e in self.effects(ai, tag_index, t_s, a.position, p) {
+            match e {
+                Effect::Drop => return Some(LinkTruth::Lost),
+                Effect::Excess { lo_m, hi_m } => intervals.push((lo_m, hi_m)),
+            }
+        }
+        if intervals.is_empty() {
+            return Some(LinkTruth::Los);
+        }
+        let (mean_m, var_m2) = max_uniform_moments(&intervals);
+        // Ultrasonic ranges carry no proportional bias; RF ranges scale the whole path,
+        // excess included (`measure`).
+        let gain = match a.ranging {
+            Ranging::Ultrasonic => 1.0,
+            Ranging::Css | Ranging::Uwb => 1.0 + a.bias,
+        };
+        Some(LinkTruth::Nlos {
+            excess_mean_m: gain * mean_m,
+            excess_variance_m2: gain * gain * var_m2,
+        })
     }
 
     /// The frame body for a path of length `path_m` to anchor `a`, with the technology's
