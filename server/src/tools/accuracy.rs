@@ -7,6 +7,14 @@
 //! each technology measured from the simulated line-of-sight ranges (bias removed) rather than
 //! taken from the configuration. The CRLB is a per-epoch (snapshot) bound: a filter with a
 //! motion model averages over epochs and can go below it.
+//!
+//! Where the scenario has NLOS, two fairer bounds follow, told which links were NLOS by the
+//! simulator ([`sim::Simulator::link_truth`]): the Fisher information of the LOS links only
+//! (epochs whose LOS links do not bound the position are counted and named in the row, not
+//! averaged in), and that of all links with each NLOS link's variance inflated by the
+//! variance of its excess (`s^2 = sigma^2 + sigma_e^2`). Tracker rows also carry the
+//! consistency of their covariance (mean x-y NEES, share of epochs whose truth lies in the
+//! 95 % ellipse), overall and, for the configured tracker, per tag class.
 
 use std::collections::{BTreeMap, HashMap};
 use std::io::Write;
@@ -14,15 +22,17 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use anyhow::Context;
-use belfry_core::accuracy::{ErrorSummary, TruthTrack};
+use belfry_core::accuracy::{
+    BoundLink, ConsistencySummary, ErrorSummary, NlosTreatment, Tally, TruthTrack, epoch_crlb_m,
+};
 use belfry_core::config::{Facility, NlosMethod};
 use belfry_core::geometry;
 use belfry_core::ranging;
-use belfry_core::sim;
+use belfry_core::sim::{self, LinkTruth};
 use belfry_core::solve::{self, Side};
 use belfry_core::tracker::{Layout, TrackerSet};
 use belfry_core::{HasPosition, Vector3};
-use belfry_proto::api::{Estimate, Ranging};
+use belfry_proto::api::Ranging;
 use belfry_proto::{Frame, TagId};
 
 /// `belfryd accuracy` arguments.
@@ -48,6 +58,52 @@ pub struct Row {
     pub method: String,
     /// Error statistics against truth.
     pub errors: Option<ErrorSummary>,
+    /// Consistency of the reported covariances (NEES, 95 % ellipse coverage); only for rows
+    /// with a covariance (the trackers), not for snapshot solves or bounds.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub consistency: Option<ConsistencySummary>,
+    /// For a bound: epochs whose links do not bound the position, left out of `errors`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub unbounded_epochs: Option<usize>,
+}
+
+impl Row {
+    fn new(scenario: &str, method: impl Into<String>, errors: Option<ErrorSummary>) -> Self {
+        Self {
+            scenario: scenario.to_owned(),
+            method: method.into(),
+            errors,
+            consistency: None,
+            unbounded_epochs: None,
+        }
+    }
+
+    fn tracked(scenario: &str, method: impl Into<String>, tally: &Tally) -> Self {
+        Self {
+            consistency: tally.consistency(),
+            ..Self::new(scenario, method, tally.errors())
+        }
+    }
+}
+
+/// The class of a tag, for per-class rows: the letters its id starts with (the simulated
+/// tags have no kind; the shipped scenarios name them `R01` robots, `C01` carts, `P01`
+/// people).
+fn tag_class(id: &str) -> &str {
+    let end = id
+        .find(|c: char| !c.is_ascii_alphabetic())
+        .unwrap_or(id.len());
+    &id[..end]
+}
+
+/// How a class reads in the table.
+fn class_label(class: &str) -> String {
+    match class {
+        "R" => "robots (R*)".to_owned(),
+        "C" => "carts (C*)".to_owned(),
+        "P" => "people (P*)".to_owned(),
+        other => format!("tags {other}*"),
+    }
 }
 
 /// The tracker configurations compared; each is the scenario's own settings with one change.
@@ -73,14 +129,18 @@ fn variants(base: &Facility) -> Vec<(&'static str, Facility)> {
     let mut gate = plain.clone();
     gate.tracking.gate.enabled = true;
     out.push(("EKF + chi-square gate", gate));
-    out.push(("EKF, as configured", base.clone()));
+    out.push((AS_CONFIGURED, base.clone()));
     out
 }
+
+/// The variant that gets per-class rows.
+const AS_CONFIGURED: &str = "EKF, as configured";
 
 /// Computes the rows for one scenario.
 ///
 /// # Errors
 /// The scenario cannot be simulated.
+#[allow(clippy::too_many_lines)]
 pub fn scenario_rows(
     name: &str,
     scenario: &sim::Scenario,
@@ -88,25 +148,17 @@ pub fn scenario_rows(
 ) -> anyhow::Result<Vec<Row>> {
     let (frames, truth) = sim::run_all(scenario, seed).context("simulation")?;
     let facility = &scenario.facility;
-    let mut tracks: BTreeMap<String, Vec<(f64, Vector3<f64>)>> = BTreeMap::new();
+    let mut samples: BTreeMap<String, Vec<(f64, Vector3<f64>)>> = BTreeMap::new();
     for s in &truth {
-        tracks
+        samples
             .entry(s.tag.as_str().to_owned())
             .or_default()
             .push((s.t, Vector3::from(s.position)));
     }
-    let tracks: BTreeMap<String, TruthTrack> = tracks
-        .into_iter()
-        .map(|(k, v)| (k, TruthTrack::new(v)))
+    let tracks: BTreeMap<String, TruthTrack> = samples
+        .iter()
+        .map(|(k, v)| (k.clone(), TruthTrack::new(v.clone())))
         .collect();
-    let errors_of = |ests: &[Estimate]| -> Vec<f64> {
-        ests.iter()
-            .filter_map(|e| {
-                let p = tracks.get(e.tag.as_str())?.at(e.t)?;
-                Some((e.position() - p).norm())
-            })
-            .collect()
-    };
 
     let mut rows = Vec::new();
     for (method, f) in variants(facility) {
@@ -116,19 +168,48 @@ pub fn scenario_rows(
             set.push(fr.clone(), &mut ests);
         }
         set.flush(&mut ests);
-        rows.push(Row {
-            scenario: name.to_owned(),
-            method: method.to_owned(),
-            errors: ErrorSummary::of(&errors_of(&ests)),
-        });
+        let mut all = Tally::new();
+        let mut by_class: BTreeMap<&str, Tally> = BTreeMap::new();
+        for e in &ests {
+            let Some(p) = tracks.get(e.tag.as_str()).and_then(|t| t.at(e.t)) else {
+                continue;
+            };
+            all.push(e, p);
+            if method == AS_CONFIGURED {
+                by_class
+                    .entry(tag_class(e.tag.as_str()))
+                    .or_default()
+                    .push(e, p);
+            }
+        }
+        rows.push(Row::tracked(name, method, &all));
+        if by_class.len() > 1 {
+            for (class, tally) in &by_class {
+                rows.push(Row::tracked(
+                    name,
+                    format!("{method}: {}", class_label(class)),
+                    tally,
+                ));
+            }
+        }
     }
 
     // Snapshot solves and the CRLB, epoch by epoch.
     let epochs = group_epochs(facility, &frames);
     let sigmas = measured_sigmas(facility, &frames, &tracks);
     let dims = facility.tracking.dims();
+    // The simulator as an oracle of which links were NLOS (it draws nothing when asked).
+    let oracle = sim::Simulator::new(scenario, seed).context("simulation")?;
+    let tag_index: HashMap<&str, usize> = oracle
+        .tag_ids()
+        .enumerate()
+        .map(|(i, t)| (t.as_str(), i))
+        .collect();
     let mut snap_err = Vec::new();
     let mut crlb = Vec::new();
+    let (mut los_only, mut inflated) = (Vec::new(), Vec::new());
+    let (mut los_unbounded, mut inflated_unbounded) = (0usize, 0usize);
+    let (mut links_total, mut links_nlos) = (0usize, 0usize);
     for ep in &epochs {
         let anchors: Vec<Vector3<f64>> = ep
             .ranges
@@ -156,15 +237,51 @@ pub fn scenario_rows(
         if let Ok(b) = geometry::crlb_rms_m(&anchors, truth_p, dims, &s) {
             crlb.push(b);
         }
+
+        // The fair bounds, at the epoch's own truth sample: the instant (and place) the
+        // simulator measured every range of the epoch.
+        let (Some(&tag), Some((t_s, p))) = (
+            tag_index.get(ep.tag.as_str()),
+            samples
+                .get(ep.tag.as_str())
+                .and_then(|v| epoch_sample(v, ep.t)),
+        ) else {
+            continue;
+        };
+        let mut links = Vec::with_capacity(ep.ranges.len());
+        for ((i, _), sigma_m) in ep.ranges.iter().zip(&s) {
+            let nlos_excess_variance_m2 = match oracle.link_truth(*i, tag, t_s, p.into()) {
+                Some(LinkTruth::Nlos {
+                    excess_variance_m2, ..
+                }) => Some(excess_variance_m2),
+                // A frame arrived, so the link was not lost when measured.
+                _ => None,
+            };
+            links_total += 1;
+            links_nlos += usize::from(nlos_excess_variance_m2.is_some());
+            links.push(BoundLink {
+                anchor_m: facility.anchors[*i].position(),
+                sigma_m: *sigma_m,
+                nlos_excess_variance_m2,
+            });
+        }
+        match epoch_crlb_m(&links, p, dims, NlosTreatment::Drop) {
+            Ok(b) => los_only.push(b),
+            Err(_) => los_unbounded += 1,
+        }
+        match epoch_crlb_m(&links, p, dims, NlosTreatment::Inflate) {
+            Ok(b) => inflated.push(b),
+            Err(_) => inflated_unbounded += 1,
+        }
     }
-    rows.push(Row {
-        scenario: name.to_owned(),
-        method: "snapshot NLLS (each epoch alone)".into(),
-        errors: ErrorSummary::of(&snap_err),
-    });
-    rows.push(Row {
-        scenario: name.to_owned(),
-        method: format!(
+    rows.push(Row::new(
+        name,
+        "snapshot NLLS (each epoch alone)",
+        ErrorSummary::of(&snap_err),
+    ));
+    rows.push(Row::new(
+        name,
+        format!(
             "Cramér-Rao bound, per epoch (sigma {})",
             sigmas
                 .iter()
@@ -172,9 +289,51 @@ pub fn scenario_rows(
                 .collect::<Vec<_>>()
                 .join(", ")
         ),
-        errors: ErrorSummary::of(&crlb),
-    });
+        ErrorSummary::of(&crlb),
+    ));
+    if links_nlos > 0 {
+        let epochs_n = los_only.len() + los_unbounded;
+        let pct = |k: usize| {
+            #[allow(clippy::cast_precision_loss)]
+            let v = 100.0 * k as f64 / epochs_n.max(1) as f64;
+            v
+        };
+        #[allow(clippy::cast_precision_loss)]
+        let nlos_pct = 100.0 * links_nlos as f64 / links_total as f64;
+        rows.push(Row {
+            unbounded_epochs: Some(los_unbounded),
+            ..Row::new(
+                name,
+                format!(
+                    "Cramér-Rao bound, LOS links only ({nlos_pct:.1} % of ranges NLOS left \
+                     out; {los_unbounded} epochs, {:.1} %, unbounded, not in n)",
+                    pct(los_unbounded)
+                ),
+                ErrorSummary::of(&los_only),
+            )
+        });
+        rows.push(Row {
+            unbounded_epochs: Some(inflated_unbounded),
+            ..Row::new(
+                name,
+                format!(
+                    "Cramér-Rao bound, NLOS links inflated by their excess spread \
+                     ({inflated_unbounded} epochs, {:.1} %, unbounded, not in n)",
+                    pct(inflated_unbounded)
+                ),
+                ErrorSummary::of(&inflated),
+            )
+        });
+    }
     Ok(rows)
+}
+
+/// The truth sample of the epoch that starts at `t` (the latest sample at or before it: the
+/// epoch's first frame may be a later slot when the first anchors gave no frame), with its
+/// time.
+fn epoch_sample(samples: &[(f64, Vector3<f64>)], t: f64) -> Option<(f64, Vector3<f64>)> {
+    let i = samples.partition_point(|(ts, _)| *ts <= t + 1e-9);
+    i.checked_sub(1).map(|i| samples[i])
 }
 
 struct SnapEpoch {
@@ -289,9 +448,9 @@ pub fn run(args: &AccuracyArgs, mut out: impl Write) -> anyhow::Result<()> {
     let mut all = Vec::new();
     writeln!(
         out,
-        "| scenario | method | n | mean (m) | RMSE (m) | p95 (m) | max (m) |"
+        "| scenario | method | n | mean (m) | RMSE (m) | p95 (m) | max (m) | mean NEES | in 95 % ellipse (%) |"
     )?;
-    writeln!(out, "|---|---|---:|---:|---:|---:|---:|")?;
+    writeln!(out, "|---|---|---:|---:|---:|---:|---:|---:|---:|")?;
     for path in &args.scenarios {
         let scenario = super::load_scenario(path)?;
         let name = path.file_name().map_or_else(
@@ -300,13 +459,21 @@ pub fn run(args: &AccuracyArgs, mut out: impl Write) -> anyhow::Result<()> {
         );
         let rows = scenario_rows(&name, &scenario, args.seed)?;
         for r in &rows {
+            let consistency = r.consistency.map_or_else(
+                || "- | -".to_owned(),
+                |c| format!("{:.2} | {:.1}", c.mean_nees, c.coverage_95_pct),
+            );
             match &r.errors {
                 Some(s) => writeln!(
                     out,
-                    "| {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} |",
+                    "| {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {consistency} |",
                     r.scenario, r.method, s.n, s.mean_m, s.rmse_m, s.p95_m, s.max_m
                 )?,
-                None => writeln!(out, "| {} | {} | 0 | - | - | - | - |", r.scenario, r.method)?,
+                None => writeln!(
+                    out,
+                    "| {} | {} | 0 | - | - | - | - | {consistency} |",
+                    r.scenario, r.method
+                )?,
             }
         }
         all.extend(rows);
@@ -316,4 +483,116 @@ pub fn run(args: &AccuracyArgs, mut out: impl Write) -> anyhow::Result<()> {
             .with_context(|| format!("cannot write {}", p.display()))?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn classes_from_ids() {
+        assert_eq!(tag_class("R01"), "R");
+        assert_eq!(tag_class("P12"), "P");
+        assert_eq!(tag_class("cart-3"), "cart");
+        assert_eq!(tag_class("7"), "");
+        assert_eq!(class_label("R"), "robots (R*)");
+        assert_eq!(class_label("AB"), "tags AB*");
+    }
+
+    #[test]
+    fn epoch_sample_is_the_latest_at_or_before() {
+        let v = vec![
+            (1.0, Vector3::new(1.0, 0.0, 0.0)),
+            (2.0, Vector3::new(2.0, 0.0, 0.0)),
+        ];
+        assert!(epoch_sample(&v, 0.5).is_none());
+        assert_eq!(epoch_sample(&v, 1.0).unwrap().0, 1.0);
+        assert_eq!(epoch_sample(&v, 1.004).unwrap().0, 1.0);
+        assert_eq!(epoch_sample(&v, 2.5).unwrap().0, 2.0);
+    }
+
+    /// Four UWB anchors and a box in front of A4 that both tags' links to it cross: the table
+    /// gets per-class rows with consistency, and both fair bounds with their unbounded
+    /// epochs counted, not dropped.
+    #[test]
+    fn rows_of_a_small_nlos_floor() {
+        let text = r#"
+[[anchors]]
+id = "A1"
+position = [0.0, 0.0, 2.0]
+ranging = "uwb"
+[[anchors]]
+id = "A2"
+position = [10.0, 0.0, 2.0]
+ranging = "uwb"
+[[anchors]]
+id = "A3"
+position = [0.0, 10.0, 2.0]
+ranging = "uwb"
+[[anchors]]
+id = "A4"
+position = [10.0, 10.0, 2.0]
+ranging = "uwb"
+[tracking]
+tag_height_m = 1.0
+process_noise = 0.05
+range_variance = 0.01
+initial_position = [5.0, 5.0]
+[simulation]
+duration_s = 20.0
+rf_frames = "range"
+[[simulation.obstacles]]
+min = [8.0, 8.0, 0.0]
+max = [9.0, 9.0, 3.0]
+excess_m = [0.3, 2.0]
+[[simulation.tags]]
+id = "R1"
+rate_hz = 5.0
+path = { kind = "stationary", position = [4.0, 4.0] }
+[[simulation.tags]]
+id = "P1"
+rate_hz = 5.0
+path = { kind = "stationary", position = [6.0, 5.0] }
+"#;
+        let sc = sim::Scenario::from_toml(text).unwrap();
+        let rows = scenario_rows("t.toml", &sc, Some(3)).unwrap();
+        let find = |m: &str| {
+            rows.iter()
+                .find(|r| r.method.starts_with(m))
+                .unwrap_or_else(|| panic!("no row {m}: {rows:#?}"))
+        };
+        let all = find("EKF, as configured");
+        let c = all.consistency.unwrap();
+        assert_eq!(c.n, all.errors.unwrap().n);
+        let robots = find("EKF, as configured: robots");
+        let people = find("EKF, as configured: people");
+        assert_eq!(
+            robots.errors.unwrap().n + people.errors.unwrap().n,
+            all.errors.unwrap().n
+        );
+        assert!(robots.consistency.is_some());
+        assert!(find("EKF, plain").consistency.is_some());
+        assert!(find("snapshot").consistency.is_none());
+        // Both tags see A4 behind the box: one NLOS link of four each epoch; three LOS links
+        // bound the position, so nothing is unbounded.
+        let los = find("Cramér-Rao bound, LOS links only");
+        let inflated = find("Cramér-Rao bound, NLOS links inflated");
+        assert!(los.consistency.is_none() && inflated.consistency.is_none());
+        assert!(
+            los.method.contains("25.0 % of ranges NLOS"),
+            "{}",
+            los.method
+        );
+        assert_eq!(los.unbounded_epochs, Some(0));
+        assert_eq!(inflated.unbounded_epochs, Some(0));
+        let (l, i) = (los.errors.unwrap(), inflated.errors.unwrap());
+        assert_eq!(l.n, 200);
+        assert_eq!(i.n, 200);
+        // More information, a lower bound; the all-links row treats NLOS as LOS, lower still.
+        let today = find("Cramér-Rao bound, per epoch").errors.unwrap();
+        assert!(
+            today.mean_m < i.mean_m && i.mean_m < l.mean_m,
+            "{today:?} {i:?} {l:?}"
+        );
+    }
 }

@@ -2,7 +2,9 @@
 //!
 //! Reads a facility file and a JSONL file of frames, writes one JSON object per estimate to
 //! stdout, and with `--truth` prints an accuracy summary (per tag, against a CSV with columns
-//! `t,x,y,z` and optionally `tag`) to stderr. Bad lines are counted, the first few reported on
+//! `t,x,y,z` and optionally `tag`) to stderr: the error statistics, and the consistency of
+//! the reported covariance (mean x-y NEES, share of estimates whose truth lies in the 95 %
+//! ellipse), from the same `belfry_core::accuracy::Tally` the accuracy table uses. Bad lines are counted, the first few reported on
 //! stderr, and skipped: a recording with a corrupt line still replays.
 
 use std::collections::BTreeMap;
@@ -12,9 +14,9 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use anyhow::{Context, bail};
-use belfry_core::accuracy::{ErrorSummary, TruthTrack};
+use belfry_core::Vector3;
+use belfry_core::accuracy::{AccuracySummary, Tally, TruthTrack};
 use belfry_core::tracker::{Layout, TrackerSet};
-use belfry_core::{HasPosition, Vector3};
 use belfry_proto::api::Estimate;
 use belfry_proto::frame::FrameReader;
 
@@ -42,7 +44,9 @@ pub struct ReplayArgs {
     /// Ground truth CSV (`t,x,y,z[,tag]`): print an accuracy summary to stderr.
     #[arg(long)]
     pub truth: Option<PathBuf>,
-    /// Write the accuracy summary as JSON to this file as well.
+    /// Write the accuracy summary as JSON to this file as well: per tag the error fields
+    /// (`n`, `mean_m`, `rmse_m`, `p95_m`, `max_m`) and `consistency` (`n`, `mean_nees`,
+    /// `coverage_95_pct`, `not_positive_definite`).
     #[arg(long, requires = "truth")]
     pub summary_json: Option<PathBuf>,
     /// Do not write estimates (only the summary): for benchmarks of the tracker alone.
@@ -93,7 +97,7 @@ pub fn run(
     let mut set = TrackerSet::new(layout);
     let mut batch: Vec<Estimate> = Vec::with_capacity(64);
     let mut counts = ReplayCounts::default();
-    let mut errors: BTreeMap<String, Vec<f64>> = BTreeMap::new();
+    let mut errors: BTreeMap<String, Tally> = BTreeMap::new();
     let mut emit = |batch: &mut Vec<Estimate>,
                     out: &mut BufWriter<_>,
                     counts: &mut ReplayCounts|
@@ -109,7 +113,7 @@ pub fn run(
                 errors
                     .entry(est.tag.as_str().to_owned())
                     .or_default()
-                    .push((est.position() - p).norm());
+                    .push(&est, p);
             }
             if !args.quiet {
                 serde_json::to_writer(&mut *out, &est)?;
@@ -156,14 +160,15 @@ pub fn run(
     )?;
     if truth.is_some() {
         let mut json = BTreeMap::new();
-        for (tag, errs) in &errors {
-            if let Some(s) = ErrorSummary::of(errs) {
+        for (tag, tally) in &errors {
+            if let Some(a) = AccuracySummary::of(tally) {
+                let (s, c) = (a.errors, a.consistency);
                 writeln!(
                     report,
-                    "accuracy {tag}: n {} mean {:.3} m, rmse {:.3} m, p95 {:.3} m, max {:.3} m",
-                    s.n, s.mean_m, s.rmse_m, s.p95_m, s.max_m
+                    "accuracy {tag}: n {} mean {:.3} m, rmse {:.3} m, p95 {:.3} m, max {:.3} m, mean NEES {:.2}, in 95 % ellipse {:.1} %",
+                    s.n, s.mean_m, s.rmse_m, s.p95_m, s.max_m, c.mean_nees, c.coverage_95_pct
                 )?;
-                json.insert(tag.clone(), s);
+                json.insert(tag.clone(), a);
             }
         }
         if errors.is_empty() {
