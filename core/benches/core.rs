@@ -4,7 +4,7 @@
 use std::hint::black_box;
 use std::sync::Arc;
 
-use belfry_core::config::NlosMethod;
+use belfry_core::config::{EtoaWindow, NlosMethod};
 use belfry_core::filter::{Ekf, EpochInput, EpochRange, FilterParams, RangeOutcome};
 use belfry_core::testing::{Corners, FourAnchors};
 use belfry_core::tracker::{Layout, TrackerSet};
@@ -18,6 +18,8 @@ fn params(nlos: NlosMethod, gate: Option<f64>) -> FilterParams {
         process_noise: 0.01,
         nlos,
         window_factor: 4.0,
+        etoa_window: EtoaWindow::Predicted,
+        window_sigmas: 3.0,
         max_speed_mps: 0.5,
         noise_margin_m: None,
         replaced_variance_factor: 4.0,

@@ -54,9 +54,26 @@ pub enum Init {
 pub enum NlosMethod {
     /// Take every range as it comes.
     None,
-    /// Window test against the previously used range; replace outliers by the estimated range.
+    /// Window test (see [`EtoaWindow`]); replace outliers by the estimated range.
     #[default]
     Etoa,
+}
+
+/// Where the ETOA acceptance window is centred (`tracking.nlos.etoa_window`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EtoaWindow {
+    /// Belfry's form: centred on the range predicted from the prior state, `h_j(x-)`, with
+    /// half-width `window_factor * V * dt + window_sigmas * sqrt(H_j P- H_j^T)` plus the noise
+    /// margin; a replaced range does not update the filter (it carries no information), and a
+    /// blocked anchor is re-admitted as soon as its raw range fits the prediction again.
+    #[default]
+    Predicted,
+    /// The published form (spec §5): centred on the last *used* range, half-width
+    /// `window_factor * V * T`; a replaced range enters the filter with
+    /// `replaced_variance_factor` times the variance. Reproduces the published figures, and
+    /// its lock-out after a long block.
+    Published,
 }
 
 /// `[tracking.nlos]`.
@@ -73,11 +90,18 @@ pub struct NlosConfig {
     /// `3 * sqrt(range variance)` of the anchor (a window that shrinks to zero for a tag at
     /// rest would reject every noisy range).
     pub noise_margin_m: Option<f64>,
-    /// A replaced range enters the filter with its variance multiplied by this (it carries no
-    /// new information about the position; it only keeps the geometry).
+    /// With `etoa_window = "published"`: a replaced range enters the filter with its variance
+    /// multiplied by this (it carries no new information about the position; it only keeps
+    /// the geometry). Unused with `"predicted"`, where a replaced range is not entered.
     pub replaced_variance_factor: f64,
     /// A tag whose ranges have all been rejected or replaced for this long is degraded, s.
     pub degraded_after_s: f64,
+    /// Where the ETOA window is centred: `"predicted"` (default) or `"published"`.
+    pub etoa_window: EtoaWindow,
+    /// With `etoa_window = "predicted"`: the window widens by this many standard deviations
+    /// of the predicted range, `sqrt(H_j P- H_j^T)`, so an uncertain prediction (after a long
+    /// block) accepts ranges it could not have predicted well.
+    pub window_sigmas: f64,
 }
 
 impl Default for NlosConfig {
@@ -89,6 +113,8 @@ impl Default for NlosConfig {
             noise_margin_m: None,
             replaced_variance_factor: 4.0,
             degraded_after_s: 2.0,
+            etoa_window: EtoaWindow::Predicted,
+            window_sigmas: 3.0,
         }
     }
 }
@@ -476,6 +502,7 @@ impl Facility {
             ));
         }
         positive("tracking.nlos.degraded_after_s", t.nlos.degraded_after_s)?;
+        non_negative("tracking.nlos.window_sigmas", t.nlos.window_sigmas)?;
         positive("tracking.gate.threshold", t.gate.threshold)?;
         if self.storage.path.is_empty() {
             return Err(invalid("storage.path", "must not be empty"));
@@ -662,6 +689,10 @@ admin_tokens = ["admintoken1"]
                 "[tracking]\ninitial_position=[1.0]",
                 "tracking.initial_position",
             ),
+            (
+                "[tracking.nlos]\nwindow_sigmas = -1.0",
+                "tracking.nlos.window_sigmas",
+            ),
         ];
         for (text, key) in bad {
             match Facility::from_toml(text) {
@@ -679,5 +710,22 @@ admin_tokens = ["admintoken1"]
         let e = Facility::from_toml("[[anchors]]\nid='A'\nposition=[0,0,0]\nranging='sonar'")
             .unwrap_err();
         assert!(e.to_string().contains("sonar"), "{e}");
+        let e = Facility::from_toml("[tracking.nlos]\netoa_window = \"previous\"").unwrap_err();
+        let msg = e.to_string();
+        assert!(
+            msg.contains("etoa_window") && msg.contains("previous"),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn etoa_window_defaults_to_predicted_and_parses_published() {
+        let t = Facility::from_toml("").unwrap().tracking;
+        assert_eq!(t.nlos.etoa_window, EtoaWindow::Predicted);
+        assert_eq!(t.nlos.window_sigmas, 3.0);
+        let t = Facility::from_toml("[tracking.nlos]\netoa_window = \"published\"")
+            .unwrap()
+            .tracking;
+        assert_eq!(t.nlos.etoa_window, EtoaWindow::Published);
     }
 }

@@ -22,7 +22,7 @@ use nalgebra::{SMatrix, SVector};
 use belfry_proto::api::Fate;
 
 use crate::Vector3;
-use crate::config::{NlosMethod, TrackingConfig};
+use crate::config::{EtoaWindow, NlosMethod, TrackingConfig};
 
 /// Filter settings that apply to every epoch of a tag (from `[tracking]`).
 #[derive(Debug, Clone, PartialEq)]
@@ -33,6 +33,10 @@ pub struct FilterParams {
     pub nlos: NlosMethod,
     /// ETOA window factor k.
     pub window_factor: f64,
+    /// Where the ETOA window is centred.
+    pub etoa_window: EtoaWindow,
+    /// Standard deviations of the predicted range added to the predicted window's half-width.
+    pub window_sigmas: f64,
     /// Fastest plausible tag speed without odometry, m/s.
     pub max_speed_mps: f64,
     /// Fixed noise margin of the ETOA window, metres; `None`: `3 sigma` of the anchor.
@@ -53,6 +57,8 @@ impl FilterParams {
             process_noise: t.process_noise,
             nlos: t.nlos.method,
             window_factor: t.nlos.window_factor,
+            etoa_window: t.nlos.etoa_window,
+            window_sigmas: t.nlos.window_sigmas,
             max_speed_mps: t.nlos.max_speed_mps,
             noise_margin_m: t.nlos.noise_margin_m,
             replaced_variance_factor: t.nlos.replaced_variance_factor,
@@ -87,7 +93,8 @@ pub struct RangeOutcome {
     pub used_m: f64,
     /// The innovation `y - h(x_pred)` it produced (0 for a replaced range), metres.
     pub innovation_m: f64,
-    /// The variance it entered with, m^2.
+    /// The variance it entered with, m^2 (infinite for a range replaced under the predicted
+    /// ETOA window: it did not enter the update at all).
     pub variance_m2: f64,
     /// Its normalised innovation squared `e^2 / (H P H^T + r)` against the prediction.
     pub nis: f64,
@@ -368,19 +375,39 @@ impl<const N: usize> Ekf<N> {
                 let margin = params
                     .noise_margin_m
                     .unwrap_or_else(|| 3.0 * r.variance_m2.sqrt());
-                let dz = r.anchor.z - pos_pred.z;
-                let reach = params.window_factor * speed * (input.t - prev_t).max(0.0);
-                let (lo, hi) = etoa_window(prev_m, dz, reach);
+                let (lo, hi) = match params.etoa_window {
+                    EtoaWindow::Published => {
+                        let dz = r.anchor.z - pos_pred.z;
+                        let reach = params.window_factor * speed * (input.t - prev_t).max(0.0);
+                        etoa_window(prev_m, dz, reach)
+                    }
+                    EtoaWindow::Predicted => {
+                        // Belfry's form: the tag can have moved `k V dt` since the prediction's
+                        // epoch, and the prediction itself is uncertain by sqrt(H P- H^T).
+                        let reach = params.window_factor * speed * input.dt_s.unwrap_or(0.0);
+                        let sigma_pred = hrow.dot(&(p_pred * hrow)).max(0.0).sqrt();
+                        etoa_predicted_window(h_pred, reach, params.window_sigmas * sigma_pred)
+                    }
+                };
                 if y < lo - margin || y > hi + margin {
                     // ETOA: the range to the dead-reckoned position (the prediction, which
                     // already includes the odometry).
                     y = h_pred;
-                    variance *= params.replaced_variance_factor;
+                    variance = match params.etoa_window {
+                        EtoaWindow::Published => variance * params.replaced_variance_factor,
+                        // The prediction restated is no measurement: infinite variance, i.e.
+                        // no update, so it cannot shrink P.
+                        EtoaWindow::Predicted => f64::INFINITY,
+                    };
                     fate = Fate::ReplacedNlos;
                 }
             }
             let e_pred = y - h_pred;
-            let nis = e_pred * e_pred / (hrow.dot(&(p_pred * hrow)) + variance);
+            let nis = if variance.is_finite() {
+                e_pred * e_pred / (hrow.dot(&(p_pred * hrow)) + variance)
+            } else {
+                0.0
+            };
             if fate == Fate::Used {
                 measured += 1;
                 if params.gate_threshold.is_some_and(|g| nis > g) {
@@ -422,6 +449,10 @@ impl<const N: usize> Ekf<N> {
                     continue;
                 }
             }
+            if !o.variance_m2.is_finite() {
+                // A replaced range under the predicted window: no information, no update.
+                continue;
+            }
             let (_, hrow) = self.range_and_jacobian(&x_pred, &r.anchor);
             let e = o.innovation_m - hrow.dot(&(self.x - x_pred));
             self.update_scalar(&hrow, e, o.variance_m2);
@@ -443,6 +474,15 @@ pub fn etoa_window(prev_m: f64, dz_m: f64, reach_m: f64) -> (f64, f64) {
     )
 }
 
+/// Belfry's ETOA window `[h - w, h + w]` (clamped at 0) around the range `predicted_m`
+/// predicted from the prior state, with half-width `w = reach_m + spread_m`: `reach_m` the
+/// published `k V dt`, `spread_m` a multiple of the predicted range's standard deviation.
+#[must_use]
+pub fn etoa_predicted_window(predicted_m: f64, reach_m: f64, spread_m: f64) -> (f64, f64) {
+    let w = reach_m + spread_m;
+    ((predicted_m - w).max(0.0), predicted_m + w)
+}
+
 fn position_of<const N: usize>(x: &SVector<f64, N>, d: usize, tag_height_m: f64) -> Vector3<f64> {
     if d == 2 {
         Vector3::new(x[0], x[1], tag_height_m)
@@ -462,6 +502,8 @@ mod tests {
             process_noise: 0.01,
             nlos: NlosMethod::None,
             window_factor: 4.0,
+            etoa_window: EtoaWindow::Published,
+            window_sigmas: 3.0,
             max_speed_mps: 0.5,
             noise_margin_m: None,
             replaced_variance_factor: 4.0,
@@ -658,6 +700,87 @@ mod tests {
         assert_relative_eq!(hi, (2.4f64 * 2.4 + 2.25).sqrt(), epsilon = 1e-12);
         // A reach beyond the horizontal distance clamps r_low at dz.
         assert_relative_eq!(etoa_window(2.5, 1.5, 3.0).0, 1.5, epsilon = 1e-12);
+    }
+
+    #[test]
+    fn predicted_etoa_window_by_hand() {
+        // Predicted range 5.0 m, reach 4 * 0.5 m/s * 0.1 s = 0.2 m, spread 3 * 0.1 m = 0.3 m:
+        // [4.5, 5.5]; clamped at zero close to the anchor.
+        let (lo, hi) = etoa_predicted_window(5.0, 0.2, 0.3);
+        assert_relative_eq!(lo, 4.5, epsilon = 1e-12);
+        assert_relative_eq!(hi, 5.5, epsilon = 1e-12);
+        assert_relative_eq!(etoa_predicted_window(0.3, 0.2, 0.3).0, 0.0);
+        // In an epoch: prediction at (3, 4) with P = 0.01 I, so sqrt(H P H^T) = 0.1 m for every
+        // anchor; dt 0.1 s, V 0.5 m/s, k 4: reach 0.2 m; 3 sigma = 0.3 m; noise margin
+        // 3 * 0.01 m. Half-width 0.53 m: an excess of 0.52 m is used, 0.54 m replaced.
+        let anchors = square();
+        let truth = Vector3::new(3.0, 4.0, 0.0);
+        let mut p = params();
+        p.nlos = NlosMethod::Etoa;
+        p.etoa_window = EtoaWindow::Predicted;
+        p.process_noise = 0.0;
+        let input = EpochInput {
+            t: 0.0,
+            dt_s: Some(0.1),
+            odometry_m: None,
+            odometry_speed_mps: None,
+            scale_prior: None,
+        };
+        for (excess, fate) in [
+            (0.52, Fate::Used),
+            (0.54, Fate::ReplacedNlos),
+            (-0.52, Fate::Used),
+            (-0.54, Fate::ReplacedNlos),
+        ] {
+            let mut ys: Vec<f64> = anchors.iter().map(|a| (truth - a).norm()).collect();
+            ys[1] += excess;
+            let mut ranges = ranges_of(&anchors, &ys, 0.0001, false);
+            for r in &mut ranges {
+                // Far in the past: the published window would accept anything.
+                r.previous = Some((0.0, -100.0));
+            }
+            let mut ekf = Ekf::<2>::new(2, 0.0, truth, 0.01);
+            let mut out = [RangeOutcome::default(); 4];
+            ekf.epoch(&p, &input, &ranges, &mut out);
+            assert_eq!(out[1].fate, fate, "excess {excess}");
+        }
+    }
+
+    #[test]
+    fn a_replaced_range_leaves_the_covariance_at_the_prediction() {
+        // One range, replaced: with the predicted window P after the epoch equals the predicted
+        // P (no update); with the published window the replaced range shrinks it.
+        let anchor = [Vector3::new(0.0, 0.0, 0.0)];
+        let truth = Vector3::new(3.0, 4.0, 0.0);
+        let mut ranges = ranges_of(&anchor, &[5.0 + 1.5], 0.0001, false);
+        ranges[0].previous = Some((5.0, -0.1));
+        let input = EpochInput {
+            t: 0.0,
+            dt_s: Some(0.1),
+            odometry_m: None,
+            odometry_speed_mps: None,
+            scale_prior: None,
+        };
+        let mut p = params();
+        p.nlos = NlosMethod::Etoa;
+        let mut predicted_p = Ekf::<2>::new(2, 0.0, truth, 0.01);
+        predicted_p.predict(0.1, None, p.process_noise);
+        let mut out = [RangeOutcome::default(); 1];
+
+        p.etoa_window = EtoaWindow::Predicted;
+        let mut ekf = Ekf::<2>::new(2, 0.0, truth, 0.01);
+        let s = ekf.epoch(&p, &input, &ranges, &mut out);
+        assert_eq!((s.used, s.replaced), (0, 1));
+        assert_eq!(out[0].fate, Fate::ReplacedNlos);
+        assert_relative_eq!(out[0].used_m, 5.0, epsilon = 1e-12);
+        assert_eq!(ekf.p, predicted_p.p);
+        assert_eq!(ekf.x, predicted_p.x);
+
+        p.etoa_window = EtoaWindow::Published;
+        let mut ekf = Ekf::<2>::new(2, 0.0, truth, 0.01);
+        ekf.epoch(&p, &input, &ranges, &mut out);
+        assert_eq!(out[0].fate, Fate::ReplacedNlos);
+        assert!(ekf.p.trace() < predicted_p.p.trace() - 1e-3);
     }
 
     #[test]

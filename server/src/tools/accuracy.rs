@@ -25,7 +25,7 @@ use anyhow::Context;
 use belfry_core::accuracy::{
     BoundLink, ConsistencySummary, ErrorSummary, NlosTreatment, Tally, TruthTrack, epoch_crlb_m,
 };
-use belfry_core::config::{Facility, NlosMethod};
+use belfry_core::config::{EtoaWindow, Facility, NlosMethod};
 use belfry_core::geometry;
 use belfry_core::ranging;
 use belfry_core::sim::{self, LinkTruth};
@@ -125,7 +125,10 @@ fn variants(base: &Facility) -> Vec<(&'static str, Facility)> {
     }
     let mut etoa = plain.clone();
     etoa.tracking.nlos.method = NlosMethod::Etoa;
+    let mut published = etoa.clone();
     out.push(("EKF + ETOA", etoa));
+    published.tracking.nlos.etoa_window = EtoaWindow::Published;
+    out.push(("EKF + ETOA (published window)", published));
     let mut gate = plain.clone();
     gate.tracking.gate.enabled = true;
     out.push(("EKF + chi-square gate", gate));
