@@ -25,6 +25,7 @@ fn params(nlos: NlosMethod, gate: Option<f64>) -> FilterParams {
         replaced_variance_factor: 4.0,
         gate_threshold: gate,
         scale_smoothing_s: 0.0,
+        ..FilterParams::default()
     }
 }
 
@@ -44,6 +45,8 @@ fn epoch_2d(c: &mut Criterion) {
             variance_m2: 0.85,
             scale_corrected: true,
             previous: Some(((truth - a).norm(), -0.1)),
+            excess: (1.15, 0.2),
+            prior_nlos: 0.5,
         })
         .collect();
     let input = EpochInput {
@@ -64,6 +67,70 @@ fn epoch_2d(c: &mut Criterion) {
             b.iter(|| {
                 let mut ekf = base.clone();
                 black_box(ekf.epoch(&p, black_box(&input), black_box(&ranges), &mut out));
+                black_box(ekf.x)
+            });
+        });
+    }
+    g.finish();
+}
+
+/// One epoch of the NLOS hypotheses method: `2^m` joint labels over `m` links of a
+/// warehouse-like geometry (ceiling anchors at 6 m, 2-D at 1 m), two of them NLOS.
+fn epoch_hypotheses(c: &mut Criterion) {
+    let truth = Vector3::new(12.0, 7.0, 1.0);
+    let anchors: Vec<Vector3<f64>> = [
+        (3.0, 2.5),
+        (14.5, 2.5),
+        (25.5, 2.5),
+        (3.0, 9.0),
+        (14.5, 9.0),
+        (25.5, 9.0),
+        (3.0, 16.0),
+        (14.5, 16.0),
+    ]
+    .iter()
+    .map(|&(x, y)| Vector3::new(x, y, 6.0))
+    .collect();
+    let ranges: Vec<EpochRange> = anchors
+        .iter()
+        .enumerate()
+        .map(|(i, a)| EpochRange {
+            anchor: *a,
+            range_m: (truth - a).norm() + if i % 3 == 1 { 0.9 } else { 0.02 },
+            variance_m2: 0.01,
+            scale_corrected: false,
+            previous: None,
+            excess: (1.15, (1.7f64).powi(2) / 12.0),
+            prior_nlos: if i % 3 == 1 { 0.8 } else { 0.1 },
+        })
+        .collect();
+    let input = EpochInput {
+        t: 0.0,
+        dt_s: Some(0.1),
+        odometry_m: Some(Vector3::new(0.1, 0.0, 0.0)),
+        odometry_speed_mps: Some(1.0),
+        scale_prior: None,
+    };
+    let p = FilterParams {
+        nlos: NlosMethod::Hypotheses,
+        ..FilterParams::default()
+    };
+    let mut out = [RangeOutcome::default(); 8];
+    let mut g = c.benchmark_group("epoch_hypotheses");
+    for m in [4usize, 6, 8] {
+        let position = Ekf::<2>::new(2, 1.0, Vector3::new(11.9, 7.1, 1.0), 0.05);
+        g.bench_function(format!("position_{m}_links"), |b| {
+            b.iter(|| {
+                let mut ekf = position.clone();
+                black_box(ekf.epoch(&p, black_box(&input), black_box(&ranges[..m]), &mut out));
+                black_box(ekf.x)
+            });
+        });
+        let odometry = Ekf::<3>::odometry(2, 1.0, Vector3::new(11.9, 7.1, 1.0), 0.05, 0.01);
+        g.bench_function(format!("odometry_{m}_links"), |b| {
+            b.iter(|| {
+                let mut ekf = odometry.clone();
+                black_box(ekf.epoch(&p, black_box(&input), black_box(&ranges[..m]), &mut out));
                 black_box(ekf.x)
             });
         });
@@ -123,5 +190,5 @@ fn tracker_frames(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, epoch_2d, tracker_frames);
+criterion_group!(benches, epoch_2d, epoch_hypotheses, tracker_frames);
 criterion_main!(benches);

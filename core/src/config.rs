@@ -35,6 +35,10 @@ pub enum Model {
     Position,
     /// Constant velocity (velocity in the state), for tags without odometry.
     ConstantVelocity,
+    /// Odometry-driven (robots): the odometry displacement moves the position, rotated by
+    /// the odometry frame's heading offset, which is a state (gyro bias integrates into it);
+    /// see `[tracking.odometry]`.
+    Odometry,
 }
 
 /// How a tracker obtains its first state.
@@ -57,6 +61,10 @@ pub enum NlosMethod {
     /// Window test (see [`EtoaWindow`]); replace outliers by the estimated range.
     #[default]
     Etoa,
+    /// NLOS as a positive excess: per epoch the joint LOS/NLOS hypotheses over its links,
+    /// with a Markov prior per link, NLOS ranges entered as `y - mu_e` with variance
+    /// `sigma^2 + sigma_e^2`, collapsed by moment matching (`spec/nlos-tracking.md` §2-3).
+    Hypotheses,
 }
 
 /// Where the ETOA acceptance window is centred (`tracking.nlos.etoa_window`).
@@ -102,6 +110,61 @@ pub struct NlosConfig {
     /// of the predicted range, `sqrt(H_j P- H_j^T)`, so an uncertain prediction (after a long
     /// block) accepts ranges it could not have predicted well.
     pub window_sigmas: f64,
+    /// With `method = "hypotheses"`: the excess interval `[lo, hi]` of an NLOS range per
+    /// technology, metres (mean `(lo + hi) / 2`, variance `(hi - lo)^2 / 12`).
+    pub excess_m: ExcessConfig,
+    /// With `method = "hypotheses"`: probability that an NLOS link stays NLOS from one epoch
+    /// to the next (`p_NN`).
+    pub p_stay_nlos: f64,
+    /// With `method = "hypotheses"`: probability that a LOS link turns NLOS from one epoch to
+    /// the next (`p_LN`).
+    pub p_become_nlos: f64,
+    /// With `method = "hypotheses"`: a link unseen for this long restarts from the chain's
+    /// stationary prior, s.
+    pub relax_after_s: f64,
+    /// With `method = "hypotheses"`: the most links whose labels are enumerated jointly
+    /// (`2^n` hypotheses); the other links of a larger epoch get a per-link (EM) weight.
+    pub max_hypothesis_links: usize,
+    /// With `method = "hypotheses"`: a range whose normalised innovation squared exceeds this
+    /// under both labels is refused as an outlier (unless most ranges would be).
+    pub outlier_threshold: f64,
+    /// With `method = "hypotheses"`: measurement updates per epoch (1: linearised at the
+    /// prediction; more: iterated, re-linearised at the collapsed estimate).
+    pub iterations: usize,
+}
+
+/// `[tracking.nlos.excess_m]`: the NLOS excess interval per technology, metres.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ExcessConfig {
+    /// Ultrasonic time of arrival.
+    pub ultrasonic: [f64; 2],
+    /// IEEE 802.15.4a CSS two-way ranging.
+    pub css: [f64; 2],
+    /// UWB two-way ranging.
+    pub uwb: [f64; 2],
+}
+
+impl Default for ExcessConfig {
+    fn default() -> Self {
+        Self {
+            ultrasonic: [0.05, 1.0],
+            css: [0.3, 2.0],
+            uwb: [0.3, 2.0],
+        }
+    }
+}
+
+impl ExcessConfig {
+    /// The interval of one technology.
+    #[must_use]
+    pub fn of(&self, r: Ranging) -> [f64; 2] {
+        match r {
+            Ranging::Ultrasonic => self.ultrasonic,
+            Ranging::Css => self.css,
+            Ranging::Uwb => self.uwb,
+        }
+    }
 }
 
 impl Default for NlosConfig {
@@ -115,6 +178,13 @@ impl Default for NlosConfig {
             degraded_after_s: 2.0,
             etoa_window: EtoaWindow::Predicted,
             window_sigmas: 3.0,
+            excess_m: ExcessConfig::default(),
+            p_stay_nlos: 0.97,
+            p_become_nlos: 0.03,
+            relax_after_s: 5.0,
+            max_hypothesis_links: 6,
+            outlier_threshold: 25.0,
+            iterations: 1,
         }
     }
 }
@@ -137,6 +207,57 @@ impl Default for GateConfig {
             threshold: 9.0,
         }
     }
+}
+
+/// `[tracking.odometry]`: the noise of the odometry-driven model (`model = "odometry"`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OdometryConfig {
+    /// Fixed part `a` of the per-step displacement error, metres: the position variance grows
+    /// by `(a + b |u|)^2` per axis and step, `u` the step's odometry displacement.
+    pub noise_m: f64,
+    /// Proportional part `b` of the per-step displacement error (share of the step length).
+    pub noise_fraction: f64,
+    /// Random-walk intensity of the heading offset, rad^2/s (gyro bias drift).
+    pub heading_noise_rad2_per_s: f64,
+    /// Initial variance of the heading offset, rad^2.
+    pub initial_heading_variance_rad2: f64,
+    /// Without odometry over an interval the tag may have moved at up to this speed, m/s:
+    /// the position variance grows by `(speed dt)^2` per axis.
+    pub unreported_speed_mps: f64,
+}
+
+impl Default for OdometryConfig {
+    fn default() -> Self {
+        Self {
+            noise_m: 0.003,
+            noise_fraction: 0.02,
+            heading_noise_rad2_per_s: 1e-6,
+            initial_heading_variance_rad2: 0.09,
+            unreported_speed_mps: 2.0,
+        }
+    }
+}
+
+/// `[[tracking.profiles]]`: settings for the tags it matches, laid over `[tracking]`.
+///
+/// A tag takes the first profile one of whose `match` glob patterns matches its id (or, once
+/// the tag registry exists, whose `kinds` names its kind); a tag no profile matches takes
+/// `[tracking]` itself. Every other key of a profile is a `[tracking]` key (nested tables such
+/// as `nlos` merge key by key) and is validated as such.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ProfileConfig {
+    /// The profile's name (in logs and the accuracy table).
+    pub name: String,
+    /// Glob patterns (`*`, `?`, `[...]`) on the tag id.
+    #[serde(rename = "match", default)]
+    pub tags: Vec<String>,
+    /// Tag kinds (from the tag registry) this profile applies to.
+    #[serde(default)]
+    pub kinds: Vec<String>,
+    /// The `[tracking]` keys this profile sets.
+    #[serde(flatten)]
+    pub settings: toml::Table,
 }
 
 /// `[tracking]`.
@@ -175,6 +296,11 @@ pub struct TrackingConfig {
     pub nlos: NlosConfig,
     /// Innovation gate.
     pub gate: GateConfig,
+    /// The odometry-driven model's noises.
+    pub odometry: OdometryConfig,
+    /// Per-tag profiles laid over these settings.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub profiles: Vec<ProfileConfig>,
 }
 
 impl Default for TrackingConfig {
@@ -195,6 +321,8 @@ impl Default for TrackingConfig {
             lost_after_s: 10.0,
             nlos: NlosConfig::default(),
             gate: GateConfig::default(),
+            odometry: OdometryConfig::default(),
+            profiles: Vec::new(),
         }
     }
 }
@@ -246,6 +374,31 @@ impl TrackingConfig {
             .unwrap_or(self.scale_correction && scale_corrected_by_default(a.ranging))
     }
 
+    /// The settings of profile `i` (`profiles[i]` laid over these settings, without the
+    /// profiles themselves).
+    ///
+    /// # Errors
+    /// A profile key that is not a `[tracking]` key or has the wrong type, named
+    /// `tracking.profiles[i]...`.
+    pub fn profile(&self, i: usize) -> Result<TrackingConfig, ConfigError> {
+        let key = format!("tracking.profiles[{i}]");
+        let Some(p) = self.profiles.get(i) else {
+            return Err(invalid(key, "no such profile"));
+        };
+        if p.settings.contains_key("profiles") {
+            return Err(invalid(format!("{key}.profiles"), "profiles do not nest"));
+        }
+        let mut base = self.clone();
+        base.profiles.clear();
+        let Ok(toml::Value::Table(mut table)) = toml::Value::try_from(&base) else {
+            return Err(invalid(key, "cannot restate [tracking] as a table"));
+        };
+        merge_table(&mut table, &p.settings);
+        toml::Value::Table(table)
+            .try_into()
+            .map_err(|e: toml::de::Error| invalid(key, e.message().to_owned()))
+    }
+
     /// The initial position as a 3-vector (z = `tag_height_m` when 2-D or not given).
     #[must_use]
     pub fn initial_position(&self) -> Vector3<f64> {
@@ -259,6 +412,18 @@ impl TrackingConfig {
                 self.tag_height_m
             },
         )
+    }
+}
+
+/// Lays `over` onto `base`, merging nested tables key by key.
+fn merge_table(base: &mut toml::Table, over: &toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge_table(b, o),
+            _ => {
+                base.insert(k.clone(), v.clone());
+            }
+        }
     }
 }
 
@@ -403,6 +568,113 @@ pub enum ConfigError {
     },
 }
 
+/// Checks the values of a `[tracking]` table (or a profile laid over it) named `key`.
+fn validate_tracking(t: &TrackingConfig, key: &str) -> Result<(), ConfigError> {
+    if t.dims != 2 && t.dims != 3 {
+        return Err(invalid(
+            format!("{key}.dims"),
+            format!("must be 2 or 3, is {}", t.dims),
+        ));
+    }
+    if !t.tag_height_m.is_finite() {
+        return Err(invalid(
+            format!("{key}.tag_height_m"),
+            "must be a finite number",
+        ));
+    }
+    non_negative(&format!("{key}.process_noise"), t.process_noise)?;
+    positive(&format!("{key}.range_variance"), t.range_variance)?;
+    positive(&format!("{key}.initial_variance"), t.initial_variance)?;
+    let n = usize::from(t.dims);
+    // Two coordinates are enough in 3-D too: z then defaults to `tag_height_m`.
+    if !(2..=3).contains(&t.initial_position.len()) {
+        return Err(invalid(
+            format!("{key}.initial_position"),
+            format!(
+                "needs 2 or {n} coordinates, has {}",
+                t.initial_position.len()
+            ),
+        ));
+    }
+    if t.initial_position.iter().any(|v| !v.is_finite()) {
+        return Err(invalid(
+            format!("{key}.initial_position"),
+            "must be finite numbers",
+        ));
+    }
+    non_negative(&format!("{key}.epoch_window_s"), t.epoch_window_s)?;
+    non_negative(&format!("{key}.scale_smoothing_s"), t.scale_smoothing_s)?;
+    non_negative(&format!("{key}.reorder_window_s"), t.reorder_window_s)?;
+    positive(&format!("{key}.lost_after_s"), t.lost_after_s)?;
+    non_negative(&format!("{key}.nlos.max_speed_mps"), t.nlos.max_speed_mps)?;
+    positive(&format!("{key}.nlos.window_factor"), t.nlos.window_factor)?;
+    if let Some(m) = t.nlos.noise_margin_m {
+        non_negative(&format!("{key}.nlos.noise_margin_m"), m)?;
+    }
+    if !(t.nlos.replaced_variance_factor.is_finite() && t.nlos.replaced_variance_factor >= 1.0) {
+        return Err(invalid(
+            format!("{key}.nlos.replaced_variance_factor"),
+            "must be at least 1",
+        ));
+    }
+    positive(
+        &format!("{key}.nlos.degraded_after_s"),
+        t.nlos.degraded_after_s,
+    )?;
+    non_negative(&format!("{key}.nlos.window_sigmas"), t.nlos.window_sigmas)?;
+    positive(&format!("{key}.gate.threshold"), t.gate.threshold)?;
+    let e = &t.nlos.excess_m;
+    for (name, [lo, hi]) in [("ultrasonic", e.ultrasonic), ("css", e.css), ("uwb", e.uwb)] {
+        if !(lo.is_finite() && hi.is_finite() && lo >= 0.0 && hi > lo) {
+            return Err(invalid(
+                format!("{key}.nlos.excess_m.{name}"),
+                "must be [lo, hi] with 0 <= lo < hi",
+            ));
+        }
+    }
+    for (name, v) in [
+        ("p_stay_nlos", t.nlos.p_stay_nlos),
+        ("p_become_nlos", t.nlos.p_become_nlos),
+    ] {
+        if !(v > 0.0 && v < 1.0) {
+            return Err(invalid(
+                format!("{key}.nlos.{name}"),
+                "must be a probability strictly between 0 and 1",
+            ));
+        }
+    }
+    positive(&format!("{key}.nlos.relax_after_s"), t.nlos.relax_after_s)?;
+    positive(
+        &format!("{key}.nlos.outlier_threshold"),
+        t.nlos.outlier_threshold,
+    )?;
+    if !(1..=crate::filter::MAX_HYPOTHESIS_LINKS).contains(&t.nlos.max_hypothesis_links) {
+        return Err(invalid(
+            format!("{key}.nlos.max_hypothesis_links"),
+            format!("must be 1 to {}", crate::filter::MAX_HYPOTHESIS_LINKS),
+        ));
+    }
+    if !(1..=5).contains(&t.nlos.iterations) {
+        return Err(invalid(format!("{key}.nlos.iterations"), "must be 1 to 5"));
+    }
+    let o = &t.odometry;
+    non_negative(&format!("{key}.odometry.noise_m"), o.noise_m)?;
+    non_negative(&format!("{key}.odometry.noise_fraction"), o.noise_fraction)?;
+    non_negative(
+        &format!("{key}.odometry.heading_noise_rad2_per_s"),
+        o.heading_noise_rad2_per_s,
+    )?;
+    positive(
+        &format!("{key}.odometry.initial_heading_variance_rad2"),
+        o.initial_heading_variance_rad2,
+    )?;
+    non_negative(
+        &format!("{key}.odometry.unreported_speed_mps"),
+        o.unreported_speed_mps,
+    )?;
+    Ok(())
+}
+
 fn invalid(key: impl Into<String>, reason: impl Into<String>) -> ConfigError {
     ConfigError::Invalid {
         key: key.into(),
@@ -455,55 +727,28 @@ impl Facility {
                 ));
             }
         }
-        let t = &self.tracking;
-        if t.dims != 2 && t.dims != 3 {
-            return Err(invalid(
-                "tracking.dims",
-                format!("must be 2 or 3, is {}", t.dims),
-            ));
+        validate_tracking(&self.tracking, "tracking")?;
+        let mut names = HashSet::new();
+        for (i, p) in self.tracking.profiles.iter().enumerate() {
+            let key = format!("tracking.profiles[{i}]");
+            if p.name.is_empty() {
+                return Err(invalid(format!("{key}.name"), "must not be empty"));
+            }
+            if !names.insert(p.name.as_str()) {
+                return Err(invalid(format!("{key}.name"), "duplicate profile name"));
+            }
+            if p.tags.is_empty() && p.kinds.is_empty() {
+                return Err(invalid(
+                    key,
+                    "needs `match` (tag id patterns) or `kinds` to say which tags it applies to",
+                ));
+            }
+            for (j, pattern) in p.tags.iter().enumerate() {
+                glob::Pattern::new(pattern)
+                    .map_err(|e| invalid(format!("{key}.match[{j}]"), e.to_string()))?;
+            }
+            validate_tracking(&self.tracking.profile(i)?, &key)?;
         }
-        if !t.tag_height_m.is_finite() {
-            return Err(invalid("tracking.tag_height_m", "must be a finite number"));
-        }
-        non_negative("tracking.process_noise", t.process_noise)?;
-        positive("tracking.range_variance", t.range_variance)?;
-        positive("tracking.initial_variance", t.initial_variance)?;
-        let n = usize::from(t.dims);
-        // Two coordinates are enough in 3-D too: z then defaults to `tag_height_m`.
-        if !(2..=3).contains(&t.initial_position.len()) {
-            return Err(invalid(
-                "tracking.initial_position",
-                format!(
-                    "needs 2 or {n} coordinates, has {}",
-                    t.initial_position.len()
-                ),
-            ));
-        }
-        if t.initial_position.iter().any(|v| !v.is_finite()) {
-            return Err(invalid(
-                "tracking.initial_position",
-                "must be finite numbers",
-            ));
-        }
-        non_negative("tracking.epoch_window_s", t.epoch_window_s)?;
-        non_negative("tracking.scale_smoothing_s", t.scale_smoothing_s)?;
-        non_negative("tracking.reorder_window_s", t.reorder_window_s)?;
-        positive("tracking.lost_after_s", t.lost_after_s)?;
-        non_negative("tracking.nlos.max_speed_mps", t.nlos.max_speed_mps)?;
-        positive("tracking.nlos.window_factor", t.nlos.window_factor)?;
-        if let Some(m) = t.nlos.noise_margin_m {
-            non_negative("tracking.nlos.noise_margin_m", m)?;
-        }
-        if !(t.nlos.replaced_variance_factor.is_finite() && t.nlos.replaced_variance_factor >= 1.0)
-        {
-            return Err(invalid(
-                "tracking.nlos.replaced_variance_factor",
-                "must be at least 1",
-            ));
-        }
-        positive("tracking.nlos.degraded_after_s", t.nlos.degraded_after_s)?;
-        non_negative("tracking.nlos.window_sigmas", t.nlos.window_sigmas)?;
-        positive("tracking.gate.threshold", t.gate.threshold)?;
         if self.storage.path.is_empty() {
             return Err(invalid("storage.path", "must not be empty"));
         }

@@ -33,8 +33,9 @@ use crate::{Dims, HasPosition, Vector3};
 /// Most ranges one epoch holds; more anchors than this in one epoch are counted and ignored.
 pub const MAX_EPOCH_RANGES: usize = 32;
 
-/// The compiled facility a tracker works against: anchors by id and the tracking settings.
-/// Shared by all trackers behind an `Arc`; replaced as a whole when the anchors change.
+/// The compiled facility a tracker works against: anchors by id and the tracking settings
+/// of each profile. Shared by all trackers behind an `Arc`; replaced as a whole when the
+/// anchors change.
 #[derive(Debug, Clone)]
 pub struct Layout {
     /// `[tracking]`.
@@ -43,19 +44,80 @@ pub struct Layout {
     pub params: FilterParams,
     anchors: Vec<AnchorEntry>,
     by_id: HashMap<AnchorId, usize>,
-    max_range_variance_m2: f64,
+    /// `[[tracking.profiles]]` in order, then `[tracking]` itself (the default).
+    profiles: Vec<Profile>,
 }
 
 #[derive(Debug, Clone)]
 struct AnchorEntry {
     config: Anchor,
     position: Vector3<f64>,
+}
+
+/// One profile, compiled: its patterns, its settings, and what they make of each anchor.
+#[derive(Debug, Clone)]
+struct Profile {
+    name: String,
+    patterns: Vec<glob::Pattern>,
+    kinds: Vec<String>,
+    tracking: TrackingConfig,
+    params: FilterParams,
+    /// Per anchor (layout order).
+    links: Vec<LinkModel>,
+    max_range_variance_m2: f64,
+    /// The LOS/NLOS chain's stationary NLOS probability.
+    stationary_nlos: f64,
+}
+
+/// How a profile treats the ranges of one anchor.
+#[derive(Debug, Clone, Copy)]
+struct LinkModel {
     variance_m2: f64,
     scale_corrected: bool,
+    /// NLOS excess mean and variance, m and m^2 (uniform on `excess_m`).
+    excess: (f64, f64),
+}
+
+impl Profile {
+    fn new(
+        name: String,
+        patterns: Vec<glob::Pattern>,
+        kinds: Vec<String>,
+        t: TrackingConfig,
+        anchors: &[Anchor],
+    ) -> Self {
+        let links: Vec<LinkModel> = anchors
+            .iter()
+            .map(|a| {
+                let [lo, hi] = t.nlos.excess_m.of(a.ranging);
+                LinkModel {
+                    variance_m2: t.range_variance_m2(a),
+                    scale_corrected: t.scale_corrected(a),
+                    excess: ((lo + hi) / 2.0, (hi - lo).powi(2) / 12.0),
+                }
+            })
+            .collect();
+        let max_range_variance_m2 = links
+            .iter()
+            .map(|l| l.variance_m2)
+            .fold(t.range_variance, f64::max);
+        let (p_nn, p_ln) = (t.nlos.p_stay_nlos, t.nlos.p_become_nlos);
+        Self {
+            name,
+            patterns,
+            kinds,
+            params: FilterParams::from_config(&t),
+            tracking: t,
+            links,
+            max_range_variance_m2,
+            stationary_nlos: p_ln / (1.0 - p_nn + p_ln),
+        }
+    }
 }
 
 impl Layout {
-    /// Compiles a (validated) facility.
+    /// Compiles a (validated) facility. A profile that does not compile (only possible for a
+    /// facility that skipped validation) is left out.
     #[must_use]
     pub fn new(facility: &Facility) -> Self {
         let t = &facility.tracking;
@@ -64,8 +126,6 @@ impl Layout {
             .iter()
             .map(|a| AnchorEntry {
                 position: a.position(),
-                variance_m2: t.range_variance_m2(a),
-                scale_corrected: t.scale_corrected(a),
                 config: a.clone(),
             })
             .collect();
@@ -74,16 +134,41 @@ impl Layout {
             .enumerate()
             .map(|(i, a)| (a.config.id.clone(), i))
             .collect();
-        let max_range_variance_m2 = anchors
+        let mut profiles: Vec<Profile> = t
+            .profiles
             .iter()
-            .map(|a| a.variance_m2)
-            .fold(t.range_variance, f64::max);
+            .enumerate()
+            .filter_map(|(i, p)| {
+                let settings = t.profile(i).ok()?;
+                let patterns = p
+                    .tags
+                    .iter()
+                    .filter_map(|g| glob::Pattern::new(g).ok())
+                    .collect();
+                Some(Profile::new(
+                    p.name.clone(),
+                    patterns,
+                    p.kinds.clone(),
+                    settings,
+                    &facility.anchors,
+                ))
+            })
+            .collect();
+        let mut base = t.clone();
+        base.profiles.clear();
+        profiles.push(Profile::new(
+            "default".to_owned(),
+            Vec::new(),
+            Vec::new(),
+            base,
+            &facility.anchors,
+        ));
         Self {
             tracking: t.clone(),
             params: FilterParams::from_config(t),
             anchors,
             by_id,
-            max_range_variance_m2,
+            profiles,
         }
     }
 
@@ -103,6 +188,32 @@ impl Layout {
     #[must_use]
     pub fn anchor(&self, i: usize) -> &Anchor {
         &self.anchors[i].config
+    }
+
+    /// The profile a tag takes: the first whose `match` patterns match its id or whose
+    /// `kinds` name its kind, else the default (`[tracking]`).
+    #[must_use]
+    pub fn profile_index(&self, tag: &str, kind: Option<&str>) -> usize {
+        let last = self.profiles.len() - 1;
+        self.profiles[..last]
+            .iter()
+            .position(|p| {
+                p.patterns.iter().any(|g| g.matches(tag))
+                    || kind.is_some_and(|k| p.kinds.iter().any(|pk| pk == k))
+            })
+            .unwrap_or(last)
+    }
+
+    /// The name of profile `i` (`"default"` for `[tracking]` itself).
+    #[must_use]
+    pub fn profile_name(&self, i: usize) -> &str {
+        &self.profiles[i.min(self.profiles.len() - 1)].name
+    }
+
+    /// The tracking settings of profile `i`.
+    #[must_use]
+    pub fn profile_tracking(&self, i: usize) -> &TrackingConfig {
+        &self.profiles[i.min(self.profiles.len() - 1)].tracking
     }
 }
 
@@ -146,13 +257,15 @@ impl TrackerStats {
     }
 }
 
-/// The filter in one of its four shapes.
+/// The filter in one of its six shapes.
 #[derive(Debug, Clone)]
 enum AnyEkf {
     P2(Ekf<2>),
     P3(Ekf<3>),
     Cv2(Ekf<4>),
     Cv3(Ekf<6>),
+    Od2(Ekf<3>),
+    Od3(Ekf<4>),
 }
 
 macro_rules! with_ekf {
@@ -162,6 +275,8 @@ macro_rules! with_ekf {
             AnyEkf::P3($f) => $body,
             AnyEkf::Cv2($f) => $body,
             AnyEkf::Cv3($f) => $body,
+            AnyEkf::Od2($f) => $body,
+            AnyEkf::Od3($f) => $body,
         }
     };
 }
@@ -176,6 +291,20 @@ impl AnyEkf {
                 Self::Cv2(Ekf::new(2, h, position, variance))
             }
             (Model::ConstantVelocity, Dims::Three) => Self::Cv3(Ekf::new(3, h, position, variance)),
+            (Model::Odometry, Dims::Two { .. }) => Self::Od2(Ekf::odometry(
+                2,
+                h,
+                position,
+                variance,
+                t.odometry.initial_heading_variance_rad2,
+            )),
+            (Model::Odometry, Dims::Three) => Self::Od3(Ekf::odometry(
+                3,
+                h,
+                position,
+                variance,
+                t.odometry.initial_heading_variance_rad2,
+            )),
         }
     }
 }
@@ -213,6 +342,8 @@ impl OdoAccum {
 pub struct Tracker {
     tag: TagId,
     layout: Arc<Layout>,
+    /// The profile this tag takes (index into the layout's profiles).
+    profile: usize,
     filter: Option<AnyEkf>,
     buffer: VecDeque<Frame>,
     max_t_seen: f64,
@@ -224,6 +355,9 @@ pub struct Tracker {
     last_epoch_t: Option<f64>,
     /// Per anchor index: the range last used and its time (ETOA memory).
     previous: Vec<Option<(f64, f64)>>,
+    /// Per anchor index: the link's posterior NLOS probability at its last epoch and that
+    /// epoch's time (the hypotheses method's Markov chain).
+    nlos_posterior: Vec<Option<(f64, f64)>>,
     last_measured_t: Option<f64>,
     /// The CSS scale factor applied last (smoothing memory).
     scale_factor: Option<f64>,
@@ -240,6 +374,7 @@ impl Tracker {
     pub fn new(tag: TagId, layout: Arc<Layout>) -> Self {
         let n = layout.anchor_count();
         Self {
+            profile: layout.profile_index(tag.as_str(), None),
             tag,
             layout,
             filter: None,
@@ -252,6 +387,7 @@ impl Tracker {
             last_odom_t: None,
             last_epoch_t: None,
             previous: vec![None; n],
+            nlos_posterior: vec![None; n],
             last_measured_t: None,
             scale_factor: None,
             status: Status::Ok,
@@ -279,20 +415,39 @@ impl Tracker {
         self.status
     }
 
+    /// The name of the profile this tag takes.
+    #[must_use]
+    pub fn profile_name(&self) -> &str {
+        self.layout.profile_name(self.profile)
+    }
+
+    /// The odometry frame's estimated heading offset and its variance (rad, rad^2), for a
+    /// tag on the odometry-driven model.
+    #[must_use]
+    pub fn heading_offset(&self) -> Option<(f64, f64)> {
+        self.filter
+            .as_ref()
+            .and_then(|f| with_ekf!(f, ekf => ekf.heading_offset()))
+    }
+
     /// Switches to a new layout (anchors changed); ETOA memory follows the anchors by id and
     /// an open epoch is re-mapped, dropping ranges of removed anchors.
     pub fn set_layout(&mut self, layout: Arc<Layout>) {
         let old = std::mem::replace(&mut self.layout, layout);
+        self.profile = self.layout.profile_index(self.tag.as_str(), None);
         let mut previous = vec![None; self.layout.anchor_count()];
-        for (i, p) in self.previous.iter().enumerate() {
+        let mut posterior = vec![None; self.layout.anchor_count()];
+        for (i, (p, g)) in self.previous.iter().zip(&self.nlos_posterior).enumerate() {
             if let Some(j) = self.layout.anchor_index(old.anchor(i).id.as_str()) {
                 // A moved anchor's old range says nothing about the new geometry.
                 if self.layout.anchors[j].position == old.anchors[i].position {
                     previous[j] = *p;
+                    posterior[j] = *g;
                 }
             }
         }
         self.previous = previous;
+        self.nlos_posterior = posterior;
         if let Some(open) = &mut self.open {
             open.ranges = open
                 .ranges
@@ -324,16 +479,17 @@ impl Tracker {
             .rposition(|f| f.t <= frame.t)
             .map_or(0, |p| p + 1);
         self.buffer.insert(pos, frame);
-        self.release(self.max_t_seen - self.layout.tracking.reorder_window_s, out);
+        let reorder = self.settings().reorder_window_s;
+        self.release(self.max_t_seen - reorder, out);
     }
 
     /// Declares that time `t` has come (from the server's clock, on the frames' time base):
     /// releases buffered frames and closes an open epoch whose windows have passed.
     pub fn advance_to(&mut self, t: f64, out: &mut Vec<Estimate>) {
-        let watermark = t - self.layout.tracking.reorder_window_s;
+        let watermark = t - self.settings().reorder_window_s;
         self.release(watermark, out);
         if let Some(open) = &self.open
-            && watermark > open.t0 + self.layout.tracking.epoch_window_s
+            && watermark > open.t0 + self.settings().epoch_window_s
         {
             self.close_epoch(out);
         }
@@ -347,6 +503,11 @@ impl Tracker {
         }
     }
 
+    /// The tracking settings of this tag's profile.
+    fn settings(&self) -> &TrackingConfig {
+        self.layout.profile_tracking(self.profile)
+    }
+
     fn release(&mut self, watermark: f64, out: &mut Vec<Estimate>) {
         while self.buffer.front().is_some_and(|f| f.t <= watermark) {
             if let Some(f) = self.buffer.pop_front() {
@@ -357,7 +518,7 @@ impl Tracker {
     }
 
     fn handle(&mut self, frame: Frame, out: &mut Vec<Estimate>) {
-        let window = self.layout.tracking.epoch_window_s;
+        let window = self.settings().epoch_window_s;
         if let Some(open) = &self.open
             && frame.t > open.t0 + window
         {
@@ -425,7 +586,7 @@ impl Tracker {
         let odo = std::mem::take(&mut self.odo_current);
         self.odo_current = std::mem::take(&mut self.odo_next);
         let layout = Arc::clone(&self.layout);
-        let t = &layout.tracking;
+        let t = &layout.profiles[self.profile].tracking;
 
         if self.filter.is_none() {
             match t.init {
@@ -457,7 +618,8 @@ impl Tracker {
     /// Starts or restarts the track from a snapshot solve of the epoch's raw ranges; `false`
     /// when they are too few or do not agree (residual beyond 3 sigma).
     fn snapshot_fix(&mut self, layout: &Layout, open: &OpenEpoch, out: &mut Vec<Estimate>) -> bool {
-        let t = &layout.tracking;
+        let profile = &layout.profiles[self.profile];
+        let t = &profile.tracking;
         let dims = t.dims();
         if open.ranges.len() <= dims.count() {
             return false;
@@ -471,7 +633,7 @@ impl Tracker {
         let weights: Vec<f64> = open
             .ranges
             .iter()
-            .map(|&(i, _)| 1.0 / layout.anchors[i].variance_m2)
+            .map(|&(i, _)| 1.0 / profile.links[i].variance_m2)
             .collect();
         let Ok(fit) = solve::snapshot(&anchors, &ranges, Some(&weights), dims, Side::Below) else {
             return false;
@@ -479,14 +641,14 @@ impl Tracker {
         let sigma = open
             .ranges
             .iter()
-            .map(|&(i, _)| layout.anchors[i].variance_m2.sqrt())
+            .map(|&(i, _)| profile.links[i].variance_m2.sqrt())
             .fold(0.0, f64::max);
         if !fit.converged || fit.rms_residual_m > 3.0 * sigma + 1e-3 {
             return false;
         }
         let p = fit.position;
         // Start with the initial variance, but never tighter than the ranges' own noise.
-        let variance = t.initial_variance.max(layout.max_range_variance_m2);
+        let variance = t.initial_variance.max(profile.max_range_variance_m2);
         self.filter = Some(AnyEkf::new(t, p, variance));
         for prev in &mut self.previous {
             *prev = None;
@@ -499,6 +661,7 @@ impl Tracker {
                 measured_m: r,
                 used_m: r,
                 fate: Fate::Used,
+                nlos_probability: None,
             });
         }
         self.last_measured_t = Some(open.t0);
@@ -519,17 +682,32 @@ impl Tracker {
         odo: OdoAccum,
         out: &mut Vec<Estimate>,
     ) {
+        let profile = &layout.profiles[self.profile];
         let mut ranges = std::mem::take(&mut self.scratch_ranges);
         let mut outcomes = std::mem::take(&mut self.scratch_out);
         ranges.clear();
+        let (p_nn, p_ln) = (
+            profile.tracking.nlos.p_stay_nlos,
+            profile.tracking.nlos.p_become_nlos,
+        );
         for &(i, r) in &open.ranges {
-            let a = &layout.anchors[i];
+            let link = &profile.links[i];
+            // The Markov chain's prediction from the link's last posterior; a link unseen for
+            // long starts again from the stationary prior.
+            let prior_nlos = match self.nlos_posterior[i] {
+                Some((g, t)) if open.t0 - t < profile.tracking.nlos.relax_after_s => {
+                    g * p_nn + (1.0 - g) * p_ln
+                }
+                _ => profile.stationary_nlos,
+            };
             ranges.push(EpochRange {
-                anchor: a.position,
+                anchor: layout.anchors[i].position,
                 range_m: r,
-                variance_m2: a.variance_m2,
-                scale_corrected: a.scale_corrected,
+                variance_m2: link.variance_m2,
+                scale_corrected: link.scale_corrected,
                 previous: self.previous[i],
+                excess: link.excess,
+                prior_nlos,
             });
         }
         outcomes.clear();
@@ -543,7 +721,7 @@ impl Tracker {
         };
         let summary: EpochSummary = match self.filter.as_mut() {
             Some(f) => {
-                with_ekf!(f, ekf => ekf.epoch(&layout.params, &input, &ranges, &mut outcomes))
+                with_ekf!(f, ekf => ekf.epoch(&profile.params, &input, &ranges, &mut outcomes))
             }
             None => return,
         };
@@ -552,11 +730,15 @@ impl Tracker {
             if o.fate != Fate::Gated {
                 self.previous[i] = Some((o.used_m, open.t0));
             }
+            if let Some(g) = o.nlos_probability {
+                self.nlos_posterior[i] = Some((g, open.t0));
+            }
             reports.push(RangeReport {
                 anchor: layout.anchors[i].config.id.clone(),
                 measured_m: r,
                 used_m: o.used_m,
                 fate: o.fate,
+                nlos_probability: o.nlos_probability,
             });
         }
         self.stats.epochs += 1;
@@ -568,7 +750,7 @@ impl Tracker {
         if summary.used > 0 {
             self.last_measured_t = Some(open.t0);
         }
-        let t = &layout.tracking;
+        let t = &profile.tracking;
         let since = self.last_measured_t.map_or(f64::INFINITY, |m| open.t0 - m);
         self.status = if summary.used > 0 {
             Status::Ok

@@ -95,6 +95,10 @@ pub struct RangeReport {
     pub used_m: f64,
     /// Used, replaced as NLOS, or refused by the gate.
     pub fate: Fate,
+    /// With `tracking.nlos.method = "hypotheses"`: the posterior probability that this link
+    /// was NLOS (its range carried a positive excess) this epoch; absent otherwise.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub nlos_probability: Option<f64>,
 }
 
 /// One position estimate of one tag: what the tracker emits for an epoch, what

@@ -319,6 +319,7 @@ mod tests {
                             measured_m: 2.893 + k as f64,
                             used_m: 2.561 + k as f64,
                             fate,
+                            nlos_probability: odd.then_some(0.125 * k as f64),
                         })
                         .collect(),
                 }

@@ -308,21 +308,35 @@ fn position_row(r: &SqliteRow, base: usize) -> Result<PositionRow, StoreError> {
 }
 
 /// An estimate's ranges as compact JSON, one array per range:
-/// `[["A1",3.21,3.2,"used"],..]` (half the bytes of the object form, on every row).
+/// `[["A1",3.21,3.2,"used"],..]` (half the bytes of the object form, on every row), with the
+/// link's NLOS probability as a fifth element when the tracker gave one.
 struct CompactRanges<'a>(&'a [RangeReport]);
 
 impl Serialize for CompactRanges<'_> {
     fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
         let mut seq = s.serialize_seq(Some(self.0.len()))?;
         for r in self.0 {
-            seq.serialize_element(&(r.anchor.as_str(), r.measured_m, r.used_m, r.fate))?;
+            match r.nlos_probability {
+                None => {
+                    seq.serialize_element(&(r.anchor.as_str(), r.measured_m, r.used_m, r.fate))?;
+                }
+                Some(p) => {
+                    seq.serialize_element(&(r.anchor.as_str(), r.measured_m, r.used_m, r.fate, p))?
+                }
+            }
         }
         seq.end()
     }
 }
 
-/// One stored range; a NaN was written as `null`.
-type StoredRange = (AnchorId, Option<f64>, Option<f64>, Fate);
+/// One stored range; a NaN was written as `null`; rows written before the NLOS probability
+/// existed (or without one) have four elements.
+#[derive(serde::Deserialize)]
+#[serde(untagged)]
+enum StoredRange {
+    WithNlos(AnchorId, Option<f64>, Option<f64>, Fate, Option<f64>),
+    Plain(AnchorId, Option<f64>, Option<f64>, Fate),
+}
 
 /// The compact stored form back into the object form of an estimate's ranges.
 fn expand_ranges(text: &str) -> Result<serde_json::Value, serde_json::Error> {
@@ -330,12 +344,17 @@ fn expand_ranges(text: &str) -> Result<serde_json::Value, serde_json::Error> {
     serde_json::to_value(stored.into_iter().map(range_report).collect::<Vec<_>>())
 }
 
-fn range_report((anchor, measured_m, used_m, fate): StoredRange) -> RangeReport {
+fn range_report(stored: StoredRange) -> RangeReport {
+    let (anchor, measured_m, used_m, fate, nlos_probability) = match stored {
+        StoredRange::WithNlos(a, m, u, f, p) => (a, m, u, f, p),
+        StoredRange::Plain(a, m, u, f) => (a, m, u, f, None),
+    };
     RangeReport {
         anchor,
         measured_m: measured_m.unwrap_or(f64::NAN),
         used_m: used_m.unwrap_or(f64::NAN),
         fate,
+        nlos_probability,
     }
 }
 

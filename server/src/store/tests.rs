@@ -101,6 +101,8 @@ fn estimate(rng: &mut Lcg, tag: &str, t: f64, i: usize) -> Estimate {
                 measured_m: rng.next() * 30.0,
                 used_m: rng.next() * 30.0,
                 fate: FATES[(i + k) % 3],
+                // Both stored forms: four elements, and five with the NLOS probability.
+                nlos_probability: (k % 2 == 1).then(|| rng.next()),
             })
             .collect(),
     }

@@ -47,6 +47,31 @@ pub struct AccuracyArgs {
     /// Write the results as JSON to this file as well.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// Simulate only this many seconds of each scenario (a quicker, partial table), as
+    /// `belfryd simulate --duration`.
+    #[arg(long = "duration", value_name = "S")]
+    pub duration_s: Option<f64>,
+    /// Only the tracker rows whose method contains one of these strings (no snapshot or
+    /// bound rows): e.g. `--only configured` while tuning.
+    #[arg(long)]
+    pub only: Vec<String>,
+    /// A TOML file whose `[tracking]` table replaces each scenario's (to try settings against
+    /// the scenarios without editing them).
+    #[arg(long)]
+    pub tracking: Option<PathBuf>,
+}
+
+/// What `scenario_rows` computes.
+#[derive(Debug, Clone, Default)]
+pub struct RowFilter {
+    /// Substrings of the tracker methods to keep; empty: all rows, bounds included.
+    pub only: Vec<String>,
+}
+
+impl RowFilter {
+    fn keeps(&self, method: &str) -> bool {
+        self.only.is_empty() || self.only.iter().any(|s| method.contains(s.as_str()))
+    }
 }
 
 /// One row of the table.
@@ -132,6 +157,16 @@ fn variants(base: &Facility) -> Vec<(&'static str, Facility)> {
     let mut gate = plain.clone();
     gate.tracking.gate.enabled = true;
     out.push(("EKF + chi-square gate", gate));
+    // The NLOS hypotheses on the scenario's own settings otherwise (profiles included).
+    let mut hyp = base.clone();
+    hyp.tracking.nlos.method = NlosMethod::Hypotheses;
+    hyp.tracking.gate.enabled = false;
+    for p in &mut hyp.tracking.profiles {
+        if let Some(n) = p.settings.get_mut("nlos").and_then(|v| v.as_table_mut()) {
+            n.remove("method");
+        }
+    }
+    out.push(("EKF + NLOS hypotheses", hyp));
     out.push((AS_CONFIGURED, base.clone()));
     out
 }
@@ -148,6 +183,7 @@ pub fn scenario_rows(
     name: &str,
     scenario: &sim::Scenario,
     seed: Option<u64>,
+    filter: &RowFilter,
 ) -> anyhow::Result<Vec<Row>> {
     let (frames, truth) = sim::run_all(scenario, seed).context("simulation")?;
     let facility = &scenario.facility;
@@ -165,6 +201,9 @@ pub fn scenario_rows(
 
     let mut rows = Vec::new();
     for (method, f) in variants(facility) {
+        if !filter.keeps(method) {
+            continue;
+        }
         let mut set = TrackerSet::new(Arc::new(Layout::new(&f)));
         let mut ests = Vec::new();
         for fr in &frames {
@@ -197,6 +236,9 @@ pub fn scenario_rows(
         }
     }
 
+    if !filter.only.is_empty() {
+        return Ok(rows);
+    }
     // Snapshot solves and the CRLB, epoch by epoch.
     let epochs = group_epochs(facility, &frames);
     let sigmas = measured_sigmas(facility, &frames, &tracks);
@@ -448,6 +490,19 @@ fn measured_sigmas(
 /// # Errors
 /// Unreadable or invalid scenario files; a scenario that cannot be simulated.
 pub fn run(args: &AccuracyArgs, mut out: impl Write) -> anyhow::Result<()> {
+    let filter = RowFilter {
+        only: args.only.clone(),
+    };
+    let tracking = match &args.tracking {
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("cannot read {}", p.display()))?;
+            let f = Facility::from_toml(&text)
+                .with_context(|| format!("{}: not a valid [tracking] table", p.display()))?;
+            Some(f.tracking)
+        }
+        None => None,
+    };
     let mut all = Vec::new();
     writeln!(
         out,
@@ -455,12 +510,18 @@ pub fn run(args: &AccuracyArgs, mut out: impl Write) -> anyhow::Result<()> {
     )?;
     writeln!(out, "|---|---|---:|---:|---:|---:|---:|---:|---:|")?;
     for path in &args.scenarios {
-        let scenario = super::load_scenario(path)?;
+        let mut scenario = super::load_scenario(path)?;
+        if let (Some(d), Some(sim)) = (args.duration_s, scenario.simulation.as_mut()) {
+            sim.duration_s = sim.duration_s.min(d);
+        }
+        if let Some(t) = &tracking {
+            scenario.facility.tracking = t.clone();
+        }
         let name = path.file_name().map_or_else(
             || path.display().to_string(),
             |n| n.to_string_lossy().into_owned(),
         );
-        let rows = scenario_rows(&name, &scenario, args.seed)?;
+        let rows = scenario_rows(&name, &scenario, args.seed, &filter)?;
         for r in &rows {
             let consistency = r.consistency.map_or_else(
                 || "- | -".to_owned(),
@@ -558,7 +619,7 @@ rate_hz = 5.0
 path = { kind = "stationary", position = [6.0, 5.0] }
 "#;
         let sc = sim::Scenario::from_toml(text).unwrap();
-        let rows = scenario_rows("t.toml", &sc, Some(3)).unwrap();
+        let rows = scenario_rows("t.toml", &sc, Some(3), &RowFilter::default()).unwrap();
         let find = |m: &str| {
             rows.iter()
                 .find(|r| r.method.starts_with(m))
