@@ -914,6 +914,40 @@ admin_tokens = ["admintoken1"]
     }
 
     #[test]
+    fn a_profile_lays_its_keys_over_tracking_nested_tables_key_by_key() {
+        let f = Facility::from_toml(
+            r#"
+[tracking]
+process_noise = 0.5
+tag_height_m = 1.0
+[tracking.nlos]
+method = "hypotheses"
+p_stay_nlos = 0.9
+[[tracking.profiles]]
+name = "robots"
+match = ["R*", "AGV-?"]
+model = "odometry"
+process_noise = 0.0001
+nlos = { p_become_nlos = 0.01 }
+odometry = { noise_fraction = 0.01 }
+"#,
+        )
+        .unwrap();
+        let r = f.tracking.profile(0).unwrap();
+        assert_eq!(r.model, Model::Odometry);
+        assert_eq!(r.process_noise, 0.0001);
+        // Set by the profile, kept from [tracking], and the default.
+        assert_eq!(r.nlos.p_become_nlos, 0.01);
+        assert_eq!(r.nlos.p_stay_nlos, 0.9);
+        assert_eq!(r.nlos.method, NlosMethod::Hypotheses);
+        assert_eq!(r.tag_height_m, 1.0);
+        assert_eq!(r.odometry.noise_fraction, 0.01);
+        assert_eq!(r.odometry.noise_m, OdometryConfig::default().noise_m);
+        assert!(r.profiles.is_empty());
+        assert!(f.tracking.profile(1).is_err());
+    }
+
+    #[test]
     fn errors_name_the_key() {
         let bad = [
             ("[tracking]\ndims = 4", "tracking.dims"),
@@ -937,6 +971,39 @@ admin_tokens = ["admintoken1"]
             (
                 "[tracking.nlos]\nwindow_sigmas = -1.0",
                 "tracking.nlos.window_sigmas",
+            ),
+            (
+                "[tracking.nlos.excess_m]\nuwb = [2.0, 0.3]",
+                "tracking.nlos.excess_m.uwb",
+            ),
+            (
+                "[tracking.nlos]\np_stay_nlos = 1.0",
+                "tracking.nlos.p_stay_nlos",
+            ),
+            (
+                "[tracking.nlos]\nmax_hypothesis_links = 9",
+                "tracking.nlos.max_hypothesis_links",
+            ),
+            (
+                "[[tracking.profiles]]\nname = 'r'\nmatch = ['R*']\nprocess_noise = -1.0",
+                "tracking.profiles[0].process_noise",
+            ),
+            (
+                "[[tracking.profiles]]\nname = 'r'\nmatch = ['R*']\nodometry = { noise_m = -1.0 }",
+                "tracking.profiles[0].odometry.noise_m",
+            ),
+            (
+                "[[tracking.profiles]]\nname = 'r'\nmatch = ['R[']",
+                "tracking.profiles[0].match[0]",
+            ),
+            ("[[tracking.profiles]]\nname = 'r'", "tracking.profiles[0]"),
+            (
+                "[[tracking.profiles]]\nname = 'r'\nmatch = ['R*']\nproces_noise = 1.0",
+                "tracking.profiles[0]",
+            ),
+            (
+                "[[tracking.profiles]]\nname = 'r'\nmatch = ['R*']\n[[tracking.profiles]]\nname = 'r'\nmatch = ['C*']",
+                "tracking.profiles[1].name",
             ),
         ];
         for (text, key) in bad {

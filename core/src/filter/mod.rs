@@ -653,4 +653,6 @@ fn position_of<const N: usize>(x: &SVector<f64, N>, d: usize, tag_height_m: f64)
 }
 
 #[cfg(test)]
+mod hypotheses_tests;
+#[cfg(test)]
 mod tests;

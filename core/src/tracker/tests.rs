@@ -504,3 +504,66 @@ fn published_etoa_window_locks_out_and_the_predicted_one_re_admits() {
     }
     assert!((predicted[59].position() - truth).norm() < 0.01);
 }
+
+/// Profiles pick the model per tag by id pattern; the hypotheses method reports each link's
+/// NLOS probability and its Markov chain carries it from epoch to epoch: a link with a
+/// steady 1 m excess ends up believed NLOS, the clean ones LOS.
+#[test]
+fn profiles_pick_the_model_and_the_hypotheses_report_each_links_nlos_probability() {
+    let f = facility(
+        r#"
+[tracking]
+initial_position = [4.5, 4.5]
+range_variance = 0.0025
+[tracking.nlos]
+method = "hypotheses"
+[[tracking.profiles]]
+name = "robots"
+match = ["R*"]
+model = "odometry"
+process_noise = 0.0001
+"#,
+    );
+    let layout = Arc::new(Layout::new(&f));
+    let robot = Tracker::new(TagId::new("R7").unwrap(), Arc::clone(&layout));
+    let mut other = Tracker::new(TagId::new("T1").unwrap(), Arc::clone(&layout));
+    assert_eq!(robot.profile_name(), "robots");
+    assert_eq!(other.profile_name(), "default");
+
+    let truth = Vector3::new(3.0, 5.0, 0.0);
+    let mut ranges = true_ranges(truth);
+    ranges[1] += 1.0;
+    let mut frames = Vec::new();
+    for k in 0..40 {
+        frames.extend(epoch_frames(T0 + 0.1 * f64::from(k), &ranges));
+    }
+    let out = run(&mut other, frames.clone());
+    assert!(other.heading_offset().is_none());
+    let last = out.last().unwrap();
+    let gamma: Vec<f64> = last
+        .ranges
+        .iter()
+        .map(|r| r.nlos_probability.unwrap())
+        .collect();
+    assert!(gamma[1] > 0.9, "{gamma:?}");
+    assert!(
+        gamma[0] < 0.1 && gamma[2] < 0.1 && gamma[3] < 0.1,
+        "{gamma:?}"
+    );
+    assert!(
+        (last.position() - truth).norm() < 0.1,
+        "{:?}",
+        last.position()
+    );
+
+    let mut robot = robot;
+    let frames: Vec<Frame> = frames
+        .into_iter()
+        .map(|mut f| {
+            f.tag = TagId::new("R7").unwrap();
+            f
+        })
+        .collect();
+    run(&mut robot, frames);
+    assert!(robot.heading_offset().is_some());
+}
