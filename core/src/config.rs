@@ -183,7 +183,7 @@ impl Default for NlosConfig {
             p_become_nlos: 0.03,
             relax_after_s: 5.0,
             max_hypothesis_links: 6,
-            outlier_threshold: 25.0,
+            outlier_threshold: 100.0,
             iterations: 1,
         }
     }
