@@ -7,7 +7,9 @@
 //! - [`linear_2d`] and [`linear_3d`], linear least squares by differencing;
 //! - [`nlls`], weighted Gauss-Newton with Levenberg-Marquardt damping;
 //! - [`snapshot`], the best first fix: a closed-form or linear start refined by [`nlls`], used
-//!   by the tracker for first fixes and re-acquisition.
+//!   by the tracker for first fixes and re-acquisition;
+//! - [`robust_snapshot`] (file `robust.rs`), the multi-start fix on a cost that lets each
+//!   range be NLOS (a positive excess) at a price, for epochs where NLOS is common.
 //!
 //! Every solver checks its input (lengths, counts, finiteness, signs) and the anchors' layout
 //! (collinear, coplanar) first, and returns a [`SolveError`] for degenerate geometry instead
@@ -29,6 +31,12 @@ use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::Dims;
+
+mod robust;
+pub use robust::{
+    DEFAULT_GRID, DEFAULT_NLOS_COST, ExcessInterval, Labels, MAX_RANGES, MAX_STARTS, RangeLabel,
+    RobustError, RobustFit, RobustOptions, robust_snapshot,
+};
 
 /// Which of two mirror-image solutions to take when the anchors are (nearly) coplanar.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
@@ -780,3 +788,5 @@ fn snapshot_3d(
 
 #[cfg(test)]
 mod tests;
+#[cfg(test)]
+mod robust_tests;
