@@ -787,6 +787,6 @@ fn snapshot_3d(
 }
 
 #[cfg(test)]
-mod tests;
-#[cfg(test)]
 mod robust_tests;
+#[cfg(test)]
+mod tests;

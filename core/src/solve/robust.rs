@@ -116,11 +116,11 @@ pub struct Labels {
 
 impl Labels {
     /// All `len` ranges LOS.
-    fn all_los(len: usize) -> Self {
+    pub(super) fn all_los(len: usize) -> Self {
         Self { nlos: 0, len }
     }
 
-    fn set_nlos(&mut self, j: usize) {
+    pub(super) fn set_nlos(&mut self, j: usize) {
         self.nlos |= 1 << j;
     }
 
