@@ -131,6 +131,12 @@ pub struct NlosConfig {
     /// With `method = "hypotheses"`: measurement updates per epoch (1: linearised at the
     /// prediction; more: iterated, re-linearised at the collapsed estimate).
     pub iterations: usize,
+    /// With `method = "hypotheses"`: when the ranges' normalised innovation squared (under
+    /// their better label), averaged over `reacquire_after_s`, exceeds this, the track is
+    /// re-acquired from a robust multi-start fix of the epoch's ranges.
+    pub reacquire_nis: f64,
+    /// With `method = "hypotheses"`: the averaging time of the consistency watch, s.
+    pub reacquire_after_s: f64,
 }
 
 /// `[tracking.nlos.excess_m]`: the NLOS excess interval per technology, metres.
@@ -185,6 +191,8 @@ impl Default for NlosConfig {
             max_hypothesis_links: 6,
             outlier_threshold: 100.0,
             iterations: 1,
+            reacquire_nis: 6.0,
+            reacquire_after_s: 2.0,
         }
     }
 }
@@ -298,6 +306,9 @@ pub struct TrackingConfig {
     pub gate: GateConfig,
     /// The odometry-driven model's noises.
     pub odometry: OdometryConfig,
+    /// The floor `[min_x, min_y, max_x, max_y]`, metres: estimates are kept on it and robust
+    /// (re-)acquisition searches it; default `floorplan.bounds_m`, if any.
+    pub bounds_m: Option<[f64; 4]>,
     /// Per-tag profiles laid over these settings.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub profiles: Vec<ProfileConfig>,
@@ -322,6 +333,7 @@ impl Default for TrackingConfig {
             nlos: NlosConfig::default(),
             gate: GateConfig::default(),
             odometry: OdometryConfig::default(),
+            bounds_m: None,
             profiles: Vec::new(),
         }
     }
@@ -653,6 +665,14 @@ fn validate_tracking(t: &TrackingConfig, key: &str) -> Result<(), ConfigError> {
             format!("{key}.nlos.max_hypothesis_links"),
             format!("must be 1 to {}", crate::filter::MAX_HYPOTHESIS_LINKS),
         ));
+    }
+    positive(&format!("{key}.nlos.reacquire_nis"), t.nlos.reacquire_nis)?;
+    positive(
+        &format!("{key}.nlos.reacquire_after_s"),
+        t.nlos.reacquire_after_s,
+    )?;
+    if let Some(b) = t.bounds_m {
+        validate_floorplan_bounds(&format!("{key}.bounds_m"), b)?;
     }
     if !(1..=5).contains(&t.nlos.iterations) {
         return Err(invalid(format!("{key}.nlos.iterations"), "must be 1 to 5"));

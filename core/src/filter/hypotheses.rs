@@ -170,7 +170,9 @@ impl<const N: usize> Ekf<N> {
                 used_m: y,
                 innovation_m: e,
                 variance_m2: r.variance_m2,
-                nis: z_los,
+                // Under the label that explains it better: what the tracker's consistency
+                // watch averages.
+                nis: z_los.min(z_nlos),
                 nlos_probability: Some(r.prior_nlos),
             };
         }

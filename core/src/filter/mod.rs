@@ -127,7 +127,8 @@ pub struct RangeOutcome {
     /// The variance it entered with, m^2 (infinite for a range replaced under the predicted
     /// ETOA window: it did not enter the update at all).
     pub variance_m2: f64,
-    /// Its normalised innovation squared `e^2 / (H P H^T + r)` against the prediction.
+    /// Its normalised innovation squared `e^2 / (H P H^T + r)` against the prediction (for
+    /// the hypotheses method, under the label that fits it better).
     pub nis: f64,
     /// The hypotheses method's posterior probability that the link was NLOS this epoch.
     pub nlos_probability: Option<f64>,
@@ -329,6 +330,23 @@ impl<const N: usize> Ekf<N> {
         } else {
             *self = Self::new(self.d, self.tag_height_m, position, variance);
         }
+    }
+
+    /// Keeps the position on the floor `b` (x and y): a coordinate outside is moved to the
+    /// edge and its variance grows by the square of the move, so the covariance still covers
+    /// where the unclamped estimate thought the tag was. Returns whether it moved.
+    pub fn clamp_to(&mut self, b: &belfry_proto::Bounds) -> bool {
+        let mut moved = false;
+        for (i, (lo, hi)) in [(b.xmin, b.xmax), (b.ymin, b.ymax)].into_iter().enumerate() {
+            let v = self.x[i];
+            let c = v.clamp(lo, hi);
+            if c != v && c.is_finite() {
+                self.x[i] = c;
+                self.p[(i, i)] += (v - c).powi(2);
+                moved = true;
+            }
+        }
+        moved
     }
 
     /// Prediction of the odometry-driven model over `dt_s` with the odometry displacement

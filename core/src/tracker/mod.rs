@@ -21,10 +21,10 @@ use std::collections::{HashMap, VecDeque};
 use std::sync::Arc;
 
 use belfry_proto::api::{Anchor, Estimate, Fate, RangeReport, Status};
-use belfry_proto::{AnchorId, Body, Frame, Odometry, TagId};
+use belfry_proto::{AnchorId, Body, Bounds, Frame, Odometry, TagId};
 use serde::Serialize;
 
-use crate::config::{Facility, Init, Model, TrackingConfig};
+use crate::config::{Facility, Init, Model, NlosMethod, TrackingConfig};
 use crate::filter::{Ekf, EpochInput, EpochRange, EpochSummary, FilterParams, RangeOutcome};
 use crate::ranging;
 use crate::solve::{self, Side};
@@ -67,6 +67,8 @@ struct Profile {
     max_range_variance_m2: f64,
     /// The LOS/NLOS chain's stationary NLOS probability.
     stationary_nlos: f64,
+    /// The floor estimates are kept on (`tracking.bounds_m`, else the floor plan's).
+    floor: Option<Bounds>,
 }
 
 /// How a profile treats the ranges of one anchor.
@@ -85,6 +87,7 @@ impl Profile {
         kinds: Vec<String>,
         t: TrackingConfig,
         anchors: &[Anchor],
+        floorplan: Option<[f64; 4]>,
     ) -> Self {
         let links: Vec<LinkModel> = anchors
             .iter()
@@ -107,10 +110,11 @@ impl Profile {
             patterns,
             kinds,
             params: FilterParams::from_config(&t),
-            tracking: t,
             links,
             max_range_variance_m2,
             stationary_nlos: p_ln / (1.0 - p_nn + p_ln),
+            floor: t.bounds_m.or(floorplan).map(Bounds::from),
+            tracking: t,
         }
     }
 }
@@ -121,6 +125,7 @@ impl Layout {
     #[must_use]
     pub fn new(facility: &Facility) -> Self {
         let t = &facility.tracking;
+        let floorplan = facility.floorplan.as_ref().map(|f| f.bounds_m);
         let anchors: Vec<AnchorEntry> = facility
             .anchors
             .iter()
@@ -151,6 +156,7 @@ impl Layout {
                     p.kinds.clone(),
                     settings,
                     &facility.anchors,
+                    floorplan,
                 ))
             })
             .collect();
@@ -162,6 +168,7 @@ impl Layout {
             Vec::new(),
             base,
             &facility.anchors,
+            floorplan,
         ));
         Self {
             tracking: t.clone(),
@@ -358,6 +365,9 @@ pub struct Tracker {
     /// Per anchor index: the link's posterior NLOS probability at its last epoch and that
     /// epoch's time (the hypotheses method's Markov chain).
     nlos_posterior: Vec<Option<(f64, f64)>>,
+    /// The consistency watch: the ranges' normalised innovation squared, averaged over
+    /// `nlos.reacquire_after_s`.
+    nis_avg: f64,
     last_measured_t: Option<f64>,
     /// The CSS scale factor applied last (smoothing memory).
     scale_factor: Option<f64>,
@@ -388,6 +398,7 @@ impl Tracker {
             last_epoch_t: None,
             previous: vec![None; n],
             nlos_posterior: vec![None; n],
+            nis_avg: 0.0,
             last_measured_t: None,
             scale_factor: None,
             status: Status::Ok,
@@ -596,7 +607,12 @@ impl Tracker {
                     self.run_filter_epoch(&layout, &open, None, OdoAccum::default(), out);
                 }
                 Init::Snapshot => {
-                    if !self.snapshot_fix(&layout, &open, out) {
+                    let solved = if t.nlos.method == NlosMethod::Hypotheses {
+                        self.robust_fix(&layout, &open, out)
+                    } else {
+                        self.snapshot_fix(&layout, &open, out)
+                    };
+                    if !solved {
                         self.stats.unsolved += 1;
                     }
                 }
@@ -608,6 +624,13 @@ impl Tracker {
             .last_measured_t
             .is_some_and(|m| open.t0 - m >= t.nlos.degraded_after_s);
         if degraded && self.snapshot_fix(&layout, &open, out) {
+            self.stats.reacquired += 1;
+            return;
+        }
+        if t.nlos.method == NlosMethod::Hypotheses
+            && self.nis_avg > t.nlos.reacquire_nis
+            && self.robust_fix(&layout, &open, out)
+        {
             self.stats.reacquired += 1;
             return;
         }
@@ -664,6 +687,126 @@ impl Tracker {
                 nlos_probability: None,
             });
         }
+        self.last_measured_t = Some(open.t0);
+        self.last_epoch_t = Some(open.t0);
+        self.status = Status::Ok;
+        self.stats.epochs += 1;
+        let mut est = self.estimate(open.t0, None, reports);
+        est.snapshot = true;
+        out.push(est);
+        true
+    }
+
+    /// Folds this epoch's normalised innovations into the consistency watch.
+    fn watch_consistency(&mut self, t: &TrackingConfig, dt_s: Option<f64>, out: &[RangeOutcome]) {
+        let (sum, n) = out
+            .iter()
+            .filter(|o| o.fate == Fate::Used && o.variance_m2.is_finite())
+            .fold((0.0, 0usize), |(s, n), o| (s + o.nis, n + 1));
+        if n == 0 {
+            return;
+        }
+        #[allow(clippy::cast_precision_loss)]
+        let mean = sum / n as f64;
+        let w = dt_s.map_or(1.0, |dt| (dt / t.nlos.reacquire_after_s).min(1.0));
+        self.nis_avg += w * (mean - self.nis_avg);
+    }
+
+    /// Starts or restarts the track from a robust multi-start fix of the epoch's ranges
+    /// ([`solve::robust_snapshot`] on the LOS/NLOS cost, over the floor): at the start of a
+    /// track, and when the consistency watch says the filter has lost it. `false` (nothing
+    /// changed) when the ranges are too few, the fix leaves fewer LOS ranges than fix a
+    /// position or a poor fit, or (a running track) the fix agrees with the filter.
+    fn robust_fix(&mut self, layout: &Layout, open: &OpenEpoch, out: &mut Vec<Estimate>) -> bool {
+        let profile = &layout.profiles[self.profile];
+        let t = &profile.tracking;
+        let dims = t.dims();
+        if open.ranges.len() <= dims.count() {
+            return false;
+        }
+        let anchors: Vec<Vector3<f64>> = open
+            .ranges
+            .iter()
+            .map(|&(i, _)| layout.anchors[i].position)
+            .collect();
+        // CSS ranges carry their scale error: correct them with the last factor applied.
+        let ranges: Vec<f64> = open
+            .ranges
+            .iter()
+            .map(|&(i, r)| {
+                if profile.links[i].scale_corrected {
+                    r * self.scale_factor.unwrap_or(1.0)
+                } else {
+                    r
+                }
+            })
+            .collect();
+        let sigmas: Vec<f64> = open
+            .ranges
+            .iter()
+            .map(|&(i, _)| profile.links[i].variance_m2.sqrt())
+            .collect();
+        let excess: Vec<solve::ExcessInterval> = open
+            .ranges
+            .iter()
+            .map(|&(i, _)| {
+                let [lo, hi] = t.nlos.excess_m.of(layout.anchors[i].config.ranging);
+                solve::ExcessInterval::new(lo, hi)
+            })
+            .collect();
+        let current = self
+            .filter
+            .as_ref()
+            .map(|f| with_ekf!(f, ekf => (ekf.position(), ekf.position_covariance())));
+        let starts: Vec<Vector3<f64>> = current.iter().map(|(p, _)| *p).collect();
+        let mut options = solve::RobustOptions::new(dims);
+        if let Some(b) = profile.floor {
+            options = options.with_bounds(b);
+        }
+        let Ok(fit) =
+            solve::robust_snapshot(&anchors, &ranges, &sigmas, &excess, &starts, &options)
+        else {
+            return false;
+        };
+        #[allow(clippy::cast_precision_loss)]
+        let los_cost = fit.cost - options.nlos_cost * fit.labels.nlos_count() as f64;
+        #[allow(clippy::cast_precision_loss)]
+        let fits = los_cost <= 9.0 + 3.0 * fit.los_count as f64;
+        if !fit.converged || fit.los_count <= dims.count() || !fits {
+            return false;
+        }
+        if let Some((p, c)) = current {
+            let spread = c.trace().max(0.0).sqrt();
+            if (fit.position - p).norm() < (3.0 * spread).max(1.0) {
+                // The filter agrees with the fix: it was noise, not a lost track.
+                self.nis_avg = 0.0;
+                return false;
+            }
+        }
+        let c = fit.covariance_m2;
+        let d = dims.count();
+        #[allow(clippy::cast_precision_loss)]
+        let variance = ((0..d).map(|i| c[(i, i)]).sum::<f64>() / d as f64).max(0.05);
+        match self.filter.as_mut() {
+            // The odometry model keeps its heading offset: the fix says nothing about it.
+            Some(f) => with_ekf!(f, ekf => ekf.reset(fit.position, variance)),
+            None => self.filter = Some(AnyEkf::new(t, fit.position, variance)),
+        }
+        let mut reports = Vec::with_capacity(open.ranges.len());
+        for (j, (&(i, r), used)) in open.ranges.iter().zip(&ranges).enumerate() {
+            self.previous[i] = Some((r, open.t0));
+            // The fix's labels seed the links' chains, short of certainty.
+            let g = if fit.labels.is_nlos(j) { 0.8 } else { 0.2 };
+            self.nlos_posterior[i] = Some((g, open.t0));
+            reports.push(RangeReport {
+                anchor: layout.anchors[i].config.id.clone(),
+                measured_m: r,
+                used_m: *used,
+                fate: Fate::Used,
+                nlos_probability: Some(g),
+            });
+        }
+        self.nis_avg = 0.0;
         self.last_measured_t = Some(open.t0);
         self.last_epoch_t = Some(open.t0);
         self.status = Status::Ok;
@@ -744,6 +887,10 @@ impl Tracker {
         self.stats.epochs += 1;
         if summary.scale_factor.is_some() {
             self.scale_factor = summary.scale_factor;
+        }
+        self.watch_consistency(&profile.tracking, dt_s, &outcomes);
+        if let (Some(floor), Some(f)) = (&profile.floor, self.filter.as_mut()) {
+            with_ekf!(f, ekf => ekf.clamp_to(floor));
         }
         self.stats.replaced += summary.replaced as u64;
         self.stats.gated += summary.gated as u64;
