@@ -21,6 +21,12 @@
 //! - **NLOS**: axis-aligned boxes that block any anchor-tag segment through their interior,
 //!   and timed windows per anchor (and tag); either adds a uniform excess range (a reflected
 //!   path) or drops the frame (no echo). Anchors can have a maximum range.
+//! - **A harder world**, every part opt-in (a scenario that asks for none of it gives the
+//!   frames it always gave): obstacle excess fixed by geometry (a smooth random field per
+//!   anchor and obstacle, `simulation.excess.field`) with a log-normal tail; soft obstacles
+//!   that delay the direct path by 0.05-0.5 m; detection that fails per obstacle and with
+//!   the excess; the wearer's body shadowing the anchors behind them; anchors placed with a
+//!   survey error the tracker does not know; anchor outages; dwells on paths (`excess`).
 //! - **Link truth**: [`Simulator::link_truth`] tells, for any anchor-tag link at an epoch,
 //!   whether it is LOS, NLOS (with the mean and variance of the excess) or lost, from the
 //!   same list of effects the frames are drawn from; the accuracy tools use it for bounds.
@@ -45,9 +51,12 @@
 //!   text, so that the facility's own parsing (`config`) does not depend on the simulator;
 //! - `motion`: the tags' true paths and the geometry they need;
 //! - `streams`: the seeded random streams;
+//! - `excess`: excess distributions (uniform, log-normal tail), their moments, and the
+//!   random field that fixes an excess by geometry;
 //! - `world`: anchors, obstacles, physics and the per-tag state;
 //! - this file: the [`Simulator`] stream (the k-way merge over the tags) and [`run_all`].
 
+mod excess;
 mod motion;
 mod scenario;
 mod spec;
@@ -57,6 +66,7 @@ mod world;
 
 use std::cmp::{Ordering, Reverse};
 use std::collections::{BinaryHeap, HashMap};
+use std::sync::Mutex;
 
 use belfry_proto::{Frame, TagId};
 use rand::Rng;
@@ -64,20 +74,23 @@ use rand::Rng;
 pub use motion::segment_crosses_box;
 pub use scenario::Scenario;
 pub use spec::{
-    AnchorSimSpec, CssNoise, DEFAULT_ANCHOR_STAGGER_S, DEFAULT_START_T, NlosWindowSpec, NoiseSpec,
-    ObstacleSpec, OdometrySpec, PathSpec, RfFrames, SimulationSpec, TagSpec, TwrSpec,
-    UltrasonicNoise, UwbNoise,
+    AnchorSimSpec, BodyShadowingSpec, CssNoise, DEFAULT_ANCHOR_STAGGER_S,
+    DEFAULT_OUTAGE_DURATION_S, DEFAULT_SOFT_EXCESS_M, DEFAULT_START_T, ExcessSpec, NlosWindowSpec,
+    NoiseSpec, ObstacleKind, ObstacleSpec, OdometrySpec, OutageSpec, PathSpec, RfFrames,
+    SimulationSpec, StopSpec, TagSpec, TwrSpec, UltrasonicNoise, UwbNoise,
 };
-use streams::{Purpose, stream};
-pub use validate::{MAX_RATE_HZ, SimError};
+use streams::{Purpose, normal, stream};
+pub use validate::{MAX_OUTAGE_HORIZON_S, MAX_RATE_HZ, SimError};
 use validate::{effect, invalid};
 pub use world::{LinkTruth, TruthSample};
-use world::{Next, Obstacle, SimAnchor, TagState, Window, World, tag_state};
+use world::{Next, Obstacle, SimAnchor, TagState, Window, World, body, tag_state};
 
 use crate::HasPosition;
 use crate::Vector3;
 use crate::ranging::{DEFAULT_ULTRASONIC_FREQUENCY_HZ, speed_of_sound_mps};
 use belfry_proto::api::Ranging;
+use excess::{ExcessDist, Field, Tail};
+use motion::Motion;
 
 /// Default length of a [`Simulator::next_batch`] time slice, seconds.
 pub const DEFAULT_BATCH_S: f64 = 0.1;
@@ -193,6 +206,10 @@ pub struct Simulator {
     batch_s: f64,
     /// Start of the next [`Simulator::next_batch`] slice, seconds since the start.
     cursor_s: f64,
+    /// Per tag, a replay of its motion for [`Simulator::link_truth`] (body-shadowed tags
+    /// only: their shadow depends on the walking direction), with the time it was last
+    /// queried at; a query before that time restarts the replay.
+    oracle: Mutex<Vec<Option<(f64, Motion)>>>,
 }
 
 impl Simulator {
@@ -233,7 +250,7 @@ impl Simulator {
         let c = speed_of_sound_mps(spec.temperature_c);
         let overrides: HashMap<&str, &AnchorSimSpec> =
             spec.anchors.iter().map(|a| (a.id.as_str(), a)).collect();
-        let anchors = facility
+        let anchors: Vec<SimAnchor> = facility
             .anchors
             .iter()
             .map(|a| {
@@ -247,9 +264,21 @@ impl Simulator {
                     Ranging::Ultrasonic => (0.0, 0.0),
                 };
                 let offset = spread * (2.0 * rng.random::<f64>() - 1.0);
+                // The survey error: the true position is off the configured one. Its own
+                // stream, and no draw at all without it, so the clock stream is unchanged.
+                let survey = match over.and_then(|o| o.survey_error_m) {
+                    Some(e) => Vector3::from(e),
+                    None if spec.anchor_survey_error_m > 0.0 => {
+                        let mut rng = stream(seed, "anchor", id, Purpose::Survey);
+                        // Isotropic: each axis sigma / sqrt(3), so the RMS length is sigma.
+                        let s = spec.anchor_survey_error_m / 3f64.sqrt();
+                        Vector3::new(normal(&mut rng), normal(&mut rng), normal(&mut rng)) * s
+                    }
+                    None => Vector3::zeros(),
+                };
                 SimAnchor {
                     id: a.id.clone(),
-                    position: a.position(),
+                    position: a.position() + survey,
                     ranging: a.ranging,
                     wavelength_m: c / a.frequency_hz.unwrap_or(DEFAULT_ULTRASONIC_FREQUENCY_HZ),
                     bias: over.and_then(|o| o.bias).unwrap_or(b + offset),
@@ -284,19 +313,57 @@ impl Simulator {
                 effect: effect(&format!("simulation.nlos[{i}]"), w.excess_m, w.drop)?,
             });
         }
+        let ex = &spec.excess;
+        let tail = (ex.tail_share > 0.0).then_some(Tail {
+            share: ex.tail_share,
+            from_m: ex.tail_from_m,
+            median_m: ex.tail_median_m,
+            sigma: ex.tail_sigma,
+        });
         let mut obstacles = Vec::with_capacity(spec.obstacles.len());
         for (i, o) in spec.obstacles.iter().enumerate() {
+            let soft = o.kind == ObstacleKind::Soft;
+            let excess_m = o
+                .excess_m
+                .or((soft && !o.drop).then_some(DEFAULT_SOFT_EXCESS_M));
+            let excess = match effect(&format!("simulation.obstacles[{i}]"), excess_m, o.drop)? {
+                validate::Effect::Drop => None,
+                validate::Effect::Excess { lo_m, hi_m } => Some(ExcessDist {
+                    lo_m,
+                    hi_m,
+                    // A thin obstacle delays the direct path; only reflections have tails.
+                    tail: if soft { None } else { tail },
+                }),
+            };
             obstacles.push(Obstacle {
                 min: o.min,
                 max: o.max,
-                effect: effect(&format!("simulation.obstacles[{i}]"), o.excess_m, o.drop)?,
+                excess,
+                loss: o.loss,
             });
         }
+        let fields = if ex.field {
+            let mut fields = Vec::with_capacity(obstacles.len() * anchors.len());
+            for i in 0..obstacles.len() {
+                for a in &anchors {
+                    // Keyed by the anchor's id and the obstacle's index: one field per
+                    // anchor and obstacle, independent of each other.
+                    let key = format!("{}/{i}", a.id.as_str());
+                    let mut rng = stream(seed, "field", &key, Purpose::Field);
+                    fields.push(Field::new(ex.correlation_m, ex.field_terms, &mut rng));
+                }
+            }
+            fields
+        } else {
+            Vec::new()
+        };
+        let outages = outages(&spec, facility, &anchors, seed);
         let tags: Vec<TagState> = spec
             .tags
             .iter()
             .map(|t| tag_state(t, seed, facility, spec.twr.clock_drift_ppm))
             .collect();
+        let bodies = spec.tags.iter().map(|t| body(t, seed)).collect();
         let world = World {
             start_t: spec.start_t,
             duration_s: spec.duration_s,
@@ -310,6 +377,11 @@ impl Simulator {
             rf_frames: spec.rf_frames,
             twr: spec.twr.clone(),
             noise: spec.noise.clone(),
+            fields,
+            bodies,
+            outages,
+            loss_per_m: ex.loss_per_m,
+            moments: Mutex::new(HashMap::new()),
         };
         let mut heap = BinaryHeap::with_capacity(tags.len());
         for (i, tag) in tags.iter().enumerate() {
@@ -324,6 +396,7 @@ impl Simulator {
             seed,
             batch_s: DEFAULT_BATCH_S,
             cursor_s: 0.0,
+            oracle: Mutex::new(Vec::new()),
         })
     }
 
@@ -360,6 +433,12 @@ impl Simulator {
     /// so asking it never changes the frames. The answer is exact for the epoch's truth
     /// sample (its `t` and `position`), the instant the simulator measures all of the epoch's
     /// ranges (up to the rounding of `t` minus the start time right at a window's edge).
+    /// For a body-shadowed tag it replays the tag's motion to find its walking direction;
+    /// that is cheapest when each tag is asked about in time order.
+    ///
+    /// What it cannot tell: whether a frame survived detection (obstacle and body `loss`,
+    /// `simulation.excess.loss_per_m`) is a draw; an NLOS answer is the truth of the range
+    /// if one arrives.
     #[must_use]
     pub fn link_truth(
         &self,
@@ -368,11 +447,53 @@ impl Simulator {
         t: f64,
         position: [f64; 3],
     ) -> Option<LinkTruth> {
-        if tag >= self.tags.len() {
-            return None;
-        }
+        let state = self.tags.get(tag)?;
+        let t_s = t - self.world.start_t;
+        let heading = match (&self.world.bodies[tag], &state.motion_template) {
+            (Some(_), Some(template)) => self.oracle_heading(tag, template, t_s),
+            _ => None,
+        };
         self.world
-            .link_truth(anchor, tag, t - self.world.start_t, Vector3::from(position))
+            .link_truth(anchor, tag, t_s, Vector3::from(position), heading)
+    }
+
+    /// The walking direction of tag `tag` at `t_s`, from a replay of its motion.
+    fn oracle_heading(&self, tag: usize, template: &Motion, t_s: f64) -> Option<f64> {
+        let mut oracle = self
+            .oracle
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        if oracle.len() < self.tags.len() {
+            oracle.resize_with(self.tags.len(), || None);
+        }
+        let slot = &mut oracle[tag];
+        // The random walk only draws forwards: an earlier time needs a fresh replay.
+        if slot.as_ref().is_none_or(|(last_s, _)| *last_s > t_s) {
+            *slot = Some((t_s, template.clone()));
+        }
+        let (last_s, motion) = slot.as_mut()?;
+        *last_s = t_s;
+        motion.at(t_s);
+        motion.heading(t_s)
+    }
+
+    /// The true position of anchor `anchor` (index into the facility's anchors): the
+    /// configured one plus its survey error. `None` for an index out of range.
+    #[must_use]
+    pub fn true_anchor_position(&self, anchor: usize) -> Option<[f64; 3]> {
+        self.world.anchors.get(anchor).map(|a| a.position.into())
+    }
+
+    /// The outage windows of anchor `anchor`, Unix seconds `[from, to)`, in time order
+    /// (the listed ones and the random ones, merged).
+    pub fn outages(&self, anchor: usize) -> impl Iterator<Item = (f64, f64)> + '_ {
+        let start = self.world.start_t;
+        self.world
+            .outages
+            .get(anchor)
+            .into_iter()
+            .flatten()
+            .map(move |&(a, b)| (start + a, start + b))
     }
 
     /// Time of the next event, Unix seconds; `None` when the simulation is over.
@@ -456,6 +577,58 @@ impl Iterator for Simulator {
     fn next(&mut self) -> Option<Event> {
         self.next_event()
     }
+}
+
+/// The outage windows of every anchor (indices of the facility's), seconds since the start,
+/// sorted and merged: the listed ones and, with `outage_rate_per_h`, random ones (gaps of
+/// uptime exponential with that rate, lengths uniform in `outage_duration_s`, drawn from the
+/// anchor's own stream up to the end of the simulation, at most [`MAX_OUTAGE_HORIZON_S`]).
+fn outages(
+    spec: &SimulationSpec,
+    facility: &crate::config::Facility,
+    anchors: &[SimAnchor],
+    seed: u64,
+) -> Vec<Vec<(f64, f64)>> {
+    let mut out: Vec<Vec<(f64, f64)>> = vec![Vec::new(); anchors.len()];
+    for o in &spec.outages {
+        if let Some(i) = facility
+            .anchors
+            .iter()
+            .position(|a| a.id.as_str() == o.anchor.as_str())
+        {
+            out[i].push((o.from_s, o.to_s));
+        }
+    }
+    if spec.outage_rate_per_h > 0.0 {
+        let rate_per_s = spec.outage_rate_per_h / 3600.0;
+        let horizon_s = spec.duration_s.min(MAX_OUTAGE_HORIZON_S);
+        let [lo, hi] = spec.outage_duration_s;
+        for (a, list) in anchors.iter().zip(&mut out) {
+            let mut rng = stream(seed, "anchor", a.id.as_str(), Purpose::Outage);
+            let mut t_s = 0.0;
+            loop {
+                t_s += -(1.0 - rng.random::<f64>()).ln() / rate_per_s;
+                if t_s >= horizon_s {
+                    break;
+                }
+                let d_s = lo + (hi - lo) * rng.random::<f64>();
+                list.push((t_s, t_s + d_s));
+                t_s += d_s;
+            }
+        }
+    }
+    for list in &mut out {
+        list.sort_by(|x, y| x.0.total_cmp(&y.0));
+        let mut merged: Vec<(f64, f64)> = Vec::with_capacity(list.len());
+        for &(a, b) in list.iter() {
+            match merged.last_mut() {
+                Some(last) if a <= last.1 => last.1 = last.1.max(b),
+                _ => merged.push((a, b)),
+            }
+        }
+        *list = merged;
+    }
+    out
 }
 
 /// Runs the whole scenario: every frame and every truth sample, each in time order.

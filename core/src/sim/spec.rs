@@ -52,6 +52,22 @@ pub struct SimulationSpec {
     pub nlos: Vec<NlosWindowSpec>,
     /// Per-anchor overrides.
     pub anchors: Vec<AnchorSimSpec>,
+    /// How obstacle excesses are drawn (a field fixed by geometry, a log-normal tail) and
+    /// how detection fails with attenuation; the defaults are the plain model (a uniform
+    /// draw per epoch, no loss).
+    pub excess: ExcessSpec,
+    /// Standard deviation of the length of each anchor's survey error, metres: the
+    /// simulator places an anchor at its configured position plus an isotropic Gaussian
+    /// offset of this RMS length (drawn once from the seed), while the tracker only knows
+    /// the configured position. 0: anchors are where the file says.
+    pub anchor_survey_error_m: f64,
+    /// Anchors that go silent for a time window.
+    pub outages: Vec<OutageSpec>,
+    /// Random outages: each anchor goes silent on average this often per hour of uptime
+    /// (0: none).
+    pub outage_rate_per_h: f64,
+    /// Length of a random outage, uniform in `[lo, hi]` seconds.
+    pub outage_duration_s: [f64; 2],
 }
 
 impl Default for SimulationSpec {
@@ -72,10 +88,143 @@ impl Default for SimulationSpec {
             obstacles: Vec::new(),
             nlos: Vec::new(),
             anchors: Vec::new(),
+            excess: ExcessSpec::default(),
+            anchor_survey_error_m: 0.0,
+            outages: Vec::new(),
+            outage_rate_per_h: 0.0,
+            outage_duration_s: DEFAULT_OUTAGE_DURATION_S,
         }
     }
 }
 
+/// Default length of a random anchor outage, `[lo, hi]` seconds.
+pub const DEFAULT_OUTAGE_DURATION_S: [f64; 2] = [60.0, 300.0];
+/// Default excess range of a `kind = "soft"` obstacle, metres.
+pub const DEFAULT_SOFT_EXCESS_M: [f64; 2] = [0.05, 0.5];
+
+/// `[simulation.excess]`: the distribution of the excess an obstacle adds, and the loss of
+/// detection with attenuation.
+///
+/// The excess of a hard obstacle has the marginal distribution "uniform on `excess_m` with
+/// probability `1 - tail_share`, else `tail_from_m` plus a log-normal of median
+/// `tail_median_m` and shape `tail_sigma`"; soft obstacles have no tail. With `field = true`
+/// a link's excess is that distribution's quantile at `Phi(g(x, y))`, `g` a smooth Gaussian
+/// random field over the floor per anchor and obstacle, so it is fixed by where the tag
+/// stands; otherwise it is drawn afresh every epoch.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ExcessSpec {
+    /// Obstacle excesses from a random field fixed by geometry (a still tag keeps its bias)
+    /// instead of a draw per epoch.
+    pub field: bool,
+    /// Correlation length of the field, metres: the correlation of `g` at distance `r` is
+    /// `exp(-r^2 / (2 correlation_m^2))` (0.61 at `r = correlation_m`).
+    pub correlation_m: f64,
+    /// Number of random cosines summed into each field (more: closer to Gaussian).
+    pub field_terms: usize,
+    /// Share of a hard obstacle's excess in the log-normal tail (0: no tail).
+    pub tail_share: f64,
+    /// Where the tail starts, metres: every tail excess exceeds it.
+    pub tail_from_m: f64,
+    /// Median of the tail's excess beyond `tail_from_m`, metres.
+    pub tail_median_m: f64,
+    /// Shape of the tail: standard deviation of the log of the excess beyond `tail_from_m`.
+    pub tail_sigma: f64,
+    /// Detection loss per metre of excess: a range carrying an excess `e` is lost with
+    /// probability `1 - exp(-loss_per_m * e)` (a longer reflected path is weaker), on top of
+    /// the obstacles' and the body's own `loss`.
+    pub loss_per_m: f64,
+}
+
+impl Default for ExcessSpec {
+    fn default() -> Self {
+        Self {
+            field: false,
+            correlation_m: 1.5,
+            field_terms: 24,
+            tail_share: 0.0,
+            tail_from_m: 3.0,
+            tail_median_m: 1.0,
+            tail_sigma: 0.7,
+            loss_per_m: 0.0,
+        }
+    }
+}
+
+/// `[[simulation.outages]]`: a window in which an anchor sends nothing at all.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OutageSpec {
+    /// The anchor.
+    pub anchor: AnchorId,
+    /// Start of the outage, seconds after the start.
+    pub from_s: f64,
+    /// End of the outage (exclusive), seconds after the start.
+    pub to_s: f64,
+}
+
+/// Human-body shadowing of a worn tag: the wearer's body blocks the anchors behind them.
+/// Written `body_shadowing = true` (these defaults) or as a table of the numbers.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BodyShadowingSpec {
+    /// Excess of a shadowed link, uniform per epoch in `[lo, hi]` metres.
+    pub excess_m: [f64; 2],
+    /// Probability that a shadowed link's frame is lost.
+    pub loss: f64,
+    /// Half-angle of the shadowed sector, degrees: an anchor is behind the wearer when the
+    /// horizontal direction to it is within this angle of the direction opposite to the
+    /// walking direction (90: the whole half-plane behind).
+    pub half_angle_deg: f64,
+}
+
+impl Default for BodyShadowingSpec {
+    fn default() -> Self {
+        Self {
+            excess_m: [0.1, 0.8],
+            loss: 0.2,
+            half_angle_deg: 60.0,
+        }
+    }
+}
+
+/// `body_shadowing = true | false | { ... }`: a bool or the table, with the table's own
+/// errors (an unknown key is named) rather than serde's untagged "did not match".
+mod body_shadowing_serde {
+    use serde::de::{self, MapAccess, Visitor};
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    use super::BodyShadowingSpec;
+
+    pub(super) fn deserialize<'de, D: Deserializer<'de>>(
+        d: D,
+    ) -> Result<Option<BodyShadowingSpec>, D::Error> {
+        struct V;
+        impl<'de> Visitor<'de> for V {
+            type Value = Option<BodyShadowingSpec>;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("true, false or a table { excess_m, loss, half_angle_deg }")
+            }
+            fn visit_bool<E: de::Error>(self, v: bool) -> Result<Self::Value, E> {
+                Ok(v.then(BodyShadowingSpec::default))
+            }
+            fn visit_map<A: MapAccess<'de>>(self, map: A) -> Result<Self::Value, A::Error> {
+                BodyShadowingSpec::deserialize(de::value::MapAccessDeserializer::new(map)).map(Some)
+            }
+        }
+        d.deserialize_any(V)
+    }
+
+    pub(super) fn serialize<S: Serializer>(
+        v: &Option<BodyShadowingSpec>,
+        s: S,
+    ) -> Result<S::Ok, S::Error> {
+        match v {
+            Some(b) => b.serialize(s),
+            None => s.serialize_bool(false),
+        }
+    }
+}
 /// Frame form of RF (CSS, UWB) measurements.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -237,6 +386,14 @@ pub struct TagSpec {
     /// Technologies the tag ranges with (empty: every anchor).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub ranging: Vec<Ranging>,
+    /// The tag is worn by a person whose body shadows the anchors behind them (none: no
+    /// shadowing).
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        with = "body_shadowing_serde"
+    )]
+    pub body_shadowing: Option<BodyShadowingSpec>,
 }
 
 /// How a tag moves. Points are `[x, y]` (at the tag's height) or `[x, y, z]`, metres.
@@ -255,6 +412,10 @@ pub enum PathSpec {
         /// Distance along the loop at the start, metres (spreads tags on one loop).
         #[serde(default)]
         start_m: f64,
+        /// Dwell at each waypoint on every pass, seconds, one per waypoint (empty: no
+        /// stops; the tag keeps facing the way it came while it dwells).
+        #[serde(default, skip_serializing_if = "Vec::is_empty")]
+        dwell_s: Vec<f64>,
     },
     /// Goes back and forth between two points, pausing at each end.
     Line {
@@ -268,6 +429,9 @@ pub enum PathSpec {
         /// Distance from `from` at the start, metres (along the way out and back).
         #[serde(default)]
         start_m: f64,
+        /// Stops on the way out (from `from` to `to`), e.g. at a rack (empty: none).
+        #[serde(default, skip_serializing_if = "Vec::is_empty")]
+        stops: Vec<StopSpec>,
     },
     /// Walks from one uniformly drawn point of the rectangle to the next (a random-waypoint
     /// walk), pausing a uniform `[0, pause_max_s]` at each.
@@ -283,6 +447,16 @@ pub enum PathSpec {
         #[serde(default)]
         pause_max_s: f64,
     },
+}
+
+/// A stop on a `line` path's way out.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StopSpec {
+    /// Where, metres from `from` along the line.
+    pub at_m: f64,
+    /// How long, seconds.
+    pub dwell_s: f64,
 }
 
 /// The odometry a tag reports. Odometry is planar (wheels and a gyro): it reports x and y.
@@ -330,7 +504,8 @@ pub enum OdometrySpec {
 }
 
 /// `[[simulation.obstacles]]`: an axis-aligned box; a link through its interior is NLOS.
-/// Exactly one of `excess_m` and `drop = true`.
+/// Exactly one of `excess_m` and `drop = true` (a `soft` obstacle may leave out both: its
+/// excess defaults to 0.05-0.5 m).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ObstacleSpec {
@@ -344,6 +519,26 @@ pub struct ObstacleSpec {
     /// No echo: the frame is lost.
     #[serde(default)]
     pub drop: bool,
+    /// What the obstacle is made of.
+    #[serde(default)]
+    pub kind: ObstacleKind,
+    /// Probability that a link through it loses its frame (attenuation), on top of the
+    /// excess-driven loss of `simulation.excess.loss_per_m`.
+    #[serde(default)]
+    pub loss: f64,
+}
+
+/// What an obstacle is made of.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ObstacleKind {
+    /// A rack, a wall: the range follows a reflected path (`excess_m`, with the log-normal
+    /// tail of `simulation.excess`).
+    #[default]
+    Hard,
+    /// A thin obstacle (a partition, a stack of boxes): the direct path goes through,
+    /// slightly delayed (default 0.05-0.5 m, never in the tail).
+    Soft,
 }
 
 /// `[[simulation.nlos]]`: a time window in which one anchor's links (to one tag, or all) are
@@ -381,6 +576,10 @@ pub struct AnchorSimSpec {
     /// spread).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub bias: Option<f64>,
+    /// This anchor's survey error, `[dx, dy, dz]` metres: the true position is the
+    /// configured one plus this (overrides the drawn `simulation.anchor_survey_error_m`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub survey_error_m: Option<[f64; 3]>,
 }
 
 /// The facility anchors (indices) a tag ranges with.

@@ -30,6 +30,18 @@ pub(super) enum Purpose {
     Ranging = 1,
     Odometry = 2,
     Clock = 3,
+    /// An anchor's survey error.
+    Survey = 4,
+    /// The excess field of an anchor and obstacle.
+    Field = 5,
+    /// A tag's body-shadowing excess per epoch.
+    Body = 6,
+    /// A tag's detection-loss draws.
+    Loss = 7,
+    /// An anchor's random outages.
+    Outage = 8,
+    /// The facing of a still wearer.
+    Facing = 9,
 }
 
 /// ChaCha8 keyed by the seed, on a stream chosen by the owner's kind, id and purpose.

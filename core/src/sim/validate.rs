@@ -7,11 +7,14 @@ use belfry_proto::frame::MAX_SPEED_MPS;
 use belfry_proto::time::is_valid_t;
 
 use super::motion::{Polyline, to_point};
-use super::spec::{OdometrySpec, PathSpec, SimulationSpec, TagSpec, ranged_anchors};
+use super::spec::{ObstacleKind, OdometrySpec, PathSpec, SimulationSpec, TagSpec, ranged_anchors};
 use crate::config::Facility;
 
 /// Highest ranging or odometry rate accepted, Hz.
 pub const MAX_RATE_HZ: f64 = 1_000.0;
+/// Random outages (`simulation.outage_rate_per_h`) are drawn up to this long after the
+/// start, seconds (1000 hours): an endless run has none after it.
+pub const MAX_OUTAGE_HORIZON_S: f64 = 3.6e6;
 
 /// Why a scenario cannot be simulated.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -77,6 +80,22 @@ fn bias(key: &str, v: f64) -> Result<(), SimError> {
         v.is_finite() && v > -1.0,
         || key.to_owned(),
         "must be a finite number above -1",
+    )
+}
+
+fn probability(key: &str, v: f64) -> Result<(), SimError> {
+    check(
+        (0.0..=1.0).contains(&v),
+        || key.to_owned(),
+        "must be a probability within 0..1",
+    )
+}
+
+fn interval(key: &str, [lo, hi]: [f64; 2], what: &str) -> Result<(), SimError> {
+    check(
+        lo.is_finite() && hi.is_finite() && 0.0 <= lo && lo <= hi,
+        || key.to_owned(),
+        &format!("must be [lo, hi] with 0 <= lo <= hi {what}"),
     )
 }
 
@@ -169,6 +188,56 @@ impl SimulationSpec {
             bias(&format!("{s}.noise.{tech}.bias_spread"), b - spread)?;
             non_negative(&format!("{s}.noise.{tech}.variance_m2"), var)?;
         }
+        let e = &self.excess;
+        positive(&format!("{s}.excess.correlation_m"), e.correlation_m)?;
+        check(
+            (1..=1024).contains(&e.field_terms),
+            || format!("{s}.excess.field_terms"),
+            "must be within 1..1024",
+        )?;
+        check(
+            (0.0..1.0).contains(&e.tail_share),
+            || format!("{s}.excess.tail_share"),
+            "must be a share within [0, 1)",
+        )?;
+        non_negative(&format!("{s}.excess.tail_from_m"), e.tail_from_m)?;
+        positive(&format!("{s}.excess.tail_median_m"), e.tail_median_m)?;
+        check(
+            e.tail_sigma.is_finite() && e.tail_sigma > 0.0 && e.tail_sigma <= 3.0,
+            || format!("{s}.excess.tail_sigma"),
+            "must be within (0, 3]",
+        )?;
+        non_negative(&format!("{s}.excess.loss_per_m"), e.loss_per_m)?;
+        check(
+            (0.0..=10.0).contains(&self.anchor_survey_error_m),
+            || format!("{s}.anchor_survey_error_m"),
+            "must be within 0..10 metres",
+        )?;
+        check(
+            (0.0..=3600.0).contains(&self.outage_rate_per_h),
+            || format!("{s}.outage_rate_per_h"),
+            "must be within 0..3600 per hour",
+        )?;
+        let [lo, hi] = self.outage_duration_s;
+        check(
+            lo.is_finite() && hi.is_finite() && 0.0 < lo && lo <= hi,
+            || format!("{s}.outage_duration_s"),
+            "must be [lo, hi] with 0 < lo <= hi seconds",
+        )?;
+        for (i, o) in self.outages.iter().enumerate() {
+            let k = format!("{s}.outages[{i}]");
+            check(
+                facility.anchor(o.anchor.as_str()).is_some(),
+                || format!("{k}.anchor"),
+                "names no anchor of [[anchors]]",
+            )?;
+            non_negative(&format!("{k}.from_s"), o.from_s)?;
+            check(
+                o.to_s > o.from_s && !o.to_s.is_nan(),
+                || format!("{k}.to_s"),
+                "must be after from_s",
+            )?;
+        }
         if self.tags.is_empty() {
             return Err(invalid(
                 format!("{s}.tags"),
@@ -201,6 +270,17 @@ impl SimulationSpec {
                 || format!("{k}.max"),
                 "must exceed min on every axis",
             )?;
+            probability(&format!("{k}.loss"), o.loss)?;
+            if o.kind == ObstacleKind::Soft {
+                check(
+                    !o.drop,
+                    || format!("{k}.drop"),
+                    "a soft obstacle delays the direct path; it cannot drop the frame",
+                )?;
+                if o.excess_m.is_none() {
+                    continue;
+                }
+            }
             effect(&k, o.excess_m, o.drop)?;
         }
         for (i, w) in self.nlos.iter().enumerate() {
@@ -244,6 +324,13 @@ impl SimulationSpec {
             if let Some(b) = a.bias {
                 bias(&format!("{k}.bias"), b)?;
             }
+            if let Some(e) = a.survey_error_m {
+                check(
+                    e.iter().all(|v| v.is_finite() && v.abs() <= 10.0),
+                    || format!("{k}.survey_error_m"),
+                    "must be [dx, dy, dz], each within -10..10 metres",
+                )?;
+            }
         }
         Ok(())
     }
@@ -280,7 +367,19 @@ fn validate_tag(
     let p = format!("{k}.path");
     match &tag.path {
         PathSpec::Stationary { position } => point(&format!("{p}.position"), position)?,
-        PathSpec::Loop { waypoints, start_m } => {
+        PathSpec::Loop {
+            waypoints,
+            start_m,
+            dwell_s,
+        } => {
+            check(
+                dwell_s.is_empty() || dwell_s.len() == waypoints.len(),
+                || format!("{p}.dwell_s"),
+                "must give one dwell per waypoint (or be left out)",
+            )?;
+            for (j, d) in dwell_s.iter().enumerate() {
+                non_negative(&format!("{p}.dwell_s[{j}]"), *d)?;
+            }
             check(
                 waypoints.len() >= 2,
                 || format!("{p}.waypoints"),
@@ -303,11 +402,22 @@ fn validate_tag(
             to,
             pause_s,
             start_m,
+            stops,
         } => {
             point(&format!("{p}.from"), from)?;
             point(&format!("{p}.to"), to)?;
             non_negative(&format!("{p}.pause_s"), *pause_s)?;
             finite(&format!("{p}.start_m"), *start_m)?;
+            let z = tag.height_m.unwrap_or(facility.tracking.tag_height_m);
+            let length_m = (to_point(to, z) - to_point(from, z)).norm();
+            for (j, st) in stops.iter().enumerate() {
+                check(
+                    st.at_m.is_finite() && (0.0..=length_m).contains(&st.at_m),
+                    || format!("{p}.stops[{j}].at_m"),
+                    "must lie on the line, within 0..its length in metres",
+                )?;
+                non_negative(&format!("{p}.stops[{j}].dwell_s"), st.dwell_s)?;
+            }
         }
         PathSpec::RandomWalk {
             min,
@@ -329,6 +439,16 @@ fn validate_tag(
             }
             non_negative(&format!("{p}.pause_max_s"), *pause_max_s)?;
         }
+    }
+    if let Some(b) = &tag.body_shadowing {
+        let kb = format!("{k}.body_shadowing");
+        interval(&format!("{kb}.excess_m"), b.excess_m, "metres")?;
+        probability(&format!("{kb}.loss"), b.loss)?;
+        check(
+            b.half_angle_deg > 0.0 && b.half_angle_deg <= 180.0,
+            || format!("{kb}.half_angle_deg"),
+            "must be within (0, 180] degrees",
+        )?;
     }
     let o = format!("{k}.odometry");
     match &tag.odometry {

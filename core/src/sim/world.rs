@@ -1,15 +1,18 @@
-//! The simulated world and its tags: the anchors with their drawn clock drift and bias, the
-//! obstacles and NLOS windows, the measurement physics (noise per technology, TWR timings), and
-//! each tag's state (motion, the pending frames of its current epoch, odometry). The
+//! The simulated world and its tags: the anchors with their drawn clock drift, bias and
+//! survey error, the obstacles (with their excess fields), NLOS windows and outages, body
+//! shadowing, the measurement physics (noise per technology, TWR timings, detection loss),
+//! and each tag's state (motion, the pending frames of its current epoch, odometry). The
 //! [`super::Simulator`] merges the tags' events in time order.
 
-use std::collections::VecDeque;
+use std::collections::{HashMap, VecDeque};
+use std::sync::Mutex;
 
 use belfry_proto::frame::{MAX_DISTANCE_M, MAX_DURATION_S};
 use belfry_proto::{AnchorId, Body, Frame, GatewayId, Odometry, TagId};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
+use super::excess::{ExcessDist, Field, max_moments};
 use super::motion::{Motion, segment_crosses_box, wrap_rad};
 use super::spec::{NoiseSpec, OdometrySpec, RfFrames, TagSpec, TwrSpec, ranged_anchors};
 use super::streams::{Purpose, fnv1a, normal, stream};
@@ -39,15 +42,24 @@ pub struct TruthSample {
 pub enum LinkTruth {
     /// A direct path: the range is the distance plus the technology's noise.
     Los,
-    /// A reflected path: the range carries a positive excess drawn per epoch, the largest of
-    /// one uniform draw per window or obstacle on the link.
+    /// A reflected or delayed path: the range carries a positive excess, the largest of one
+    /// excess per window, obstacle and body shadow on the link. Each is drawn per epoch, or,
+    /// for obstacles with `simulation.excess.field`, read off a random field fixed by
+    /// geometry; either way the mean and variance are those of the excess's marginal
+    /// distribution (the field's excess has the same marginal as the per-epoch draw, over
+    /// the floor and over seeds), not of its value at this point. The frame may still be
+    /// lost by detection (`loss`, `loss_per_m`): this is the truth *when* a frame arrives.
     Nlos {
         /// Mean of the excess in the range, metres (RF: scaled by the anchor's bias).
         excess_mean_m: f64,
         /// Variance of the excess in the range, m^2.
         excess_variance_m2: f64,
+        /// The excess this range carries when geometry alone fixes it (every excess of the
+        /// link from the field, none drawn per epoch), metres, scaled like the mean.
+        fixed_excess_m: Option<f64>,
     },
-    /// No frame: out of the anchor's range, or an obstacle or window drops it.
+    /// No frame: out of the anchor's range, an obstacle or window drops it, or the anchor
+    /// is in an outage.
     Lost,
 }
 
@@ -108,7 +120,52 @@ pub(super) fn max_uniform_moments(intervals: &[(f64, f64)]) -> (f64, f64) {
 pub(super) struct Obstacle {
     pub(super) min: [f64; 3],
     pub(super) max: [f64; 3],
-    pub(super) effect: Effect,
+    /// The excess distribution; `None`: the obstacle drops the frame.
+    pub(super) excess: Option<ExcessDist>,
+    /// Probability that a link through it loses its frame.
+    pub(super) loss: f64,
+}
+
+/// Body shadowing of a worn tag (`body_shadowing` of `[[simulation.tags]]`).
+#[derive(Debug)]
+pub(super) struct BodyShadow {
+    pub(super) excess: ExcessDist,
+    pub(super) loss: f64,
+    /// Cosine of the shadowed sector's half-angle.
+    pub(super) cos_half: f64,
+    /// Facing of a wearer who never walks (drawn once), radians.
+    pub(super) facing_rad: f64,
+}
+
+/// How one excess of a link is drawn.
+#[derive(Debug, Clone, Copy)]
+enum Draw {
+    /// From the tag's ranging stream, per epoch (the plain model).
+    Epoch,
+    /// From `World::fields[i]` at the tag's floor position: fixed by geometry.
+    Field(usize),
+    /// From the tag's body stream, per epoch.
+    Body,
+}
+
+/// One effect on a link, in the order [`World::nlos`] draws them.
+#[derive(Debug, Clone, Copy)]
+enum Cause {
+    Drop,
+    Excess {
+        dist: ExcessDist,
+        draw: Draw,
+        /// Probability that this effect alone loses the frame.
+        loss: f64,
+    },
+}
+
+/// The random streams a tag's epoch draws from.
+#[derive(Debug)]
+pub(super) struct EpochRngs<'a> {
+    pub(super) ranging: &'a mut ChaCha8Rng,
+    pub(super) body: &'a mut ChaCha8Rng,
+    pub(super) loss: &'a mut ChaCha8Rng,
 }
 
 #[derive(Debug)]
@@ -149,6 +206,18 @@ pub(super) struct World {
     pub(super) rf_frames: RfFrames,
     pub(super) twr: TwrSpec,
     pub(super) noise: NoiseSpec,
+    /// Excess fields, `obstacle * anchors.len() + anchor` (empty without
+    /// `simulation.excess.field`).
+    pub(super) fields: Vec<Field>,
+    /// Body shadowing per tag index.
+    pub(super) bodies: Vec<Option<BodyShadow>>,
+    /// Outage windows per anchor index, `[from_s, to_s)`, in time order.
+    pub(super) outages: Vec<Vec<(f64, f64)>>,
+    /// `simulation.excess.loss_per_m`.
+    pub(super) loss_per_m: f64,
+    /// Moments of the largest of excesses with tails, by their parameters: the numeric
+    /// integration is too slow to repeat for every link of every epoch.
+    pub(super) moments: Mutex<HashMap<Vec<[u64; 6]>, (f64, f64)>>,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -191,6 +260,13 @@ pub(super) struct TagState {
     /// Frames of the current epoch not yet emitted, with their time since the start.
     pub(super) pending: VecDeque<(f64, Frame)>,
     pub(super) odom: Option<OdomState>,
+    /// Body shadowing's per-epoch draws.
+    pub(super) body_rng: ChaCha8Rng,
+    /// Detection-loss draws.
+    pub(super) loss_rng: ChaCha8Rng,
+    /// The motion as it was before any query (for body-shadowed tags: the oracle replays it
+    /// to find the walking direction at any time).
+    pub(super) motion_template: Option<Motion>,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -231,13 +307,23 @@ impl TagState {
     pub(super) fn epoch(&mut self, world: &World, tag_index: usize, t_s: f64) -> TruthSample {
         self.next_k += 1;
         let p = self.motion.at(t_s);
+        let heading = if world.bodies[tag_index].is_some() {
+            self.motion.heading(t_s)
+        } else {
+            None
+        };
         for (slot, &ai) in self.slots.iter().enumerate() {
             let a = &world.anchors[ai];
             let d_m = (a.position - p).norm();
-            if d_m > a.max_range_m {
+            if d_m > a.max_range_m || world.silent(ai, t_s) {
                 continue;
             }
-            let Some(excess_m) = world.nlos(ai, tag_index, t_s, a, &p, &mut self.rng) else {
+            let mut rngs = EpochRngs {
+                ranging: &mut self.rng,
+                body: &mut self.body_rng,
+                loss: &mut self.loss_rng,
+            };
+            let Some(excess_m) = world.nlos(ai, tag_index, t_s, a, &p, heading, &mut rngs) else {
                 continue;
             };
             let Some(body) = world.measure(a, d_m + excess_m, self.clock_drift, &mut self.rng)
@@ -306,10 +392,36 @@ impl TagState {
 }
 
 impl World {
+    /// Whether anchor `ai` is in an outage at `t_s` seconds since the start.
+    pub(super) fn silent(&self, ai: usize, t_s: f64) -> bool {
+        let Some(list) = self.outages.get(ai) else {
+            return false;
+        };
+        // The last window starting at or before t_s is the only candidate (they are sorted
+        // and do not overlap).
+        let i = list.partition_point(|w| w.0 <= t_s);
+        i > 0 && t_s < list[i - 1].1
+    }
+
+    /// Whether the wearer of a tag at `p` walking along `heading` shadows anchor `a_m`.
+    fn shadows(
+        body: &BodyShadow,
+        heading: Option<f64>,
+        a_m: Vector3<f64>,
+        p: Vector3<f64>,
+    ) -> bool {
+        let h = heading.unwrap_or(body.facing_rad);
+        let (dx, dy) = (a_m.x - p.x, a_m.y - p.y);
+        let r = dx.hypot(dy);
+        // An anchor straight overhead is not behind anyone.
+        r > 1e-9 && -(dx * h.cos() + dy * h.sin()) / r >= body.cos_half
+    }
+
     /// The NLOS effects on the link between anchor `ai` (at `a_m`) and tag `tag_index` at
-    /// `p` at `t_s` seconds since the start, in the order [`World::nlos`] draws them: the
-    /// timed windows first, then the obstacles. One list serves both the frames and the
-    /// ground truth ([`World::link_truth`]), so the two cannot disagree.
+    /// `p` (walking along `heading`) at `t_s` seconds since the start, in the order
+    /// [`World::nlos`] draws them: the timed windows first, then the obstacles, then the
+    /// wearer's body. One list serves both the frames and the ground truth
+    /// ([`World::link_truth`]), so the two cannot disagree.
     fn effects(
         &self,
         ai: usize,
@@ -317,7 +429,8 @@ impl World {
         t_s: f64,
         a_m: Vector3<f64>,
         p: Vector3<f64>,
-    ) -> impl Iterator<Item = Effect> + '_ {
+        heading: Option<f64>,
+    ) -> impl Iterator<Item = Cause> + '_ {
         let (a3, p3): ([f64; 3], [f64; 3]) = (a_m.into(), p.into());
         let windows = self
             .windows
@@ -327,64 +440,134 @@ impl World {
                     && w.tag.is_none_or(|t| t == tag_index)
                     && (w.from_s..w.to_s).contains(&t_s)
             })
-            .map(|w| w.effect);
+            .map(|w| match w.effect {
+                Effect::Drop => Cause::Drop,
+                Effect::Excess { lo_m, hi_m } => Cause::Excess {
+                    dist: ExcessDist::uniform(lo_m, hi_m),
+                    draw: Draw::Epoch,
+                    loss: 0.0,
+                },
+            });
+        let n_anchors = self.anchors.len();
         let obstacles = self
             .obstacles
             .iter()
-            .filter(move |o| segment_crosses_box(a3, p3, o.min, o.max))
-            .map(|o| o.effect);
-        windows.chain(obstacles)
+            .enumerate()
+            .filter(move |(_, o)| segment_crosses_box(a3, p3, o.min, o.max))
+            .map(move |(i, o)| match o.excess {
+                None => Cause::Drop,
+                Some(dist) => Cause::Excess {
+                    dist,
+                    draw: if self.fields.is_empty() {
+                        Draw::Epoch
+                    } else {
+                        Draw::Field(i * n_anchors + ai)
+                    },
+                    loss: o.loss,
+                },
+            });
+        let body = self
+            .bodies
+            .get(tag_index)
+            .and_then(Option::as_ref)
+            .filter(move |b| Self::shadows(b, heading, a_m, p))
+            .map(|b| Cause::Excess {
+                dist: b.excess,
+                draw: Draw::Body,
+                loss: b.loss,
+            });
+        windows.chain(obstacles).chain(body)
     }
 
     /// The extra path length of the link between anchor `ai` and the tag at `p`, or `None`
     /// when the frame is lost. A drop wins over any excess; of several excesses the largest
     /// counts (one reflected path is measured, the longest-delayed detection dominates).
-    fn nlos(
+    /// Detection then fails with the effects' own losses and with the excess
+    /// (`loss_per_m`), one draw from the loss stream when the probability is not zero.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn nlos(
         &self,
         ai: usize,
         tag_index: usize,
         t_s: f64,
         a: &SimAnchor,
         p: &Vector3<f64>,
-        rng: &mut ChaCha8Rng,
+        heading: Option<f64>,
+        rngs: &mut EpochRngs<'_>,
     ) -> Option<f64> {
         let mut excess_m = 0.0_f64;
+        let mut kept = 1.0_f64;
         // One draw per excess, in effect order, stopping at the first drop: the random
         // sequence (and so every frame of a seed) depends on this order.
-        for e in self.effects(ai, tag_index, t_s, a.position, *p) {
-            match e {
-                Effect::Drop => return None,
-                Effect::Excess { lo_m, hi_m } => {
-                    excess_m = excess_m.max(lo_m + (hi_m - lo_m) * rng.random::<f64>());
+        for c in self.effects(ai, tag_index, t_s, a.position, *p, heading) {
+            match c {
+                Cause::Drop => return None,
+                Cause::Excess { dist, draw, loss } => {
+                    let u = match draw {
+                        Draw::Epoch => rngs.ranging.random::<f64>(),
+                        Draw::Field(i) => self.fields[i].uniform(p.x, p.y),
+                        Draw::Body => rngs.body.random::<f64>(),
+                    };
+                    excess_m = excess_m.max(dist.quantile(u));
+                    kept *= 1.0 - loss;
                 }
             }
+        }
+        if self.loss_per_m > 0.0 {
+            kept *= (-self.loss_per_m * excess_m).exp();
+        }
+        if kept < 1.0 && rngs.loss.random::<f64>() >= kept {
+            return None;
         }
         Some(excess_m)
     }
 
-    /// The truth of one link (see [`LinkTruth`]); `None` for an index out of range.
+    /// The truth of one link (see [`LinkTruth`]) for a tag walking along `heading` (its
+    /// body shadow); `None` for an index out of range.
     pub(super) fn link_truth(
         &self,
         ai: usize,
         tag_index: usize,
         t_s: f64,
         p: Vector3<f64>,
+        heading: Option<f64>,
     ) -> Option<LinkTruth> {
         let a = self.anchors.get(ai)?;
-        if (a.position - p).norm() > a.max_range_m {
+        if (a.position - p).norm() > a.max_range_m || self.silent(ai, t_s) {
             return Some(LinkTruth::Lost);
         }
-        let mut intervals = Vec::new();
-        for e in self.effects(ai, tag_index, t_s, a.position, p) {
-            match e {
-                Effect::Drop => return Some(LinkTruth::Lost),
-                Effect::Excess { lo_m, hi_m } => intervals.push((lo_m, hi_m)),
+        let mut dists = Vec::new();
+        // The excess geometry fixes, while no excess is drawn per epoch.
+        let mut fixed = Some(0.0_f64);
+        for c in self.effects(ai, tag_index, t_s, a.position, p, heading) {
+            match c {
+                Cause::Drop => return Some(LinkTruth::Lost),
+                Cause::Excess { dist, draw, .. } => {
+                    dists.push(dist);
+                    fixed = match draw {
+                        Draw::Field(i) => {
+                            fixed.map(|f| f.max(dist.quantile(self.fields[i].uniform(p.x, p.y))))
+                        }
+                        Draw::Epoch | Draw::Body => None,
+                    };
+                }
             }
         }
-        if intervals.is_empty() {
+        if dists.is_empty() {
             return Some(LinkTruth::Los);
         }
-        let (mean_m, var_m2) = max_uniform_moments(&intervals);
+        let (mean_m, var_m2) = if dists.iter().all(|d| d.tail.is_none()) {
+            let intervals: Vec<(f64, f64)> = dists.iter().map(|d| (d.lo_m, d.hi_m)).collect();
+            max_uniform_moments(&intervals)
+        } else {
+            let mut key: Vec<[u64; 6]> = dists.iter().map(ExcessDist::key).collect();
+            key.sort_unstable();
+            let mut cache = self
+                .moments
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner);
+            *cache.entry(key).or_insert_with(|| max_moments(&dists))
+        };
         // Ultrasonic ranges carry no proportional bias; RF ranges scale the whole path,
         // excess included (`measure`).
         let gain = match a.ranging {
@@ -394,6 +577,7 @@ impl World {
         Some(LinkTruth::Nlos {
             excess_mean_m: gain * mean_m,
             excess_variance_m2: gain * gain * var_m2,
+            fixed_excess_m: fixed.map(|f| gain * f),
         })
     }
 
@@ -469,6 +653,7 @@ pub(super) fn tag_state(t: &TagSpec, seed: u64, facility: &Facility, drift_ppm: 
     let id = t.id.as_str();
     let z = t.height_m.unwrap_or(facility.tracking.tag_height_m);
     let mut motion = Motion::new(t, z, stream(seed, "tag", id, Purpose::Motion));
+    let motion_template = t.body_shadowing.is_some().then(|| motion.clone());
     // Default phase from the id (not the seed): spreads many tags' epochs evenly over the
     // period and keeps the time grid when only the seed changes.
     let phase_s = t.phase_s.unwrap_or_else(|| {
@@ -530,5 +715,21 @@ pub(super) fn tag_state(t: &TagSpec, seed: u64, facility: &Facility, drift_ppm: 
         slots: ranged_anchors(t, facility).collect(),
         pending: VecDeque::with_capacity(facility.anchors.len()),
         odom,
+        body_rng: stream(seed, "tag", id, Purpose::Body),
+        loss_rng: stream(seed, "tag", id, Purpose::Loss),
+        motion_template,
     }
+}
+
+/// The body shadowing of tag `t`, with the facing of a wearer who never walks drawn from
+/// its own stream (not the per-epoch body stream, which it would shift).
+pub(super) fn body(t: &TagSpec, seed: u64) -> Option<BodyShadow> {
+    let b = t.body_shadowing.as_ref()?;
+    let mut rng = stream(seed, "tag", t.id.as_str(), Purpose::Facing);
+    Some(BodyShadow {
+        excess: ExcessDist::uniform(b.excess_m[0], b.excess_m[1]),
+        loss: b.loss,
+        cos_half: b.half_angle_deg.to_radians().cos(),
+        facing_rad: wrap_rad(2.0 * std::f64::consts::PI * rng.random::<f64>()),
+    })
 }

@@ -358,6 +358,7 @@ fn link_truth_matches_the_frames() {
     let LinkTruth::Nlos {
         excess_mean_m,
         excess_variance_m2,
+        fixed_excess_m: None,
     } = truth_of(0, 0)
     else {
         panic!("T1-A crosses the box");
@@ -393,6 +394,7 @@ fn link_truth_matches_the_frames() {
     let Some(LinkTruth::Nlos {
         excess_mean_m,
         excess_variance_m2,
+        ..
     }) = sim.link_truth(0, 0, s.t, s.position)
     else {
         panic!("NLOS expected");
@@ -492,10 +494,12 @@ fn max_range_removes_far_anchors() {
         id: AnchorId::new("A").unwrap(),
         max_range_m: Some(2.0),
         bias: None,
+        survey_error_m: None,
     });
     // T1 keeps A (1.41 m), T2 keeps only B.
     assert_eq!(ranges(&f, None).len(), 600);
 }
 
+mod fingerprint;
 mod odometry;
 mod validation;
