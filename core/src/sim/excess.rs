@@ -164,8 +164,8 @@ pub(super) fn max_moments(dists: &[ExcessDist]) -> (f64, f64) {
 /// A smooth, stationary Gaussian random field over the floor: `g(x, y) = sqrt(2 / n)
 /// sum_i cos(k_i . (x, y) + phi_i)` with wave vectors `k_i ~ N(0, I / l^2)` and phases
 /// uniform, the spectral method. Its covariance over the draws is `exp(-r^2 / (2 l^2))`, its
-/// marginal standard normal for many terms (24 terms: within about 0.3 % in the 95 %
-/// quantile's share).
+/// marginal standard normal for many terms (24 terms: a Monte Carlo of the sum gives
+/// 5.02 % +- 0.04 % above the normal 95 % quantile).
 #[derive(Debug, Clone)]
 pub(super) struct Field {
     /// `(kx, ky, phase)` per term, in 1/m and radians.

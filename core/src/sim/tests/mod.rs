@@ -501,5 +501,6 @@ fn max_range_removes_far_anchors() {
 }
 
 mod fingerprint;
+mod harder;
 mod odometry;
 mod validation;
