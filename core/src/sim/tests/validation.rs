@@ -269,3 +269,71 @@ fn shipped_scenarios_have_what_they_promise() {
     assert!((0.1..0.4).contains(&nlos), "{nlos}");
     assert!(!f.facility.gateways.is_empty());
 }
+
+/// The hard warehouse (first 60 s; the file runs an hour): the same hall and tags as
+/// warehouse.toml, with what its comments promise switched on and visible in the output.
+#[test]
+fn warehouse_hard_has_what_it_promises() {
+    let text = include_str!("../../../../scenarios/warehouse-hard.toml");
+    let full = facility(text);
+    let sim_spec = full.simulation.as_ref().unwrap();
+    assert_eq!(sim_spec.duration_s, 3600.0);
+    assert!(sim_spec.excess.field && sim_spec.excess.tail_share > 0.0);
+    assert_eq!(sim_spec.anchor_survey_error_m, 0.07);
+    assert!(sim_spec.outages.len() >= 2);
+    let plain = facility(include_str!("../../../../scenarios/warehouse.toml"));
+    assert_eq!(full.facility.anchors, plain.facility.anchors);
+    assert_eq!(full.facility.tracking, plain.facility.tracking);
+    let ids = |s: &Scenario| -> Vec<String> {
+        s.simulation
+            .as_ref()
+            .unwrap()
+            .tags
+            .iter()
+            .map(|t| t.id.to_string())
+            .collect()
+    };
+    assert_eq!(ids(&full), ids(&plain));
+    for t in &sim_spec.tags {
+        let h = t.height_m.unwrap();
+        assert!((0.4..=1.5).contains(&h), "{}: {h}", t.id);
+        assert_eq!(
+            t.id.as_str().starts_with('P'),
+            t.body_shadowing.is_some(),
+            "{}",
+            t.id
+        );
+    }
+    let (f, st) = scenario(text, 60.0, 0.4);
+    let per_epoch = st.ranging as f64 / st.epochs as f64;
+    println!(
+        "warehouse-hard: {} epochs, {per_epoch:.2} anchors per epoch",
+        st.epochs
+    );
+    assert!((3.0..=8.0).contains(&per_epoch), "{per_epoch}");
+    // Truth heights vary as configured, and anchors are off their surveyed positions.
+    let sim = Simulator::new(&f, None).unwrap();
+    let rms = (0..f.facility.anchors.len())
+        .map(|i| {
+            dist(
+                sim.true_anchor_position(i).unwrap(),
+                f.facility.anchors[i].position,
+            )
+            .powi(2)
+        })
+        .sum::<f64>()
+        / f.facility.anchors.len() as f64;
+    println!("warehouse-hard: survey error RMS {:.3} m", rms.sqrt());
+    assert!(rms.sqrt() > 0.02 && rms.sqrt() < 0.15);
+    let a06 = f
+        .facility
+        .anchors
+        .iter()
+        .position(|a| a.id.as_str() == "A06")
+        .unwrap();
+    let start = sim.start_t();
+    assert!(
+        sim.outages(a06)
+            .any(|w| w == (start + 600.0, start + 840.0))
+    );
+}
