@@ -191,6 +191,10 @@ pub(super) struct SimAnchor {
     pub(super) max_range_m: f64,
 }
 
+/// Mean and variance of the largest of a link's excesses, keyed by the sorted parameter bits
+/// of its distributions ([`ExcessDist::key`]).
+pub(super) type MomentsCache = HashMap<Vec<[u64; 6]>, (f64, f64)>;
+
 /// Everything shared by the tags: anchors, obstacles, physics.
 #[derive(Debug)]
 pub(super) struct World {
@@ -217,7 +221,7 @@ pub(super) struct World {
     pub(super) loss_per_m: f64,
     /// Moments of the largest of excesses with tails, by their parameters: the numeric
     /// integration is too slow to repeat for every link of every epoch.
-    pub(super) moments: Mutex<HashMap<Vec<[u64; 6]>, (f64, f64)>>,
+    pub(super) moments: Mutex<MomentsCache>,
 }
 
 #[derive(Debug, Clone, Copy)]
