@@ -180,6 +180,19 @@ impl Schedule {
                 }
             }
         }
+        // A path that never moves (all points equal, no dwell) still has a place to be.
+        if legs.is_empty()
+            && let Some(&(p, _)) = points.first()
+        {
+            legs.push(Leg {
+                t0_s: 0.0,
+                t1_s: 0.0,
+                from: p,
+                to: p,
+                s0_m: 0.0,
+                heading_rad: None,
+            });
+        }
         // A dwell at the very start faces the way the cycle's last move came in.
         for leg in &mut legs {
             if leg.heading_rad.is_some() {
@@ -204,6 +217,7 @@ impl Schedule {
         }
     }
 
+    /// The leg at `t_s` and the time into the cycle; `new` leaves at least one leg.
     fn leg(&self, t_s: f64) -> (&Leg, f64) {
         let u = if self.cycle_s > 0.0 {
             (self.offset_s + t_s).rem_euclid(self.cycle_s)
@@ -213,7 +227,7 @@ impl Schedule {
         let i = self
             .legs
             .partition_point(|l| l.t1_s <= u)
-            .min(self.legs.len() - 1);
+            .min(self.legs.len().saturating_sub(1));
         (&self.legs[i], u)
     }
 

@@ -679,3 +679,16 @@ fn the_new_keys_are_validated_by_name() {
     let e = with("{ los = 0.2 }").unwrap_err().to_string();
     assert!(e.contains("los"), "{e}");
 }
+
+/// A line of zero length with a stop (nothing ever moves) stands still rather than failing.
+#[test]
+fn a_line_of_zero_length_with_stops_stands_still() {
+    let f = facility(&format!(
+        "{PAIR}duration_s = 5.0\n\
+         [[simulation.tags]]\nid = \"Z\"\nrate_hz = 2.0\nspeed_mps = 1.0\n\
+         path = {{ kind = \"line\", from = [2.0, 2.0], to = [2.0, 2.0], stops = [{{ at_m = 0.0, dwell_s = 0.0 }}] }}\n"
+    ));
+    let (_, truth) = run(&f, None);
+    assert_eq!(truth.len(), 10);
+    assert!(truth.iter().all(|s| s.position == [2.0, 2.0, 1.0]));
+}
