@@ -6,7 +6,8 @@
 //! tests run the very same code and can never disagree.
 //!
 //! - [`ranging`]: a frame to a distance (speed of sound, SDS-TWR).
-//! - [`solve`]: snapshot solvers (direct inverse, linear least squares, Gauss-Newton/LM).
+//! - [`solve`]: snapshot solvers (direct inverse, linear least squares, Gauss-Newton/LM) and
+//!   the robust multi-start fix for epochs with NLOS ranges.
 //! - [`geometry`]: error bound, sensitivity, GDOP and the Cramer-Rao bound of a layout.
 //! - [`filter`]: the EKF models, CSS scale correction, ETOA and the innovation gate.
 //! - [`tracker`]: the per-tag state machine from frames to estimates.
