@@ -50,7 +50,7 @@ pub const MAX_RANGES: usize = 64;
 /// The most starts one solve refines (grid plus caller's): a bound on its running time.
 pub const MAX_STARTS: usize = 1024;
 
-/// Default iteration limit per start; a start takes 4-15 from a grid point.
+/// Default iteration limit per start; a grid start takes 6-8 on the benchmark's epoch.
 const DEFAULT_MAX_ITERATIONS: usize = 50;
 /// A step that moves the point less than this (metres) ends a start: far below the noise of
 /// any ranging technology, and the iteration is quadratic near a minimum, so a tighter
