@@ -67,9 +67,8 @@ struct Link {
     /// Excess mean and variance.
     mu: f64,
     var_e: f64,
-    /// Prior NLOS probability (log of it and of its complement).
-    ln_pi: f64,
-    ln_not_pi: f64,
+    /// Prior NLOS probability.
+    pi: f64,
 }
 
 /// The moment-matched sums over the leaves, with log-sum-exp scaling.
@@ -85,6 +84,19 @@ struct Collapse<const N: usize> {
     gamma: [f64; MAX_HYPOTHESIS_LINKS],
 }
 
+/// What a path from the root of the label tree has accumulated.
+#[derive(Debug, Clone, Copy)]
+struct Path {
+    /// `-1/2 sum e^2 / s` over the updates so far.
+    quad: f64,
+    /// The product of their innovation variances `s`.
+    prod_s: f64,
+    /// The product of the labels' prior probabilities.
+    prior: f64,
+    /// The NLOS labels so far (bit per depth).
+    labels: u32,
+}
+
 impl<const N: usize> Collapse<N> {
     fn new() -> Self {
         Self {
@@ -96,28 +108,40 @@ impl<const N: usize> Collapse<N> {
         }
     }
 
-    fn add(&mut self, ln_w: f64, dx: &SVector<f64, N>, p: &SMatrix<f64, N, N>, labels: u32) {
-        if !ln_w.is_finite() {
+    /// Folds in a leaf of weight `exp(quad) * factor` (`quad` the exponent of its Gaussian
+    /// density, `factor` its prior over the square root of its innovation variances'
+    /// product): the scaling follows the largest `quad`, so only one `exp` per leaf is
+    /// needed and nothing overflows.
+    fn add(
+        &mut self,
+        quad: f64,
+        factor: f64,
+        dx: &SVector<f64, N>,
+        p: &SMatrix<f64, N, N>,
+        labels: u32,
+    ) {
+        if !(quad.is_finite() && factor.is_finite() && factor > 0.0) {
             return;
         }
-        if ln_w > self.max {
-            let scale = (self.max - ln_w).exp();
+        if quad > self.max {
+            let scale = (self.max - quad).exp();
             self.w *= scale;
             self.dx *= scale;
             self.second *= scale;
             for g in &mut self.gamma {
                 *g *= scale;
             }
-            self.max = ln_w;
+            self.max = quad;
         }
-        let w = (ln_w - self.max).exp();
+        let w = (quad - self.max).exp() * factor;
         self.w += w;
         self.dx += dx * w;
         self.second += (p + dx * dx.transpose()) * w;
-        for (j, g) in self.gamma.iter_mut().enumerate() {
-            if labels & (1 << j) != 0 {
-                *g += w;
-            }
+        let mut bits = labels;
+        while bits != 0 {
+            let j = bits.trailing_zeros() as usize;
+            self.gamma[j] += w;
+            bits &= bits - 1;
         }
     }
 }
@@ -203,8 +227,7 @@ impl<const N: usize> Ekf<N> {
                     r: r.variance_m2,
                     mu: r.excess.0,
                     var_e: r.excess.1,
-                    ln_pi: pi.ln(),
-                    ln_not_pi: (1.0 - pi).ln(),
+                    pi,
                 };
                 count += 1;
             }
@@ -247,7 +270,7 @@ impl<const N: usize> Ekf<N> {
             for (k, l) in links.iter().enumerate() {
                 let hrow = Self::row(&l.h);
                 let s = hrow.dot(&(p_pred * hrow)) + l.r;
-                let g = single_link_posterior(l.e0, s, l.mu, l.var_e, l.ln_pi.exp());
+                let g = single_link_posterior(l.e0, s, l.mu, l.var_e, l.pi);
                 order[k] = ((g - 0.5).abs(), g, k);
             }
             let order = &mut order[..links.len()];
@@ -274,6 +297,12 @@ impl<const N: usize> Ekf<N> {
             return (root_x, root_p);
         }
         let mut acc = Collapse::<N>::new();
+        let root = Path {
+            quad: 0.0,
+            prod_s: 1.0,
+            prior: 1.0,
+            labels: 0,
+        };
         walk(
             links,
             &enumerated[..m],
@@ -281,8 +310,7 @@ impl<const N: usize> Ekf<N> {
             x_pred,
             root_x,
             root_p,
-            0.0,
-            0,
+            root,
             &mut acc,
         );
         if !(acc.w > 0.0 && acc.w.is_finite()) {
@@ -319,8 +347,8 @@ fn scalar_update<const N: usize>(
     s
 }
 
-/// Depth-first over the labels of `enumerated[depth..]` from the state `(x, p)` (the labels
-/// so far in `labels`, their log-weight in `ln_w`); folds every leaf into `acc`.
+/// Depth-first over the labels of `enumerated[depth..]` from the state `(x, p)` reached along
+/// `path`; folds every leaf into `acc`.
 #[allow(clippy::too_many_arguments)]
 fn walk<const N: usize>(
     links: &[Link],
@@ -329,22 +357,27 @@ fn walk<const N: usize>(
     x_pred: &SVector<f64, N>,
     x: SVector<f64, N>,
     p: SMatrix<f64, N, N>,
-    ln_w: f64,
-    labels: u32,
+    path: Path,
     acc: &mut Collapse<N>,
 ) {
     if depth == enumerated.len() {
-        acc.add(ln_w, &(x - x_pred), &p, labels);
+        acc.add(
+            path.quad,
+            path.prior / path.prod_s.sqrt(),
+            &(x - x_pred),
+            &p,
+            path.labels,
+        );
         return;
     }
     let l = &links[enumerated[depth]];
     let h = SVector::<f64, N>::from_fn(|i, _| l.h[i]);
     let e_lin = l.e0 - h.dot(&(x - x_pred));
     for nlos in [false, true] {
-        let (e, r, ln_prior) = if nlos {
-            (e_lin - l.mu, l.r + l.var_e, l.ln_pi)
+        let (e, r, prior) = if nlos {
+            (e_lin - l.mu, l.r + l.var_e, l.pi)
         } else {
-            (e_lin, l.r, l.ln_not_pi)
+            (e_lin, l.r, 1.0 - l.pi)
         };
         let mut xb = x;
         let mut pb = p;
@@ -352,8 +385,16 @@ fn walk<const N: usize>(
         if !(s.is_finite() && s > 0.0) {
             continue;
         }
-        let ln = ln_w - 0.5 * neg2_log_density(e, s) + ln_prior;
-        let bits = if nlos { labels | (1 << depth) } else { labels };
-        walk(links, enumerated, depth + 1, x_pred, xb, pb, ln, bits, acc);
+        let next = Path {
+            quad: path.quad - 0.5 * e * e / s,
+            prod_s: path.prod_s * s,
+            prior: path.prior * prior,
+            labels: if nlos {
+                path.labels | (1 << depth)
+            } else {
+                path.labels
+            },
+        };
+        walk(links, enumerated, depth + 1, x_pred, xb, pb, next, acc);
     }
 }
