@@ -282,8 +282,26 @@ fn warehouse_hard_has_what_it_promises() {
     assert_eq!(sim_spec.anchor_survey_error_m, 0.07);
     assert!(sim_spec.outages.len() >= 2);
     let plain = facility(include_str!("../../../../scenarios/warehouse.toml"));
-    assert_eq!(full.facility.anchors, plain.facility.anchors);
-    assert_eq!(full.facility.tracking, plain.facility.tracking);
+    // The same anchors at the same places (their variances are calibrated for the harder
+    // world), and the same profiles apart from the tag heights.
+    let places = |s: &Scenario| -> Vec<(String, [f64; 3])> {
+        s.facility
+            .anchors
+            .iter()
+            .map(|a| (a.id.to_string(), a.position))
+            .collect()
+    };
+    assert_eq!(places(&full), places(&plain));
+    assert_eq!(full.facility.tracking.nlos, plain.facility.tracking.nlos);
+    let names = |s: &Scenario| -> Vec<String> {
+        s.facility
+            .tracking
+            .profiles
+            .iter()
+            .map(|p| p.name.clone())
+            .collect()
+    };
+    assert_eq!(names(&full), names(&plain));
     let ids = |s: &Scenario| -> Vec<String> {
         s.simulation
             .as_ref()
