@@ -6,7 +6,8 @@
 #
 # Environment: REPEAT (runs of each measured load, default 3; medians are printed),
 # GATEWAYS (default 4), SUBSCRIBERS (default 10), PERF=0 to skip the profile,
-# OUT (directory for the JSON reports and the profile, default target/bench-server).
+# OUT (directory for the JSON reports and the profile, default target/bench-server),
+# NLOS (the facility's tracking.nlos.method: etoa (default), none or hypotheses).
 #
 # Runs, each against a freshly started server with a fresh database:
 #   full    5,000 tags x 10 Hz x 4 anchors = 200,000 frames/s (50,000 positions/s)
@@ -48,7 +49,7 @@ cargo build --release -q -p belfry-server -p belfry-loadgen
 bin=target/release/belfryd
 loadgen=target/release/belfry-loadgen
 "$loadgen" --write-facility "$dir/facility.toml" --anchors 4 --gateways "$gateways" \
-  --db "$dir/unused.db" > /dev/null
+  --nlos-method "${NLOS:-etoa}" --db "$dir/unused.db" > /dev/null
 
 # Starts a server with a fresh database; sets pid, http and udp.
 start_server() {

@@ -113,6 +113,9 @@ pub struct LoadgenArgs {
     /// written facility uses this value.
     #[arg(long, default_value_t = 0.0)]
     pub reorder_window_s: f64,
+    /// The written facility's `tracking.nlos.method` (`etoa`, `none` or `hypotheses`).
+    #[arg(long, default_value = "etoa", value_parser = ["etoa", "none", "hypotheses"])]
+    pub nlos_method: String,
     /// Longest wait after the last datagram for the server's estimates and rows, seconds.
     #[arg(long, default_value_t = 15.0)]
     pub settle_s: f64,

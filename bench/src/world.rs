@@ -115,7 +115,7 @@ impl World {
                 epoch_window_s: 0.05,
                 reorder_window_s: args.reorder_window_s,
                 nlos: NlosTable {
-                    method: "etoa",
+                    method: args.nlos_method.clone(),
                     max_speed_mps: 1.0,
                     window_factor: 4.0,
                 },
@@ -188,7 +188,7 @@ struct TrackingTable {
 
 #[derive(Serialize)]
 struct NlosTable {
-    method: &'static str,
+    method: String,
     max_speed_mps: f64,
     window_factor: f64,
 }

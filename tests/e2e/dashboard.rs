@@ -8,7 +8,8 @@
 //!
 //! The frames are crafted so that the server's answers are known: four UWB anchors at the
 //! corners of a 10 m x 8 m room, exact ranges, `R1` walking a straight line, `N1` standing
-//! still until one anchor's range turns 3 m long (a reflection), which ETOA replaces. The
+//! still until one anchor's range turns 3 m long (a reflection), which ETOA replaces, and `H1`
+//! (on the NLOS hypotheses) standing still with a 1.2 m reflection it keeps as NLOS. The
 //! test compares what the page draws (marker positions read back from the rendered SVG and
 //! converted to metres through the anchors' rendered positions; link fates; the ellipse)
 //! with what the REST API says.
@@ -249,6 +250,12 @@ scale_correction = false
 [tracking.nlos]
 method = "etoa"
 max_speed_mps = 0.5
+
+# H1 keeps NLOS ranges as biased measurements: the page shows which it believes NLOS.
+[[tracking.profiles]]
+name = "hypotheses"
+match = ["H*"]
+nlos = { method = "hypotheses" }
 "#;
 
 /// The room as a server facility file in `dir` (ephemeral ports, a fresh database, gateway
@@ -266,7 +273,7 @@ fn room_config(dir: &Path) -> PathBuf {
 
 /// Epochs every 0.5 s over `[t_from, t_to)` (on a 0.5 s grid from `t0`): `R1` walks from
 /// (2, 2) towards (8, 6) at 0.45 m/s from `t0`; `N1` stands at (6, 3), its range to A3 3 m
-/// long from `nlos_from` on.
+/// long from `nlos_from` on; `H1` stands at (3, 5), its range to A3 1.2 m long from then on.
 fn frames(t0: f64, t_from: f64, t_to: f64, nlos_from: f64) -> Vec<Frame> {
     let anchors = ROOM.anchors();
     let mut out = Vec::new();
@@ -278,12 +285,20 @@ fn frames(t0: f64, t_from: f64, t_to: f64, nlos_from: f64) -> Vec<Frame> {
         }
         let s = (0.45 * (t - t0)).min(7.2);
         let r1 = (2.0 + s * 0.8, 2.0 + s * 0.6);
-        for (tag, (x, y), dt) in [("R1", r1, 0.0), ("N1", (6.0, 3.0), 0.2)] {
+        for (tag, (x, y), dt) in [
+            ("R1", r1, 0.0),
+            ("N1", (6.0, 3.0), 0.2),
+            ("H1", (3.0, 5.0), 0.3),
+        ] {
             for a in &anchors {
                 let (id, [ax, ay, _]) = (a.id.as_str(), a.position);
                 let mut d = ((x - ax).powi(2) + (y - ay).powi(2)).sqrt();
                 if tag == "N1" && id == "A3" && t >= nlos_from {
                     d += 3.0;
+                }
+                // A reflected path within the excess the hypotheses expect (0.3-2 m).
+                if tag == "H1" && id == "A3" && t >= nlos_from {
+                    d += 1.2;
                 }
                 let line = format!(
                     r#"{{"type":"range","t":{},"tag":"{tag}","anchor":"{id}","distance_m":{d}}}"#,
@@ -391,7 +406,7 @@ for (const m of document.querySelectorAll('.tag-marker')) {
     t: +m.dataset.t, rowT: m.dataset.rowT ? +m.dataset.rowT : null, status: m.dataset.status };
 }
 for (const l of document.querySelectorAll('line.link[data-tag]')) {
-  out.links.push({ tag: l.dataset.tag, anchor: l.dataset.anchor, fate: l.dataset.fate,
+  out.links.push({ tag: l.dataset.tag, anchor: l.dataset.anchor, fate: l.dataset.fate, nlos: l.dataset.nlosProbability,
     dash: getComputedStyle(l).strokeDasharray, stroke: getComputedStyle(l).stroke });
 }
 for (const e of document.querySelectorAll('ellipse.tag-ellipse[data-tag]')) {
@@ -619,7 +634,37 @@ fn the_dashboard_shows_live_tags_link_fates_and_history_in_a_real_browser() {
             l["dash"]
         );
     }
-    // ... and its 95 % ellipse is the server's covariance.
+    // H1's reflected range is kept, believed NLOS, and drawn so; its clean ones are not.
+    let (h1, snap) = settled_on_latest(&b, &server, "H1", last_frame_t(&phase2, "H1"));
+    let h_links: Vec<&Value> = snap["links"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|l| l["tag"] == "H1")
+        .collect();
+    let h_ranges = h1["ranges"].as_array().unwrap();
+    assert_eq!(h_links.len(), h_ranges.len(), "{h_links:?}");
+    for r in h_ranges {
+        let anchor = r["anchor"].as_str().unwrap();
+        let p = r["nlos_probability"]
+            .as_f64()
+            .expect("H1 reports NLOS probabilities");
+        assert_eq!(r["fate"], "used", "H1-{anchor}");
+        assert_eq!(p > 0.5, anchor == "A3", "H1-{anchor}: NLOS probability {p}");
+        let l = h_links.iter().find(|l| l["anchor"] == anchor).unwrap();
+        assert_eq!(
+            l["nlos"].as_str().map(|v| v.parse::<f64>().unwrap()),
+            Some(p)
+        );
+        assert_eq!(
+            l["dash"] != "none",
+            anchor == "A3",
+            "H1-{anchor} dash {}",
+            l["dash"]
+        );
+    }
+
+    // ... and N1's 95 % ellipse is the server's covariance.
     let (a, bb) = ellipse95(&n1["cov"]);
     let e = &snap["ellipses"]["N1"];
     assert!(

@@ -35,7 +35,7 @@ use crate::Dims;
 mod robust;
 pub use robust::{
     DEFAULT_GRID, DEFAULT_NLOS_COST, ExcessInterval, Labels, MAX_RANGES, MAX_STARTS, RangeLabel,
-    RobustError, RobustFit, RobustOptions, robust_snapshot,
+    RobustError, RobustFit, RobustOptions, robust_cost, robust_snapshot,
 };
 
 /// Which of two mirror-image solutions to take when the anchors are (nearly) coplanar.

@@ -569,6 +569,35 @@ fn anchor_box(anchors: &[Vector3<f64>]) -> Bounds {
     )
 }
 
+/// The robust cost of `nlos-tracking.md` §5 at `position` (no search, no clamp): what
+/// [`robust_snapshot`] minimises, to compare another estimate (a filter's) with its fix.
+/// Inputs are as for [`robust_snapshot`]; lengths are not checked beyond the shortest.
+#[must_use]
+pub fn robust_cost(
+    anchors: &[Vector3<f64>],
+    ranges_m: &[f64],
+    sigmas_m: &[f64],
+    excess: &[ExcessInterval],
+    position: &Vector3<f64>,
+    nlos_cost: f64,
+) -> f64 {
+    let n = anchors
+        .len()
+        .min(ranges_m.len())
+        .min(sigmas_m.len())
+        .min(excess.len());
+    let problem = Problem {
+        anchors: &anchors[..n],
+        ranges_m: &ranges_m[..n],
+        sigmas_m: &sigmas_m[..n],
+        excess: &excess[..n],
+        nlos_cost,
+        tag_height_m: None,
+        bounds: None,
+    };
+    problem.evaluate(position).cost
+}
+
 /// Robust multi-start snapshot fix from one epoch where NLOS ranges (positive excess) are
 /// common (`nlos-tracking.md` §5; the module doc gives the cost).
 ///

@@ -697,12 +697,18 @@ impl Tracker {
         true
     }
 
-    /// Folds this epoch's normalised innovations into the consistency watch.
+    /// Folds this epoch's normalised innovations (used and refused ranges) into the
+    /// consistency watch.
     fn watch_consistency(&mut self, t: &TrackingConfig, dt_s: Option<f64>, out: &[RangeOutcome]) {
+        // Refused ranges count too: a filter that has lost the tag refuses the very ranges
+        // that say so, and what it keeps may fit a wrong (mirror) position well.
         let (sum, n) = out
             .iter()
-            .filter(|o| o.fate == Fate::Used && o.variance_m2.is_finite())
-            .fold((0.0, 0usize), |(s, n), o| (s + o.nis, n + 1));
+            .filter(|o| matches!(o.fate, Fate::Used | Fate::Gated) && o.variance_m2.is_finite())
+            // Capped, so that one wild range (an outlier, refused) cannot trip the watch alone.
+            .fold((0.0, 0usize), |(s, n), o| {
+                (s + o.nis.min(4.0 * t.nlos.reacquire_nis), n + 1)
+            });
         if n == 0 {
             return;
         }
@@ -777,7 +783,12 @@ impl Tracker {
         }
         if let Some((p, c)) = current {
             let spread = c.trace().max(0.0).sqrt();
-            if (fit.position - p).norm() < (3.0 * spread).max(1.0) {
+            // Restart only for a fix that is elsewhere and explains the ranges clearly better
+            // than the filter's position does (a wild range alone trips the watch, but does
+            // not make the filter's position expensive: it is NLOS or outlier either way).
+            let here =
+                solve::robust_cost(&anchors, &ranges, &sigmas, &excess, &p, options.nlos_cost);
+            if (fit.position - p).norm() < (3.0 * spread).max(1.0) || here - fit.cost < 16.0 {
                 // The filter agrees with the fix: it was noise, not a lost track.
                 self.nis_avg = 0.0;
                 return false;

@@ -567,3 +567,52 @@ process_noise = 0.0001
     run(&mut robot, frames);
     assert!(robot.heading_offset().is_some());
 }
+
+/// Epochs (10 Hz) until the estimate is within 0.1 m of a tag that jumped from (2, 2) to
+/// (7, 6.5) at 5 s (a kidnapped tag: carried away while its radio was off), with the
+/// consistency watch set to `reacquire_nis`; `None` if it never gets there in 20 s.
+fn epochs_to_reacquire(reacquire_nis: f64) -> (Option<usize>, u64) {
+    let f = facility(&format!(
+        r#"
+[tracking]
+initial_position = [4.5, 4.5]
+range_variance = 0.01
+process_noise = 0.01
+init = "snapshot"
+[tracking.nlos]
+method = "hypotheses"
+reacquire_nis = {reacquire_nis:e}
+"#
+    ));
+    let mut tr = tracker(&f);
+    let (a, b) = (Vector3::new(2.0, 2.0, 0.0), Vector3::new(7.0, 6.5, 0.0));
+    let mut frames = Vec::new();
+    for k in 0..250 {
+        let p = if k < 50 { a } else { b };
+        frames.extend(epoch_frames(T0 + 0.1 * f64::from(k), &true_ranges(p)));
+    }
+    let out = run(&mut tr, frames);
+    let after: Vec<&Estimate> = out.iter().filter(|e| e.t >= T0 + 5.0 - 1e-9).collect();
+    let first_good = after.iter().position(|e| (e.position() - b).norm() < 0.1);
+    (first_good, tr.stats().reacquired)
+}
+
+/// Issue 11, item 4, time to re-acquire: the watch sees the innovations stay large, a robust
+/// fix over the floor finds the tag where it is now, and the track restarts there within
+/// the watch's averaging time (measured: 17 epochs, 1.7 s); without the watch the filter
+/// stays on the mirror image of the two ranges it still accepts, for good.
+#[test]
+fn a_kidnapped_tag_is_reacquired_within_the_watchs_averaging_time() {
+    let (with_watch, reacquired) = epochs_to_reacquire(6.0);
+    let (without, none) = epochs_to_reacquire(1e12);
+    let with_watch = with_watch.expect("re-acquired with the watch");
+    eprintln!("epochs to re-acquire: {with_watch} with the watch, {without:?} without");
+    assert_eq!(reacquired, 1, "one restart");
+    assert_eq!(none, 0);
+    // The watch averages over `reacquire_after_s` (2 s = 20 epochs): it trips within that.
+    assert!(with_watch <= 22, "{with_watch} epochs with the watch");
+    assert!(
+        without.is_none_or(|w| w >= 2 * with_watch.max(1)),
+        "{without:?} epochs without it, {with_watch} with"
+    );
+}

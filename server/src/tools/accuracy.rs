@@ -136,7 +136,10 @@ fn variants(base: &Facility) -> Vec<(&'static str, Facility)> {
     let mut out = Vec::new();
     let has_css = base.anchors.iter().any(|a| a.ranging == Ranging::Css);
     let mut plain = base.clone();
+    without_profile_overrides(&mut plain);
     plain.tracking.scale_correction = false;
+    // The published per-epoch factor in the scale-correction row; the smoothed one after it.
+    plain.tracking.scale_smoothing_s = 0.0;
     plain.tracking.nlos.method = NlosMethod::None;
     plain.tracking.gate.enabled = false;
     out.push(("EKF, plain", plain.clone()));
@@ -159,16 +162,27 @@ fn variants(base: &Facility) -> Vec<(&'static str, Facility)> {
     out.push(("EKF + chi-square gate", gate));
     // The NLOS hypotheses on the scenario's own settings otherwise (profiles included).
     let mut hyp = base.clone();
+    without_profile_overrides(&mut hyp);
     hyp.tracking.nlos.method = NlosMethod::Hypotheses;
     hyp.tracking.gate.enabled = false;
-    for p in &mut hyp.tracking.profiles {
-        if let Some(n) = p.settings.get_mut("nlos").and_then(|v| v.as_table_mut()) {
-            n.remove("method");
-        }
-    }
     out.push(("EKF + NLOS hypotheses", hyp));
     out.push((AS_CONFIGURED, base.clone()));
     out
+}
+
+/// Removes from the profiles the settings the variants vary (NLOS method and ETOA window,
+/// gate, scale correction), so a variant's one change applies to every tag; the profiles'
+/// models and noises stay.
+fn without_profile_overrides(f: &mut Facility) {
+    for p in &mut f.tracking.profiles {
+        for key in ["gate", "scale_correction", "scale_smoothing_s"] {
+            p.settings.remove(key);
+        }
+        if let Some(n) = p.settings.get_mut("nlos").and_then(|v| v.as_table_mut()) {
+            n.remove("method");
+            n.remove("etoa_window");
+        }
+    }
 }
 
 /// The variant that gets per-class rows.

@@ -395,7 +395,9 @@ function main() {
     let s = state.anchorStats.get(r.anchor);
     if (!s) { s = { lastHeardMs: 0, fates: [] }; state.anchorStats.set(r.anchor, s); }
     s.lastHeardMs = Math.max(s.lastHeardMs, heardMs);
-    s.fates.push(r.fate);
+    // A range used as an NLOS measurement (the hypotheses method's posterior >= 1/2) counts
+    // as NLOS like one replaced by ETOA.
+    s.fates.push(nlosLikely(r) ? "nlos" : r.fate);
     if (s.fates.length > ANCHOR_WINDOW) s.fates.shift();
     renderAnchorsSoon();
   }
@@ -403,7 +405,7 @@ function main() {
     const s = state.anchorStats.get(id);
     if (!s || !s.lastHeardMs) return { health: "unheard", nlos: 0, gated: 0, ago: null };
     const n = s.fates.length;
-    const nlos = s.fates.filter((f) => f === "replaced_nlos").length / n;
+    const nlos = s.fates.filter((f) => f === "replaced_nlos" || f === "nlos").length / n;
     const gated = s.fates.filter((f) => f === "gated").length / n;
     const agoMs = Date.now() - s.lastHeardMs;
     let health = "ok";
@@ -648,18 +650,29 @@ function main() {
     el.trail.setAttribute("points", pts.join(" "));
   }
 
+  // Whether the tracker believes a used range was NLOS (`nlos_probability`, reported by the
+  // hypotheses method): it entered the filter less its expected excess.
+  function nlosLikely(r) {
+    return r.fate === "used" && typeof r.nlos_probability === "number" && r.nlos_probability >= 0.5;
+  }
+
   function drawLinks(tagId, est, shown, layer) {
     if (!est || !est.ranges) return;
     for (const r of est.ranges) {
       const a = state.anchors.get(r.anchor);
       if (!a) continue;
-      const line = svgEl("line", {
-        class: `link fate-${r.fate}`, "data-tag": tagId, "data-anchor": r.anchor, "data-fate": r.fate,
+      const likely = nlosLikely(r);
+      const attrs = {
+        class: `link fate-${r.fate}${likely ? " nlos-likely" : ""}`, "data-tag": tagId, "data-anchor": r.anchor, "data-fate": r.fate,
         x1: sx(a.x), y1: sy(a.y), x2: sx(shown.x), y2: sy(shown.y),
-      }, layer);
-      const what = { used: "used", replaced_nlos: "replaced (NLOS suspected, ETOA)", gated: "rejected by the gate" }[r.fate] || r.fate;
+      };
+      if (typeof r.nlos_probability === "number") attrs["data-nlos-probability"] = String(r.nlos_probability);
+      const line = svgEl("line", attrs, layer);
+      let what = { used: "used", replaced_nlos: "replaced (NLOS suspected, ETOA)", gated: "rejected by the gate" }[r.fate] || r.fate;
+      if (likely) what = "used as NLOS (its expected excess taken off)";
+      const p = typeof r.nlos_probability === "number" ? `, NLOS probability ${r.nlos_probability.toFixed(2)}` : "";
       svgEl("title", {}, line).textContent =
-        `${tagId} - ${r.anchor}: measured ${fmt(r.measured_m)} m, used ${fmt(r.used_m)} m, ${what}`;
+        `${tagId} - ${r.anchor}: measured ${fmt(r.measured_m)} m, used ${fmt(r.used_m)} m, ${what}${p}`;
     }
   }
 
@@ -751,9 +764,10 @@ function main() {
     tbody.replaceChildren();
     for (const r of est.ranges || []) {
       const tr = document.createElement("tr");
-      tr.className = `fate-${r.fate}`;
+      tr.className = `fate-${r.fate}${nlosLikely(r) ? " nlos-likely" : ""}`;
       tr.dataset.anchor = r.anchor;
-      for (const v of [r.anchor, fmt(r.measured_m), fmt(r.used_m), r.fate.replace("_", " ")]) {
+      const p = typeof r.nlos_probability === "number" ? r.nlos_probability.toFixed(2) : "-";
+      for (const v of [r.anchor, fmt(r.measured_m), fmt(r.used_m), r.fate.replace("_", " "), p]) {
         const td = document.createElement("td");
         td.textContent = v;
         tr.appendChild(td);
