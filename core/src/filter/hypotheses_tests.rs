@@ -304,13 +304,13 @@ fn the_odometry_model_estimates_a_drifting_heading_offset() {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
     let noise = Normal::new(0.0, 0.1).unwrap();
     let anchors = ceiling(&[(0.0, 0.0), (20.0, 0.0), (20.0, 6.0), (0.0, 6.0)]);
-    let corners = [(1.0, 1.0), (19.0, 1.0), (19.0, 5.0), (1.0, 5.0)];
+    let corners: [(f64, f64); 4] = [(1.0, 1.0), (19.0, 1.0), (19.0, 5.0), (1.0, 5.0)];
     let perimeter = 2.0 * (18.0 + 4.0);
     let at = |s: f64| {
         let mut s = s.rem_euclid(perimeter);
         for k in 0..4 {
             let (a, b) = (corners[k], corners[(k + 1) % 4]);
-            let len = ((b.0 - a.0) as f64).hypot(b.1 - a.1);
+            let len = (b.0 - a.0).hypot(b.1 - a.1);
             if s <= len {
                 let f = s / len;
                 return Vector3::new(a.0 + f * (b.0 - a.0), a.1 + f * (b.1 - a.1), 0.5);
