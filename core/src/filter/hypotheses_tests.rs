@@ -14,6 +14,17 @@ fn hyp_params() -> FilterParams {
     }
 }
 
+/// An epoch updating the state directly (no prediction, no odometry).
+fn at_rest() -> EpochInput {
+    EpochInput {
+        t: 0.0,
+        dt_s: None,
+        odometry_m: None,
+        odometry_speed_mps: None,
+        scale_prior: None,
+    }
+}
+
 fn ceiling(xy: &[(f64, f64)]) -> Vec<Vector3<f64>> {
     xy.iter().map(|&(x, y)| Vector3::new(x, y, 6.0)).collect()
 }
@@ -129,13 +140,7 @@ fn hypotheses_equal_the_brute_force_enumeration() {
     ekf.p[(1, 0)] = 0.05;
     let (x0, p0) = (ekf.x, ekf.p);
     let mut out = [RangeOutcome::default(); 5];
-    let input = EpochInput {
-        t: 0.0,
-        dt_s: None,
-        odometry_m: None,
-        odometry_speed_mps: None,
-        scale_prior: None,
-    };
+    let input = at_rest();
     let summary = ekf.epoch(&hyp_params(), &input, &ranges, &mut out);
     assert_eq!(summary.used, 5);
     let p_dyn = DMatrix::from_fn(2, 2, |i, j| p0[(i, j)]);
@@ -172,13 +177,7 @@ fn links_beyond_the_limit_get_their_own_posterior_and_the_estimate_stays_close()
         .map(|(a, e)| (truth - a).norm() + e)
         .collect();
     let ranges = links(&anchors, &ys, &[0.5; 6]);
-    let input = EpochInput {
-        t: 0.0,
-        dt_s: None,
-        odometry_m: None,
-        odometry_speed_mps: None,
-        scale_prior: None,
-    };
+    let input = at_rest();
     let mut full = Ekf::<2>::new(2, 1.0, Vector3::new(8.2, 5.9, 1.0), 0.1);
     let mut limited = full.clone();
     let mut out_full = [RangeOutcome::default(); 6];
@@ -225,13 +224,7 @@ fn an_outlier_under_both_labels_is_refused_unless_it_outvotes() {
     let mut ys: Vec<f64> = anchors.iter().map(|a| (truth - a).norm()).collect();
     ys[2] += 15.0;
     let ranges = links(&anchors, &ys, &[0.3; 4]);
-    let input = EpochInput {
-        t: 0.0,
-        dt_s: None,
-        odometry_m: None,
-        odometry_speed_mps: None,
-        scale_prior: None,
-    };
+    let input = at_rest();
     let p = FilterParams {
         outlier_threshold: 100.0,
         ..hyp_params()

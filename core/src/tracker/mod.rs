@@ -638,6 +638,18 @@ impl Tracker {
         self.run_filter_epoch(&layout, &open, dt, odo, out);
     }
 
+    /// The estimate of an epoch that (re)started the track from a fix: the track counts as
+    /// measured now, status `ok`, flagged `snapshot`.
+    fn emit_fix(&mut self, t0: f64, reports: Vec<RangeReport>, out: &mut Vec<Estimate>) {
+        self.last_measured_t = Some(t0);
+        self.last_epoch_t = Some(t0);
+        self.status = Status::Ok;
+        self.stats.epochs += 1;
+        let mut est = self.estimate(t0, None, reports);
+        est.snapshot = true;
+        out.push(est);
+    }
+
     /// Starts or restarts the track from a snapshot solve of the epoch's raw ranges; `false`
     /// when they are too few or do not agree (residual beyond 3 sigma).
     fn snapshot_fix(&mut self, layout: &Layout, open: &OpenEpoch, out: &mut Vec<Estimate>) -> bool {
@@ -647,11 +659,7 @@ impl Tracker {
         if open.ranges.len() <= dims.count() {
             return false;
         }
-        let anchors: Vec<Vector3<f64>> = open
-            .ranges
-            .iter()
-            .map(|&(i, _)| layout.anchors[i].position)
-            .collect();
+        let anchors = epoch_anchors(layout, open);
         let ranges: Vec<f64> = open.ranges.iter().map(|&(_, r)| r).collect();
         let weights: Vec<f64> = open
             .ranges
@@ -687,13 +695,7 @@ impl Tracker {
                 nlos_probability: None,
             });
         }
-        self.last_measured_t = Some(open.t0);
-        self.last_epoch_t = Some(open.t0);
-        self.status = Status::Ok;
-        self.stats.epochs += 1;
-        let mut est = self.estimate(open.t0, None, reports);
-        est.snapshot = true;
-        out.push(est);
+        self.emit_fix(open.t0, reports, out);
         true
     }
 
@@ -730,11 +732,7 @@ impl Tracker {
         if open.ranges.len() <= dims.count() {
             return false;
         }
-        let anchors: Vec<Vector3<f64>> = open
-            .ranges
-            .iter()
-            .map(|&(i, _)| layout.anchors[i].position)
-            .collect();
+        let anchors = epoch_anchors(layout, open);
         // CSS ranges carry their scale error: correct them with the last factor applied.
         let ranges: Vec<f64> = open
             .ranges
@@ -818,13 +816,7 @@ impl Tracker {
             });
         }
         self.nis_avg = 0.0;
-        self.last_measured_t = Some(open.t0);
-        self.last_epoch_t = Some(open.t0);
-        self.status = Status::Ok;
-        self.stats.epochs += 1;
-        let mut est = self.estimate(open.t0, None, reports);
-        est.snapshot = true;
-        out.push(est);
+        self.emit_fix(open.t0, reports, out);
         true
     }
 
@@ -953,6 +945,14 @@ impl Tracker {
             ranges,
         }
     }
+}
+
+/// The positions of the anchors of an epoch's ranges, in order.
+fn epoch_anchors(layout: &Layout, open: &OpenEpoch) -> Vec<Vector3<f64>> {
+    open.ranges
+        .iter()
+        .map(|&(i, _)| layout.anchors[i].position)
+        .collect()
 }
 
 /// Trackers of many tags against one layout: what `belfryd replay` and each server pipeline
