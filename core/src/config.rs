@@ -306,6 +306,11 @@ pub struct TrackingConfig {
     pub gate: GateConfig,
     /// The odometry-driven model's noises.
     pub odometry: OdometryConfig,
+    /// The standard deviation of a slowly varying bias of every range that the filter cannot
+    /// average away (anchor survey error, thin-obstacle delay), metres; 0: none. The reported
+    /// covariance then never falls below what such biases leave of the epoch's geometry,
+    /// `(sum_j H_j^T H_j / range_bias_m^2)^-1`, added to the filter's own.
+    pub range_bias_m: f64,
     /// The floor `[min_x, min_y, max_x, max_y]`, metres: estimates are kept on it and robust
     /// (re-)acquisition searches it; default `floorplan.bounds_m`, if any.
     pub bounds_m: Option<[f64; 4]>,
@@ -333,6 +338,7 @@ impl Default for TrackingConfig {
             nlos: NlosConfig::default(),
             gate: GateConfig::default(),
             odometry: OdometryConfig::default(),
+            range_bias_m: 0.0,
             bounds_m: None,
             profiles: Vec::new(),
         }
@@ -671,6 +677,7 @@ fn validate_tracking(t: &TrackingConfig, key: &str) -> Result<(), ConfigError> {
         &format!("{key}.nlos.reacquire_after_s"),
         t.nlos.reacquire_after_s,
     )?;
+    non_negative(&format!("{key}.range_bias_m"), t.range_bias_m)?;
     if let Some(b) = t.bounds_m {
         validate_floorplan_bounds(&format!("{key}.bounds_m"), b)?;
     }

@@ -918,12 +918,15 @@ impl Tracker {
     }
 
     fn estimate(&self, t: f64, scale_factor: Option<f64>, ranges: Vec<RangeReport>) -> Estimate {
-        let (p, c, v) = match &self.filter {
+        let (p, mut c, v) = match &self.filter {
             Some(f) => {
                 with_ekf!(f, ekf => (ekf.position(), ekf.position_covariance(), ekf.velocity()))
             }
             None => (Vector3::zeros(), nalgebra::Matrix3::zeros(), None),
         };
+        if let Some(floor) = self.bias_floor(&p, &ranges) {
+            c += floor;
+        }
         Estimate {
             tag: self.tag.clone(),
             t,
@@ -943,6 +946,56 @@ impl Tracker {
             scale_factor,
             snapshot: false,
             ranges,
+        }
+    }
+}
+
+impl Tracker {
+    /// What range biases the filter cannot average away (`tracking.range_bias_m`) leave of
+    /// the geometry of this epoch's used ranges at `p`: `(sum_j H_j^T H_j / s_j^2)^-1` over
+    /// the position coordinates, `s_j^2 = b^2 + gamma_j sigma_ej^2` (an NLOS link's excess is
+    /// such a bias as well); `None` when off or when the ranges do not fix a position.
+    fn bias_floor(
+        &self,
+        p: &Vector3<f64>,
+        ranges: &[RangeReport],
+    ) -> Option<nalgebra::Matrix3<f64>> {
+        let t = self.settings();
+        let b2 = t.range_bias_m * t.range_bias_m;
+        if b2 <= 0.0 {
+            return None;
+        }
+        let d = t.dims().count();
+        let mut j = nalgebra::Matrix3::<f64>::zeros();
+        for r in ranges.iter().filter(|r| r.fate == Fate::Used) {
+            let Some(i) = self.layout.anchor_index(r.anchor.as_str()) else {
+                continue;
+            };
+            let diff = p - self.layout.anchors[i].position;
+            let n = diff.norm();
+            if n < 1e-9 {
+                continue;
+            }
+            let mut h = diff / n;
+            if d == 2 {
+                h.z = 0.0;
+            }
+            // A link believed NLOS carries its excess as a bias too: behind a rack the same
+            // unknown excess repeats epoch after epoch.
+            let g = r.nlos_probability.unwrap_or(0.0);
+            let var_e = self.layout.profiles[self.profile].links[i].excess.1;
+            j += h * h.transpose() / (b2 + g * var_e);
+        }
+        if d == 2 {
+            let j2 = j.fixed_view::<2, 2>(0, 0).into_owned();
+            let inv = j2
+                .try_inverse()
+                .filter(|m| m.iter().all(|v| v.is_finite()))?;
+            let mut out = nalgebra::Matrix3::zeros();
+            out.fixed_view_mut::<2, 2>(0, 0).copy_from(&inv);
+            Some(out)
+        } else {
+            j.try_inverse().filter(|m| m.iter().all(|v| v.is_finite()))
         }
     }
 }

@@ -616,3 +616,26 @@ fn a_kidnapped_tag_is_reacquired_within_the_watchs_averaging_time() {
         "{without:?} epochs without it, {with_watch} with"
     );
 }
+
+/// `tracking.range_bias_m` by hand: at the centre of the square the four unit rows are at
+/// 45 degrees, `sum_j h_j h_j^T = 2 I`, so the reported x-y covariance grows by exactly
+/// `b^2 / 2` on the diagonal and nothing off it; the estimate itself does not change.
+#[test]
+fn range_bias_adds_its_geometric_floor_to_the_reported_covariance() {
+    let truth = Vector3::new(4.5, 4.5, 0.0);
+    let frames: Vec<Frame> = (0..20)
+        .flat_map(|k| epoch_frames(T0 + 0.1 * f64::from(k), &true_ranges(truth)))
+        .collect();
+    let plain = facility("[tracking]\ninitial_position = [4.5, 4.5]\nscale_correction = false");
+    let biased = facility(
+        "[tracking]\ninitial_position = [4.5, 4.5]\nscale_correction = false\nrange_bias_m = 0.1",
+    );
+    let a = run(&mut tracker(&plain), frames.clone());
+    let b = run(&mut tracker(&biased), frames);
+    assert_eq!(a.len(), b.len());
+    let (ea, eb) = (a.last().unwrap(), b.last().unwrap());
+    assert_eq!((ea.x, ea.y), (eb.x, eb.y));
+    assert_relative_eq!(eb.cov[0] - ea.cov[0], 0.005, epsilon = 1e-9);
+    assert_relative_eq!(eb.cov[3] - ea.cov[3], 0.005, epsilon = 1e-9);
+    assert_relative_eq!(eb.cov[1] - ea.cov[1], 0.0, epsilon = 1e-9);
+}
