@@ -247,6 +247,32 @@ impl Default for OdometryConfig {
     }
 }
 
+/// `[tracking.body_shadowing]`: the wearer's body delays the ranges of the anchors behind the
+/// walking direction (a tag worn on the chest): those ranges enter less the mean of this
+/// excess and with its variance added, whatever their LOS/NLOS label.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BodyShadowingConfig {
+    /// The body's excess `[lo, hi]`, metres (uniform).
+    pub excess_m: [f64; 2],
+    /// An anchor within this angle of straight behind the walking direction is shadowed,
+    /// degrees.
+    pub half_angle_deg: f64,
+    /// The walking direction is taken from the estimated velocity when the tag moves at least
+    /// this fast (and kept while it stands), m/s.
+    pub min_speed_mps: f64,
+}
+
+impl Default for BodyShadowingConfig {
+    fn default() -> Self {
+        Self {
+            excess_m: [0.1, 0.8],
+            half_angle_deg: 60.0,
+            min_speed_mps: 0.3,
+        }
+    }
+}
+
 /// `[[tracking.profiles]]`: settings for the tags it matches, laid over `[tracking]`.
 ///
 /// A tag takes the first profile one of whose `match` glob patterns matches its id (or, once
@@ -311,6 +337,10 @@ pub struct TrackingConfig {
     /// covariance then never falls below what such biases leave of the epoch's geometry,
     /// `(sum_j H_j^T H_j / range_bias_m^2)^-1`, added to the filter's own.
     pub range_bias_m: f64,
+    /// Body shadowing of a worn tag (constant-velocity model: the walking direction is its
+    /// velocity's); off when absent.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub body_shadowing: Option<BodyShadowingConfig>,
     /// The floor `[min_x, min_y, max_x, max_y]`, metres: estimates are kept on it and robust
     /// (re-)acquisition searches it; default `floorplan.bounds_m`, if any.
     pub bounds_m: Option<[f64; 4]>,
@@ -339,6 +369,7 @@ impl Default for TrackingConfig {
             gate: GateConfig::default(),
             odometry: OdometryConfig::default(),
             range_bias_m: 0.0,
+            body_shadowing: None,
             bounds_m: None,
             profiles: Vec::new(),
         }
@@ -678,6 +709,25 @@ fn validate_tracking(t: &TrackingConfig, key: &str) -> Result<(), ConfigError> {
         t.nlos.reacquire_after_s,
     )?;
     non_negative(&format!("{key}.range_bias_m"), t.range_bias_m)?;
+    if let Some(b) = &t.body_shadowing {
+        let [lo, hi] = b.excess_m;
+        if !(lo.is_finite() && hi.is_finite() && lo >= 0.0 && hi > lo) {
+            return Err(invalid(
+                format!("{key}.body_shadowing.excess_m"),
+                "must be [lo, hi] with 0 <= lo < hi",
+            ));
+        }
+        if !(b.half_angle_deg > 0.0 && b.half_angle_deg <= 180.0) {
+            return Err(invalid(
+                format!("{key}.body_shadowing.half_angle_deg"),
+                "must be more than 0 and at most 180",
+            ));
+        }
+        non_negative(
+            &format!("{key}.body_shadowing.min_speed_mps"),
+            b.min_speed_mps,
+        )?;
+    }
     if let Some(b) = t.bounds_m {
         validate_floorplan_bounds(&format!("{key}.bounds_m"), b)?;
     }

@@ -365,6 +365,8 @@ pub struct Tracker {
     /// Per anchor index: the link's posterior NLOS probability at its last epoch and that
     /// epoch's time (the hypotheses method's Markov chain).
     nlos_posterior: Vec<Option<(f64, f64)>>,
+    /// The walking direction (unit x-y vector) last seen at speed, for body shadowing.
+    walk_heading: Option<(f64, f64)>,
     /// The consistency watch: the ranges' normalised innovation squared, averaged over
     /// `nlos.reacquire_after_s`.
     nis_avg: f64,
@@ -398,6 +400,7 @@ impl Tracker {
             last_epoch_t: None,
             previous: vec![None; n],
             nlos_posterior: vec![None; n],
+            walk_heading: None,
             nis_avg: 0.0,
             last_measured_t: None,
             scale_factor: None,
@@ -836,8 +839,28 @@ impl Tracker {
             profile.tracking.nlos.p_stay_nlos,
             profile.tracking.nlos.p_become_nlos,
         );
+        // Body shadowing: the anchors behind the walking direction, seen from the estimate.
+        let body = profile.tracking.body_shadowing.as_ref().and_then(|b| {
+            let h = self.walk_heading?;
+            let p = self
+                .filter
+                .as_ref()
+                .map(|f| with_ekf!(f, ekf => ekf.position()))?;
+            let [lo, hi] = b.excess_m;
+            Some((b, h, p, (lo + hi) / 2.0, (hi - lo).powi(2) / 12.0))
+        });
         for &(i, r) in &open.ranges {
             let link = &profile.links[i];
+            let a = layout.anchors[i].position;
+            let (mut range_m, mut variance_m2) = (r, link.variance_m2);
+            if let Some((b, (hx, hy), p, mean, var)) = body {
+                let (dx, dy) = (a.x - p.x, a.y - p.y);
+                let d = dx.hypot(dy);
+                if d > 1e-9 && -(dx * hx + dy * hy) / d >= b.half_angle_deg.to_radians().cos() {
+                    range_m -= mean;
+                    variance_m2 += var;
+                }
+            }
             // The Markov chain's prediction from the link's last posterior; a link unseen for
             // long starts again from the stationary prior.
             let prior_nlos = match self.nlos_posterior[i] {
@@ -847,9 +870,9 @@ impl Tracker {
                 _ => profile.stationary_nlos,
             };
             ranges.push(EpochRange {
-                anchor: layout.anchors[i].position,
-                range_m: r,
-                variance_m2: link.variance_m2,
+                anchor: a,
+                range_m,
+                variance_m2,
                 scale_corrected: link.scale_corrected,
                 previous: self.previous[i],
                 excess: link.excess,
@@ -892,6 +915,17 @@ impl Tracker {
             self.scale_factor = summary.scale_factor;
         }
         self.watch_consistency(&profile.tracking, dt_s, &outcomes);
+        if let Some(b) = &profile.tracking.body_shadowing
+            && let Some(v) = self
+                .filter
+                .as_ref()
+                .and_then(|f| with_ekf!(f, ekf => ekf.velocity()))
+        {
+            let speed = v.x.hypot(v.y);
+            if speed >= b.min_speed_mps.max(1e-6) {
+                self.walk_heading = Some((v.x / speed, v.y / speed));
+            }
+        }
         if let (Some(floor), Some(f)) = (&profile.floor, self.filter.as_mut()) {
             with_ekf!(f, ekf => ekf.clamp_to(floor));
         }

@@ -639,3 +639,70 @@ fn range_bias_adds_its_geometric_floor_to_the_reported_covariance() {
     assert_relative_eq!(eb.cov[3] - ea.cov[3], 0.005, epsilon = 1e-9);
     assert_relative_eq!(eb.cov[1] - ea.cov[1], 0.0, epsilon = 1e-9);
 }
+
+/// Body shadowing: a person walks along +x at 1 m/s through the square; the anchors within
+/// 60 degrees of straight behind them read 0.45 m long (the mean of the default 0.1-0.8 m).
+/// With `body_shadowing` those ranges enter less that mean and the track stays on the truth;
+/// without it the two behind ranges push it forward.
+#[test]
+fn body_shadowing_takes_the_wearers_excess_off_the_anchors_behind() {
+    let run_with = |extra: &str| {
+        let f = facility(&format!(
+            r#"
+[tracking]
+model = "constant_velocity"
+process_noise = 0.5
+initial_position = [2.0, 4.5]
+range_variance = 0.0025
+scale_correction = false
+[tracking.nlos]
+method = "none"
+{extra}
+"#
+        ));
+        let anchors = FourAnchors {
+            width_m: 9.0,
+            depth_m: 9.0,
+            z_m: 0.0,
+            ranging: Ranging::Css,
+            corners: Corners::Around,
+        }
+        .anchors();
+        let mut tr = tracker(&f);
+        let mut frames = Vec::new();
+        let mut truth = Vec::new();
+        for k in 0..50 {
+            let t = T0 + 0.1 * f64::from(k);
+            let p = Vector3::new(2.0 + 0.1 * f64::from(k), 4.5, 0.0);
+            truth.push((t, p));
+            let ranges: Vec<f64> = anchors
+                .iter()
+                .map(|a| {
+                    let d = (p - a.position()).norm();
+                    let (dx, dy) = (a.position().x - p.x, a.position().y - p.y);
+                    let behind = -dx / dx.hypot(dy) >= 60f64.to_radians().cos();
+                    d + if behind { 0.45 } else { 0.0 }
+                })
+                .collect();
+            frames.extend(epoch_frames(t, &ranges));
+        }
+        let out = run(&mut tr, frames);
+        // The second half of the walk: the velocity, so the walking direction, is known.
+        let errs: Vec<f64> = out
+            .iter()
+            .filter(|e| e.t > T0 + 2.5)
+            .map(|e| {
+                let (_, p) = truth.iter().find(|(t, _)| (t - e.t).abs() < 0.02).unwrap();
+                (e.position() - p).norm()
+            })
+            .collect();
+        errs.iter().sum::<f64>() / errs.len() as f64
+    };
+    let without = run_with("");
+    let with = run_with("[tracking.body_shadowing]");
+    assert!(with < 0.03, "with body shadowing: {with:.3} m");
+    assert!(
+        without > 3.0 * with && without > 0.1,
+        "without: {without:.3} m, with {with:.3} m"
+    );
+}
