@@ -20,209 +20,21 @@
 use std::collections::{HashMap, VecDeque};
 use std::sync::Arc;
 
-use belfry_proto::api::{Anchor, Estimate, Fate, RangeReport, Status};
-use belfry_proto::{AnchorId, Body, Bounds, Frame, Odometry, TagId};
+use belfry_proto::api::{Estimate, Fate, RangeReport, Status};
+use belfry_proto::{Body, Frame, Odometry, TagId};
 use serde::Serialize;
 
-use crate::config::{Facility, Init, Model, NlosMethod, TrackingConfig};
-use crate::filter::{Ekf, EpochInput, EpochRange, EpochSummary, FilterParams, RangeOutcome};
+use crate::config::{Init, Model, NlosMethod, TrackingConfig};
+use crate::filter::{Ekf, EpochInput, EpochRange, EpochSummary, RangeOutcome};
 use crate::ranging;
-use crate::solve::{self, Side};
-use crate::{Dims, HasPosition, Vector3};
+use crate::{Dims, Vector3};
+
+mod layout;
+
+pub use layout::Layout;
 
 /// Most ranges one epoch holds; more anchors than this in one epoch are counted and ignored.
 pub const MAX_EPOCH_RANGES: usize = 32;
-
-/// The compiled facility a tracker works against: anchors by id and the tracking settings
-/// of each profile. Shared by all trackers behind an `Arc`; replaced as a whole when the
-/// anchors change.
-#[derive(Debug, Clone)]
-pub struct Layout {
-    /// `[tracking]`.
-    pub tracking: TrackingConfig,
-    /// The filter parameters derived from it.
-    pub params: FilterParams,
-    anchors: Vec<AnchorEntry>,
-    by_id: HashMap<AnchorId, usize>,
-    /// `[[tracking.profiles]]` in order, then `[tracking]` itself (the default).
-    profiles: Vec<Profile>,
-}
-
-#[derive(Debug, Clone)]
-struct AnchorEntry {
-    config: Anchor,
-    position: Vector3<f64>,
-}
-
-/// One profile, compiled: its patterns, its settings, and what they make of each anchor.
-#[derive(Debug, Clone)]
-struct Profile {
-    name: String,
-    patterns: Vec<glob::Pattern>,
-    kinds: Vec<String>,
-    tracking: TrackingConfig,
-    params: FilterParams,
-    /// Per anchor (layout order).
-    links: Vec<LinkModel>,
-    max_range_variance_m2: f64,
-    /// The LOS/NLOS chain's stationary NLOS probability.
-    stationary_nlos: f64,
-    /// The floor estimates are kept on (`tracking.bounds_m`, else the floor plan's).
-    floor: Option<Bounds>,
-}
-
-/// How a profile treats the ranges of one anchor.
-#[derive(Debug, Clone, Copy)]
-struct LinkModel {
-    variance_m2: f64,
-    scale_corrected: bool,
-    /// NLOS excess mean and variance, m and m^2 (uniform on `excess_m`).
-    excess: (f64, f64),
-}
-
-impl Profile {
-    fn new(
-        name: String,
-        patterns: Vec<glob::Pattern>,
-        kinds: Vec<String>,
-        t: TrackingConfig,
-        anchors: &[Anchor],
-        floorplan: Option<[f64; 4]>,
-    ) -> Self {
-        let links: Vec<LinkModel> = anchors
-            .iter()
-            .map(|a| {
-                let [lo, hi] = t.nlos.excess_m.of(a.ranging);
-                LinkModel {
-                    variance_m2: t.range_variance_m2(a),
-                    scale_corrected: t.scale_corrected(a),
-                    excess: ((lo + hi) / 2.0, (hi - lo).powi(2) / 12.0),
-                }
-            })
-            .collect();
-        let max_range_variance_m2 = links
-            .iter()
-            .map(|l| l.variance_m2)
-            .fold(t.range_variance, f64::max);
-        let (p_nn, p_ln) = (t.nlos.p_stay_nlos, t.nlos.p_become_nlos);
-        Self {
-            name,
-            patterns,
-            kinds,
-            params: FilterParams::from_config(&t),
-            links,
-            max_range_variance_m2,
-            stationary_nlos: p_ln / (1.0 - p_nn + p_ln),
-            floor: t.bounds_m.or(floorplan).map(Bounds::from),
-            tracking: t,
-        }
-    }
-}
-
-impl Layout {
-    /// Compiles a (validated) facility. A profile that does not compile (only possible for a
-    /// facility that skipped validation) is left out.
-    #[must_use]
-    pub fn new(facility: &Facility) -> Self {
-        let t = &facility.tracking;
-        let floorplan = facility.floorplan.as_ref().map(|f| f.bounds_m);
-        let anchors: Vec<AnchorEntry> = facility
-            .anchors
-            .iter()
-            .map(|a| AnchorEntry {
-                position: a.position(),
-                config: a.clone(),
-            })
-            .collect();
-        let by_id = anchors
-            .iter()
-            .enumerate()
-            .map(|(i, a)| (a.config.id.clone(), i))
-            .collect();
-        let mut profiles: Vec<Profile> = t
-            .profiles
-            .iter()
-            .enumerate()
-            .filter_map(|(i, p)| {
-                let settings = t.profile(i).ok()?;
-                let patterns = p
-                    .tags
-                    .iter()
-                    .filter_map(|g| glob::Pattern::new(g).ok())
-                    .collect();
-                Some(Profile::new(
-                    p.name.clone(),
-                    patterns,
-                    p.kinds.clone(),
-                    settings,
-                    &facility.anchors,
-                    floorplan,
-                ))
-            })
-            .collect();
-        let mut base = t.clone();
-        base.profiles.clear();
-        profiles.push(Profile::new(
-            "default".to_owned(),
-            Vec::new(),
-            Vec::new(),
-            base,
-            &facility.anchors,
-            floorplan,
-        ));
-        Self {
-            tracking: t.clone(),
-            params: FilterParams::from_config(t),
-            anchors,
-            by_id,
-            profiles,
-        }
-    }
-
-    /// The index of an anchor id.
-    #[must_use]
-    pub fn anchor_index(&self, id: &str) -> Option<usize> {
-        self.by_id.get(id).copied()
-    }
-
-    /// Number of anchors.
-    #[must_use]
-    pub fn anchor_count(&self) -> usize {
-        self.anchors.len()
-    }
-
-    /// The configuration of anchor `i`.
-    #[must_use]
-    pub fn anchor(&self, i: usize) -> &Anchor {
-        &self.anchors[i].config
-    }
-
-    /// The profile a tag takes: the first whose `match` patterns match its id or whose
-    /// `kinds` name its kind, else the default (`[tracking]`).
-    #[must_use]
-    pub fn profile_index(&self, tag: &str, kind: Option<&str>) -> usize {
-        let last = self.profiles.len() - 1;
-        self.profiles[..last]
-            .iter()
-            .position(|p| {
-                p.patterns.iter().any(|g| g.matches(tag))
-                    || kind.is_some_and(|k| p.kinds.iter().any(|pk| pk == k))
-            })
-            .unwrap_or(last)
-    }
-
-    /// The name of profile `i` (`"default"` for `[tracking]` itself).
-    #[must_use]
-    pub fn profile_name(&self, i: usize) -> &str {
-        &self.profiles[i.min(self.profiles.len() - 1)].name
-    }
-
-    /// The tracking settings of profile `i`.
-    #[must_use]
-    pub fn profile_tracking(&self, i: usize) -> &TrackingConfig {
-        &self.profiles[i.min(self.profiles.len() - 1)].tracking
-    }
-}
 
 /// Counters of what a tracker did with its input.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
@@ -287,6 +99,9 @@ macro_rules! with_ekf {
         }
     };
 }
+
+// After the macro: `acquire` uses it.
+mod acquire;
 
 impl AnyEkf {
     fn new(t: &TrackingConfig, position: Vector3<f64>, variance: f64) -> Self {
@@ -641,188 +456,6 @@ impl Tracker {
         self.run_filter_epoch(&layout, &open, dt, odo, out);
     }
 
-    /// The estimate of an epoch that (re)started the track from a fix: the track counts as
-    /// measured now, status `ok`, flagged `snapshot`.
-    fn emit_fix(&mut self, t0: f64, reports: Vec<RangeReport>, out: &mut Vec<Estimate>) {
-        self.last_measured_t = Some(t0);
-        self.last_epoch_t = Some(t0);
-        self.status = Status::Ok;
-        self.stats.epochs += 1;
-        let mut est = self.estimate(t0, None, reports);
-        est.snapshot = true;
-        out.push(est);
-    }
-
-    /// Starts or restarts the track from a snapshot solve of the epoch's raw ranges; `false`
-    /// when they are too few or do not agree (residual beyond 3 sigma).
-    fn snapshot_fix(&mut self, layout: &Layout, open: &OpenEpoch, out: &mut Vec<Estimate>) -> bool {
-        let profile = &layout.profiles[self.profile];
-        let t = &profile.tracking;
-        let dims = t.dims();
-        if open.ranges.len() <= dims.count() {
-            return false;
-        }
-        let anchors = epoch_anchors(layout, open);
-        let ranges: Vec<f64> = open.ranges.iter().map(|&(_, r)| r).collect();
-        let weights: Vec<f64> = open
-            .ranges
-            .iter()
-            .map(|&(i, _)| 1.0 / profile.links[i].variance_m2)
-            .collect();
-        let Ok(fit) = solve::snapshot(&anchors, &ranges, Some(&weights), dims, Side::Below) else {
-            return false;
-        };
-        let sigma = open
-            .ranges
-            .iter()
-            .map(|&(i, _)| profile.links[i].variance_m2.sqrt())
-            .fold(0.0, f64::max);
-        if !fit.converged || fit.rms_residual_m > 3.0 * sigma + 1e-3 {
-            return false;
-        }
-        let p = fit.position;
-        // Start with the initial variance, but never tighter than the ranges' own noise.
-        let variance = t.initial_variance.max(profile.max_range_variance_m2);
-        self.filter = Some(AnyEkf::new(t, p, variance));
-        for prev in &mut self.previous {
-            *prev = None;
-        }
-        let mut reports = Vec::with_capacity(open.ranges.len());
-        for &(i, r) in &open.ranges {
-            self.previous[i] = Some((r, open.t0));
-            reports.push(RangeReport {
-                anchor: layout.anchors[i].config.id.clone(),
-                measured_m: r,
-                used_m: r,
-                fate: Fate::Used,
-                nlos_probability: None,
-            });
-        }
-        self.emit_fix(open.t0, reports, out);
-        true
-    }
-
-    /// Folds this epoch's normalised innovations (used and refused ranges) into the
-    /// consistency watch.
-    fn watch_consistency(&mut self, t: &TrackingConfig, dt_s: Option<f64>, out: &[RangeOutcome]) {
-        // Refused ranges count too: a filter that has lost the tag refuses the very ranges
-        // that say so, and what it keeps may fit a wrong (mirror) position well.
-        let (sum, n) = out
-            .iter()
-            .filter(|o| matches!(o.fate, Fate::Used | Fate::Gated) && o.variance_m2.is_finite())
-            // Capped, so that one wild range (an outlier, refused) cannot trip the watch alone.
-            .fold((0.0, 0usize), |(s, n), o| {
-                (s + o.nis.min(4.0 * t.nlos.reacquire_nis), n + 1)
-            });
-        if n == 0 {
-            return;
-        }
-        #[allow(clippy::cast_precision_loss)]
-        let mean = sum / n as f64;
-        let w = dt_s.map_or(1.0, |dt| (dt / t.nlos.reacquire_after_s).min(1.0));
-        self.nis_avg += w * (mean - self.nis_avg);
-    }
-
-    /// Starts or restarts the track from a robust multi-start fix of the epoch's ranges
-    /// ([`solve::robust_snapshot`] on the LOS/NLOS cost, over the floor): at the start of a
-    /// track, and when the consistency watch says the filter has lost it. `false` (nothing
-    /// changed) when the ranges are too few, the fix leaves fewer LOS ranges than fix a
-    /// position or a poor fit, or (a running track) the fix agrees with the filter.
-    fn robust_fix(&mut self, layout: &Layout, open: &OpenEpoch, out: &mut Vec<Estimate>) -> bool {
-        let profile = &layout.profiles[self.profile];
-        let t = &profile.tracking;
-        let dims = t.dims();
-        if open.ranges.len() <= dims.count() {
-            return false;
-        }
-        let anchors = epoch_anchors(layout, open);
-        // CSS ranges carry their scale error: correct them with the last factor applied.
-        let ranges: Vec<f64> = open
-            .ranges
-            .iter()
-            .map(|&(i, r)| {
-                if profile.links[i].scale_corrected {
-                    r * self.scale_factor.unwrap_or(1.0)
-                } else {
-                    r
-                }
-            })
-            .collect();
-        let sigmas: Vec<f64> = open
-            .ranges
-            .iter()
-            .map(|&(i, _)| profile.links[i].variance_m2.sqrt())
-            .collect();
-        let excess: Vec<solve::ExcessInterval> = open
-            .ranges
-            .iter()
-            .map(|&(i, _)| {
-                let [lo, hi] = t.nlos.excess_m.of(layout.anchors[i].config.ranging);
-                solve::ExcessInterval::new(lo, hi)
-            })
-            .collect();
-        let current = self
-            .filter
-            .as_ref()
-            .map(|f| with_ekf!(f, ekf => (ekf.position(), ekf.position_covariance())));
-        let starts: Vec<Vector3<f64>> = current.iter().map(|(p, _)| *p).collect();
-        let mut options = solve::RobustOptions::new(dims);
-        if let Some(b) = profile.floor {
-            options = options.with_bounds(b);
-        }
-        let Ok(fit) =
-            solve::robust_snapshot(&anchors, &ranges, &sigmas, &excess, &starts, &options)
-        else {
-            return false;
-        };
-        #[allow(clippy::cast_precision_loss)]
-        let los_cost = fit.cost - options.nlos_cost * fit.labels.nlos_count() as f64;
-        #[allow(clippy::cast_precision_loss)]
-        let fits = los_cost <= 9.0 + 3.0 * fit.los_count as f64;
-        if !fit.converged || fit.los_count <= dims.count() || !fits {
-            return false;
-        }
-        if let Some((p, c)) = current {
-            let spread = c.trace().max(0.0).sqrt();
-            // Restart only for a fix that is elsewhere and explains the ranges clearly better
-            // than the filter's position does (a wild range alone trips the watch, but does
-            // not make the filter's position expensive: it is NLOS or outlier either way).
-            let here =
-                solve::robust_cost(&anchors, &ranges, &sigmas, &excess, &p, options.nlos_cost);
-            if (fit.position - p).norm() < (3.0 * spread).max(1.0) || here - fit.cost < 16.0 {
-                // The filter agrees with the fix: it was noise, not a lost track.
-                self.nis_avg = 0.0;
-                return false;
-            }
-        }
-        let c = fit.covariance_m2;
-        let d = dims.count();
-        #[allow(clippy::cast_precision_loss)]
-        let variance = ((0..d).map(|i| c[(i, i)]).sum::<f64>() / d as f64).max(0.05);
-        match self.filter.as_mut() {
-            // The odometry model keeps its heading offset: the fix says nothing about it.
-            Some(f) => with_ekf!(f, ekf => ekf.reset(fit.position, variance)),
-            None => self.filter = Some(AnyEkf::new(t, fit.position, variance)),
-        }
-        let mut reports = Vec::with_capacity(open.ranges.len());
-        for (j, (&(i, r), used)) in open.ranges.iter().zip(&ranges).enumerate() {
-            self.previous[i] = Some((r, open.t0));
-            // The fix's labels seed the links' chains, short of certainty.
-            let g = if fit.labels.is_nlos(j) { 0.8 } else { 0.2 };
-            self.nlos_posterior[i] = Some((g, open.t0));
-            reports.push(RangeReport {
-                anchor: layout.anchors[i].config.id.clone(),
-                measured_m: r,
-                used_m: *used,
-                fate: Fate::Used,
-                nlos_probability: Some(g),
-            });
-        }
-        self.nis_avg = 0.0;
-        self.emit_fix(open.t0, reports, out);
-        true
-    }
-
     fn run_filter_epoch(
         &mut self,
         layout: &Layout,
@@ -1032,14 +665,6 @@ impl Tracker {
             j.try_inverse().filter(|m| m.iter().all(|v| v.is_finite()))
         }
     }
-}
-
-/// The positions of the anchors of an epoch's ranges, in order.
-fn epoch_anchors(layout: &Layout, open: &OpenEpoch) -> Vec<Vector3<f64>> {
-    open.ranges
-        .iter()
-        .map(|&(i, _)| layout.anchors[i].position)
-        .collect()
 }
 
 /// Trackers of many tags against one layout: what `belfryd replay` and each server pipeline

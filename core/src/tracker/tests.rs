@@ -1,6 +1,8 @@
 //! Tests of the per-tag tracker and the tracker set.
 
 use super::*;
+use crate::HasPosition;
+use crate::config::Facility;
 use crate::testing::{Corners, FourAnchors};
 use approx::assert_relative_eq;
 use belfry_proto::AnchorId;

@@ -1,0 +1,542 @@
+//! The facility file: its types, defaults and validation.
+//!
+//! The keys are a contract (`design.md`); this module owns their meaning and their defaults,
+//! and validates a parsed file as a whole before anything uses it, with errors that name the
+//! key (`anchors[2].position`, `tracking.dims`). Parsing takes text, never a path: reading the
+//! file is the binaries' business. Unknown keys are rejected so a typo (`proces_noise`) is an
+//! error rather than a silently ignored setting.
+//!
+//! An `[[anchors]]` entry is `belfry_proto::api::Anchor`, the same type the anchors API
+//! serves; what its keys mean for tracking (the default range variance and range error, the
+//! scale correction) is here, as methods of [`TrackingConfig`].
+
+use std::collections::HashSet;
+
+use belfry_proto::GatewayId;
+use belfry_proto::api::Anchor;
+use belfry_proto::api::Ranging;
+use serde::{Deserialize, Serialize};
+
+mod tracking;
+
+use tracking::validate_tracking;
+pub use tracking::{
+    BodyShadowingConfig, EtoaWindow, ExcessConfig, GateConfig, Init, Model, NlosConfig, NlosMethod,
+    OdometryConfig, ProfileConfig, TrackingConfig,
+};
+
+/// Whether CSS scale correction applies to anchors of this technology by default (CSS
+/// ranges carry a common scale error that the correction estimates; the others do not).
+#[must_use]
+pub fn scale_corrected_by_default(r: Ranging) -> bool {
+    matches!(r, Ranging::Css)
+}
+
+/// `[server]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ServerConfig {
+    /// HTTP listen address.
+    pub http_listen: String,
+    /// UDP ingest listen address.
+    pub udp_listen: String,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        Self {
+            http_listen: "127.0.0.1:8080".into(),
+            udp_listen: "127.0.0.1:7700".into(),
+        }
+    }
+}
+
+/// `[storage]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct StorageConfig {
+    /// SQLite file, created and migrated at start-up.
+    pub path: String,
+    /// Also store raw frames, for re-processing.
+    pub store_frames: bool,
+    /// Delete positions and frames older than this many days (none: keep forever).
+    pub retention_days: Option<f64>,
+}
+
+impl Default for StorageConfig {
+    fn default() -> Self {
+        Self {
+            path: "belfry.db".into(),
+            store_frames: false,
+            retention_days: None,
+        }
+    }
+}
+
+/// `[floorplan]`: the image the dashboard draws under the map. Core only holds and checks the
+/// keys; the server reads the file (and an image uploaded through its API wins over it).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FloorplanConfig {
+    /// PNG, JPEG or SVG file; a relative path is relative to the facility file's directory.
+    pub image: String,
+    /// The rectangle of the facility frame the image covers, `[xmin, ymin, xmax, ymax]`,
+    /// metres: the image's left edge is at `xmin`, its bottom edge at `ymin`.
+    pub bounds_m: [f64; 4],
+}
+
+/// Checks a floor plan's bounds: finite, `xmin < xmax`, `ymin < ymax`.
+///
+/// # Errors
+/// [`ConfigError::Invalid`] naming `key`.
+pub fn validate_floorplan_bounds(key: &str, b: [f64; 4]) -> Result<(), ConfigError> {
+    if b.iter().any(|v| !v.is_finite()) {
+        return Err(invalid(
+            key,
+            "must be 4 finite numbers [xmin, ymin, xmax, ymax]",
+        ));
+    }
+    if b[0] >= b[2] || b[1] >= b[3] {
+        return Err(invalid(
+            key,
+            format!("must have xmin < xmax and ymin < ymax, is {b:?}"),
+        ));
+    }
+    Ok(())
+}
+
+/// `[[gateways]]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GatewayConfig {
+    /// Gateway id, as datagrams name it.
+    pub id: GatewayId,
+    /// HMAC-SHA256 key, hex.
+    pub key_hex: String,
+}
+
+/// `[auth]`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AuthConfig {
+    /// Bearer tokens allowed to read.
+    pub read_tokens: Vec<String>,
+    /// Bearer tokens allowed to read and change.
+    pub admin_tokens: Vec<String>,
+}
+
+/// The whole facility file.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Facility {
+    /// The anchors.
+    #[serde(default)]
+    pub anchors: Vec<Anchor>,
+    /// Tracking settings.
+    #[serde(default)]
+    pub tracking: TrackingConfig,
+    /// Listen addresses.
+    #[serde(default)]
+    pub server: ServerConfig,
+    /// Storage.
+    #[serde(default)]
+    pub storage: StorageConfig,
+    /// Gateways and their keys.
+    #[serde(default)]
+    pub gateways: Vec<GatewayConfig>,
+    /// API tokens; absent: the API is open.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub auth: Option<AuthConfig>,
+    /// A simulated facility's tags and noise (scenario files), unparsed: the simulator owns
+    /// its meaning and its validation (`sim::Scenario` parses it from the same text). Kept
+    /// here so that a scenario file is a valid facility file; ignored by the tracker.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub simulation: Option<toml::Table>,
+    /// The dashboard's floor plan image; ignored by the tracker.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub floorplan: Option<FloorplanConfig>,
+}
+
+/// What is wrong with a facility file.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ConfigError {
+    /// The text is not valid TOML of the expected shape.
+    #[error("{0}")]
+    Parse(String),
+    /// A key has an invalid value.
+    #[error("`{key}`: {reason}")]
+    Invalid {
+        /// The key, e.g. `anchors[2].position`.
+        key: String,
+        /// Why it is refused.
+        reason: String,
+    },
+}
+
+fn invalid(key: impl Into<String>, reason: impl Into<String>) -> ConfigError {
+    ConfigError::Invalid {
+        key: key.into(),
+        reason: reason.into(),
+    }
+}
+
+fn positive(key: &str, v: f64) -> Result<(), ConfigError> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err(invalid(key, format!("must be a positive number, is {v}")))
+    }
+}
+
+fn non_negative(key: &str, v: f64) -> Result<(), ConfigError> {
+    if v.is_finite() && v >= 0.0 {
+        Ok(())
+    } else {
+        Err(invalid(key, format!("must be zero or positive, is {v}")))
+    }
+}
+
+impl Facility {
+    /// Parses and validates a facility file. A `[simulation]` table is kept unparsed and
+    /// unchecked; `sim::Scenario::from_toml` parses and validates a scenario file.
+    ///
+    /// # Errors
+    /// [`ConfigError::Parse`] with TOML's location for syntax and type errors,
+    /// [`ConfigError::Invalid`] naming the key for values that fail validation.
+    pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
+        let f: Facility = toml::from_str(text).map_err(|e| ConfigError::Parse(e.to_string()))?;
+        f.validate()?;
+        Ok(f)
+    }
+
+    /// Checks every value; called by [`Facility::from_toml`], and by whoever builds a
+    /// `Facility` in code or changes one (the anchors API).
+    ///
+    /// # Errors
+    /// [`ConfigError::Invalid`] naming the first bad key.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let mut ids = HashSet::new();
+        for (i, a) in self.anchors.iter().enumerate() {
+            validate_anchor(a, &format!("anchors[{i}]"))?;
+            if !ids.insert(a.id.as_str()) {
+                return Err(invalid(
+                    format!("anchors[{i}].id"),
+                    format!("duplicate anchor id {:?}", a.id.as_str()),
+                ));
+            }
+        }
+        validate_tracking(&self.tracking, "tracking")?;
+        let mut names = HashSet::new();
+        for (i, p) in self.tracking.profiles.iter().enumerate() {
+            let key = format!("tracking.profiles[{i}]");
+            if p.name.is_empty() {
+                return Err(invalid(format!("{key}.name"), "must not be empty"));
+            }
+            if !names.insert(p.name.as_str()) {
+                return Err(invalid(format!("{key}.name"), "duplicate profile name"));
+            }
+            if p.tags.is_empty() && p.kinds.is_empty() {
+                return Err(invalid(
+                    key,
+                    "needs `match` (tag id patterns) or `kinds` to say which tags it applies to",
+                ));
+            }
+            for (j, pattern) in p.tags.iter().enumerate() {
+                glob::Pattern::new(pattern)
+                    .map_err(|e| invalid(format!("{key}.match[{j}]"), e.to_string()))?;
+            }
+            validate_tracking(&self.tracking.profile(i)?, &key)?;
+        }
+        if self.storage.path.is_empty() {
+            return Err(invalid("storage.path", "must not be empty"));
+        }
+        if let Some(d) = self.storage.retention_days {
+            positive("storage.retention_days", d)?;
+        }
+        if let Some(fp) = &self.floorplan {
+            if fp.image.is_empty() {
+                return Err(invalid("floorplan.image", "must not be empty"));
+            }
+            validate_floorplan_bounds("floorplan.bounds_m", fp.bounds_m)?;
+        }
+        let mut gw = HashSet::new();
+        for (i, g) in self.gateways.iter().enumerate() {
+            let key = &g.key_hex;
+            if key.len() < 32 || key.len() % 2 != 0 || !key.bytes().all(|b| b.is_ascii_hexdigit()) {
+                return Err(invalid(
+                    format!("gateways[{i}].key_hex"),
+                    "must be an even number of hex digits, at least 32 (16 bytes)",
+                ));
+            }
+            if !gw.insert(g.id.as_str()) {
+                return Err(invalid(format!("gateways[{i}].id"), "duplicate gateway id"));
+            }
+        }
+        if let Some(auth) = &self.auth {
+            for (name, list) in [
+                ("read_tokens", &auth.read_tokens),
+                ("admin_tokens", &auth.admin_tokens),
+            ] {
+                if let Some(i) = list.iter().position(|t| t.len() < 8) {
+                    return Err(invalid(
+                        format!("auth.{name}[{i}]"),
+                        "tokens need at least 8 characters",
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The anchor with this id.
+    #[must_use]
+    pub fn anchor(&self, id: &str) -> Option<&Anchor> {
+        self.anchors.iter().find(|a| a.id.as_str() == id)
+    }
+}
+
+/// Validates one anchor; `key` is its prefix (`anchors[2]`).
+///
+/// # Errors
+/// [`ConfigError::Invalid`] naming the bad key.
+pub fn validate_anchor(a: &Anchor, key: &str) -> Result<(), ConfigError> {
+    if a.position.iter().any(|v| !v.is_finite() || v.abs() > 1e6) {
+        return Err(invalid(
+            format!("{key}.position"),
+            "must be three finite coordinates in metres",
+        ));
+    }
+    if let Some(v) = a.range_variance {
+        positive(&format!("{key}.range_variance"), v)?;
+    }
+    if let Some(v) = a.range_error_m {
+        positive(&format!("{key}.range_error_m"), v)?;
+    }
+    if let Some(v) = a.temperature_c
+        && !(-60.0..=90.0).contains(&v)
+    {
+        return Err(invalid(
+            format!("{key}.temperature_c"),
+            "must be within -60..90",
+        ));
+    }
+    if let Some(v) = a.frequency_hz {
+        positive(&format!("{key}.frequency_hz"), v)?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::Dims;
+
+    const DESIGN_EXAMPLE: &str = r#"
+[[anchors]]
+id = "A1"
+position = [4.5, 4.5, 0.0]
+ranging = "css"
+
+[tracking]
+model = "position"
+dims = 2
+tag_height_m = 0.0
+process_noise = 0.01
+range_variance = 0.8547
+initial_position = [0.0, 0.0]
+initial_variance = 1.0
+init = "fixed"
+scale_correction = true
+
+[tracking.nlos]
+method = "etoa"
+max_speed_mps = 0.5
+window_factor = 4.0
+
+[server]
+http_listen = "127.0.0.1:8080"
+udp_listen = "127.0.0.1:7700"
+
+[storage]
+path = "belfry.db"
+
+[[gateways]]
+id = "G1"
+key_hex = "00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff"
+
+[auth]
+read_tokens = ["readtoken1"]
+admin_tokens = ["admintoken1"]
+"#;
+
+    #[test]
+    fn parses_the_design_example() {
+        let f = Facility::from_toml(DESIGN_EXAMPLE).unwrap();
+        assert_eq!(f.anchors.len(), 1);
+        assert_eq!(f.anchors[0].ranging, Ranging::Css);
+        assert!(f.tracking.scale_corrected(&f.anchors[0]));
+        assert_eq!(f.tracking.dims(), Dims::Two { tag_height_m: 0.0 });
+        assert_eq!(f.gateways[0].id.as_str(), "G1");
+        assert_eq!(
+            f.auth.unwrap().admin_tokens,
+            vec!["admintoken1".to_string()]
+        );
+    }
+
+    #[test]
+    fn a_floorplan_table_is_parsed_and_its_bounds_checked() {
+        let text = format!(
+            "{DESIGN_EXAMPLE}\n[floorplan]\nimage = \"plan.png\"\nbounds_m = [0.0, 0.0, 9.0, 9.0]\n"
+        );
+        let f = Facility::from_toml(&text).unwrap();
+        let fp = f.floorplan.unwrap();
+        assert_eq!(fp.image, "plan.png");
+        assert_eq!(fp.bounds_m, [0.0, 0.0, 9.0, 9.0]);
+        let flipped = text.replace("[0.0, 0.0, 9.0, 9.0]", "[9.0, 0.0, 0.0, 9.0]");
+        let err = Facility::from_toml(&flipped).unwrap_err();
+        assert!(err.to_string().contains("floorplan.bounds_m"), "{err}");
+        let unknown = format!("{text}scale = 2\n");
+        assert!(Facility::from_toml(&unknown).is_err());
+    }
+
+    #[test]
+    fn defaults_follow_the_design() {
+        let f = Facility::from_toml("").unwrap();
+        let t = &f.tracking;
+        assert_eq!(
+            (t.dims, t.process_noise, t.range_variance),
+            (2, 0.01, 0.8547)
+        );
+        assert_eq!(t.epoch_window_s, 0.05);
+        assert_eq!(t.nlos.window_factor, 4.0);
+        assert!(f.auth.is_none());
+    }
+
+    #[test]
+    fn a_profile_lays_its_keys_over_tracking_nested_tables_key_by_key() {
+        let f = Facility::from_toml(
+            r#"
+[tracking]
+process_noise = 0.5
+tag_height_m = 1.0
+[tracking.nlos]
+method = "hypotheses"
+p_stay_nlos = 0.9
+[[tracking.profiles]]
+name = "robots"
+match = ["R*", "AGV-?"]
+model = "odometry"
+process_noise = 0.0001
+nlos = { p_become_nlos = 0.01 }
+odometry = { noise_fraction = 0.01 }
+"#,
+        )
+        .unwrap();
+        let r = f.tracking.profile(0).unwrap();
+        assert_eq!(r.model, Model::Odometry);
+        assert_eq!(r.process_noise, 0.0001);
+        // Set by the profile, kept from [tracking], and the default.
+        assert_eq!(r.nlos.p_become_nlos, 0.01);
+        assert_eq!(r.nlos.p_stay_nlos, 0.9);
+        assert_eq!(r.nlos.method, NlosMethod::Hypotheses);
+        assert_eq!(r.tag_height_m, 1.0);
+        assert_eq!(r.odometry.noise_fraction, 0.01);
+        assert_eq!(r.odometry.noise_m, OdometryConfig::default().noise_m);
+        assert!(r.profiles.is_empty());
+        assert!(f.tracking.profile(1).is_err());
+    }
+
+    #[test]
+    fn errors_name_the_key() {
+        let bad = [
+            ("[tracking]\ndims = 4", "tracking.dims"),
+            (
+                "[tracking]\nrange_variance = -1.0",
+                "tracking.range_variance",
+            ),
+            (
+                "[[anchors]]\nid='A'\nposition=[0,0,0]\nranging='css'\n[[anchors]]\nid='A'\nposition=[1,0,0]\nranging='css'",
+                "anchors[1].id",
+            ),
+            (
+                "[[anchors]]\nid='A'\nposition=[0,nan,0]\nranging='css'",
+                "anchors[0].position",
+            ),
+            ("[[gateways]]\nid='G'\nkey_hex='xyz'", "gateways[0].key_hex"),
+            (
+                "[tracking]\ninitial_position=[1.0]",
+                "tracking.initial_position",
+            ),
+            (
+                "[tracking.nlos]\nwindow_sigmas = -1.0",
+                "tracking.nlos.window_sigmas",
+            ),
+            (
+                "[tracking.nlos.excess_m]\nuwb = [2.0, 0.3]",
+                "tracking.nlos.excess_m.uwb",
+            ),
+            (
+                "[tracking.nlos]\np_stay_nlos = 1.0",
+                "tracking.nlos.p_stay_nlos",
+            ),
+            (
+                "[tracking.nlos]\nmax_hypothesis_links = 9",
+                "tracking.nlos.max_hypothesis_links",
+            ),
+            (
+                "[[tracking.profiles]]\nname = 'r'\nmatch = ['R*']\nprocess_noise = -1.0",
+                "tracking.profiles[0].process_noise",
+            ),
+            (
+                "[[tracking.profiles]]\nname = 'r'\nmatch = ['R*']\nodometry = { noise_m = -1.0 }",
+                "tracking.profiles[0].odometry.noise_m",
+            ),
+            (
+                "[[tracking.profiles]]\nname = 'r'\nmatch = ['R[']",
+                "tracking.profiles[0].match[0]",
+            ),
+            ("[[tracking.profiles]]\nname = 'r'", "tracking.profiles[0]"),
+            (
+                "[[tracking.profiles]]\nname = 'r'\nmatch = ['R*']\nproces_noise = 1.0",
+                "tracking.profiles[0]",
+            ),
+            (
+                "[[tracking.profiles]]\nname = 'r'\nmatch = ['R*']\n[[tracking.profiles]]\nname = 'r'\nmatch = ['C*']",
+                "tracking.profiles[1].name",
+            ),
+        ];
+        for (text, key) in bad {
+            match Facility::from_toml(text) {
+                Err(ConfigError::Invalid { key: k, .. }) => assert_eq!(k, key, "{text}"),
+                other => panic!("{text}: {other:?}"),
+            }
+        }
+        let e = Facility::from_toml("[tracking]\nproces_noise = 1.0").unwrap_err();
+        assert!(e.to_string().contains("proces_noise"), "{e}");
+        let e = Facility::from_toml(
+            "[[anchors]]\nid='A'\nposition=[0,0,0]\nranging='css'\nrange_varaince=0.1",
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("range_varaince"), "{e}");
+        let e = Facility::from_toml("[[anchors]]\nid='A'\nposition=[0,0,0]\nranging='sonar'")
+            .unwrap_err();
+        assert!(e.to_string().contains("sonar"), "{e}");
+        let e = Facility::from_toml("[tracking.nlos]\netoa_window = \"previous\"").unwrap_err();
+        let msg = e.to_string();
+        assert!(
+            msg.contains("etoa_window") && msg.contains("previous"),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn etoa_window_defaults_to_predicted_and_parses_published() {
+        let t = Facility::from_toml("").unwrap().tracking;
+        assert_eq!(t.nlos.etoa_window, EtoaWindow::Predicted);
+        assert_eq!(t.nlos.window_sigmas, 3.0);
+        let t = Facility::from_toml("[tracking.nlos]\netoa_window = \"published\"")
+            .unwrap()
+            .tracking;
+        assert_eq!(t.nlos.etoa_window, EtoaWindow::Published);
+    }
+}
