@@ -418,9 +418,8 @@ impl Motion {
                 pause_s,
                 start_s,
             } => {
-                let travel_s = line.length_m / *speed_mps;
-                let cycle_s = 2.0 * (travel_s + *pause_s);
-                let u = (*start_s + t_s).rem_euclid(cycle_s);
+                let (u, travel_s) =
+                    shuttle_cycle(line.length_m, *speed_mps, *pause_s, *start_s, t_s);
                 let s_m = if u < travel_s {
                     *speed_mps * u
                 } else if u < travel_s + *pause_s {
@@ -454,9 +453,8 @@ impl Motion {
                 pause_s,
                 start_s,
             } => {
-                let travel_s = line.length_m / *speed_mps;
-                let cycle_s = 2.0 * (travel_s + *pause_s);
-                let u = (*start_s + t_s).rem_euclid(cycle_s);
+                let (u, travel_s) =
+                    shuttle_cycle(line.length_m, *speed_mps, *pause_s, *start_s, t_s);
                 let out = heading_of(line.points[1] - line.points[0]);
                 if u < travel_s + *pause_s {
                     out
@@ -471,6 +469,20 @@ impl Motion {
             Motion::Timed(s) => s.heading(t_s),
         }
     }
+}
+
+/// Where a shuttle is in its cycle (out, pause, back, pause) at `t_s`: the seconds into the
+/// cycle, and the one-way travel time.
+fn shuttle_cycle(
+    length_m: f64,
+    speed_mps: f64,
+    pause_s: f64,
+    start_s: f64,
+    t_s: f64,
+) -> (f64, f64) {
+    let travel_s = length_m / speed_mps;
+    let cycle_s = 2.0 * (travel_s + pause_s);
+    ((start_s + t_s).rem_euclid(cycle_s), travel_s)
 }
 
 /// The points of a line with stops: out from `a` through the stops (sorted by distance) to

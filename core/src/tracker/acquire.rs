@@ -4,13 +4,26 @@
 
 use belfry_proto::api::{Estimate, Fate, RangeReport, Status};
 
+use super::layout::Profile;
 use super::{AnyEkf, Layout, OpenEpoch, Tracker};
-use crate::Vector3;
 use crate::config::TrackingConfig;
 use crate::filter::RangeOutcome;
 use crate::solve::{self, Side};
+use crate::{Dims, Vector3};
 
 impl Tracker {
+    /// What both fixes start from: this tag's profile, its dimensions and the epoch's anchor
+    /// positions; `None` when the epoch has too few ranges to fix a position.
+    fn fix_inputs<'a>(
+        &self,
+        layout: &'a Layout,
+        open: &OpenEpoch,
+    ) -> Option<(&'a Profile, Dims, Vec<Vector3<f64>>)> {
+        let profile = &layout.profiles[self.profile];
+        let dims = profile.tracking.dims();
+        (open.ranges.len() > dims.count()).then(|| (profile, dims, epoch_anchors(layout, open)))
+    }
+
     /// The estimate of an epoch that (re)started the track from a fix: the track counts as
     /// measured now, status `ok`, flagged `snapshot`.
     fn emit_fix(&mut self, t0: f64, reports: Vec<RangeReport>, out: &mut Vec<Estimate>) {
@@ -31,13 +44,10 @@ impl Tracker {
         open: &OpenEpoch,
         out: &mut Vec<Estimate>,
     ) -> bool {
-        let profile = &layout.profiles[self.profile];
-        let t = &profile.tracking;
-        let dims = t.dims();
-        if open.ranges.len() <= dims.count() {
+        let Some((profile, dims, anchors)) = self.fix_inputs(layout, open) else {
             return false;
-        }
-        let anchors = epoch_anchors(layout, open);
+        };
+        let t = &profile.tracking;
         let ranges: Vec<f64> = open.ranges.iter().map(|&(_, r)| r).collect();
         let weights: Vec<f64> = open
             .ranges
@@ -114,13 +124,10 @@ impl Tracker {
         open: &OpenEpoch,
         out: &mut Vec<Estimate>,
     ) -> bool {
-        let profile = &layout.profiles[self.profile];
-        let t = &profile.tracking;
-        let dims = t.dims();
-        if open.ranges.len() <= dims.count() {
+        let Some((profile, dims, anchors)) = self.fix_inputs(layout, open) else {
             return false;
-        }
-        let anchors = epoch_anchors(layout, open);
+        };
+        let t = &profile.tracking;
         // CSS ranges carry their scale error: correct them with the last factor applied.
         let ranges: Vec<f64> = open
             .ranges
