@@ -6,6 +6,11 @@
 //! `TaskTracker` and, when the shutdown future resolves, stops ingest, lets the pipeline
 //! flush its open epochs, lets the store writer write everything queued, closes the
 //! WebSockets, and returns.
+//!
+//! **Start after a crash (or any stop).** Before ingest reads a datagram, the run restores the
+//! last stored checkpoint (tracker states, receive windows) and re-processes the frame
+//! journal's records after it (`ingest::recover`), so positions lost with the crash are
+//! derived again, exactly as the first time, and replays of old datagrams are refused.
 
 use std::collections::HashMap;
 use std::future::Future;
@@ -24,9 +29,10 @@ use tokio_util::task::TaskTracker;
 
 use crate::floorplan::Floorplan;
 use crate::http::{self, ApiContext};
-use crate::ingest::{self, IngestOptions};
+use crate::ingest::{self, Durable, Ingest, IngestOptions};
+use crate::journal::{self, Journal, JournalOptions, JournalState};
 use crate::pipeline::{Pipeline, PipelineOptions};
-use crate::store::{self, Store};
+use crate::store::{self, CheckpointLink, Store, WriterConfig};
 
 /// Settings of one server run beyond the facility file.
 #[derive(Debug, Clone)]
@@ -203,30 +209,76 @@ impl App {
 
         let (store_tx, store_rx) = tokio::sync::mpsc::channel(opts.store_queue.max(1));
         let health = store.health();
+        let workers = opts.workers.max(1);
+
+        // What the last run left: its checkpoint and the journal after it.
+        let checkpoint = store.load_checkpoint().await?;
+        let (journal, report) = Journal::open(
+            JournalOptions::new(facility.storage.journal_dir()),
+            checkpoint.as_ref().map_or(1, |c| c.journal_seq),
+        )
+        .context("frame journal")?;
+        let from = checkpoint.as_ref().map_or(1, |c| c.journal_seq);
+        let records = journal.records_from(from).context("frame journal")?;
+        tracing::info!(
+            dir = %journal.dir().display(),
+            segments = report.segments,
+            torn_bytes = report.torn_bytes,
+            corrupt_segments = report.corrupt_segments,
+            checkpoint = checkpoint.as_ref().map(|c| c.number),
+            replay = records.len(),
+            "frame journal opened"
+        );
+        let (durable_tx, durable_rx) = tokio::sync::watch::channel(journal.next_seq());
+        let journal_state = Arc::new(JournalState::default());
+
         // The writer ends when the last worker (the last sender) is gone, after writing all
         // it was sent; its token is only the backstop should a worker hang.
         let writer_cancel = CancellationToken::new();
-        let writer = store::spawn_writer(
+        let writer = store::spawn_writer_with(
             store.clone(),
             store_rx,
             writer_cancel.clone(),
-            opts.store_batch,
-            opts.store_delay,
+            WriterConfig {
+                max_batch: opts.store_batch,
+                max_delay: opts.store_delay,
+                checkpoints: Some(CheckpointLink {
+                    workers,
+                    durable: durable_rx,
+                    journal: Arc::clone(&journal_state),
+                }),
+                ..WriterConfig::default()
+            },
         );
         let raw_frames = facility.storage.store_frames.then(|| store_tx.clone());
         if let Some(days) = facility.storage.retention_days {
             tasks.spawn(retention(store.clone(), days, cancel.clone()));
         }
+        tasks.spawn(watch_file(store.clone(), cancel.clone()));
+        let restore: Vec<_> = checkpoint
+            .as_ref()
+            .map(|c| c.trackers.as_slice())
+            .unwrap_or_default()
+            .iter()
+            .filter_map(|json| match serde_json::from_str(json) {
+                Ok(s) => Some(s),
+                Err(e) => {
+                    tracing::error!(error = %e, "checkpoint trackers do not decode: those tags start afresh");
+                    None
+                }
+            })
+            .collect();
         let layout = Arc::new(Layout::new(&facility));
         let pipeline = Pipeline::start(
             layout,
             &PipelineOptions {
-                workers: opts.workers,
+                workers,
                 queue_batches: 4_096,
                 silence_timeout: opts.silence_timeout,
                 stream_capacity: opts.stream_capacity,
             },
-            store_tx,
+            store_tx.clone(),
+            &restore,
             drain.clone(),
             &writer_tasks,
         );
@@ -235,12 +287,45 @@ impl App {
             .iter()
             .map(|(id, g)| (id.clone(), Arc::clone(&g.counters)))
             .collect();
+        let mut ingest_state = Ingest::new(gateways, opts.ingest);
+        if let Some(c) = &checkpoint
+            && let Err(e) = ingest_state.restore_windows(&c.ingest)
+        {
+            tracing::error!(error = %e, "checkpoint windows do not decode: sessions start afresh");
+        }
+        if !records.is_empty() {
+            let started = std::time::Instant::now();
+            let n =
+                ingest::recover(&mut ingest_state, records, &pipeline, raw_frames.as_ref()).await;
+            tracing::info!(
+                datagrams = n,
+                seconds = started.elapsed().as_secs_f64(),
+                "re-processed the journal after the last checkpoint"
+            );
+        }
+        let (journal_tx, journal_rx) = tokio::sync::mpsc::channel(8_192);
+        let (acks_tx, acks_rx) = tokio::sync::mpsc::unbounded_channel();
+        let next_seq = journal.next_seq();
+        let committer = journal::committer(
+            journal,
+            journal_rx,
+            acks_tx,
+            durable_tx,
+            Arc::clone(&journal_state),
+        );
         tasks.spawn(ingest::run(
             udp,
-            gateways,
+            ingest_state,
             pipeline.clone(),
-            opts.ingest,
-            raw_frames,
+            Durable {
+                journal: journal_tx,
+                acks: acks_rx,
+                next_seq,
+                checkpoint_number: checkpoint.as_ref().map_or(0, |c| c.number),
+                checkpoint_every: Duration::from_secs_f64(facility.storage.checkpoint_interval_s),
+                store: store_tx.clone(),
+                raw_frames,
+            },
             cancel.clone(),
         ));
 
@@ -255,6 +340,8 @@ impl App {
             gateways: Arc::new(counters),
             cancel: cancel.clone(),
             configured_floorplan: floorplan,
+            journal: journal_state,
+            store_queue: store_tx,
         };
         let app = http::router(ctx);
         let stop = cancel.clone();
@@ -292,7 +379,33 @@ impl App {
             Err(_) => tracing::error!("store writer did not finish in time: rows may be lost"),
         }
         ctx_store.close().await;
+        // The committer ends once ingest (its only sender) has; it has synced all it took.
+        if committer.join().is_err() {
+            tracing::error!("frame journal thread panicked");
+        }
         Ok(())
+    }
+}
+
+/// Checks once a second that the database file is still the one opened, so that a deleted
+/// or replaced file turns `/healthz` to 503 at once, not at the next write.
+async fn watch_file(store: Store, cancel: CancellationToken) {
+    let mut tick = tokio::time::interval(Duration::from_secs(1));
+    let health = store.health();
+    let mut told = false;
+    loop {
+        tokio::select! {
+            _ = tick.tick() => {
+                if let Err(e) = store.check_file() {
+                    health.record_failure(&e);
+                    if !told {
+                        tracing::error!(error = %e, "the database file is gone: nothing is written or acknowledged any more");
+                        told = true;
+                    }
+                }
+            }
+            () = cancel.cancelled() => break,
+        }
     }
 }
 

@@ -12,9 +12,22 @@
 //! tracks into another day.
 //!
 //! [`run`] owns the UDP socket: it reads the clock once per datagram, hands the datagram to
-//! [`Ingest::handle`], sends the ack, routes the frames and counts: anything refused by its
-//! [`DropReason::label`] in `belfry_datagrams_dropped_total{reason=..}`, logged at most once
-//! per second per reason, so a flood of garbage cannot flood the log either.
+//! [`Ingest::handle`], passes each accepted datagram and its ack to the frame journal
+//! ([`crate::journal`]), which sends the ack only once the datagram is on disk, routes the
+//! frames and counts: anything refused by its [`DropReason::label`] in
+//! `belfry_datagrams_dropped_total{reason=..}`, logged at most once per second per reason, so
+//! a flood of garbage cannot flood the log either.
+//!
+//! **Backpressure.** Routing waits while a pipeline worker's queue is full, and the journal
+//! channel waits while the disk is behind: ingest then reads no datagrams, acknowledges
+//! nothing, and the gateways keep their data and resend it (`docs/protocol.md`,
+//! "Reliability"). Nothing ingest acknowledged is dropped by a full queue.
+//!
+//! **Checkpoints and recovery.** Every `checkpoint_every`, ingest takes a checkpoint: its
+//! receive windows and the journal position go to the store writer, and a barrier into every
+//! worker's queue. At start, [`recover`] runs the journal records after the last stored
+//! checkpoint through the same [`Ingest::handle`] with their recorded receive times, so the
+//! windows and the routed frames are those of the run that crashed.
 
 use std::collections::HashMap;
 use std::net::SocketAddr;
@@ -27,14 +40,16 @@ use belfry_proto::time::now_unix_s;
 use belfry_proto::{Frame, GatewayId};
 use belfry_uplink::{ReceiveWindow, Verdict};
 use tokio::net::UdpSocket;
+use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
+use crate::journal::{Append, Record};
 use crate::metrics::{
-    DATAGRAMS_DROPPED_TOTAL, DATAGRAMS_RECEIVED_TOTAL, FRAMES_DROPPED_TOTAL, FRAMES_RECEIVED_TOTAL,
-    REASON, STORE_DROPPED_TOTAL,
+    BACKPRESSURE_SECONDS_TOTAL, CATCHUP_SECONDS, DATAGRAMS_DROPPED_TOTAL, DATAGRAMS_RECEIVED_TOTAL,
+    FRAMES_DROPPED_TOTAL, FRAMES_RECEIVED_TOTAL, JOURNAL_REPLAYED_TOTAL, REASON,
 };
 use crate::pipeline::Pipeline;
-use crate::store::WriteItem;
+use crate::store::{CheckpointPart, WriteItem};
 
 /// Receive buffer asked of the kernel: measured here, the default 208 KB lost ~5 % of
 /// datagrams under a blast, 4 MB lost none.
@@ -153,7 +168,7 @@ pub enum DropReason {
     #[error("stale session")]
     StaleSession,
     /// Authentic, but too far ahead of what is acknowledged to be remembered; the gateway
-    /// resends it later. Not acknowledged.
+    /// resends it later. Answered with the ack of what is known, its frames dropped.
     #[error("sequence out of the receive window")]
     OutOfWindow,
     /// Authentic and already received (a resend whose ack was lost, or a network duplicate):
@@ -183,9 +198,12 @@ pub struct Handled {
     pub frames: Vec<Frame>,
     /// The ack to send back to the sender.
     pub ack: Option<Vec<u8>>,
-    /// Authentic and acknowledged, yet refused as a whole (`duplicate`, `bad_frame`): to be
-    /// counted as dropped; `frames` is empty then.
+    /// Authentic and answered, yet refused as a whole (`duplicate`, `bad_frame`,
+    /// `out_of_window`): to be counted as dropped; `frames` is empty then.
     pub refused: Option<DropReason>,
+    /// New in its window (its frames accepted, or refused as bad): it must be journaled
+    /// before its ack leaves, and re-handled after a crash.
+    pub journal: bool,
     /// Frames dropped because their time is too far in the future of `now`.
     pub frames_time_future: u64,
     /// Frames dropped because their time is too far in the past of `now`.
@@ -204,6 +222,38 @@ impl Ingest {
     #[must_use]
     pub fn new(gateways: HashMap<GatewayId, GatewayState>, opts: IngestOptions) -> Self {
         Self { gateways, opts }
+    }
+
+    /// Every gateway's receive window, as JSON (ingest's part of a checkpoint).
+    #[must_use]
+    pub fn windows_json(&self) -> String {
+        let windows: std::collections::BTreeMap<&GatewayId, &ReceiveWindow> = self
+            .gateways
+            .iter()
+            .map(|(id, g)| (id, &g.window))
+            .collect();
+        serde_json::to_string(&windows).unwrap_or_else(|_| "{}".to_owned())
+    }
+
+    /// Restores receive windows saved by [`Ingest::windows_json`]; gateways no longer
+    /// configured are ignored. Returns how many were restored.
+    ///
+    /// # Errors
+    /// The text is not such JSON.
+    pub fn restore_windows(&mut self, json: &str) -> Result<usize, serde_json::Error> {
+        let windows: HashMap<GatewayId, ReceiveWindow> = serde_json::from_str(json)?;
+        let mut n = 0;
+        for (id, w) in windows {
+            if let Some(g) = self.gateways.get_mut(&id) {
+                g.counters
+                    .session
+                    .store(w.session().unwrap_or(0), Ordering::Relaxed);
+                g.counters.acked.store(w.cumulative(), Ordering::Relaxed);
+                g.window = w;
+                n += 1;
+            }
+        }
+        Ok(n)
     }
 
     /// Verifies and decodes one datagram received at `now` (Unix seconds): the frames to
@@ -251,8 +301,14 @@ impl Ingest {
                 return Err(DropReason::StaleSession);
             }
             Verdict::OutOfWindow => {
+                // Answered with what is known, so a gateway whose acks were lost learns
+                // where the server stands instead of waiting for a timeout.
                 c.refused.fetch_add(1, Ordering::Relaxed);
-                return Err(DropReason::OutOfWindow);
+                return Ok(Handled {
+                    ack,
+                    refused: Some(DropReason::OutOfWindow),
+                    ..Handled::default()
+                });
             }
         }
         c.datagrams.fetch_add(1, Ordering::Relaxed);
@@ -261,11 +317,13 @@ impl Ingest {
             return Ok(Handled {
                 ack,
                 refused: Some(DropReason::Decode(e)),
+                journal: true,
                 ..Handled::default()
             });
         }
         let mut handled = Handled {
             ack,
+            journal: true,
             ..Handled::default()
         };
         let opts = &self.opts;
@@ -308,21 +366,109 @@ impl LogLimiter {
     }
 }
 
-/// Runs the ingest loop until `cancel`.
+/// What ingest needs beyond the socket: the journal in front of every ack, the store queue
+/// (raw frames and checkpoints) and the checkpoint cadence.
+#[derive(Debug)]
+pub struct Durable {
+    /// The journal committer's queue.
+    pub journal: mpsc::Sender<Append>,
+    /// Acks the committer released (durable), to send.
+    pub acks: mpsc::UnboundedReceiver<(Vec<u8>, SocketAddr)>,
+    /// The seq the next journal record gets.
+    pub next_seq: u64,
+    /// The number of the last checkpoint taken (the next is one more).
+    pub checkpoint_number: u64,
+    /// How often to take a checkpoint.
+    pub checkpoint_every: Duration,
+    /// The store queue (checkpoint parts) .
+    pub store: mpsc::Sender<WriteItem>,
+    /// The store queue for raw frames, with `store_frames = true`.
+    pub raw_frames: Option<mpsc::Sender<WriteItem>>,
+}
+
+/// Re-runs journal records through `ingest` (their recorded receive times, no acks) and
+/// routes their frames, as the run that wrote them did. Returns the number of records.
+pub async fn recover(
+    ingest: &mut Ingest,
+    records: Vec<Record>,
+    pipeline: &Pipeline,
+    raw_frames: Option<&mpsc::Sender<WriteItem>>,
+) -> u64 {
+    let mut n = 0;
+    for r in records {
+        n += 1;
+        match ingest.handle(&r.payload, r.now_s) {
+            Ok(handled) => {
+                count_handled(&handled);
+                forward(handled.frames, pipeline, raw_frames).await;
+            }
+            // The key changed or the gateway was removed since: these frames are lost, and
+            // the operator is told.
+            Err(reason) => {
+                tracing::warn!(seq = r.seq, error = %reason, "journal record no longer accepted");
+                metrics::counter!(DATAGRAMS_DROPPED_TOTAL, REASON => reason.label()).increment(1);
+            }
+        }
+    }
+    metrics::counter!(JOURNAL_REPLAYED_TOTAL).increment(n);
+    n
+}
+
+/// Stores the raw frames (if kept) and routes them; returns whether a full queue made it
+/// wait.
+async fn forward(
+    frames: Vec<Frame>,
+    pipeline: &Pipeline,
+    raw_frames: Option<&mpsc::Sender<WriteItem>>,
+) -> bool {
+    if frames.is_empty() {
+        return false;
+    }
+    metrics::counter!(FRAMES_RECEIVED_TOTAL).increment(frames.len() as u64);
+    let mut waited = false;
+    // `store_frames = true`: keep the raw frames for re-processing.
+    if let Some(tx) = raw_frames {
+        for f in &frames {
+            if let Err(mpsc::error::TrySendError::Full(item)) =
+                tx.try_send(WriteItem::Frame(f.clone()))
+            {
+                waited = true;
+                let _ = tx.send(item).await;
+            }
+        }
+    }
+    waited | pipeline.route(frames).await
+}
+
+/// Runs the ingest loop until `cancel`, then takes a last checkpoint.
 #[tracing::instrument(name = "ingest", skip_all, fields(addr = ?socket.local_addr().ok()))]
 pub async fn run(
     socket: UdpSocket,
-    gateways: HashMap<GatewayId, GatewayState>,
+    mut ingest: Ingest,
     pipeline: Pipeline,
-    opts: IngestOptions,
-    raw_frames: Option<tokio::sync::mpsc::Sender<WriteItem>>,
+    mut durable: Durable,
     cancel: CancellationToken,
 ) {
-    let mut ingest = Ingest::new(gateways, opts);
     let mut buf = vec![0u8; 65_536];
     let mut limiter = LogLimiter::default();
+    let mut tick = tokio::time::interval(durable.checkpoint_every.max(Duration::from_millis(100)));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    tick.tick().await; // the first tick is immediate: nothing to checkpoint yet
+    // Start of the current backpressure spell, if one is on.
+    let mut spell: Option<Instant> = None;
+    let mut waited_s = 0.0_f64;
     loop {
         let (len, peer) = tokio::select! {
+            biased;
+            Some((ack, peer)) = durable.acks.recv() => {
+                send_ack(&socket, &ack, peer).await;
+                continue;
+            }
+            () = cancel.cancelled() => break,
+            _ = tick.tick() => {
+                checkpoint(&ingest, &pipeline, &mut durable).await;
+                continue;
+            }
             r = socket.recv_from(&mut buf) => match r {
                 Ok(x) => x,
                 Err(e) => {
@@ -331,30 +477,58 @@ pub async fn run(
                     continue;
                 }
             },
-            () = cancel.cancelled() => break,
         };
+        let received = Instant::now();
         metrics::counter!(DATAGRAMS_RECEIVED_TOTAL).increment(1);
         match ingest.handle(&buf[..len], now_unix_s()) {
             Ok(handled) => {
                 count_handled(&handled);
-                let Handled { frames, ack, .. } = handled;
-                if !frames.is_empty() {
-                    metrics::counter!(FRAMES_RECEIVED_TOTAL).increment(frames.len() as u64);
-                    // `store_frames = true`: keep the raw frames for re-processing.
-                    if let Some(tx) = &raw_frames {
-                        for f in &frames {
-                            if tx.try_send(WriteItem::Frame(f.clone())).is_err() {
-                                metrics::counter!(STORE_DROPPED_TOTAL, REASON => "queue_full")
-                                    .increment(1);
-                            }
-                        }
-                    }
-                    pipeline.route(frames);
+                let Handled {
+                    frames,
+                    ack,
+                    journal,
+                    ..
+                } = handled;
+                let record = journal.then(|| (now_unix_s(), buf[..len].to_vec()));
+                if record.is_some() {
+                    durable.next_seq += 1;
                 }
-                if let Some(ack) = ack
-                    && let Err(e) = socket.send_to(&ack, peer).await
+                let append = Append {
+                    record,
+                    ack: ack.map(|a| (a, peer)),
+                    received,
+                };
+                let mut waited = false;
+                if let Err(mpsc::error::TrySendError::Full(append)) =
+                    durable.journal.try_send(append)
                 {
-                    tracing::debug!(error = %e, %peer, "ack not sent");
+                    waited = true;
+                    if durable.journal.send(append).await.is_err() {
+                        break; // the committer is gone: nothing can be promised any more
+                    }
+                }
+                waited |= forward(frames, &pipeline, durable.raw_frames.as_ref()).await;
+                if waited {
+                    // Counted in whole seconds as they accumulate.
+                    waited_s += received.elapsed().as_secs_f64();
+                    if waited_s >= 1.0 {
+                        #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+                        let whole = waited_s.floor() as u64;
+                        metrics::counter!(BACKPRESSURE_SECONDS_TOTAL).increment(whole);
+                        #[allow(clippy::cast_precision_loss)]
+                        let whole_s = whole as f64;
+                        waited_s -= whole_s;
+                    }
+                    spell.get_or_insert(received);
+                } else if let Some(start) = spell
+                    && pipeline.queue_depth() == 0
+                {
+                    metrics::gauge!(CATCHUP_SECONDS).set(start.elapsed().as_secs_f64());
+                    tracing::info!(
+                        seconds = start.elapsed().as_secs_f64(),
+                        "backpressure spell over: the backlog is empty"
+                    );
+                    spell = None;
                 }
             }
             Err(reason) => {
@@ -366,6 +540,39 @@ pub async fn run(
             }
         }
     }
+    // Everything received is routed: the last checkpoint covers all of it, so a restart
+    // re-processes nothing and continues every track.
+    checkpoint(&ingest, &pipeline, &mut durable).await;
+    // Acks of the last datagrams, once the committer has them on disk.
+    let Durable {
+        journal, mut acks, ..
+    } = durable;
+    drop(journal);
+    while let Ok(Some((ack, peer))) =
+        tokio::time::timeout(Duration::from_secs(2), acks.recv()).await
+    {
+        send_ack(&socket, &ack, peer).await;
+    }
+}
+
+async fn send_ack(socket: &UdpSocket, ack: &[u8], peer: SocketAddr) {
+    if let Err(e) = socket.send_to(ack, peer).await {
+        tracing::debug!(error = %e, %peer, "ack not sent");
+    }
+}
+
+/// Takes checkpoint number `durable.checkpoint_number + 1`: ingest's part to the store, a
+/// barrier to every worker.
+async fn checkpoint(ingest: &Ingest, pipeline: &Pipeline, durable: &mut Durable) {
+    durable.checkpoint_number += 1;
+    let part = CheckpointPart::Ingest {
+        number: durable.checkpoint_number,
+        journal_seq: durable.next_seq,
+        t: now_unix_s(),
+        state: ingest.windows_json(),
+    };
+    let _ = durable.store.send(WriteItem::Checkpoint(part)).await;
+    pipeline.barrier(durable.checkpoint_number).await;
 }
 
 /// Counts what an accepted datagram lost: the datagram itself when it was refused after the
@@ -557,14 +764,59 @@ mod tests {
     }
 
     #[test]
-    fn a_sequence_beyond_the_window_is_refused() {
+    fn a_sequence_beyond_the_window_is_answered_with_what_is_known() {
         let mut ingest = ingest();
-        let e = ingest
+        for n in 1..=3 {
+            ingest
+                .handle(&datagram("G1", 7, n, 1, &[range(NOW)], &key()), NOW)
+                .unwrap();
+        }
+        let h = ingest
             .handle(&datagram("G1", 7, 100, 1, &[range(NOW)], &key()), NOW)
-            .unwrap_err();
-        assert_eq!(e, DropReason::OutOfWindow);
-        assert_eq!(e.label(), "out_of_window");
+            .unwrap();
+        assert_eq!(h.refused, Some(DropReason::OutOfWindow));
+        assert_eq!(
+            h.refused.as_ref().map(DropReason::label),
+            Some("out_of_window")
+        );
+        assert!(h.frames.is_empty());
+        assert!(!h.journal, "nothing new to journal");
+        let ack = ack_of(&h);
+        assert_eq!((ack.cumulative, ack.selective), (3, 0), "what is known");
         assert_eq!(counters(&ingest).refused.load(Ordering::Relaxed), 1);
+    }
+
+    /// The windows survive a restart: restored from a checkpoint, a replay of an already
+    /// seen datagram is a duplicate and one of an older session is stale, as before.
+    #[test]
+    fn restored_windows_refuse_replays_across_a_restart() {
+        let mut before = ingest();
+        let first = datagram("G1", 8, 1, 1, &[range(NOW)], &key());
+        let older = datagram("G1", 7, 9, 1, &[range(NOW)], &key());
+        assert!(before.handle(&first, NOW).unwrap().journal);
+        let saved = before.windows_json();
+
+        let mut fresh = ingest();
+        assert_eq!(
+            fresh.handle(&first, NOW).unwrap().frames.len(),
+            1,
+            "without it: accepted again"
+        );
+
+        let mut after = ingest();
+        assert_eq!(after.restore_windows(&saved).unwrap(), 1);
+        assert_eq!(counters(&after).session.load(Ordering::Relaxed), 8);
+        let h = after.handle(&first, NOW).unwrap();
+        assert_eq!(h.refused, Some(DropReason::Duplicate));
+        assert!(h.frames.is_empty() && !h.journal);
+        assert_eq!(
+            after.handle(&older, NOW).unwrap_err(),
+            DropReason::StaleSession
+        );
+        // The next datagram of the session goes on as if nothing happened.
+        let next = datagram("G1", 8, 2, 1, &[range(NOW)], &key());
+        assert_eq!(after.handle(&next, NOW).unwrap().frames.len(), 1);
+        assert!(after.restore_windows("not json").is_err());
     }
 
     #[test]

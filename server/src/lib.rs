@@ -13,6 +13,7 @@ pub mod app;
 pub mod floorplan;
 pub mod http;
 pub mod ingest;
+pub mod journal;
 pub mod metrics;
 pub mod pipeline;
 pub mod store;

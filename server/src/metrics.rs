@@ -31,8 +31,6 @@ pub const RANGES_REPLACED_TOTAL: &str = "belfry_ranges_replaced_total";
 pub const RANGES_GATED_TOTAL: &str = "belfry_ranges_gated_total";
 /// Tracks re-acquired from a snapshot fix.
 pub const REACQUISITIONS_TOTAL: &str = "belfry_reacquisitions_total";
-/// Items the store queue could not take (`reason="queue_full"`).
-pub const STORE_DROPPED_TOTAL: &str = "belfry_store_dropped_total";
 /// Rows committed, by `table`.
 pub const STORE_ROWS_WRITTEN_TOTAL: &str = "belfry_store_rows_written_total";
 /// Rows that cannot be keyed (a non-finite `t`) and were not stored.
@@ -57,6 +55,24 @@ pub const WS_SUBSCRIBERS: &str = "belfry_ws_subscribers";
 pub const WS_DROPPED_TOTAL: &str = "belfry_ws_dropped_total";
 /// Frame batches waiting for the pipeline workers.
 pub const PIPELINE_QUEUE_BATCHES: &str = "belfry_pipeline_queue_batches";
+/// Time from a datagram's arrival to its ack leaving (after the journal sync), seconds.
+pub const ACK_LATENCY_SECONDS: &str = "belfry_ack_latency_seconds";
+/// Bytes written to the frame journal.
+pub const JOURNAL_BYTES_WRITTEN_TOTAL: &str = "belfry_journal_bytes_written_total";
+/// Journal syncs (group commits).
+pub const JOURNAL_SYNCS_TOTAL: &str = "belfry_journal_syncs_total";
+/// Failed journal writes or syncs (each retried until it succeeds).
+pub const JOURNAL_ERRORS_TOTAL: &str = "belfry_journal_errors_total";
+/// Seconds ingest waited because the pipeline, the store or the journal was full.
+pub const BACKPRESSURE_SECONDS_TOTAL: &str = "belfry_backpressure_seconds_total";
+/// Items waiting in the store queue.
+pub const STORE_QUEUE_ITEMS: &str = "belfry_store_queue_items";
+/// Length of the last spell of backpressure, from its first wait to an empty backlog, seconds.
+pub const CATCHUP_SECONDS: &str = "belfry_catchup_seconds";
+/// Checkpoints of tracker state and receive windows committed.
+pub const CHECKPOINTS_TOTAL: &str = "belfry_checkpoints_total";
+/// Datagrams re-processed from the journal at start.
+pub const JOURNAL_REPLAYED_TOTAL: &str = "belfry_journal_replayed_total";
 
 /// What kind of metric a name is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -125,10 +141,6 @@ pub const ALL: &[Metric] = &[
         REACQUISITIONS_TOTAL,
         "Tracks re-acquired from a snapshot fix.",
     ),
-    counter(
-        STORE_DROPPED_TOTAL,
-        "Estimates and frames the full store queue could not take, by reason.",
-    ),
     counter(STORE_ROWS_WRITTEN_TOTAL, "Rows committed, by table."),
     counter(
         STORE_ROWS_REJECTED_TOTAL,
@@ -161,6 +173,36 @@ pub const ALL: &[Metric] = &[
     gauge(
         PIPELINE_QUEUE_BATCHES,
         "Frame batches waiting for the pipeline workers.",
+    ),
+    histogram(
+        ACK_LATENCY_SECONDS,
+        "Time from a datagram's arrival to its ack, after the journal sync, seconds.",
+    ),
+    counter(
+        JOURNAL_BYTES_WRITTEN_TOTAL,
+        "Bytes written to the frame journal.",
+    ),
+    counter(JOURNAL_SYNCS_TOTAL, "Frame journal syncs (group commits)."),
+    counter(
+        JOURNAL_ERRORS_TOTAL,
+        "Failed frame journal writes or syncs (retried until they succeed).",
+    ),
+    counter(
+        BACKPRESSURE_SECONDS_TOTAL,
+        "Seconds ingest waited for the pipeline, the store or the journal.",
+    ),
+    gauge(STORE_QUEUE_ITEMS, "Items waiting in the store queue."),
+    gauge(
+        CATCHUP_SECONDS,
+        "Length of the last backpressure spell, until the backlog was empty, seconds.",
+    ),
+    counter(
+        CHECKPOINTS_TOTAL,
+        "Checkpoints of tracker state and receive windows committed.",
+    ),
+    counter(
+        JOURNAL_REPLAYED_TOTAL,
+        "Datagrams re-processed from the frame journal at start.",
     ),
 ];
 

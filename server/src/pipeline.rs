@@ -4,9 +4,17 @@
 //! stay in order, and no lock is taken on the hot path: a worker owns its
 //! [`TrackerSet`] outright. Each estimate is published three ways: into the worker's shard of
 //! the latest-position view (read by REST), serialised once into shared bytes for every
-//! WebSocket subscriber, and queued for the store writer. Neither a slow subscriber (the
-//! broadcast drops its oldest messages) nor a slow disk (the store queue is bounded and full
-//! means dropped and counted) can stall a worker.
+//! WebSocket subscriber, and queued for the store writer. A slow subscriber cannot stall a
+//! worker (the broadcast drops its oldest messages). A slow disk can, on purpose: nothing
+//! derived from acknowledged frames is dropped, so a full store queue makes the worker wait,
+//! its full queue makes ingest wait, and ingest waiting means no acks, so the gateways keep
+//! the data (backpressure instead of loss).
+//!
+//! **Checkpoints.** Ingest puts a [`Work::Barrier`] into every worker's queue when it takes a
+//! checkpoint; a worker that reaches it sends the state of its trackers (after the estimates
+//! of every frame before the barrier) to the store writer, which commits the checkpoint once
+//! all parts are in. [`Pipeline::start`] restores such a state: each worker takes the tags
+//! that hash to it.
 //!
 //! A tag's open epoch is closed by its window in frame time, and also when the tag has sent
 //! nothing for `silence_timeout` of wall time, so the last epoch of a tag that falls silent is
@@ -18,7 +26,7 @@ use std::hash::BuildHasher;
 use std::sync::{Arc, RwLock};
 use std::time::{Duration, Instant};
 
-use belfry_core::tracker::{Layout, TrackerSet};
+use belfry_core::tracker::{Layout, TrackerSet, TrackerSetSnapshot};
 use belfry_proto::api::Estimate;
 use belfry_proto::{Frame, TagId};
 use bytes::Bytes;
@@ -27,9 +35,18 @@ use tokio_util::sync::CancellationToken;
 
 use crate::metrics::{
     EPOCHS_TOTAL, ESTIMATES_TOTAL, FRAMES_DROPPED_TOTAL, FRAMES_TRACKED_TOTAL, RANGES_GATED_TOTAL,
-    RANGES_REPLACED_TOTAL, REACQUISITIONS_TOTAL, REASON, STORE_DROPPED_TOTAL,
+    RANGES_REPLACED_TOTAL, REACQUISITIONS_TOTAL, REASON,
 };
-use crate::store::WriteItem;
+use crate::store::{CheckpointPart, WriteItem};
+
+/// What a worker's queue carries.
+#[derive(Debug)]
+pub enum Work {
+    /// Frames of the worker's tags, in arrival order.
+    Frames(Vec<Frame>),
+    /// Checkpoint `number`: send the trackers' state to the store writer.
+    Barrier(u64),
+}
 
 /// One estimate, serialised once, for every WebSocket subscriber.
 #[derive(Debug)]
@@ -97,7 +114,7 @@ impl LatestView {
 #[derive(Debug, Clone)]
 pub struct Pipeline {
     /// One sender per worker.
-    senders: Vec<mpsc::Sender<Vec<Frame>>>,
+    senders: Vec<mpsc::Sender<Work>>,
     /// The latest estimates.
     pub latest: Arc<LatestView>,
     /// Estimates for WebSocket subscribers.
@@ -120,25 +137,36 @@ pub struct PipelineOptions {
 }
 
 impl Pipeline {
-    /// Starts the workers.
+    /// Starts the workers, their trackers restored from `restore` (a checkpoint's parts;
+    /// each worker takes the tags that hash to it).
     pub fn start(
         layout: Arc<Layout>,
         opts: &PipelineOptions,
         store: mpsc::Sender<WriteItem>,
+        restore: &[TrackerSetSnapshot],
         cancel: CancellationToken,
         tasks: &tokio_util::task::TaskTracker,
     ) -> Self {
         let n = opts.workers.max(1);
         let latest = Arc::new(LatestView::new(n));
         let (stream, _) = broadcast::channel(opts.stream_capacity.max(1));
-        let (layout_tx, layout_rx) = watch::channel(layout);
+        let (layout_tx, layout_rx) = watch::channel(Arc::clone(&layout));
         let mut senders = Vec::with_capacity(n);
         for shard in 0..n {
             let (tx, rx) = mpsc::channel(opts.queue_batches.max(1));
             senders.push(tx);
+            let mut set = TrackerSet::new(Arc::clone(&layout));
+            for part in restore {
+                match set.restore(part.clone(), |tag| latest.shard_of(tag.as_str()) == shard) {
+                    Ok(_) => {}
+                    Err(e) => tracing::error!(error = %e, shard,
+                        "checkpoint part not restored: these tags start afresh"),
+                }
+            }
             let worker = Worker {
                 shard,
                 rx,
+                set,
                 layout: layout_rx.clone(),
                 latest: Arc::clone(&latest),
                 stream: stream.clone(),
@@ -155,29 +183,49 @@ impl Pipeline {
         }
     }
 
-    /// Routes frames to their workers; frames a full worker queue cannot take are dropped and
-    /// counted (`belfry_frames_dropped_total{reason="queue_full"}`).
-    pub fn route(&self, frames: Vec<Frame>) {
+    /// Routes frames to their workers, waiting while a worker's queue is full (that wait is
+    /// the backpressure ingest passes on by not acknowledging). Returns whether it waited.
+    pub async fn route(&self, frames: Vec<Frame>) -> bool {
         let n = self.senders.len();
         if n == 1 {
-            self.send(0, frames);
-            return;
+            return self.send(0, Work::Frames(frames)).await;
         }
         let mut per: Vec<Vec<Frame>> = (0..n).map(|_| Vec::new()).collect();
         for f in frames {
             per[self.latest.shard_of(f.tag.as_str())].push(f);
         }
+        let mut waited = false;
         for (i, batch) in per.into_iter().enumerate() {
             if !batch.is_empty() {
-                self.send(i, batch);
+                waited |= self.send(i, Work::Frames(batch)).await;
             }
+        }
+        waited
+    }
+
+    /// Puts checkpoint `number`'s barrier into every worker's queue, behind everything routed
+    /// so far.
+    pub async fn barrier(&self, number: u64) {
+        for i in 0..self.senders.len() {
+            self.send(i, Work::Barrier(number)).await;
         }
     }
 
-    fn send(&self, i: usize, batch: Vec<Frame>) {
-        let len = batch.len() as u64;
-        if self.senders[i].try_send(batch).is_err() {
-            metrics::counter!(FRAMES_DROPPED_TOTAL, REASON => "queue_full").increment(len);
+    /// The number of workers (each sends one checkpoint part).
+    #[must_use]
+    pub fn workers(&self) -> usize {
+        self.senders.len()
+    }
+
+    async fn send(&self, i: usize, work: Work) -> bool {
+        match self.senders[i].try_send(work) {
+            Ok(()) => false,
+            Err(mpsc::error::TrySendError::Full(work)) => {
+                // A worker gone (shutdown) cannot take it; nothing else to do with it then.
+                let _ = self.senders[i].send(work).await;
+                true
+            }
+            Err(mpsc::error::TrySendError::Closed(_)) => false,
         }
     }
 
@@ -192,7 +240,9 @@ impl Pipeline {
 
 struct Worker {
     shard: usize,
-    rx: mpsc::Receiver<Vec<Frame>>,
+    rx: mpsc::Receiver<Work>,
+    /// The trackers of this worker's tags (restored from a checkpoint, or empty).
+    set: TrackerSet,
     layout: watch::Receiver<Arc<Layout>>,
     latest: Arc<LatestView>,
     stream: broadcast::Sender<Arc<StreamItem>>,
@@ -203,30 +253,26 @@ struct Worker {
 impl Worker {
     #[tracing::instrument(name = "pipeline_worker", skip_all, fields(shard = self.shard))]
     async fn run(mut self, cancel: CancellationToken) {
-        let mut set = TrackerSet::new(Arc::clone(&self.layout.borrow()));
         let mut out: Vec<Estimate> = Vec::with_capacity(64);
+        // Restored tags are not in here until their next frame: an open epoch restored from a
+        // checkpoint waits for the rest of its frames (the gateways resend them) instead of
+        // being closed by a silence that was only the restart.
         let mut last_arrival: HashMap<TagId, Instant> = HashMap::new();
         let mut tick =
             tokio::time::interval(self.silence_timeout.max(Duration::from_millis(10)) / 2);
         tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-        let mut stats_seen = belfry_core::tracker::TrackerStats::default();
+        // Restored counters were exported by the previous run.
+        let mut stats_seen = self.set.stats();
         loop {
             tokio::select! {
-                batch = self.rx.recv() => {
-                    let Some(batch) = batch else { break };
-                    let now = Instant::now();
-                    for f in batch {
-                        match last_arrival.get_mut(f.tag.as_str()) {
-                            Some(t) => *t = now,
-                            None => { last_arrival.insert(f.tag.clone(), now); }
-                        }
-                        set.push(f, &mut out);
-                    }
-                    self.publish(&mut out);
+                work = self.rx.recv() => {
+                    let Some(work) = work else { break };
+                    self.take(work, &mut last_arrival, &mut out).await;
                 }
                 _ = tick.tick() => {
                     let now = Instant::now();
                     let timeout = self.silence_timeout;
+                    let set = &mut self.set;
                     last_arrival.retain(|tag, t| {
                         if now.duration_since(*t) >= timeout {
                             set.flush_tag(tag.as_str(), &mut out);
@@ -235,29 +281,63 @@ impl Worker {
                             true
                         }
                     });
-                    self.publish(&mut out);
-                    export_stats(&set, &mut stats_seen);
+                    self.publish(&mut out).await;
+                    export_stats(&self.set, &mut stats_seen);
                 }
                 changed = self.layout.changed() => {
                     if changed.is_err() { break; }
                     let layout = Arc::clone(&self.layout.borrow_and_update());
-                    set.set_layout(layout);
+                    self.set.set_layout(layout);
                 }
                 () = cancel.cancelled() => break,
             }
         }
-        // Shutdown: take what is still queued, close every open epoch, publish and store it.
-        while let Ok(batch) = self.rx.try_recv() {
-            for f in batch {
-                set.push(f, &mut out);
-            }
+        // Shutdown: take what is still queued (a final checkpoint's barrier among it, taken
+        // before the flush below, so a restart continues the open epochs instead of starting
+        // after them), close every open epoch, publish and store it.
+        while let Ok(work) = self.rx.try_recv() {
+            self.take(work, &mut last_arrival, &mut out).await;
         }
-        set.flush(&mut out);
-        self.publish(&mut out);
-        export_stats(&set, &mut stats_seen);
+        self.set.flush(&mut out);
+        self.publish(&mut out).await;
+        export_stats(&self.set, &mut stats_seen);
     }
 
-    fn publish(&self, out: &mut Vec<Estimate>) {
+    async fn take(
+        &mut self,
+        work: Work,
+        last_arrival: &mut HashMap<TagId, Instant>,
+        out: &mut Vec<Estimate>,
+    ) {
+        match work {
+            Work::Frames(batch) => {
+                let now = Instant::now();
+                for f in batch {
+                    match last_arrival.get_mut(f.tag.as_str()) {
+                        Some(t) => *t = now,
+                        None => {
+                            last_arrival.insert(f.tag.clone(), now);
+                        }
+                    }
+                    self.set.push(f, out);
+                }
+                self.publish(out).await;
+            }
+            Work::Barrier(number) => match serde_json::to_string(&self.set.snapshot()) {
+                Ok(state) => {
+                    let part = CheckpointPart::Trackers {
+                        number,
+                        shard: self.shard,
+                        state,
+                    };
+                    let _ = self.store.send(WriteItem::Checkpoint(part)).await;
+                }
+                Err(e) => tracing::error!(error = %e, "tracker state did not serialise"),
+            },
+        }
+    }
+
+    async fn publish(&self, out: &mut Vec<Estimate>) {
         if out.is_empty() {
             return;
         }
@@ -275,14 +355,10 @@ impl Worker {
                     Err(e) => tracing::error!(error = %e, "estimate did not serialise"),
                 }
             }
-            if self
-                .store
-                .try_send(WriteItem::Position(Arc::clone(&est)))
-                .is_err()
-            {
-                metrics::counter!(STORE_DROPPED_TOTAL, REASON => "queue_full").increment(1);
-            }
-            self.latest.put(self.shard, est);
+            self.latest.put(self.shard, Arc::clone(&est));
+            // Waits while the store is behind: see the module docs. An error means the writer
+            // is gone (shutdown after its grace), when there is nothing left to do.
+            let _ = self.store.send(WriteItem::Position(est)).await;
         }
     }
 }

@@ -21,7 +21,7 @@ use nix::pty::{PtyMaster, grantpt, posix_openpt, ptsname_r, unlockpt};
 use crate::server::{get, replay_reference, wait_track};
 
 /// A running `belfry-gateway`, killed when dropped.
-struct Gateway {
+pub(crate) struct Gateway {
     child: Child,
     lines: Receiver<String>,
     /// Lines printed before the status line.
@@ -32,7 +32,7 @@ struct Gateway {
 impl Gateway {
     /// Starts `belfry-gateway ARGS --server UDP --gateway-id G1 --key-hex ...` with a status
     /// endpoint on an ephemeral port, and waits for its `status:` line.
-    fn start(args: &[&str], server_udp: &str) -> Gateway {
+    pub(crate) fn start(args: &[&str], server_udp: &str) -> Gateway {
         let mut child = Command::new(bin("belfry-gateway"))
             .args(args)
             .args(["--server", server_udp, "--gateway-id", "G1"])
@@ -70,12 +70,12 @@ impl Gateway {
         }
     }
 
-    fn status(&self) -> serde_json::Value {
+    pub(crate) fn status(&self) -> serde_json::Value {
         get(&self.status_url, None).expect("gateway status")
     }
 
     /// Polls the status until `pred` holds.
-    fn wait_status(
+    pub(crate) fn wait_status(
         &self,
         what: &str,
         pred: impl Fn(&serde_json::Value) -> bool,
@@ -95,7 +95,7 @@ impl Gateway {
     }
 
     /// Waits for the process to exit by itself; its exit code and `summary:` JSON.
-    fn wait_exit(mut self, timeout: Duration) -> (Option<i32>, serde_json::Value) {
+    pub(crate) fn wait_exit(mut self, timeout: Duration) -> (Option<i32>, serde_json::Value) {
         let deadline = Instant::now() + timeout;
         let code = loop {
             if let Some(s) = self.child.try_wait().expect("wait") {
@@ -127,7 +127,7 @@ impl Drop for Gateway {
 }
 
 /// Every frame the server stored: `(t, tag, kind, anchor)` keys, sorted.
-fn stored_frames(db: &Path) -> Vec<(f64, String, String, String)> {
+pub(crate) fn stored_frames(db: &Path) -> Vec<(f64, String, String, String)> {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -146,7 +146,7 @@ fn stored_frames(db: &Path) -> Vec<(f64, String, String, String)> {
 }
 
 /// Polls the store until it holds at least `n` frames (the writer batches for up to 1 s).
-fn wait_stored(db: &Path, n: usize) -> Vec<(f64, String, String, String)> {
+pub(crate) fn wait_stored(db: &Path, n: usize) -> Vec<(f64, String, String, String)> {
     let deadline = Instant::now() + Duration::from_secs(30);
     loop {
         let rows = stored_frames(db);
@@ -443,7 +443,7 @@ fn udp_source_forwards_datagrams_and_counts_bad_lines() {
 }
 
 /// A free UDP port on loopback (bound, read, released).
-fn free_udp_port() -> u16 {
+pub(crate) fn free_udp_port() -> u16 {
     std::net::UdpSocket::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()

@@ -4,6 +4,7 @@
 mod common;
 mod dashboard;
 mod demo;
+mod durability;
 mod gateway;
 mod replay;
 mod server;

@@ -29,7 +29,9 @@ pub enum Verdict {
 
 /// The server's record of which datagrams of a gateway's current session have arrived; the
 /// source of its acks. One per gateway. No clock, no I/O: the ingest task feeds it.
-#[derive(Debug, Clone, Default, PartialEq, Eq)]
+/// Serialisable: the server keeps it across restarts, so that a replayed datagram of an
+/// older session or an already seen sequence number is refused after a restart too.
+#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct ReceiveWindow {
     /// The current session; `None` until the first authentic datagram.
     session: Option<u64>,

@@ -61,6 +61,12 @@ pub struct StorageConfig {
     pub store_frames: bool,
     /// Delete positions and frames older than this many days (none: keep forever).
     pub retention_days: Option<f64>,
+    /// Directory of the frame journal (every acknowledged datagram until a checkpoint covers
+    /// it); default: the database path with `.journal` appended.
+    pub journal_path: Option<String>,
+    /// Seconds between checkpoints of tracker state (what a restart continues from and how
+    /// much journal it re-processes).
+    pub checkpoint_interval_s: f64,
 }
 
 impl Default for StorageConfig {
@@ -69,7 +75,19 @@ impl Default for StorageConfig {
             path: "belfry.db".into(),
             store_frames: false,
             retention_days: None,
+            journal_path: None,
+            checkpoint_interval_s: 10.0,
         }
+    }
+}
+
+impl StorageConfig {
+    /// The frame journal's directory.
+    #[must_use]
+    pub fn journal_dir(&self) -> std::path::PathBuf {
+        self.journal_path
+            .as_ref()
+            .map_or_else(|| format!("{}.journal", self.path).into(), Into::into)
     }
 }
 
@@ -252,6 +270,13 @@ impl Facility {
         }
         if let Some(d) = self.storage.retention_days {
             positive("storage.retention_days", d)?;
+        }
+        positive(
+            "storage.checkpoint_interval_s",
+            self.storage.checkpoint_interval_s,
+        )?;
+        if self.storage.journal_path.as_deref() == Some("") {
+            return Err(invalid("storage.journal_path", "must not be empty"));
         }
         if let Some(fp) = &self.floorplan {
             if fp.image.is_empty() {

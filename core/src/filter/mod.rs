@@ -178,7 +178,7 @@ pub struct EpochSummary {
 }
 
 /// What the state components after the position are.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub enum Shape {
     /// Position only (`N = d`).
     Position,
@@ -191,7 +191,9 @@ pub enum Shape {
 /// An extended Kalman filter over `N` state components: the tag's `d` position coordinates,
 /// followed by its velocity (constant-velocity model, `N = 2d`) or by the odometry's heading
 /// offset (odometry-driven model, `N = d + 1`).
-#[derive(Debug, Clone, PartialEq)]
+///
+/// Serialisable, so that a tracker's state survives a server restart (the checkpoint).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Ekf<const N: usize> {
     /// State estimate.
     pub x: SVector<f64, N>,

@@ -30,14 +30,16 @@ use crate::ranging;
 use crate::{Dims, Vector3};
 
 mod layout;
+mod snapshot;
 
 pub use layout::Layout;
+pub use snapshot::{SnapshotError, TrackerSetSnapshot};
 
 /// Most ranges one epoch holds; more anchors than this in one epoch are counted and ignored.
 pub const MAX_EPOCH_RANGES: usize = 32;
 
 /// Counters of what a tracker did with its input.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, serde::Deserialize)]
 pub struct TrackerStats {
     /// Frames accepted into the reorder buffer.
     pub frames: u64,
@@ -77,7 +79,7 @@ impl TrackerStats {
 }
 
 /// The filter in one of its six shapes.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
 enum AnyEkf {
     P2(Ekf<2>),
     P3(Ekf<3>),
@@ -132,7 +134,7 @@ impl AnyEkf {
 }
 
 /// The epoch being collected.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
 struct OpenEpoch {
     t0: f64,
     /// (anchor index, measured range).
@@ -140,7 +142,7 @@ struct OpenEpoch {
 }
 
 /// Odometry accumulated for one prediction.
-#[derive(Debug, Clone, Copy, Default)]
+#[derive(Debug, Clone, Copy, Default, Serialize, serde::Deserialize)]
 struct OdoAccum {
     /// Whether any odometry frame contributed.
     reported: bool,
@@ -264,12 +266,21 @@ impl Tracker {
     pub fn set_layout(&mut self, layout: Arc<Layout>) {
         let old = std::mem::replace(&mut self.layout, layout);
         self.profile = self.layout.profile_index(self.tag.as_str(), None);
+        self.remap_anchors(|i| (old.anchor(i).id.as_str(), old.anchors[i].position));
+    }
+
+    /// Re-indexes the per-anchor memories from an old anchor list (`old(i)`: the id and
+    /// position of old index `i`) to the current layout's: ETOA memory and NLOS posteriors
+    /// follow their anchor by id unless it moved; an open epoch keeps the ranges of anchors
+    /// that still exist.
+    fn remap_anchors<'a>(&mut self, old: impl Fn(usize) -> (&'a str, Vector3<f64>)) {
         let mut previous = vec![None; self.layout.anchor_count()];
         let mut posterior = vec![None; self.layout.anchor_count()];
         for (i, (p, g)) in self.previous.iter().zip(&self.nlos_posterior).enumerate() {
-            if let Some(j) = self.layout.anchor_index(old.anchor(i).id.as_str()) {
+            let (id, position) = old(i);
+            if let Some(j) = self.layout.anchor_index(id) {
                 // A moved anchor's old range says nothing about the new geometry.
-                if self.layout.anchors[j].position == old.anchors[i].position {
+                if self.layout.anchors[j].position == position {
                     previous[j] = *p;
                     posterior[j] = *g;
                 }
@@ -281,11 +292,7 @@ impl Tracker {
             open.ranges = open
                 .ranges
                 .iter()
-                .filter_map(|&(i, r)| {
-                    self.layout
-                        .anchor_index(old.anchor(i).id.as_str())
-                        .map(|j| (j, r))
-                })
+                .filter_map(|&(i, r)| self.layout.anchor_index(old(i).0).map(|j| (j, r)))
                 .collect();
         }
     }

@@ -58,7 +58,7 @@ pub struct StoreHealthBody {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct HealthBody {
-    /// `ok` (HTTP 200) or `degraded` (HTTP 503).
+    /// `ok` (HTTP 200) or `degraded` (HTTP 503: the store or the journal is failing).
     pub status: HealthStatus,
     /// The store writer.
     pub store: StoreHealthBody,
@@ -66,6 +66,13 @@ pub struct HealthBody {
     pub tags: u64,
     /// Frame batches queued in front of the pipeline workers.
     pub queue_depth: u64,
+    /// Items queued in front of the store writer (estimates, raw frames, checkpoint parts).
+    #[serde(default)]
+    pub store_queue: u64,
+    /// Why the frame journal cannot write (nothing is acknowledged meanwhile); `null` while
+    /// it writes.
+    #[serde(default)]
+    pub journal_error: Option<String>,
 }
 
 /// The body of every error response: `{"error": "..."}`.

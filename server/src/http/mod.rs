@@ -62,6 +62,10 @@ pub struct ApiContext {
     pub cancel: CancellationToken,
     /// The facility file's floor plan, read at start-up; an uploaded one wins over it.
     pub configured_floorplan: Option<Arc<crate::floorplan::Floorplan>>,
+    /// The frame journal's state (its write errors, for `/healthz`).
+    pub journal: Arc<crate::journal::JournalState>,
+    /// The store queue (its depth, for `/healthz`).
+    pub store_queue: tokio::sync::mpsc::Sender<crate::store::WriteItem>,
 }
 
 impl std::fmt::Debug for ApiContext {

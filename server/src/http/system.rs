@@ -26,8 +26,9 @@ pub fn api_router() -> OpenApiRouter<ApiContext> {
 
 /// Health.
 ///
-/// Whether the server works: `ok` (200) or `degraded` (503, the store is failing to write;
-/// tracking and the live API go on). Needs no token, for load balancers and probes.
+/// Whether the server works: `ok` (200) or `degraded` (503: the store is failing to write, or
+/// the frame journal is, so nothing new is acknowledged; the live API goes on). Needs no
+/// token, for load balancers and probes.
 #[utoipa::path(
     get,
     path = "/healthz",
@@ -35,13 +36,15 @@ pub fn api_router() -> OpenApiRouter<ApiContext> {
     tag = "system",
     responses(
         (status = 200, description = "Healthy", body = HealthBody),
-        (status = 503, description = "Degraded: the store is failing (same body)",
+        (status = 503, description = "Degraded: the store or the journal is failing (same body)",
             body = HealthBody),
     )
 )]
 async fn healthz(State(ctx): State<ApiContext>) -> impl IntoResponse {
     let report = ctx.store_health.report();
-    let store_ok = report.healthy;
+    let journal_error = ctx.journal.error();
+    let store_ok = report.healthy && journal_error.is_none();
+    let q = &ctx.store_queue;
     let body = HealthBody {
         status: if store_ok {
             HealthStatus::Ok
@@ -51,6 +54,8 @@ async fn healthz(State(ctx): State<ApiContext>) -> impl IntoResponse {
         store: report,
         tags: ctx.pipeline.latest.all().len() as u64,
         queue_depth: ctx.pipeline.queue_depth() as u64,
+        store_queue: (q.max_capacity() - q.capacity()) as u64,
+        journal_error,
     };
     let status = if store_ok {
         StatusCode::OK
@@ -75,6 +80,9 @@ async fn healthz(State(ctx): State<ApiContext>) -> impl IntoResponse {
 )]
 async fn metrics_text(State(ctx): State<ApiContext>) -> impl IntoResponse {
     metrics::gauge!(crate::metrics::PIPELINE_QUEUE_BATCHES).set(ctx.pipeline.queue_depth() as f64);
+    let q = &ctx.store_queue;
+    metrics::gauge!(crate::metrics::STORE_QUEUE_ITEMS)
+        .set((q.max_capacity() - q.capacity()) as f64);
     metrics::gauge!(crate::metrics::WS_SUBSCRIBERS)
         .set(ctx.pipeline.stream.receiver_count() as f64);
     (

@@ -66,7 +66,8 @@ impl StoreHealth {
         metrics::gauge!(STORE_HEALTHY).set(1.0);
     }
 
-    pub(super) fn record_failure(&self, e: &StoreError) {
+    /// Records a failure (the writer's, or the file watch's): unhealthy until a write succeeds.
+    pub fn record_failure(&self, e: &StoreError) {
         *self.lock_last_error() = Some((now_unix_s(), e.to_string()));
         self.failures.fetch_add(1, Ordering::Relaxed);
         self.consecutive_failures.fetch_add(1, Ordering::Relaxed);

@@ -49,6 +49,7 @@ use sqlx::sqlite::{
 use sqlx::{Row, SqlitePool};
 
 mod anchors;
+mod checkpoint;
 mod floorplan;
 mod frames;
 mod gateways;
@@ -60,13 +61,18 @@ mod tags;
 mod tests;
 mod writer;
 
+pub use checkpoint::Checkpoint;
 pub use frames::{FrameCursor, FramePage};
 pub use gateways::GatewayRow;
 pub use health::StoreHealth;
 pub use positions::{PositionRow, TrackPage};
 pub use tags::TagRow;
-pub use writer::{WriteItem, WriterConfig, WriterStats, spawn_writer, spawn_writer_with};
+pub use writer::{
+    CheckpointLink, CheckpointPart, WriteItem, WriterConfig, WriterStats, spawn_writer,
+    spawn_writer_with,
+};
 
+use checkpoint::write_checkpoint_in;
 use frames::insert_frames_in;
 use positions::insert_positions_in;
 
@@ -131,6 +137,14 @@ pub enum StoreError {
         #[source]
         source: serde_json::Error,
     },
+    /// The database file was deleted or replaced while the server ran: writes would go to a
+    /// file nobody will open again, so none is made (and nothing is acknowledged) until an
+    /// operator restarts the server on the file they mean.
+    #[error("database file {} was deleted or replaced while running; restart the server", path.display())]
+    Replaced {
+        /// The file.
+        path: PathBuf,
+    },
     /// A stored value does not decode (a corrupt row or a row written by other software).
     #[error("invalid stored {what}: {detail}")]
     Decode {
@@ -150,6 +164,15 @@ pub struct Store {
     path: Arc<PathBuf>,
     /// Shared with the writer task, which reports into it, and with `/healthz`.
     health: Arc<StoreHealth>,
+    /// The file's (device, inode) when it was opened: a deleted or replaced file is told
+    /// apart by it before every write.
+    identity: Option<(u64, u64)>,
+}
+
+/// The (device, inode) of a file, if it exists.
+fn file_identity(path: &Path) -> Option<(u64, u64)> {
+    use std::os::unix::fs::MetadataExt;
+    std::fs::metadata(path).ok().map(|m| (m.dev(), m.ino()))
 }
 
 impl Store {
@@ -186,10 +209,24 @@ impl Store {
                 source,
             })?;
         Ok(Store {
+            identity: file_identity(path),
             pool,
             path: Arc::new(path.to_owned()),
             health: Arc::new(StoreHealth::default()),
         })
+    }
+
+    /// Whether the file at the path is still the one opened.
+    ///
+    /// # Errors
+    /// [`StoreError::Replaced`] when it was deleted or another file took its place.
+    pub fn check_file(&self) -> Result<(), StoreError> {
+        if self.identity.is_some() && file_identity(&self.path) != self.identity {
+            return Err(StoreError::Replaced {
+                path: self.path.as_ref().clone(),
+            });
+        }
+        Ok(())
     }
 
     /// The database file.
@@ -210,19 +247,41 @@ impl Store {
         self.pool.close().await;
     }
 
-    /// Positions and frames in one transaction: the writer's unit of work.
+    /// Positions, frames and (if given) a checkpoint in one transaction: the writer's unit
+    /// of work.
+    ///
+    /// A connection on which any statement of the transaction failed is closed rather than
+    /// returned to the pool: after a failed `COMMIT` (a full disk) sqlx may still count it as
+    /// inside a transaction, and every later `BEGIN` on it would fail ("attempted to call
+    /// begin_with at non-zero transaction depth") long after the disk recovered. The retry
+    /// gets a fresh connection instead.
     async fn write_batch<E: Borrow<Estimate>>(
         &self,
         positions: &[E],
         frames: &[Frame],
+        checkpoint: Option<&Checkpoint>,
     ) -> Result<Written, StoreError> {
-        // IMMEDIATE takes the write lock up front, so the busy timeout applies to it instead
-        // of a deferred transaction failing on a lock upgrade.
-        let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
-        let positions = insert_positions_in(&mut tx, positions).await?;
-        let frames = insert_frames_in(&mut tx, frames).await?;
-        tx.commit().await?;
-        Ok(Written { positions, frames })
+        self.check_file()?;
+        let mut conn = self.pool.acquire().await?;
+        let result = async {
+            // IMMEDIATE takes the write lock up front, so the busy timeout applies to it
+            // instead of a deferred transaction failing on a lock upgrade.
+            let mut tx = sqlx::Connection::begin_with(&mut *conn, "BEGIN IMMEDIATE").await?;
+            let positions = insert_positions_in(&mut tx, positions).await?;
+            let frames = insert_frames_in(&mut tx, frames).await?;
+            if let Some(c) = checkpoint {
+                write_checkpoint_in(&mut tx, c).await?;
+            }
+            tx.commit().await?;
+            Ok::<_, StoreError>(Written { positions, frames })
+        }
+        .await;
+        if result.is_err() {
+            // Best effort: the rollback may fail too on a broken disk; closing is the point.
+            let _ = sqlx::Executor::execute(&mut *conn, "ROLLBACK").await;
+            let _ = conn.close().await;
+        }
+        result
     }
 }
 

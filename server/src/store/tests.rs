@@ -201,6 +201,8 @@ async fn migrations_create_the_tables_and_a_restart_reopens_the_file() {
         tables,
         [
             "anchors",
+            "checkpoint",
+            "checkpoint_trackers",
             "floorplan",
             "frames",
             "gateways",
@@ -220,7 +222,7 @@ async fn migrations_create_the_tables_and_a_restart_reopens_the_file() {
     // Restart: the migration is recorded as applied, the data is still there.
     let store = Store::open(&dir.db()).await.unwrap();
     assert_eq!(count(&store, "positions").await, 10);
-    assert_eq!(count(&store, "_sqlx_migrations").await, 2);
+    assert_eq!(count(&store, "_sqlx_migrations").await, 3);
     store.close().await;
 }
 
@@ -620,6 +622,7 @@ fn fast_retries(max_attempts: u32) -> WriterConfig {
         max_attempts,
         retry_backoff: Duration::from_millis(5),
         max_backoff: Duration::from_millis(20),
+        checkpoints: None,
     }
 }
 

@@ -1,19 +1,23 @@
 //! The writer task: batches of estimates and frames from a bounded queue, one transaction
-//! each, retried with backoff a bounded number of times, drained on shutdown.
+//! each, retried with backoff (by default until it succeeds), drained on shutdown. It also
+//! assembles checkpoints from their parts and commits each with the positions before it.
 
+use std::collections::BTreeMap;
 use std::sync::Arc;
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use belfry_proto::Frame;
 use belfry_proto::api::Estimate;
 use serde::Serialize;
-use tokio::sync::mpsc;
+use tokio::sync::{mpsc, watch};
 use tokio_util::sync::CancellationToken;
 
-use super::Store;
+use super::{Checkpoint, Store};
+use crate::journal::JournalState;
 use crate::metrics::{
-    STORE_BATCH_ROWS, STORE_BATCH_SECONDS, STORE_ERRORS_TOTAL, STORE_ROWS_DROPPED_TOTAL,
-    STORE_ROWS_WRITTEN_TOTAL, TABLE,
+    CHECKPOINTS_TOTAL, STORE_BATCH_ROWS, STORE_BATCH_SECONDS, STORE_ERRORS_TOTAL,
+    STORE_ROWS_DROPPED_TOTAL, STORE_ROWS_WRITTEN_TOTAL, TABLE,
 };
 
 /// What the pipeline hands to the writer.
@@ -27,6 +31,49 @@ pub enum WriteItem {
     Position(Arc<Estimate>),
     /// A raw frame, for `frames` (only with `store_frames = true`).
     Frame(Frame),
+    /// A part of a checkpoint: committed once all parts of its number have arrived, in the
+    /// transaction that also holds (or follows) every item queued before them.
+    Checkpoint(CheckpointPart),
+}
+
+/// One part of a checkpoint. Ingest sends its part when it takes the checkpoint; each
+/// pipeline worker sends its own when the checkpoint's barrier reaches it in its queue, after
+/// the estimates of every frame before the barrier.
+#[derive(Debug, Clone)]
+pub enum CheckpointPart {
+    /// Ingest's state at the barrier.
+    Ingest {
+        /// The checkpoint's number.
+        number: u64,
+        /// Journal records below this seq were routed before the barrier.
+        journal_seq: u64,
+        /// When it was taken, Unix seconds.
+        t: f64,
+        /// The receive windows, JSON.
+        state: String,
+    },
+    /// One worker's trackers at the barrier.
+    Trackers {
+        /// The checkpoint's number.
+        number: u64,
+        /// The worker.
+        shard: usize,
+        /// Its `TrackerSetSnapshot`, JSON.
+        state: String,
+    },
+}
+
+/// What the writer needs to commit checkpoints: how many parts make one, and the journal it
+/// must not get ahead of.
+#[derive(Debug, Clone)]
+pub struct CheckpointLink {
+    /// Pipeline workers (each sends one part).
+    pub workers: usize,
+    /// The journal's durable bound: a checkpoint is committed only once every record it
+    /// covers is on disk, so it never refers to records a crash could still lose.
+    pub durable: watch::Receiver<u64>,
+    /// Told the bound of the committed checkpoint, so it can delete covered segments.
+    pub journal: Arc<JournalState>,
 }
 
 /// The writer task's settings.
@@ -36,28 +83,33 @@ pub struct WriterConfig {
     pub max_batch: usize,
     /// Longest an item waits for its batch to fill.
     pub max_delay: Duration,
-    /// Attempts per batch (first try included) before it is dropped and counted.
+    /// Attempts per batch (first try included) before it is dropped and counted. The server
+    /// uses `u32::MAX`: what it acknowledged is never given up, the queue backs up instead.
     pub max_attempts: u32,
     /// Wait after the first failed attempt; doubled after each further one.
     pub retry_backoff: Duration,
     /// Longest wait between attempts.
     pub max_backoff: Duration,
+    /// Checkpoints: `None` ignores checkpoint parts (tools and tests without a journal).
+    pub checkpoints: Option<CheckpointLink>,
 }
 
 impl Default for WriterConfig {
     /// 50,000 items or 1 s per batch. With thousands of tags every commit rewrites about one
     /// B-tree page per tag, so throughput scales with rows per commit (measured on 2 cores,
     /// 5,000 tags interleaved, database growing to 1 M rows: ~25,000 rows/s with 5,000-row
-    /// batches, ~50,000 with 20,000, ~90,000 with 50,000). 6 attempts over about 3 s (0.1,
-    /// 0.2, .. 1.6 s apart): long enough to ride out a lock held by a backup, short enough
-    /// that the queue behind a dead disk keeps moving.
+    /// batches, ~50,000 with 20,000, ~90,000 with 50,000). Attempts without end, 0.1, 0.2, ..
+    /// up to 5 s apart: the rows are derived from acknowledged frames, so giving them up would
+    /// break the promise of the ack; a disk that does not come back backs the queue up into
+    /// ingest, which stops acknowledging, and `/healthz` says why.
     fn default() -> Self {
         Self {
             max_batch: 50_000,
             max_delay: Duration::from_secs(1),
-            max_attempts: 6,
+            max_attempts: u32::MAX,
             retry_backoff: Duration::from_millis(100),
             max_backoff: Duration::from_secs(5),
+            checkpoints: None,
         }
     }
 }
@@ -130,6 +182,16 @@ struct Writer {
     draining: bool,
     /// Shutting down and a batch was already given up: no more retries.
     fail_fast: bool,
+    /// Checkpoints being assembled, by number: ingest's part and the workers' parts so far.
+    assembling: BTreeMap<u64, Assembly>,
+    /// A complete checkpoint waiting for the next commit.
+    ready: Option<Checkpoint>,
+}
+
+#[derive(Debug, Default)]
+struct Assembly {
+    ingest: Option<(u64, f64, String)>,
+    trackers: BTreeMap<usize, String>,
 }
 
 impl Writer {
@@ -144,6 +206,60 @@ impl Writer {
             stats: WriterStats::default(),
             draining: false,
             fail_fast: false,
+            assembling: BTreeMap::new(),
+            ready: None,
+        }
+    }
+
+    /// Files a checkpoint part; a checkpoint whose parts are all in becomes `ready` (and
+    /// supersedes older ones, complete or not).
+    fn assemble(&mut self, part: CheckpointPart) {
+        let Some(link) = &self.config.checkpoints else {
+            return;
+        };
+        let number = match part {
+            CheckpointPart::Ingest {
+                number,
+                journal_seq,
+                t,
+                state,
+            } => {
+                self.assembling.entry(number).or_default().ingest = Some((journal_seq, t, state));
+                number
+            }
+            CheckpointPart::Trackers {
+                number,
+                shard,
+                state,
+            } => {
+                self.assembling
+                    .entry(number)
+                    .or_default()
+                    .trackers
+                    .insert(shard, state);
+                number
+            }
+        };
+        let complete = self
+            .assembling
+            .get(&number)
+            .is_some_and(|a| a.ingest.is_some() && a.trackers.len() >= link.workers);
+        if !complete {
+            return;
+        }
+        // Older checkpoints are superseded: this one covers more.
+        let newer = self.assembling.split_off(&(number + 1));
+        let mut done = std::mem::replace(&mut self.assembling, newer);
+        if let Some(a) = done.remove(&number)
+            && let Some((journal_seq, t, ingest)) = a.ingest
+        {
+            self.ready = Some(Checkpoint {
+                number,
+                journal_seq,
+                t,
+                ingest,
+                trackers: a.trackers.into_values().collect(),
+            });
         }
     }
 
@@ -202,10 +318,26 @@ impl Writer {
         }
         let mut positions = Vec::new();
         let mut frames = Vec::new();
+        let mut parts = Vec::new();
         for item in self.items.drain(..) {
             match item {
                 WriteItem::Position(e) => positions.push(e),
                 WriteItem::Frame(f) => frames.push(f),
+                WriteItem::Checkpoint(p) => parts.push(p),
+            }
+        }
+        for p in parts {
+            self.assemble(p);
+        }
+        if positions.is_empty() && frames.is_empty() && self.ready.is_none() {
+            return;
+        }
+        // A checkpoint may not refer to journal records a crash could still lose.
+        if let (Some(c), Some(link)) = (&self.ready, &mut self.config.checkpoints) {
+            let need = c.journal_seq;
+            if link.durable.wait_for(|d| *d >= need).await.is_err() {
+                // The journal is gone (shutdown): keep the rows, drop the checkpoint.
+                self.ready = None;
             }
         }
         let rows = (positions.len() + frames.len()) as u64;
@@ -218,8 +350,20 @@ impl Writer {
         let mut backoff = self.config.retry_backoff;
         for attempt in 1..=attempts {
             let started = Instant::now();
-            match self.store.write_batch(&positions, &frames).await {
+            match self
+                .store
+                .write_batch(&positions, &frames, self.ready.as_ref())
+                .await
+            {
                 Ok(w) => {
+                    if let Some(c) = self.ready.take() {
+                        metrics::counter!(CHECKPOINTS_TOTAL).increment(1);
+                        if let Some(link) = &self.config.checkpoints {
+                            link.journal
+                                .release_below
+                                .store(c.journal_seq, Ordering::Release);
+                        }
+                    }
                     metrics::counter!(STORE_ROWS_WRITTEN_TOTAL, TABLE => "positions")
                         .increment(w.positions);
                     metrics::counter!(STORE_ROWS_WRITTEN_TOTAL, TABLE => "frames")
