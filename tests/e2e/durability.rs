@@ -208,3 +208,191 @@ fn replayed_datagrams_are_refused_after_a_restart() {
     assert_eq!(tracked, 0, "{metrics}");
     server.stop();
 }
+
+/// `GET /healthz`: the status code and the body.
+fn health(s: &Server) -> (u16, serde_json::Value) {
+    match crate::server::get(&s.url("/healthz"), None) {
+        Ok(v) => (200, v),
+        Err((code, v)) => (code, v),
+    }
+}
+
+fn wait_health(s: &Server, what: &str, pred: impl Fn(u16, &serde_json::Value) -> bool) {
+    let deadline = std::time::Instant::now() + Duration::from_secs(30);
+    loop {
+        let (code, body) = health(s);
+        if pred(code, &body) {
+            return;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "timed out waiting for {what}: {code} {body}"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+/// A small real filesystem (tmpfs), unmounted when dropped. Tests run as root (CI does).
+struct SmallFs(std::path::PathBuf);
+
+impl SmallFs {
+    fn mount(dir: &Path, bytes: u64) -> Self {
+        std::fs::create_dir_all(dir).unwrap();
+        let st = std::process::Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={bytes}")])
+            .arg("tmpfs")
+            .arg(dir)
+            .status()
+            .expect("run mount");
+        assert!(st.success(), "mounting a tmpfs needs root: {st}");
+        Self(dir.to_owned())
+    }
+}
+
+impl Drop for SmallFs {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount")
+            .arg("-l")
+            .arg(&self.0)
+            .status();
+    }
+}
+
+/// Fills the filesystem of `path` until a write fails for want of space.
+fn fill(path: &Path) {
+    use std::io::Write;
+    let mut f = std::fs::File::create(path).unwrap();
+    let block = vec![0xa5_u8; 64 * 1024];
+    loop {
+        if f.write_all(&block).and_then(|()| f.sync_data()).is_err() {
+            return;
+        }
+    }
+}
+
+/// The disk fills up while a gateway streams: `/healthz` turns 503 and says why, nothing is
+/// acknowledged that is not on disk, and once space is freed everything recovers without a
+/// restart: every frame the gateway read is stored.
+#[test]
+fn a_full_disk_stops_acks_and_everything_recovers_when_space_returns() {
+    let dir = temp_dir("disk-full");
+    let small = dir.join("small");
+    let _fs = SmallFs::mount(&small, 24 << 20);
+    let port = free_udp_port();
+    let cfg = config(&dir, port);
+    let db = small.join("belfry.db");
+    let text = std::fs::read_to_string(&cfg).unwrap().replace(
+        &format!("path = \"{}\"", dir.join("belfry.db").display()),
+        &format!("path = \"{}\"", db.display()),
+    );
+    std::fs::write(&cfg, text).unwrap();
+    let server = Server::start(&cfg);
+    let gw = Gateway::start(
+        &[
+            "simulate",
+            "--scenario",
+            "scenarios/css-floor.toml",
+            "--speed",
+            "10",
+            "--duration",
+            "60",
+            "--seed",
+            "9",
+        ],
+        &server.udp,
+    );
+    gw.wait_status("frames acked", |s| {
+        s["uplink"]["frames_acked"].as_u64() > Some(200)
+    });
+    let filler = small.join("filler");
+    fill(&filler);
+    wait_health(&server, "degraded by the full disk", |code, body| {
+        let text = body.to_string().to_lowercase();
+        code == 503 && (text.contains("full") || text.contains("space"))
+    });
+    // While the disk is full the gateway holds what it read: acks stop.
+    let a = gw.status()["uplink"]["frames_acked"].as_u64().unwrap();
+    std::thread::sleep(Duration::from_secs(1));
+    let s = gw.status();
+    let b = s["uplink"]["frames_acked"].as_u64().unwrap();
+    assert!(b - a < 50, "acks went on with a full disk: {a} -> {b}, {s}");
+    assert!(s["uplink"]["frames_buffered"].as_u64() > Some(0), "{s}");
+    std::fs::remove_file(&filler).unwrap();
+    wait_health(&server, "healthy again", |code, _| code == 200);
+
+    let (code, summary) = gw.wait_exit(Duration::from_secs(60));
+    assert_eq!(code, Some(0), "the gateway drained: {summary}");
+    let read = summary["frames_read"].as_u64().unwrap();
+    assert_eq!(summary["uplink"]["frames_acked"].as_u64(), Some(read));
+    let stored = wait_stored(&db, read as usize);
+    assert_eq!(
+        stored.len() as u64,
+        read,
+        "every frame stored after the recovery"
+    );
+    server.stop();
+    let ok: Vec<(String,)> = query(&db, "PRAGMA integrity_check");
+    assert_eq!(ok, [("ok".to_owned(),)]);
+}
+
+/// The database file is deleted under a running server: detected, `/healthz` 503 naming it;
+/// the frames acknowledged since are in the journal, and a restart stores them in the new
+/// file.
+#[test]
+fn a_deleted_database_is_detected_and_acknowledged_frames_survive_in_the_journal() {
+    let dir = temp_dir("db-deleted");
+    let port = free_udp_port();
+    let cfg = config(&dir, port);
+    let db = dir.join("belfry.db");
+    let frames = css_floor_frames(20.0);
+    let grams = datagrams(&frames, 77, KEY_HEX);
+    let half = grams.len() / 2;
+    let server = Server::start(&cfg);
+    let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
+    send_paced(&sock, &server.udp, &grams[..half], KEY_HEX);
+    // A checkpoint covers the first half (one a second).
+    std::thread::sleep(Duration::from_millis(2_500));
+    for suffix in ["", "-wal", "-shm"] {
+        let _ = std::fs::remove_file(format!("{}{suffix}", db.display()));
+    }
+    wait_health(&server, "the deletion noticed", |code, body| {
+        code == 503 && body.to_string().contains("deleted or replaced")
+    });
+    // The second half is acknowledged (the journal is fine) though nothing can be stored.
+    let key = GatewayKey::from_hex(KEY_HEX).unwrap();
+    for g in &grams[half..] {
+        sock.send_to(g, &server.udp).unwrap();
+    }
+    sock.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    let mut buf = [0_u8; 2048];
+    let mut acked = 0;
+    while acked < grams.len() as u64 {
+        let (n, _) = sock.recv_from(&mut buf).expect("ack");
+        acked = acked.max(codec::decode_ack(&buf[..n], &key).unwrap().cumulative);
+    }
+    drop(server); // SIGKILL: a graceful stop would wait for writes that cannot succeed
+    let server = Server::start(&cfg);
+    // The new file gets the frames acknowledged after the last checkpoint of the old one:
+    // at least the whole second half.
+    let second: std::collections::BTreeSet<u64> = frames
+        .iter()
+        .filter(|f| f.t >= frames[frames.len() * half / grams.len()].t + 0.5)
+        .map(|f| f.t.to_bits())
+        .collect();
+    let deadline = std::time::Instant::now() + Duration::from_secs(30);
+    loop {
+        let stored: std::collections::BTreeSet<u64> =
+            wait_stored(&db, 1).iter().map(|r| r.0.to_bits()).collect();
+        let missing = second.difference(&stored).count();
+        if missing == 0 {
+            break;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "{missing} frames acknowledged after the deletion are not stored"
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    assert_eq!(health(&server).0, 200);
+    server.stop();
+}

@@ -50,6 +50,8 @@ use sqlx::{Row, SqlitePool};
 
 mod anchors;
 mod checkpoint;
+#[cfg(test)]
+mod fault_tests;
 mod floorplan;
 mod frames;
 mod gateways;

@@ -109,7 +109,7 @@ fn estimate(rng: &mut Lcg, tag: &str, t: f64, i: usize) -> Estimate {
 }
 
 /// `n` estimates of tags T0, T1, T2 in turn, 0.1 s apart per tag, in a scrambled order.
-fn estimates(n: usize, seed: u64) -> Vec<Estimate> {
+pub(super) fn estimates(n: usize, seed: u64) -> Vec<Estimate> {
     let mut rng = Lcg(seed);
     let mut all: Vec<Estimate> = (0..n)
         .map(|i| {
