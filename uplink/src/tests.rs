@@ -119,6 +119,7 @@ fn a_lossy_link_delivers_every_frame_exactly_once() {
         }
     }
     assert!(up.is_idle(), "{:?}", up.counters());
+    assert_eq!(up.released_prefix(), n, "everything settled");
     let mut got = server.frames.clone();
     assert_eq!(got.len() as u64, n, "exactly once");
     got.sort_by(f64::total_cmp);
@@ -286,6 +287,77 @@ fn unsent_frames_and_the_open_datagram_are_reported() {
     assert_eq!(sent.len(), 2);
     assert_eq!(up.unsent_frames(), 0);
     assert_eq!((up.queued_datagrams(), up.in_flight_datagrams()), (0, 2));
+}
+
+#[test]
+fn the_released_prefix_follows_cumulative_acks_not_selective_ones() {
+    let t0 = Instant::now();
+    let mut up = uplink(UplinkConfig::default());
+    assert_eq!((up.pushed(), up.released_prefix()), (0, 0));
+    // 58 frames fill a datagram: pushes 0..58, 58..116, 116..150 in three datagrams.
+    for i in 0..150 {
+        up.push(&frame(i), t0).unwrap();
+    }
+    up.flush();
+    assert_eq!((up.pushed(), up.released_prefix()), (150, 0));
+    let sent = drain(&mut up, t0);
+    assert_eq!(sent.len(), 3);
+    let ack = |cumulative, selective| {
+        let a = Ack {
+            gateway: "G1".parse().unwrap(),
+            session: 7,
+            cumulative,
+            selective,
+        };
+        encode_ack(&a, &key())
+    };
+    // Datagram 3 alone (seq 3 = cumulative 0 + 2 + bit 1): nothing below it is settled.
+    up.on_datagram(&ack(0, 0b10), t0);
+    assert_eq!(up.released_prefix(), 0);
+    // Datagram 1: the prefix moves to the first frame of datagram 2.
+    up.on_datagram(&ack(1, 0b1), t0);
+    assert_eq!(up.released_prefix(), 58);
+    // Datagram 2: everything pushed is settled.
+    up.on_datagram(&ack(3, 0), t0);
+    assert_eq!(up.released_prefix(), 150);
+    assert!(up.is_idle());
+    // The open datagram holds the prefix at its first frame; queued ones the same.
+    up.push(&frame(150), t0).unwrap();
+    assert_eq!(up.released_prefix(), 150);
+    // A refused frame is settled at once: with nothing else held the prefix passes it.
+    let mut bad = frame(151);
+    bad.body = Body::Range {
+        anchor: "A1".parse().unwrap(),
+        distance_m: f64::NAN,
+    };
+    assert!(up.push(&bad, t0).is_err());
+    assert_eq!((up.pushed(), up.released_prefix()), (152, 150));
+    up.flush();
+    let sent = drain(&mut up, t0);
+    assert_eq!(sent.len(), 1);
+    up.on_datagram(&ack(4, 0), t0);
+    assert_eq!(up.released_prefix(), 152);
+    assert!(up.push(&bad, t0).is_err());
+    assert_eq!(up.released_prefix(), 153);
+}
+
+#[test]
+fn abandoned_datagrams_count_as_released() {
+    let t0 = Instant::now();
+    let config = UplinkConfig {
+        buffer_bytes: 4 * codec::MAX_DATAGRAM_BYTES,
+        ..UplinkConfig::default()
+    };
+    let mut up = uplink(config);
+    for i in 0..58 * 10 {
+        up.push(&frame(i), t0).unwrap();
+    }
+    let c = up.counters();
+    assert!(c.frames_dropped > 0);
+    // The oldest held frame comes right after the abandoned ones.
+    assert_eq!(up.released_prefix(), c.frames_dropped);
+    drain(&mut up, t0);
+    assert_eq!(up.released_prefix(), c.frames_dropped);
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -25,6 +25,11 @@
 //! - **Bounded buffer**: open + queued + in-flight bytes are kept under `buffer_bytes`; when
 //!   a push would exceed it, the oldest datagram (in flight or queued) is abandoned and its
 //!   frames counted as dropped. That raises the floor, so the server stops waiting for it.
+//!
+//! For a caller that keeps its own durable copy of the frames (the gateway's on-disk spool),
+//! [`Uplink::released_prefix`] says how many of the frames pushed so far, counted from the
+//! first, are settled (acknowledged, abandoned or refused): datagrams hold consecutive pushes,
+//! so that is one number, and everything below it may be forgotten.
 
 use std::collections::{BTreeMap, VecDeque};
 use std::num::NonZeroU64;
@@ -105,6 +110,8 @@ pub struct UplinkCounters {
 struct Sealed {
     builder: DatagramBuilder,
     bytes: usize,
+    /// Push index of its first frame (see [`Uplink::released_prefix`]).
+    first: u64,
 }
 
 #[derive(Debug)]
@@ -117,6 +124,8 @@ struct InFlight {
     resent: bool,
     /// An ack showed it missing below a received datagram: resend at the next poll.
     fast: bool,
+    /// Push index of its first frame.
+    first: u64,
 }
 
 /// The gateway's half of the protocol; see the module docs.
@@ -126,11 +135,14 @@ pub struct Uplink {
     session: u64,
     key: GatewayKey,
     config: UplinkConfig,
-    /// The datagram being filled and when its first frame arrived.
-    open: Option<(DatagramBuilder, Instant)>,
+    /// The datagram being filled, when its first frame arrived and that frame's push index.
+    open: Option<(DatagramBuilder, Instant, u64)>,
     queue: VecDeque<Sealed>,
     in_flight: BTreeMap<u64, InFlight>,
     next_seq: u64,
+    /// Calls of [`push`](Self::push) so far, refused frames included: the push index of the
+    /// next frame.
+    pushed: u64,
     srtt: Option<Duration>,
     /// Set when a timer fired with nothing acknowledged since: the next progress resets the
     /// timers (the server is back).
@@ -160,6 +172,7 @@ impl Uplink {
             queue: VecDeque::new(),
             in_flight: BTreeMap::new(),
             next_seq: 1,
+            pushed: 0,
             srtt: None,
             stalled: false,
             closed_bytes: 0,
@@ -179,7 +192,7 @@ impl Uplink {
     #[must_use]
     pub fn counters(&self) -> UplinkCounters {
         let mut c = self.counters;
-        let open_frames = self.open.as_ref().map_or(0, |(b, _)| b.len() as u64);
+        let open_frames = self.open.as_ref().map_or(0, |(b, _, _)| b.len() as u64);
         c.frames_buffered = self.closed_frames + open_frames;
         c.bytes_buffered = self.held_bytes() as u64;
         c.srtt_us = self.srtt.map_or(0, |d| d.as_micros() as u64);
@@ -191,7 +204,7 @@ impl Uplink {
     /// group would not fit.
     #[must_use]
     pub fn open_len(&self) -> Option<usize> {
-        self.open.as_ref().map(|(b, _)| b.encoded_len())
+        self.open.as_ref().map(|(b, _, _)| b.encoded_len())
     }
 
     /// Frames pushed and not yet sent once: those of the open and the queued datagrams.
@@ -199,7 +212,34 @@ impl Uplink {
     /// `unsent_frames()` has gone out for the first time (or was abandoned to the bound).
     #[must_use]
     pub fn unsent_frames(&self) -> u64 {
-        self.queued_frames + self.open.as_ref().map_or(0, |(b, _)| b.len() as u64)
+        self.queued_frames + self.open.as_ref().map_or(0, |(b, _, _)| b.len() as u64)
+    }
+
+    /// Frames pushed so far ([`push`](Self::push) calls, refused frames included).
+    #[must_use]
+    pub fn pushed(&self) -> u64 {
+        self.pushed
+    }
+
+    /// How many of the frames pushed so far, counted from the first, are settled: each was
+    /// acknowledged, abandoned to the bound or refused by the encoder, so a caller that keeps
+    /// its own copy of the frames (the gateway's spool) may release every frame with a push
+    /// index below this. A datagram holds consecutive pushes and datagrams are sealed in push
+    /// order, so this is the push index of the first frame of the oldest datagram still held
+    /// (or [`pushed`](Self::pushed) when nothing is). A datagram acknowledged selectively
+    /// above an older one still in flight does not move it: released frames are a prefix.
+    #[must_use]
+    pub fn released_prefix(&self) -> u64 {
+        if let Some((_, d)) = self.in_flight.first_key_value() {
+            return d.first;
+        }
+        if let Some(s) = self.queue.front() {
+            return s.first;
+        }
+        match &self.open {
+            Some((_, _, first)) => *first,
+            None => self.pushed,
+        }
     }
 
     /// Sealed datagrams waiting for the in-flight window (or for a probe to be answered).
@@ -225,17 +265,20 @@ impl Uplink {
     /// # Errors
     /// The encoder refuses the frame (an implausible value); it is counted and not kept.
     pub fn push(&mut self, frame: &Frame, now: Instant) -> Result<(), PushError> {
-        let (mut builder, since) = match self.open.take() {
+        let index = self.pushed;
+        self.pushed += 1;
+        let (mut builder, since, first) = match self.open.take() {
             Some(open) => open,
             None => (
                 DatagramBuilder::new(self.gateway.clone(), self.session),
                 now,
+                index,
             ),
         };
         let result = match builder.try_push(frame) {
             Ok(()) => Ok(()),
             Err(PushError::Full) => {
-                self.seal(builder);
+                self.seal(builder, first);
                 builder = DatagramBuilder::new(self.gateway.clone(), self.session);
                 builder.try_push(frame)
             }
@@ -244,13 +287,13 @@ impl Uplink {
         if builder.is_empty() {
             self.open = None;
         } else {
-            // A new datagram's clock starts with its first frame.
-            let since = if result.is_ok() && builder.len() == 1 {
-                now
+            // A new datagram's clock starts with its first frame, and so does its first index.
+            let (since, first) = if result.is_ok() && builder.len() == 1 {
+                (now, index)
             } else {
-                since
+                (since, first)
             };
-            self.open = Some((builder, since));
+            self.open = Some((builder, since, first));
         }
         match result {
             Ok(()) => {
@@ -267,18 +310,22 @@ impl Uplink {
 
     /// Seals the open datagram now (the source ended, or a caller wants no more batching).
     pub fn flush(&mut self) {
-        if let Some((b, _)) = self.open.take() {
-            self.seal(b);
+        if let Some((b, _, first)) = self.open.take() {
+            self.seal(b, first);
         }
     }
 
-    fn seal(&mut self, builder: DatagramBuilder) {
+    fn seal(&mut self, builder: DatagramBuilder, first: u64) {
         if !builder.is_empty() {
             let bytes = builder.encoded_len();
             self.closed_bytes += bytes;
             self.closed_frames += builder.len() as u64;
             self.queued_frames += builder.len() as u64;
-            self.queue.push_back(Sealed { builder, bytes });
+            self.queue.push_back(Sealed {
+                builder,
+                bytes,
+                first,
+            });
         }
     }
 
@@ -291,7 +338,7 @@ impl Uplink {
     }
 
     fn held_bytes(&self) -> usize {
-        self.open.as_ref().map_or(0, |(b, _)| b.encoded_len()) + self.closed_bytes
+        self.open.as_ref().map_or(0, |(b, _, _)| b.encoded_len()) + self.closed_bytes
     }
 
     /// The running totals recomputed from scratch (tests check them against each other):
@@ -340,7 +387,7 @@ impl Uplink {
     /// The next datagram to put on the wire now, if any: a due resend first (the oldest data
     /// matters most), then a new datagram if the window allows. Call until `None`.
     pub fn poll_transmit(&mut self, now: Instant) -> Option<Vec<u8>> {
-        if let Some((_, since)) = &self.open
+        if let Some((_, since, _)) = &self.open
             && now.duration_since(*since) >= self.config.max_delay
         {
             self.flush();
@@ -407,6 +454,7 @@ impl Uplink {
                 rto: self.base_rto(),
                 resent: false,
                 fast: false,
+                first: sealed.first,
             },
         );
         self.next_seq += 1;
@@ -422,7 +470,7 @@ impl Uplink {
         let open = self
             .open
             .as_ref()
-            .map(|(_, since)| *since + self.config.max_delay);
+            .map(|(_, since, _)| *since + self.config.max_delay);
         let resend = if self.stalled {
             self.in_flight
                 .first_key_value()
