@@ -20,6 +20,12 @@
 //! [udp]                      # for `belfry-gateway udp`
 //! listen = "0.0.0.0:7800"
 //! allow_from = ["10.0.0.21", "10.0.0.22"]   # optional: only these senders
+//!
+//! [spool]                    # optional: the on-disk spool of `serial` and `udp`
+//! path = "/var/lib/belfry-gateway/spool-G1"  # default: see docs/gateway.md
+//! max_mib = 1024             # bound; when full the oldest frames go first
+//! commit_ms = 10             # group-commit interval
+//! enabled = true             # false: memory only (a crash loses what is buffered)
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -48,6 +54,8 @@ pub struct GatewayFile {
     pub serial: Option<SerialFile>,
     /// The UDP source.
     pub udp: Option<UdpFile>,
+    /// The on-disk spool.
+    pub spool: Option<SpoolFile>,
 }
 
 /// `[serial]`.
@@ -68,6 +76,20 @@ pub struct UdpFile {
     pub listen: Option<String>,
     /// Sender addresses allowed (none: any).
     pub allow_from: Option<Vec<std::net::IpAddr>>,
+}
+
+/// `[spool]`.
+#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SpoolFile {
+    /// The spool's directory.
+    pub path: Option<PathBuf>,
+    /// Bound of the spool, MiB.
+    pub max_mib: Option<f64>,
+    /// Group-commit interval, milliseconds.
+    pub commit_ms: Option<f64>,
+    /// `false`: no spool.
+    pub enabled: Option<bool>,
 }
 
 /// Why a settings file was refused.
@@ -134,6 +156,11 @@ mod tests {
         assert_eq!(f.gateway_id.as_deref(), Some("G1"));
         assert_eq!(f.serial.unwrap().baud, Some(115_200));
         assert_eq!(f.udp.unwrap().listen.as_deref(), Some("0.0.0.0:7800"));
+        let spool = f.spool.unwrap();
+        assert_eq!(
+            (spool.max_mib, spool.commit_ms, spool.enabled),
+            (Some(1024.0), Some(10.0), Some(true))
+        );
     }
 
     #[test]

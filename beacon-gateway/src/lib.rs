@@ -9,6 +9,8 @@
 //! - [`source`]: the sources — serial port, UDP, a recorded file, a simulated facility;
 //! - [`uplink`]: the async shell (one UDP socket, one task) around `belfry-uplink`'s sans-IO
 //!   state machine: batching, the in-flight window, acks and resends;
+//! - [`spool`]: the bounded on-disk spool of what the server has not acknowledged, so that a
+//!   gateway crash or power cut loses nothing it accepted (and the uplink's feed);
 //! - [`stats`] and [`status`]: the gateway's own counters, a status endpoint and log line;
 //! - [`config`]: the settings file.
 //!
@@ -18,6 +20,7 @@
 pub mod config;
 pub mod parse;
 pub mod source;
+pub mod spool;
 pub mod stats;
 pub mod status;
 pub mod uplink;

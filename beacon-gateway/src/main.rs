@@ -19,6 +19,7 @@ use belfry_gateway::parse::{JsonLines, LineParser};
 #[cfg(feature = "serial")]
 use belfry_gateway::source::serial;
 use belfry_gateway::source::{self, replay, simulate};
+use belfry_gateway::spool::{self, Spool, SpoolConfig};
 use belfry_gateway::stats::Stats;
 use belfry_gateway::status;
 use belfry_gateway::uplink::{self, UplinkConfig, UplinkOutcome, UplinkSettings};
@@ -174,6 +175,22 @@ struct Common {
     /// Log a status line every S seconds (default 10; 0: off).
     #[arg(long, value_name = "S")]
     status_interval_s: Option<f64>,
+    /// Spool directory: frames the server has not acknowledged are kept here, on disk, and
+    /// sent first after a restart. Default for `serial` and `udp`:
+    /// $STATE_DIRECTORY/spool-ID (systemd's StateDirectory=), else
+    /// $XDG_STATE_HOME/belfry-gateway/spool-ID, else ~/.local/state/belfry-gateway/spool-ID.
+    /// `replay` and `simulate` spool only when this is given.
+    #[arg(long, value_name = "DIR")]
+    spool: Option<PathBuf>,
+    /// No spool: unacknowledged frames are kept in memory only (lost if the gateway dies).
+    #[arg(long, conflicts_with = "spool")]
+    no_spool: bool,
+    /// Bound of the spool, MiB (default 1024); when full, the oldest frames are dropped.
+    #[arg(long, value_name = "MIB")]
+    spool_max_mib: Option<f64>,
+    /// Group-commit interval of the spool, milliseconds (default 10).
+    #[arg(long, value_name = "MS")]
+    spool_commit_ms: Option<f64>,
     /// How long `replay` and `simulate` keep resending at the end before giving up, seconds.
     #[arg(long, value_name = "S", default_value_t = 60.0)]
     drain_timeout_s: f64,
@@ -188,6 +205,86 @@ struct Resolved {
     uplink: UplinkSettings,
     status_listen: Option<String>,
     status_interval: Option<Duration>,
+    /// The spool and its commit interval; `None`: memory only.
+    spool: Option<(SpoolConfig, Duration)>,
+}
+
+/// Whether a subcommand spools unless told otherwise: the hardware sources do (their frames
+/// exist nowhere else); `replay` and `simulate` do not (the recording or the scenario is the
+/// durable copy, and a spool left behind by a test run would be sent by the next one).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum SpoolDefault {
+    On,
+    Off,
+}
+
+/// The default spool directory of gateway `id`: systemd's `$STATE_DIRECTORY` (set by
+/// `StateDirectory=`), else the XDG state directory.
+fn default_spool_dir(id: &GatewayId) -> Option<PathBuf> {
+    let non_empty = |v: std::ffi::OsString| (!v.is_empty()).then_some(v);
+    let base = std::env::var_os("STATE_DIRECTORY")
+        .and_then(non_empty)
+        .and_then(|v| {
+            // systemd lists several directories with ':' when the unit names several.
+            v.to_str()
+                .and_then(|s| s.split(':').next())
+                .map(PathBuf::from)
+        })
+        .or_else(|| {
+            std::env::var_os("XDG_STATE_HOME")
+                .and_then(non_empty)
+                .map(|p| PathBuf::from(p).join("belfry-gateway"))
+        })
+        .or_else(|| {
+            std::env::var_os("HOME")
+                .and_then(non_empty)
+                .map(|h| PathBuf::from(h).join(".local/state/belfry-gateway"))
+        })?;
+    Some(base.join(format!("spool-{id}")))
+}
+
+fn resolve_spool(
+    common: &Common,
+    file: &GatewayFile,
+    gateway: &GatewayId,
+    default: SpoolDefault,
+) -> anyhow::Result<Option<(SpoolConfig, Duration)>> {
+    let f = file.spool.clone().unwrap_or_default();
+    if common.no_spool {
+        return Ok(None);
+    }
+    let dir = match (default, &common.spool) {
+        (_, Some(dir)) => dir.clone(),
+        (SpoolDefault::Off, None) => return Ok(None),
+        (SpoolDefault::On, None) if f.enabled == Some(false) => return Ok(None),
+        (SpoolDefault::On, None) => match f.path.clone().or_else(|| default_spool_dir(gateway)) {
+            Some(d) => d,
+            None => bail!(
+                "no spool directory: give --spool DIR (or [spool] path), or --no-spool                  (neither STATE_DIRECTORY, XDG_STATE_HOME nor HOME is set)"
+            ),
+        },
+    };
+    let max_mib = positive(
+        "spool_max_mib",
+        common
+            .spool_max_mib
+            .or(f.max_mib)
+            .unwrap_or((spool::DEFAULT_MAX_BYTES >> 20) as f64),
+    )?;
+    let commit_ms = common.spool_commit_ms.or(f.commit_ms).map_or(
+        Ok(spool::DEFAULT_COMMIT_INTERVAL),
+        |ms| {
+            if ms.is_finite() && ms >= 0.0 {
+                Ok(Duration::from_secs_f64(ms / 1000.0))
+            } else {
+                Err(anyhow::anyhow!(
+                    "spool_commit_ms must be a non-negative number, is {ms}"
+                ))
+            }
+        },
+    )?;
+    let max_bytes = (max_mib * 1024.0 * 1024.0) as u64;
+    Ok(Some((SpoolConfig::new(dir, max_bytes), commit_ms)))
 }
 
 fn positive(name: &str, v: f64) -> anyhow::Result<f64> {
@@ -205,7 +302,7 @@ fn load_file(common: &Common) -> anyhow::Result<GatewayFile> {
     }
 }
 
-async fn resolve(common: &Common) -> anyhow::Result<Resolved> {
+async fn resolve(common: &Common, spool: SpoolDefault) -> anyhow::Result<Resolved> {
     let file = load_file(common)?;
     let server = common
         .server
@@ -249,7 +346,9 @@ async fn resolve(common: &Common) -> anyhow::Result<Resolved> {
     if !(interval.is_finite() && interval >= 0.0) {
         bail!("status_interval_s must be a non-negative number, is {interval}");
     }
+    let spool = resolve_spool(common, &file, &gateway, spool)?;
     Ok(Resolved {
+        spool,
         status_listen: common
             .status_listen
             .clone()
@@ -278,6 +377,22 @@ async fn start(
     tokio::sync::mpsc::Sender<belfry_proto::Frame>,
     tokio::task::JoinHandle<std::io::Result<UplinkOutcome>>,
 )> {
+    // The spool first: a spool in use by another process fails the start before anything
+    // listens, and the status endpoint shows what was recovered from the first request on.
+    let spool = match &r.spool {
+        Some((config, commit_interval)) => {
+            let config = config.clone();
+            let dir = config.dir.clone();
+            // Opening reads the newest segment and may cut a torn tail: blocking I/O.
+            let spool = tokio::task::spawn_blocking(move || Spool::open(config))
+                .await
+                .context("spool open task")?
+                .with_context(|| format!("cannot open the spool {}", dir.display()))?;
+            stats.set_spool(spool.counters());
+            Some((spool, *commit_interval))
+        }
+        None => None,
+    };
     if let Some(addr) = &r.status_listen {
         let listener = tokio::net::TcpListener::bind(addr)
             .await
@@ -294,12 +409,22 @@ async fn start(
         tokio::spawn(status::log_every(period, stats.clone(), hard.clone()));
     }
     let (tx, rx) = tokio::sync::mpsc::channel(16_384);
-    let up = tokio::spawn(uplink::run(
-        r.uplink.clone(),
-        rx,
-        stats.clone(),
-        hard.clone(),
-    ));
+    let up = match spool {
+        Some((spool, commit_interval)) => tokio::spawn(uplink::run_spooled(
+            r.uplink.clone(),
+            spool,
+            commit_interval,
+            rx,
+            stats.clone(),
+            hard.clone(),
+        )),
+        None => tokio::spawn(uplink::run(
+            r.uplink.clone(),
+            rx,
+            stats.clone(),
+            hard.clone(),
+        )),
+    };
     Ok((tx, up))
 }
 
@@ -331,11 +456,14 @@ async fn finish(
 ) -> anyhow::Result<ExitCode> {
     let outcome = up.await.context("uplink task")?.context("uplink")?;
     let snap = stats.snapshot();
+    let spool = snap.spool.unwrap_or_default();
     tracing::info!(
         frames_read = snap.frames_read,
         malformed = snap.malformed,
         acked = outcome.counters.frames_acked,
         dropped = outcome.counters.frames_dropped,
+        spooled = spool.frames_held,
+        evicted = spool.frames_evicted,
         drained = outcome.drained,
         "gateway done"
     );
@@ -362,7 +490,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             format,
             common,
         } => {
-            let r = resolve(&common).await?;
+            let r = resolve(&common, SpoolDefault::On).await?;
             let file_serial = r.file.serial.clone().unwrap_or_default();
             let port = port
                 .or(file_serial.port)
@@ -385,7 +513,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             format,
             common,
         } => {
-            let r = resolve(&common).await?;
+            let r = resolve(&common, SpoolDefault::On).await?;
             let file_udp = r.file.udp.clone().unwrap_or_default();
             let listen = listen
                 .or(file_udp.listen)
@@ -426,7 +554,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             // Fail before connecting anything if the file is not there.
             std::fs::metadata(&input)
                 .with_context(|| format!("cannot read {}", input.display()))?;
-            let r = resolve(&common).await?;
+            let r = resolve(&common, SpoolDefault::Off).await?;
             let (tx, up) = start(&r, &stats, &hard).await?;
             replay::run(
                 replay::ReplaySettings {
@@ -516,7 +644,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 Some(p) => Some(Box::new(std::io::BufWriter::new(truth_file(p)?))),
                 None => None,
             };
-            let r = resolve(&common).await?;
+            let r = resolve(&common, SpoolDefault::Off).await?;
             let (tx, up) = start(&r, &stats, &hard).await?;
             let pace = if fast {
                 simulate::Pace::Fast

@@ -1,10 +1,12 @@
 //! The gateway's counters: what its source read and what its uplink did.
 //!
 //! One [`Stats`] per gateway process, shared by reference: the source task is the only
-//! writer of the source counters, the uplink task the only writer of the uplink snapshot;
+//! writer of the source counters, the uplink task the only writer of the uplink and spool
+//! snapshots;
 //! the status endpoint and the periodic log line only read. Atomics (relaxed: each counter
 //! is independent and read for display) keep the hot paths lock-free; the uplink snapshot is
-//! a small struct behind a mutex written once per uplink loop turn.
+//! a small struct behind a mutex written once per uplink loop turn, the spool snapshot one
+//! written after every spool job.
 
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -12,6 +14,8 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use serde::Serialize;
 
 use belfry_uplink::UplinkCounters;
+
+use crate::spool::SpoolCounters;
 
 /// Counters of the source side.
 #[derive(Debug, Default)]
@@ -44,6 +48,7 @@ pub struct Stats {
     /// The source side.
     pub source: SourceCounters,
     uplink: Mutex<UplinkCounters>,
+    spool: Mutex<Option<SpoolCounters>>,
 }
 
 /// A point-in-time copy, the body of `GET /status`.
@@ -71,6 +76,8 @@ pub struct StatsSnapshot {
     pub refused_peers: u64,
     /// The uplink's counters.
     pub uplink: UplinkCounters,
+    /// The spool's counters (`null`: no spool).
+    pub spool: Option<SpoolCounters>,
 }
 
 fn get(c: &AtomicU64) -> u64 {
@@ -92,6 +99,13 @@ impl Stats {
         }
     }
 
+    /// Replaces the spool snapshot.
+    pub fn set_spool(&self, c: SpoolCounters) {
+        if let Ok(mut g) = self.spool.lock() {
+            *g = Some(c);
+        }
+    }
+
     /// A copy of everything.
     #[must_use]
     pub fn snapshot(&self) -> StatsSnapshot {
@@ -108,6 +122,7 @@ impl Stats {
             datagrams_in: get(&s.datagrams),
             refused_peers: get(&s.refused_peers),
             uplink: self.uplink.lock().map(|g| *g).unwrap_or_default(),
+            spool: self.spool.lock().map(|g| *g).unwrap_or_default(),
         }
     }
 }

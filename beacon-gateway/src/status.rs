@@ -47,6 +47,7 @@ pub async fn log_every(period: Duration, stats: Arc<Stats>, cancel: Cancellation
         }
         let s = stats.snapshot();
         let u = s.uplink;
+        let spool = s.spool.unwrap_or_default();
         tracing::info!(
             frames_read = s.frames_read,
             malformed = s.malformed,
@@ -57,6 +58,9 @@ pub async fn log_every(period: Duration, stats: Arc<Stats>, cancel: Cancellation
             resent = u.datagrams_resent,
             dropped = u.frames_dropped,
             buffered = u.frames_buffered,
+            spooled = spool.frames_held,
+            spool_mib = spool.bytes_on_disk as f64 / f64::from(1 << 20),
+            evicted = spool.frames_evicted,
             "gateway status"
         );
     }

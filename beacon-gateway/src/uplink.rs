@@ -7,7 +7,14 @@
 //! at the end, and reports the counters into [`Stats`] (which depends on the counters' type,
 //! never on this module). The state machine's types are re-exported so that callers need
 //! only this path.
+//!
+//! Two ways to run it: [`run`] feeds the uplink straight from the source (memory only: the
+//! uplink's bounded buffer is all there is; `replay`, `simulate`, `belfryd demo`), and
+//! [`run_spooled`] puts the on-disk [`Spool`] between them: frames from the source are
+//! group-committed to the spool on a blocking thread, and the uplink is fed from the spool
+//! as it has room (see [`crate::spool`] for the design).
 
+use std::collections::VecDeque;
 use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -21,7 +28,25 @@ use serde::Serialize;
 use tokio::net::UdpSocket;
 use tokio::sync::mpsc;
 
+use crate::spool::{Job, JobDone, Spool};
 use crate::stats::Stats;
+
+/// With the spool, how many frames the uplink holds beyond those in flight (its open and
+/// queued datagrams): about 140 full datagrams, so the in-flight window (65) refills at once
+/// after an ack, while the rest of a backlog stays on disk.
+pub const FEED_AHEAD_FRAMES: u64 = 8_192;
+/// A feed-only job is started when the uplink has room for this many frames (or for the
+/// whole backlog): fewer, larger reads.
+const FEED_CHUNK_FRAMES: u64 = 1_024;
+/// Frames read from the source and not yet handed to the spool, at most; beyond it the
+/// source's channel fills and the source waits (a disk slower than the source).
+const PENDING_MAX: usize = 65_536;
+/// With the spool, the uplink's own bound is raised to at least this: what the feed puts in
+/// memory ([`FEED_AHEAD_FRAMES`] unsent frames of at most 171 bytes, plus the 65 datagrams in
+/// flight) stays under it, so the uplink never abandons a frame the spool still holds. The
+/// configured bound (`--buffer-mb`) still caps memory if a disk error makes the spool hand
+/// frames over unspooled.
+const SPOOLED_MIN_BUFFER_BYTES: usize = 2 << 20;
 
 /// Where and how the uplink task sends.
 #[derive(Debug, Clone)]
@@ -59,14 +84,7 @@ pub async fn run(
     stats: Arc<Stats>,
     cancel: tokio_util::sync::CancellationToken,
 ) -> std::io::Result<UplinkOutcome> {
-    let bind: SocketAddr = if settings.server.is_ipv4() {
-        (std::net::Ipv4Addr::UNSPECIFIED, 0).into()
-    } else {
-        (std::net::Ipv6Addr::UNSPECIFIED, 0).into()
-    };
-    let socket = UdpSocket::bind(bind).await?;
-    // Connected: only the server's datagrams arrive, and `send` needs no address.
-    socket.connect(settings.server).await?;
+    let socket = connect(settings.server).await?;
     let mut up = Uplink::new(
         settings.gateway.clone(),
         session_now(),
@@ -135,6 +153,258 @@ pub async fn run(
     }
 }
 
+/// A UDP socket connected to the server: only the server's datagrams arrive, and `send`
+/// needs no address.
+async fn connect(server: SocketAddr) -> std::io::Result<UdpSocket> {
+    let bind: SocketAddr = if server.is_ipv4() {
+        (std::net::Ipv4Addr::UNSPECIFIED, 0).into()
+    } else {
+        (std::net::Ipv6Addr::UNSPECIFIED, 0).into()
+    };
+    let socket = UdpSocket::bind(bind).await?;
+    socket.connect(server).await?;
+    Ok(socket)
+}
+
+/// Runs a spool job on a blocking thread (writes and `fdatasync` block).
+fn spawn_job(mut spool: Spool, job: Job) -> tokio::task::JoinHandle<(Spool, JobDone)> {
+    tokio::task::spawn_blocking(move || {
+        let done = spool.run_job(job);
+        (spool, done)
+    })
+}
+
+async fn join_job(
+    job: &mut Option<tokio::task::JoinHandle<(Spool, JobDone)>>,
+) -> Result<(Spool, JobDone), tokio::task::JoinError> {
+    match job {
+        Some(h) => h.await,
+        None => std::future::pending().await,
+    }
+}
+
+fn job_panicked(e: &tokio::task::JoinError) -> std::io::Error {
+    std::io::Error::other(format!("spool job failed: {e}"))
+}
+
+/// [`run`] with the on-disk spool between the source and the uplink: frames are appended to
+/// `spool` and group-committed every `commit_interval` (one write and one `fdatasync` per
+/// batch, on a blocking thread); the uplink is fed from the spool, committed frames only, as
+/// it has room ([`FEED_AHEAD_FRAMES`]); what the server acknowledges is released. Frames the
+/// spool held from an earlier run go first. Ends like [`run`]: when `frames` closes and the
+/// spool and the uplink are empty (or `drain_timeout` passes), or at `cancel`; either way
+/// what the source delivered is committed and the mark synced before it returns, so what is
+/// left is sent by the next run.
+///
+/// # Errors
+/// The socket cannot be bound, or a spool job panicked.
+pub async fn run_spooled(
+    settings: UplinkSettings,
+    spool: Spool,
+    commit_interval: Duration,
+    mut frames: mpsc::Receiver<Frame>,
+    stats: Arc<Stats>,
+    cancel: tokio_util::sync::CancellationToken,
+) -> std::io::Result<UplinkOutcome> {
+    let socket = connect(settings.server).await?;
+    let mut config = settings.config;
+    config.buffer_bytes = config.buffer_bytes.max(SPOOLED_MIN_BUFFER_BYTES);
+    let mut up = Uplink::new(
+        settings.gateway.clone(),
+        session_now(),
+        settings.key.clone(),
+        config,
+    );
+    let start = spool.counters();
+    tracing::info!(
+        gateway = %settings.gateway,
+        server = %settings.server,
+        session = up.session(),
+        spool = %spool.dir().display(),
+        recovered = start.frames_recovered,
+        "uplink started (spooled)"
+    );
+    stats.set_spool(start);
+    let mut release_to = spool.mark();
+    let mut sent_release = release_to;
+    let mut backlog = start.frames_backlog;
+    let mut spool = Some(spool);
+    let mut job: Option<tokio::task::JoinHandle<(Spool, JobDone)>> = None;
+    // Frames from the source not yet handed to the spool.
+    let mut pending: Vec<Frame> = Vec::new();
+    // The spool index of every frame pushed into the uplink and not yet settled, from push
+    // index `fed_base` on (`None`: handed over unspooled after a disk error).
+    let mut fed: VecDeque<Option<u64>> = VecDeque::new();
+    let mut fed_base = 0_u64;
+    // Commits are spaced by `commit_interval` (group commit); so are jobs that only release.
+    let mut last_commit: Option<tokio::time::Instant> = None;
+    let mut last_job: Option<tokio::time::Instant> = None;
+    let mut buf = vec![0_u8; 2048];
+    let mut open = true;
+    let mut drain_deadline: Option<tokio::time::Instant> = None;
+    // How it ends: `Some(drained)`.
+    let mut ending: Option<bool> = None;
+    while ending.is_none() {
+        let now = Instant::now();
+        while let Some(bytes) = up.poll_transmit(now) {
+            // A send error is a loss on the wire: the retransmission timer recovers.
+            if let Err(e) = socket.send(&bytes).await {
+                tracing::trace!(error = %e, "uplink send failed");
+            }
+        }
+        // What the uplink settled, as spool indices.
+        let settled = up.released_prefix();
+        while fed_base < settled {
+            if let Some(Some(i)) = fed.pop_front() {
+                release_to = release_to.max(i + 1);
+            }
+            fed_base += 1;
+        }
+        stats.set_uplink(up.counters());
+
+        let mut commit_at = None;
+        if job.is_none()
+            && let Some(s) = spool.take()
+        {
+            let tnow = tokio::time::Instant::now();
+            let commit_due = last_commit.is_none_or(|t| tnow >= t + commit_interval);
+            let release_due = last_job.is_none_or(|t| tnow >= t + commit_interval);
+            let room = FEED_AHEAD_FRAMES.saturating_sub(up.unsent_frames());
+            let feed = backlog > 0 && room >= FEED_CHUNK_FRAMES.min(backlog);
+            let commit =
+                !pending.is_empty() && (commit_due || !open || pending.len() >= PENDING_MAX);
+            let release = release_to > sent_release && (release_due || !open);
+            if commit || feed || release {
+                last_job = Some(tnow);
+                let append = if commit {
+                    last_commit = Some(tnow);
+                    std::mem::take(&mut pending)
+                } else {
+                    Vec::new()
+                };
+                sent_release = release_to;
+                job = Some(spawn_job(
+                    s,
+                    Job {
+                        append,
+                        release_to,
+                        feed_max: room as usize,
+                        sync_mark: false,
+                        now: Some(now),
+                    },
+                ));
+            } else {
+                spool = Some(s);
+                let wake_commit = (!pending.is_empty())
+                    .then_some(last_commit)
+                    .flatten()
+                    .map(|t| t + commit_interval);
+                let wake_release = (release_to > sent_release)
+                    .then_some(last_job)
+                    .flatten()
+                    .map(|t| t + commit_interval);
+                commit_at = match (wake_commit, wake_release) {
+                    (Some(a), Some(b)) => Some(a.min(b)),
+                    (a, b) => a.or(b),
+                };
+            }
+        }
+        if !open && pending.is_empty() && job.is_none() && backlog == 0 && up.is_idle() {
+            ending = Some(true);
+            break;
+        }
+        let deadline = match (
+            up.next_deadline().map(tokio::time::Instant::from_std),
+            commit_at,
+        ) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            (a, b) => a.or(b),
+        };
+        tokio::select! {
+            biased;
+            () = cancel.cancelled() => ending = Some(false),
+            r = socket.recv(&mut buf) => {
+                match r {
+                    Ok(n) => up.on_datagram(&buf[..n], Instant::now()),
+                    // ECONNREFUSED from an earlier send: the server is not there yet.
+                    Err(e) => tracing::trace!(error = %e, "uplink recv failed"),
+                }
+            }
+            r = join_job(&mut job) => {
+                job = None;
+                let (s, done) = r.map_err(|e| job_panicked(&e))?;
+                spool = Some(s);
+                backlog = done.counters.frames_backlog;
+                stats.set_spool(done.counters);
+                let now = Instant::now();
+                for (index, f) in done.feed {
+                    push_counted(&mut up, &f, now);
+                    fed.push_back(index);
+                }
+            }
+            f = frames.recv(), if open && pending.len() < PENDING_MAX => {
+                match f {
+                    Some(f) => {
+                        pending.push(f);
+                        while pending.len() < PENDING_MAX {
+                            match frames.try_recv() {
+                                Ok(f) => pending.push(f),
+                                Err(_) => break,
+                            }
+                        }
+                    }
+                    None => {
+                        open = false;
+                        drain_deadline = Some(tokio::time::Instant::now() + settings.drain_timeout);
+                    }
+                }
+            }
+            () = sleep_until_opt(deadline) => {}
+            () = sleep_until_opt(drain_deadline) => {
+                tracing::warn!(
+                    held = up.counters().frames_buffered,
+                    backlog,
+                    "uplink drain timed out: what is left stays in the spool for the next run"
+                );
+                ending = Some(false);
+            }
+        }
+    }
+    // A clean end: the job in progress, then what the source delivered is committed, the
+    // settled frames released and the mark synced, so the next run resends only the rest.
+    if let Some(h) = job.take() {
+        let (s, _) = h.await.map_err(|e| job_panicked(&e))?;
+        spool = Some(s);
+    }
+    let settled = up.released_prefix();
+    while fed_base < settled {
+        if let Some(Some(i)) = fed.pop_front() {
+            release_to = release_to.max(i + 1);
+        }
+        fed_base += 1;
+    }
+    if let Some(s) = spool {
+        let (_, done) = spawn_job(
+            s,
+            Job {
+                append: pending,
+                release_to,
+                feed_max: 0,
+                sync_mark: true,
+                now: Some(Instant::now()),
+            },
+        )
+        .await
+        .map_err(|e| job_panicked(&e))?;
+        stats.set_spool(done.counters);
+    }
+    stats.set_uplink(up.counters());
+    Ok(UplinkOutcome {
+        counters: up.counters(),
+        drained: ending == Some(true),
+    })
+}
+
 fn push_counted(up: &mut Uplink, f: &Frame, now: Instant) {
     if let Err(e) = up.push(f, now) {
         tracing::warn!(error = %e, tag = %f.tag, "frame refused by the encoder");
@@ -145,5 +415,141 @@ async fn sleep_until_opt(t: Option<tokio::time::Instant>) {
     match t {
         Some(t) => tokio::time::sleep_until(t).await,
         None => std::future::pending().await,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::spool::SpoolConfig;
+    use belfry_proto::Body;
+    use belfry_proto::codec::{decode_data, encode_ack};
+    use belfry_uplink::{ReceiveWindow, Verdict};
+    use tokio_util::sync::CancellationToken;
+
+    const KEY: &str = "00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff";
+
+    fn frame(i: u64) -> Frame {
+        Frame {
+            t: 1_767_225_600.0 + i as f64 * 0.001,
+            tag: "T1".parse().unwrap(),
+            gateway: None,
+            body: Body::Range {
+                anchor: "A1".parse().unwrap(),
+                distance_m: (i % 1000) as f64 * 0.01,
+            },
+        }
+    }
+
+    /// A server that is down (its socket unread) until `up_at`, then acknowledges like
+    /// `belfryd` (a `ReceiveWindow`) until `stop`; returns the `t` of every frame accepted,
+    /// in arrival order.
+    async fn server(
+        sock: UdpSocket,
+        up_at: tokio::time::Instant,
+        stop: CancellationToken,
+    ) -> Vec<f64> {
+        let key = GatewayKey::from_hex(KEY).unwrap();
+        tokio::time::sleep_until(up_at).await;
+        let mut window = ReceiveWindow::new();
+        let mut got = Vec::new();
+        let mut buf = vec![0_u8; 2048];
+        loop {
+            let (len, from) = tokio::select! {
+                () = stop.cancelled() => return got,
+                r = sock.recv_from(&mut buf) => r.unwrap(),
+            };
+            let d = decode_data(&buf[..len], &key).unwrap();
+            let h = &d.header;
+            if window.on_datagram(h.session, h.seq, h.floor) == Verdict::Accept {
+                got.extend(d.frames.iter().map(|f| f.t));
+            }
+            let ack = window.ack("G1".parse().unwrap()).unwrap();
+            sock.send_to(&encode_ack(&ack, &key), from).await.unwrap();
+        }
+    }
+
+    /// 20,000 frames while the server is down, with an uplink bound of 64 KiB (about 2,800
+    /// frames): with the spool every frame arrives, in order; without it the oldest are
+    /// abandoned to the bound.
+    async fn outage(spooled: bool) -> (Vec<f64>, UplinkOutcome, Arc<Stats>) {
+        let n = 20_000_u64;
+        let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+        let settings = UplinkSettings {
+            server: sock.local_addr().unwrap(),
+            gateway: "G1".parse().unwrap(),
+            key: GatewayKey::from_hex(KEY).unwrap(),
+            config: UplinkConfig {
+                buffer_bytes: 64 << 10,
+                ..UplinkConfig::default()
+            },
+            drain_timeout: Duration::from_secs(30),
+        };
+        let stats = Arc::new(Stats::default());
+        let (tx, rx) = mpsc::channel(1024);
+        let cancel = CancellationToken::new();
+        let task = if spooled {
+            let dir = belfry_testkit::temp_dir("uplink-spooled");
+            let spool = Spool::open(SpoolConfig::new(dir, 64 << 20)).unwrap();
+            tokio::spawn(run_spooled(
+                settings,
+                spool,
+                Duration::from_millis(5),
+                rx,
+                stats.clone(),
+                cancel.clone(),
+            ))
+        } else {
+            tokio::spawn(run(settings, rx, stats.clone(), cancel.clone()))
+        };
+        let up_at = tokio::time::Instant::now() + Duration::from_millis(1500);
+        let stop = CancellationToken::new();
+        let server = tokio::spawn(server(sock, up_at, stop.clone()));
+        for i in 0..n {
+            tx.send(frame(i)).await.unwrap();
+        }
+        drop(tx);
+        let outcome = task.await.unwrap().unwrap();
+        stop.cancel();
+        let got = server.await.unwrap();
+        (got, outcome, stats)
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn an_outage_longer_than_memory_holds_loses_nothing_with_the_spool() {
+        let (got, outcome, stats) = outage(true).await;
+        assert!(outcome.drained, "{outcome:?}");
+        assert_eq!(outcome.counters.frames_dropped, 0);
+        // Every frame once. (In send order too, as far as UDP keeps it: a datagram lost in
+        // the test server's socket buffer arrives after its successors when resent.)
+        let want: Vec<f64> = (0..20_000).map(|i| frame(i).t).collect();
+        let mut sorted = got.clone();
+        sorted.sort_by(f64::total_cmp);
+        let first_difference = sorted.iter().zip(&want).position(|(a, b)| a != b);
+        assert_eq!(
+            (got.len(), first_difference),
+            (want.len(), None),
+            "every frame, once"
+        );
+        let spool = stats.snapshot().spool.unwrap();
+        assert_eq!(
+            (spool.frames_spooled, spool.frames_released),
+            (20_000, 20_000)
+        );
+        assert_eq!((spool.frames_held, spool.frames_evicted), (0, 0));
+        assert!(spool.commits >= 1);
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn without_the_spool_the_same_outage_drops_the_oldest() {
+        let (got, outcome, _) = outage(false).await;
+        assert!(outcome.drained, "{outcome:?}");
+        assert!(outcome.counters.frames_dropped > 10_000, "{outcome:?}");
+        // Some of the abandoned datagrams had gone out before the bound took them, and the
+        // server read them from its socket buffer: fewer are lost than dropped, but many.
+        let mut unique = got.clone();
+        unique.sort_by(f64::total_cmp);
+        unique.dedup();
+        assert!(unique.len() < 15_000, "{} of 20,000 arrived", unique.len());
     }
 }

@@ -21,7 +21,7 @@ use nix::pty::{PtyMaster, grantpt, posix_openpt, ptsname_r, unlockpt};
 use crate::server::{get, replay_reference, wait_track};
 
 /// A running `belfry-gateway`, killed when dropped.
-struct Gateway {
+pub(crate) struct Gateway {
     child: Child,
     lines: Receiver<String>,
     /// Lines printed before the status line.
@@ -31,10 +31,19 @@ struct Gateway {
 
 impl Gateway {
     /// Starts `belfry-gateway ARGS --server UDP --gateway-id G1 --key-hex ...` with a status
-    /// endpoint on an ephemeral port, and waits for its `status:` line.
-    fn start(args: &[&str], server_udp: &str) -> Gateway {
-        let mut child = Command::new(bin("belfry-gateway"))
-            .args(args)
+    /// endpoint on an ephemeral port, and waits for its `status:` line. The hardware sources
+    /// spool by default: unless ARGS name a `--spool`, each gets a fresh one (concurrent
+    /// tests would otherwise share the default directory of `G1`).
+    pub(crate) fn start(args: &[&str], server_udp: &str) -> Gateway {
+        let mut cmd = Command::new(bin("belfry-gateway"));
+        cmd.args(args);
+        if matches!(args.first(), Some(&"serial" | &"udp"))
+            && !args.iter().any(|a| *a == "--spool" || *a == "--no-spool")
+        {
+            cmd.arg("--spool")
+                .arg(temp_dir("gw-spool-dir").join("spool"));
+        }
+        let mut child = cmd
             .args(["--server", server_udp, "--gateway-id", "G1"])
             .args(["--status-listen", "127.0.0.1:0", "--status-interval-s", "0"])
             // The key through the environment, as the docs recommend.
@@ -70,12 +79,12 @@ impl Gateway {
         }
     }
 
-    fn status(&self) -> serde_json::Value {
+    pub(crate) fn status(&self) -> serde_json::Value {
         get(&self.status_url, None).expect("gateway status")
     }
 
     /// Polls the status until `pred` holds.
-    fn wait_status(
+    pub(crate) fn wait_status(
         &self,
         what: &str,
         pred: impl Fn(&serde_json::Value) -> bool,
@@ -95,7 +104,7 @@ impl Gateway {
     }
 
     /// Waits for the process to exit by itself; its exit code and `summary:` JSON.
-    fn wait_exit(mut self, timeout: Duration) -> (Option<i32>, serde_json::Value) {
+    pub(crate) fn wait_exit(mut self, timeout: Duration) -> (Option<i32>, serde_json::Value) {
         let deadline = Instant::now() + timeout;
         let code = loop {
             if let Some(s) = self.child.try_wait().expect("wait") {
@@ -110,8 +119,28 @@ impl Gateway {
         (code, serde_json::from_str(&summary).unwrap())
     }
 
+    /// The address the `udp` source listens on (its `listening:` line).
+    pub(crate) fn udp_listen(&self) -> String {
+        self.early
+            .iter()
+            .find_map(|l| l.strip_prefix("listening: udp=").map(str::to_owned))
+            .expect("listening line")
+    }
+
+    /// SIGKILL (a crash: no drain, no clean stop), and wait for it to be gone.
+    pub(crate) fn kill(mut self) {
+        // `Child::kill` sends SIGKILL.
+        self.child.kill().expect("SIGKILL the gateway");
+        let status = self.child.wait().expect("wait");
+        assert_eq!(
+            std::os::unix::process::ExitStatusExt::signal(&status),
+            Some(9),
+            "{status}"
+        );
+    }
+
     /// SIGTERM (stop reading, drain), then its summary.
-    fn stop(self) -> (Option<i32>, serde_json::Value) {
+    pub(crate) fn stop(self) -> (Option<i32>, serde_json::Value) {
         let _ = Command::new("kill")
             .args(["-TERM", &self.child.id().to_string()])
             .status();
@@ -127,7 +156,7 @@ impl Drop for Gateway {
 }
 
 /// Every frame the server stored: `(t, tag, kind, anchor)` keys, sorted.
-fn stored_frames(db: &Path) -> Vec<(f64, String, String, String)> {
+pub(crate) fn stored_frames(db: &Path) -> Vec<(f64, String, String, String)> {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -146,7 +175,7 @@ fn stored_frames(db: &Path) -> Vec<(f64, String, String, String)> {
 }
 
 /// Polls the store until it holds at least `n` frames (the writer batches for up to 1 s).
-fn wait_stored(db: &Path, n: usize) -> Vec<(f64, String, String, String)> {
+pub(crate) fn wait_stored(db: &Path, n: usize) -> Vec<(f64, String, String, String)> {
     let deadline = Instant::now() + Duration::from_secs(30);
     loop {
         let rows = stored_frames(db);
@@ -166,7 +195,7 @@ fn key(f: &Frame) -> (f64, String, String, String) {
     )
 }
 
-fn sorted_keys(frames: &[Frame]) -> Vec<(f64, String, String, String)> {
+pub(crate) fn sorted_keys(frames: &[Frame]) -> Vec<(f64, String, String, String)> {
     let mut k: Vec<_> = frames.iter().map(key).collect();
     k.sort_by(|a, b| {
         a.0.total_cmp(&b.0)
@@ -176,7 +205,7 @@ fn sorted_keys(frames: &[Frame]) -> Vec<(f64, String, String, String)> {
 }
 
 /// `seconds` of the css-floor scenario (seed 11) ending about now, with its truth.
-fn css_floor(seconds: f64) -> (Vec<Frame>, Vec<TruthSample>) {
+pub(crate) fn css_floor(seconds: f64) -> (Vec<Frame>, Vec<TruthSample>) {
     let text = std::fs::read_to_string(repo_root().join("scenarios/css-floor.toml")).unwrap();
     let f = Scenario::from_toml(&text).unwrap();
     let sim = Simulator::with_options(
@@ -443,7 +472,7 @@ fn udp_source_forwards_datagrams_and_counts_bad_lines() {
 }
 
 /// A free UDP port on loopback (bound, read, released).
-fn free_udp_port() -> u16 {
+pub(crate) fn free_udp_port() -> u16 {
     std::net::UdpSocket::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()

@@ -9,3 +9,4 @@ mod replay;
 mod server;
 mod simulate;
 mod solve_plan;
+mod spool;

@@ -309,7 +309,7 @@ fn auth_and_validation_give_json_errors_and_anchor_changes_apply() {
     server.stop();
 }
 
-fn metric(s: &Server, name: &str, label: Option<&str>) -> f64 {
+pub(crate) fn metric(s: &Server, name: &str, label: Option<&str>) -> f64 {
     let text = ureq::get(&s.url("/metrics"))
         .call()
         .unwrap()
