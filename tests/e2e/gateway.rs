@@ -31,10 +31,19 @@ pub(crate) struct Gateway {
 
 impl Gateway {
     /// Starts `belfry-gateway ARGS --server UDP --gateway-id G1 --key-hex ...` with a status
-    /// endpoint on an ephemeral port, and waits for its `status:` line.
+    /// endpoint on an ephemeral port, and waits for its `status:` line. The hardware sources
+    /// spool by default: unless ARGS name a `--spool`, each gets a fresh one (concurrent
+    /// tests would otherwise share the default directory of `G1`).
     pub(crate) fn start(args: &[&str], server_udp: &str) -> Gateway {
-        let mut child = Command::new(bin("belfry-gateway"))
-            .args(args)
+        let mut cmd = Command::new(bin("belfry-gateway"));
+        cmd.args(args);
+        if matches!(args.first(), Some(&"serial" | &"udp"))
+            && !args.iter().any(|a| *a == "--spool" || *a == "--no-spool")
+        {
+            cmd.arg("--spool")
+                .arg(temp_dir("gw-spool-dir").join("spool"));
+        }
+        let mut child = cmd
             .args(["--server", server_udp, "--gateway-id", "G1"])
             .args(["--status-listen", "127.0.0.1:0", "--status-interval-s", "0"])
             // The key through the environment, as the docs recommend.
@@ -110,8 +119,28 @@ impl Gateway {
         (code, serde_json::from_str(&summary).unwrap())
     }
 
+    /// The address the `udp` source listens on (its `listening:` line).
+    pub(crate) fn udp_listen(&self) -> String {
+        self.early
+            .iter()
+            .find_map(|l| l.strip_prefix("listening: udp=").map(str::to_owned))
+            .expect("listening line")
+    }
+
+    /// SIGKILL (a crash: no drain, no clean stop), and wait for it to be gone.
+    pub(crate) fn kill(mut self) {
+        // `Child::kill` sends SIGKILL.
+        self.child.kill().expect("SIGKILL the gateway");
+        let status = self.child.wait().expect("wait");
+        assert_eq!(
+            std::os::unix::process::ExitStatusExt::signal(&status),
+            Some(9),
+            "{status}"
+        );
+    }
+
     /// SIGTERM (stop reading, drain), then its summary.
-    fn stop(self) -> (Option<i32>, serde_json::Value) {
+    pub(crate) fn stop(self) -> (Option<i32>, serde_json::Value) {
         let _ = Command::new("kill")
             .args(["-TERM", &self.child.id().to_string()])
             .status();
@@ -166,7 +195,7 @@ fn key(f: &Frame) -> (f64, String, String, String) {
     )
 }
 
-fn sorted_keys(frames: &[Frame]) -> Vec<(f64, String, String, String)> {
+pub(crate) fn sorted_keys(frames: &[Frame]) -> Vec<(f64, String, String, String)> {
     let mut k: Vec<_> = frames.iter().map(key).collect();
     k.sort_by(|a, b| {
         a.0.total_cmp(&b.0)
@@ -176,7 +205,7 @@ fn sorted_keys(frames: &[Frame]) -> Vec<(f64, String, String, String)> {
 }
 
 /// `seconds` of the css-floor scenario (seed 11) ending about now, with its truth.
-fn css_floor(seconds: f64) -> (Vec<Frame>, Vec<TruthSample>) {
+pub(crate) fn css_floor(seconds: f64) -> (Vec<Frame>, Vec<TruthSample>) {
     let text = std::fs::read_to_string(repo_root().join("scenarios/css-floor.toml")).unwrap();
     let f = Scenario::from_toml(&text).unwrap();
     let sim = Simulator::with_options(
