@@ -4,17 +4,23 @@
 #
 #   scripts/bench-server.sh [DURATION_S]        (whole seconds, default 20)
 #
-# Environment: REPEAT (runs of each measured load, default 3; medians are printed),
+# Environment: RUNS (above), REPEAT (runs of each measured load, default 3; medians are printed),
 # GATEWAYS (default 4), SUBSCRIBERS (default 10), PERF=0 to skip the profile,
 # OUT (directory for the JSON reports and the profile, default target/bench-server),
 # NLOS (the facility's tracking.nlos.method: etoa (default), none or hypotheses).
 #
-# Runs, each against a freshly started server with a fresh database:
-#   full    5,000 tags x 10 Hz x 4 anchors = 200,000 frames/s (50,000 positions/s)
-#   half    2,500 tags x 10 Hz x 4 anchors = 100,000 frames/s (latency target)
-#   memory  10,000 tags x 1 Hz x 4 anchors =  40,000 frames/s (resident memory target)
-#   profile one more full-load run with `perf record` of the server (its figures are not
-#           used: the profiler itself costs CPU)
+# Runs, each against a freshly started server with a fresh database (RUNS selects them,
+# default "full half memory profile"):
+#   full     5,000 tags x 10 Hz x 4 anchors = 200,000 frames/s (50,000 positions/s)
+#   half     2,500 tags x 10 Hz x 4 anchors = 100,000 frames/s (latency target)
+#   memory   10,000 tags x 1 Hz x 4 anchors =  40,000 frames/s (resident memory target)
+#   profile  one more full-load run with `perf record` of the server (its figures are not
+#            used: the profiler itself costs CPU)
+#   overload 2,500 tags for DURATION_S plus OVERLOAD_TAGS (default 7,500) more for the first
+#            OVERLOAD_S (default 30) seconds: 400,000 frames/s, then 100,000; the uplinks keep
+#            what is not acknowledged, the run checks that everything ends up stored
+#   ramp     full-load runs at RAMP_TAGS (default "5000 6000 7000 8000 9000 10000") tags
+#            x 10 Hz until one is not loss-free: the highest loss-free rate
 # CPU time (utime + stime from /proc/PID/stat) and resident memory (VmRSS sampled every
 # 200 ms, VmHWM) are read by loadgen itself (--server-pid), so they cover exactly the load.
 # Everything is bounded: loadgen stops after DURATION_S plus at most 5 s of resends and 15 s of
@@ -65,13 +71,15 @@ start_server() {
   [ -n "${udp:-}" ] || { echo "no listening line" >&2; exit 1; }
 }
 
-# run NAME TAGS RATE_HZ: one load against a fresh server, report in $out/NAME.json.
+# run NAME TAGS RATE_HZ [LOADGEN FLAGS...]: one load against a fresh server, report in
+# $out/NAME.json.
 run() {
   local name=$1 tags=$2 rate=$3
+  shift 3
   start_server
   "$loadgen" --server "$udp" --http "$http" --server-pid "$pid" --tags "$tags" \
     --rate-hz "$rate" --anchors 4 --duration "$duration" --gateways "$gateways" \
-    --subscribers "$subscribers" > "$out/$name.json" 2> "$dir/loadgen.err" || {
+    --subscribers "$subscribers" "$@" > "$out/$name.json" 2> "$dir/loadgen.err" || {
       cat "$dir/loadgen.err" >&2; stop_server; return 1; }
   echo "$name: $(tail -n 1 "$dir/loadgen.err"); server rss now $(ps -o rss= -p "$pid" | tr -d ' ') kB" >&2
   stop_server
@@ -81,14 +89,28 @@ median() { printf '%s\n' "$@" | sort -g | awk '{a[NR]=$1} END {print a[int((NR+1
 # field NAME_PREFIX JQ_EXPR: the values of one field over the repeated runs.
 field() { for f in "$out/$1"-*.json; do jq -r "$2" "$f"; done; }
 
+runs=${RUNS:-full half memory profile}
+has() { [[ " $runs " == *" $1 "* ]]; }
 rm -f "$out"/*.json
 for i in $(seq "$repeat"); do
-  run "full-$i" 5000 10
-  run "half-$i" 2500 10
+  if has full; then run "full-$i" 5000 10; fi
+  if has half; then run "half-$i" 2500 10; fi
 done
-run "memory-1" 10000 1
+if has memory; then run "memory-1" 10000 1; fi
+if has overload; then
+  overload_s=${OVERLOAD_S:-30}
+  [ "$overload_s" -lt "$duration" ] || { echo "OVERLOAD_S must be below DURATION_S" >&2; exit 2; }
+  run "overload-1" 2500 10 --burst-tags "${OVERLOAD_TAGS:-7500}" --burst-s "$overload_s" \
+    --drain-s 300 --settle-s 120
+fi
+if has ramp; then
+  for tags in ${RAMP_TAGS:-5000 6000 7000 8000 9000 10000}; do
+    run "ramp-$tags" "$tags" 10
+    [ "$(jq -r .loss_free "$out/ramp-$tags.json")" = true ] || break
+  done
+fi
 
-if [ "${PERF:-1}" != 0 ]; then
+if has profile && [ "${PERF:-1}" != 0 ]; then
   start_server
   "$loadgen" --server "$udp" --http "$http" --server-pid "$pid" --tags 5000 --rate-hz 10 \
     --anchors 4 --duration "$duration" --gateways "$gateways" --subscribers "$subscribers" \
@@ -112,15 +134,23 @@ summary() {
   echo "   store dropped            $(median $(field "$n" .server.store_dropped))"
   echo "   ws dropped (all subs)    $(median $(field "$n" .server.ws_dropped))"
   echo "   latency p50/p99/max ms   $(median $(field "$n" .latency_ms.p50)) / $(median $(field "$n" .latency_ms.p99)) / $(median $(field "$n" .latency_ms.max))"
+  echo "   ack p50/p99/max ms       $(median $(field "$n" '.ack_latency_ms.p50 // 0')) / $(median $(field "$n" '.ack_latency_ms.p99 // 0')) / $(median $(field "$n" '.ack_latency_ms.max // 0'))"
+  echo "   backpressure s           $(median $(field "$n" '.server.backpressure_s // 0'))"
   echo "   server cores (load)      $(median $(field "$n" .server_process.load_cores))"
   echo "   server CPU ms / 1000 pos $(median $(field "$n" .server_process.cpu_ms_per_1000_positions))"
   echo "   server RSS max / HWM MB  $(median $(field "$n" .server_process.rss_max_mb)) / $(median $(field "$n" .server_process.rss_hwm_mb))"
   echo "   loadgen CPU s            $(median $(field "$n" .loadgen_cpu_s))"
   echo "   problems (run 1)         $(jq -c '.problems' "$out/$n-1.json")"
 }
-summary full
-summary half
-summary memory
+for n in full half memory overload; do
+  if ls "$out/$n"-*.json > /dev/null 2>&1; then summary "$n"; fi
+done
+if ls "$out"/ramp-*.json > /dev/null 2>&1; then
+  echo "== ramp (tags x 10 Hz x 4 anchors; one run each)"
+  for f in $(ls "$out"/ramp-*.json | sort -t- -k2 -g); do
+    jq -r '"   \(.load.frames_per_s) frames/s: loss-free \(.loss_free), sent \(.sender.frames_per_s | round)/s, ack p99 \(.ack_latency_ms.p99 // 0 | . * 10 | round / 10) ms, latency p99 \(.latency_ms.p99 | . * 10 | round / 10) ms, \(.problems | length) problems"' "$f"
+  done
+fi
 
 if [ -f "$out/perf.data" ]; then
   echo "== profile of the server at full load (self time)"

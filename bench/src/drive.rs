@@ -48,7 +48,11 @@ pub(crate) async fn drive(
     };
 
     // Subscribers first, so that they see the first estimate.
-    let shared = Arc::new(Shared::new(args.tags, args.rate_hz, args.reorder_window_s));
+    let shared = Arc::new(Shared::new(
+        args.all_tags(),
+        args.rate_hz,
+        args.reorder_window_s,
+    ));
     let (stop_tx, stop_rx) = watch::channel(false);
     let mut subs = Vec::new();
     if let (Some(http), Some(scraper)) = (args.http, &scraper) {
@@ -112,6 +116,10 @@ pub(crate) async fn drive(
     };
     let load_wall_s = started.elapsed().as_secs_f64();
     let cpu_at_load_end = pid.as_deref().and_then(proc_cpu_s);
+    let ack_latency_ms = match &scraper {
+        Some(s) => Some(ack_quantiles_ms(&s.scrape().await?)),
+        None => None,
+    };
     let expected = sent.epochs;
 
     // Settle: wait (bounded) until the server has counted, stored and streamed everything.
@@ -209,12 +217,15 @@ pub(crate) async fn drive(
             subscribers: args.subscribers,
             frames_per_s: args.tags as f64 * args.rate_hz * args.anchors as f64,
             positions_per_s: args.tags as f64 * args.rate_hz,
+            burst_tags: args.burst_tags,
+            burst_s: args.burst_s,
         },
         sender: sent,
         expected_estimates: expected,
         subscribers,
         latency_ms: latency.report(),
         epoch_latency_ms: epoch_latency.report(),
+        ack_latency_ms,
         server,
         server_process,
         loadgen_cpu_s,
@@ -222,6 +233,27 @@ pub(crate) async fn drive(
         loss_free: problems.is_empty(),
         problems,
     })
+}
+
+/// `belfry_ack_latency_seconds{quantile="q"}` of a scrape as `{"p50": ms, ...}` (`q` 0.5 ->
+/// `p50`, 0.999 -> `p99.9`, 1 -> `max`).
+pub(crate) fn ack_quantiles_ms(
+    m: &std::collections::BTreeMap<String, f64>,
+) -> std::collections::BTreeMap<String, f64> {
+    m.iter()
+        .filter_map(|(series, v)| {
+            let q = series
+                .strip_prefix("belfry_ack_latency_seconds{quantile=\"")?
+                .strip_suffix("\"}")?;
+            let q: f64 = q.parse().ok()?;
+            let name = if q >= 1.0 {
+                "max".to_owned()
+            } else {
+                format!("p{}", (q * 1000.0).round() / 10.0)
+            };
+            Some((name, v * 1e3))
+        })
+        .collect()
 }
 
 /// The checks of "without loss", from the server's own counters and the subscribers'.

@@ -129,6 +129,30 @@ pub struct LoadgenArgs {
     /// `storage.path` of the written facility.
     #[arg(long, default_value = "belfry-loadgen.db")]
     pub db: String,
+    /// Overload: this many more tags (after the --tags ones, at the same rate) during the
+    /// first --burst-s seconds; `--burst-tags N --tags N` doubles the load for that time.
+    #[arg(long, default_value_t = 0)]
+    pub burst_tags: usize,
+    /// Seconds the --burst-tags send from the start of the run.
+    #[arg(long, default_value_t = 0.0)]
+    pub burst_s: f64,
+    /// Longest the uplink keeps sending and resending after the last epoch, seconds (default:
+    /// 5 plus --burst-s): a backlog the server backpressured drains meanwhile; what is left
+    /// then counts as abandoned.
+    #[arg(long)]
+    pub drain_s: Option<f64>,
+    /// The written facility also stores every raw frame (`storage.store_frames`), so that a
+    /// run can be checked frame by frame against the database.
+    #[arg(long)]
+    pub store_frames: bool,
+}
+
+impl LoadgenArgs {
+    /// Every tag of the run: the steady ones and the burst's.
+    #[must_use]
+    pub fn all_tags(&self) -> usize {
+        self.tags + self.burst_tags
+    }
 }
 
 /// Checks the bounds of every argument.
@@ -139,6 +163,22 @@ pub fn validate(args: &LoadgenArgs) -> anyhow::Result<()> {
     ensure!(
         (1..=1_000_000).contains(&args.tags),
         "--tags must be 1 to 1,000,000"
+    );
+    ensure!(
+        args.drain_s
+            .is_none_or(|d| d.is_finite() && (0.0..=600.0).contains(&d)),
+        "--drain-s must be 0 to 600"
+    );
+    ensure!(
+        args.burst_tags <= 1_000_000,
+        "--burst-tags must be at most 1,000,000"
+    );
+    ensure!(
+        args.burst_s.is_finite()
+            && args.burst_s >= 0.0
+            && args.burst_s <= args.duration
+            && (args.burst_s > 0.0) == (args.burst_tags > 0),
+        "--burst-s must be in (0, --duration] with --burst-tags, and 0 without"
     );
     // Epochs 1/R apart must not fall into one epoch window (0.05 s in the written file).
     ensure!(

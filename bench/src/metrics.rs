@@ -134,10 +134,10 @@ pub(crate) fn counter_deltas(
             c.after.insert(series.clone(), v);
             continue;
         }
-        let d = (v - before.get(series).copied().unwrap_or(0.0))
-            .max(0.0)
-            .round() as u64;
+        let df = (v - before.get(series).copied().unwrap_or(0.0)).max(0.0);
+        let d = df.round() as u64;
         match name {
+            "belfry_backpressure_seconds_total" => c.backpressure_s += df,
             "belfry_datagrams_received_total" => c.datagrams_received += d,
             "belfry_frames_received_total" => c.frames_received += d,
             "belfry_estimates_total" => c.estimates += d,

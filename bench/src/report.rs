@@ -33,6 +33,10 @@ pub struct RunReport {
     pub latency_ms: LatencyReport,
     /// The epoch's last frame sent -> its estimate received: adds the wait for the next epoch.
     pub epoch_latency_ms: LatencyReport,
+    /// The server's `belfry_ack_latency_seconds` quantiles (its summary covers the last
+    /// minute or so), scraped when the load ended, milliseconds (absent without --http).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub ack_latency_ms: Option<BTreeMap<String, f64>>,
     /// The server's counters, after minus before (absent without --http).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub server: Option<ServerCounters>,
@@ -66,8 +70,12 @@ pub struct LoadSpec {
     pub subscribers: usize,
     /// Frames per second asked for: tags * rate * anchors.
     pub frames_per_s: f64,
-    /// Positions per second asked for: tags * rate.
+    /// Positions per second asked for: tags * rate (without the burst).
     pub positions_per_s: f64,
+    /// Tags added during the burst (0: no burst).
+    pub burst_tags: usize,
+    /// Seconds of burst from the start.
+    pub burst_s: f64,
 }
 
 /// What the uplink did, summed over gateways.
@@ -166,6 +174,9 @@ pub struct ServerCounters {
     pub store_dropped: u64,
     /// `belfry_ws_dropped_total`.
     pub ws_dropped: u64,
+    /// `belfry_backpressure_seconds_total`: how long ingest waited for a full queue (the
+    /// server stopped acknowledging meanwhile).
+    pub backpressure_s: f64,
     /// Every other `belfry_*_total` series that changed.
     pub other: BTreeMap<String, u64>,
     /// Summaries and gauges after the run (store batch sizes and times, queue depths).

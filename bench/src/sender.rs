@@ -47,10 +47,15 @@ pub(crate) fn range_frame_len(f: &Frame) -> usize {
 /// The uplink's tunables for this load: `--resend-ms` is the smallest retransmission timeout
 /// (on loopback the smoothed RTT is far below it, so it is the timeout), and the buffer holds
 /// `QUEUE_SECONDS` of this gateway's share of the load (at least 1,000 frames) plus a full
-/// in-flight window.
+/// in-flight window. With a burst it holds the whole burst on top: a server that
+/// backpressures makes the gateways keep what it has not acknowledged, and the run checks that
+/// nothing of it was abandoned.
 pub(crate) fn uplink_config(args: &SenderArgs, world: &World, gateways: usize) -> UplinkConfig {
     let frames_per_s = args.tags as f64 * args.rate_hz * args.anchors as f64;
-    let queue_frames = (frames_per_s * QUEUE_SECONDS / gateways as f64).max(1_000.0) as usize;
+    let burst_frames = args.burst_tags as f64 * args.rate_hz * args.anchors as f64 * args.burst_s;
+    let queue_frames = ((frames_per_s * (QUEUE_SECONDS + args.burst_s) + burst_frames)
+        / gateways as f64)
+        .max(1_000.0) as usize;
     let tag_len = world.tags.first().map_or(0, |t| t.as_str().len());
     let anchor_len = world
         .anchors
@@ -187,7 +192,11 @@ impl Gateway {
 /// The arguments the uplink thread needs, owned (the thread outlives the borrow of `args`).
 #[derive(Debug, Clone)]
 pub(crate) struct SenderArgs {
+    /// The steady tags (the first ones); the burst's follow them.
     pub(crate) tags: usize,
+    pub(crate) burst_tags: usize,
+    pub(crate) burst_s: f64,
+    pub(crate) drain: Duration,
     pub(crate) rate_hz: f64,
     pub(crate) anchors: usize,
     pub(crate) duration: f64,
@@ -199,6 +208,13 @@ impl From<&LoadgenArgs> for SenderArgs {
     fn from(a: &LoadgenArgs) -> Self {
         Self {
             tags: a.tags,
+            burst_tags: a.burst_tags,
+            burst_s: a.burst_s,
+            drain: a
+                .drain_s
+                .map_or(DRAIN_TIMEOUT + Duration::from_secs_f64(a.burst_s), |d| {
+                    Duration::from_secs_f64(d)
+                }),
             rate_hz: a.rate_hz,
             anchors: a.anchors,
             duration: a.duration,
@@ -209,7 +225,8 @@ impl From<&LoadgenArgs> for SenderArgs {
 }
 
 /// The sending loop: runs on its own thread, paced in slices, until the load is sent and
-/// acknowledged (or `DRAIN_TIMEOUT` after the last epoch).
+/// acknowledged (or `--drain-s` after the last epoch: a burst the server backpressured
+/// drains after the load).
 ///
 /// # Errors
 /// The uplink refuses a generated frame.
@@ -246,6 +263,11 @@ pub(crate) fn send_load(
                 if off > horizon {
                     break;
                 }
+                if i >= args.tags && off > args.burst_s {
+                    // A burst tag after the burst: not sent.
+                    n += 1;
+                    continue;
+                }
                 let t = shared.t0_unix + off;
                 frames.clear();
                 for (j, (anchor, _)) in world.anchors.iter().enumerate() {
@@ -281,7 +303,7 @@ pub(crate) fn send_load(
         stats.window_full_slices += u64::from(held);
         if !generating
             && (gateways.iter().all(|gw| gw.up.is_idle())
-                || now.duration_since(last_epoch_at) >= DRAIN_TIMEOUT
+                || now.duration_since(last_epoch_at) >= args.drain
                 || stop.load(Ordering::Relaxed))
         {
             break;

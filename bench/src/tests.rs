@@ -236,11 +236,13 @@ fn arguments_are_bounded() {
     assert!(validate(&args(&[])).is_ok());
 }
 
-/// The whole tool against a real server in this process: every epoch is acknowledged,
-/// counted, and streamed to every subscriber. (The store's row count is not asserted:
-/// the metrics recorder is process-wide and other tests may write rows meanwhile.)
-#[test]
-fn a_short_run_against_a_real_server_loses_nothing() {
+/// A `belfryd serve` in this process (on a thread), stopped by the returned closure. One at a
+/// time: the metrics recorder the runs read their counters from is process-wide.
+fn in_process_server(extra: &[&str]) -> (String, String, impl FnOnce()) {
+    static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let guard = ONE_AT_A_TIME
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
     let dir = std::env::temp_dir().join(format!(
         "belfry-loadgen-test-{}-{}",
         std::process::id(),
@@ -250,7 +252,9 @@ fn a_short_run_against_a_real_server_loses_nothing() {
     ));
     std::fs::create_dir_all(&dir).unwrap();
     let db = dir.join("t.db").display().to_string();
-    let facility_args = args(&["--db", &db]);
+    let mut fa = vec!["--db", &db];
+    fa.extend_from_slice(extra);
+    let facility_args = args(&fa);
     let world = World::new(&facility_args).unwrap();
     let ids = gateway_ids(&facility_args).unwrap();
     let facility =
@@ -279,7 +283,21 @@ fn a_short_run_against_a_real_server_loses_nothing() {
         });
     });
     let (http, udp) = addr_rx.recv_timeout(Duration::from_secs(20)).unwrap();
-    let (http, udp) = (http.to_string(), udp.to_string());
+    let stop = move || {
+        let _ = stop_tx.send(());
+        server.join().unwrap();
+        let _ = std::fs::remove_dir_all(&dir);
+        drop(guard);
+    };
+    (http.to_string(), udp.to_string(), stop)
+}
+
+/// The whole tool against a real server in this process: every epoch is acknowledged,
+/// counted, and streamed to every subscriber. (The store's row count is not asserted:
+/// the metrics recorder is process-wide and other tests may write rows meanwhile.)
+#[test]
+fn a_short_run_against_a_real_server_loses_nothing() {
+    let (http, udp, stop) = in_process_server(&[]);
     let a = args(&[
         "--server",
         &udp,
@@ -297,9 +315,7 @@ fn a_short_run_against_a_real_server_loses_nothing() {
         "10",
     ]);
     let report = run(&a).unwrap();
-    let _ = stop_tx.send(());
-    server.join().unwrap();
-    let _ = std::fs::remove_dir_all(&dir);
+    stop();
 
     let r = report.run.unwrap();
     assert_eq!(
@@ -325,4 +341,78 @@ fn a_short_run_against_a_real_server_loses_nothing() {
         r.epoch_latency_ms.p50 >= 90.0,
         "the next epoch is 100 ms later"
     );
+}
+
+/// A burst adds tags for its first seconds only: the epochs sent are counted by hand from the
+/// schedule (tag i of M at (k + i/M)/R), and the burst tags' last epochs are closed too.
+#[test]
+fn a_burst_sends_its_extra_tags_only_during_the_burst() {
+    let (http, udp, stop) = in_process_server(&["--burst-tags", "10", "--burst-s", "0.5"]);
+    let a = args(&[
+        "--server",
+        &udp,
+        "--http",
+        &http,
+        "--tags",
+        "10",
+        "--burst-tags",
+        "10",
+        "--burst-s",
+        "0.5",
+        "--rate-hz",
+        "10",
+        "--duration",
+        "1",
+        "--subscribers",
+        "1",
+        "--settle-s",
+        "10",
+    ]);
+    let report = run(&a).unwrap();
+    stop();
+    let r = report.run.unwrap();
+    // Steady tags 0..10 at (k + i/20)/10 <= 1 s: tag 0 has k = 0..=10 (11), tags 1..9 k = 0..=9
+    // (10 each): 101. Burst tags 10..20 at (k + 0.5..0.95)/10 <= 0.5 s: k = 0..=4 (5 each): 50.
+    assert_eq!(r.sender.epochs, 101 + 50);
+    assert_eq!(r.expected_estimates, 151);
+    let s = r.server.unwrap();
+    assert_eq!(s.estimates, 151);
+    assert_eq!(r.subscribers[0].estimates, 151);
+    assert!(r.loss_free, "{:?}", r.problems);
+    assert_eq!(r.load.burst_tags, 10);
+    assert!(r.ack_latency_ms.is_some_and(|q| q.contains_key("p99")));
+}
+
+#[test]
+fn burst_arguments_are_bounded() {
+    assert!(
+        validate(&args(&["--burst-tags", "10"])).is_err(),
+        "needs --burst-s"
+    );
+    assert!(
+        validate(&args(&["--burst-s", "1"])).is_err(),
+        "needs --burst-tags"
+    );
+    assert!(
+        validate(&args(&["--burst-tags", "1", "--burst-s", "11"])).is_err(),
+        "longer than --duration"
+    );
+    assert!(validate(&args(&["--burst-tags", "1", "--burst-s", "5"])).is_ok());
+}
+
+#[test]
+fn ack_latency_quantiles_are_read_from_the_summary() {
+    let m = parse_metrics(
+        "belfry_ack_latency_seconds{quantile=\"0.5\"} 0.002\n\
+         belfry_ack_latency_seconds{quantile=\"0.99\"} 0.0125\n\
+         belfry_ack_latency_seconds{quantile=\"0.999\"} 0.02\n\
+         belfry_ack_latency_seconds{quantile=\"1\"} 0.04\n\
+         belfry_ack_latency_seconds_sum 1.5\n",
+    );
+    let q = crate::drive::ack_quantiles_ms(&m);
+    assert_eq!(q.len(), 4, "{q:?}");
+    assert!((q["p50"] - 2.0).abs() < 1e-9);
+    assert!((q["p99"] - 12.5).abs() < 1e-9);
+    assert!((q["p99.9"] - 20.0).abs() < 1e-9);
+    assert!((q["max"] - 40.0).abs() < 1e-9);
 }

@@ -48,11 +48,11 @@ impl World {
                 Ok((id, [x, y, ANCHOR_Z_M]))
             })
             .collect::<anyhow::Result<Vec<_>>>()?;
-        let width = tag_width(args.tags);
-        let tags = (0..args.tags)
+        let width = tag_width(args.all_tags());
+        let tags = (0..args.all_tags())
             .map(|i| TagId::new(&format!("T{i:0width$}")).map_err(anyhow::Error::from))
             .collect::<anyhow::Result<Vec<_>>>()?;
-        let motion = (0..args.tags as u64)
+        let motion = (0..args.all_tags() as u64)
             .map(|i| {
                 let u = |n: u64| unit(splitmix64(i.wrapping_mul(8).wrapping_add(n)));
                 let r = s * 0.05 * (1.0 + 3.0 * u(2));
@@ -124,7 +124,10 @@ impl World {
                 http_listen: "127.0.0.1:0",
                 udp_listen: "127.0.0.1:0",
             },
-            storage: StorageTable { path: &args.db },
+            storage: StorageTable {
+                path: &args.db,
+                store_frames: args.store_frames,
+            },
             gateways: gateways
                 .iter()
                 .map(|g| GatewayTable {
@@ -202,6 +205,7 @@ struct ServerTable {
 #[derive(Serialize)]
 struct StorageTable<'a> {
     path: &'a str,
+    store_frames: bool,
 }
 
 #[derive(Serialize)]

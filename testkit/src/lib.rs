@@ -56,6 +56,8 @@ pub fn bin(name: &str) -> PathBuf {
                 "belfry-server",
                 "-p",
                 "belfry-gateway",
+                "-p",
+                "belfry-loadgen",
                 "--bins",
             ])
             .current_dir(repo_root());
@@ -94,6 +96,8 @@ fn is_stale(bin: &Path) -> bool {
         "proto/src",
         "migrations",
         "beacon-gateway/src",
+        "uplink/src",
+        "bench/src",
     ]
     .iter()
     .filter_map(|d| newest(&repo_root().join(d)))

@@ -181,7 +181,8 @@ impl Store {
     /// Opens the database at `path`, creating the file if it is missing, and applies the
     /// migrations. Connections use WAL (readers never block the writer), `synchronous =
     /// NORMAL` (durable across process crashes; a power cut may lose the last transactions,
-    /// never corrupt the file), a busy timeout and foreign keys.
+    /// never corrupt the file; a transaction carrying a checkpoint is committed with `FULL`,
+    /// see `write_batch`), a busy timeout and foreign keys.
     ///
     /// # Errors
     /// [`StoreError::Open`] when the file cannot be opened or created (e.g. its directory is
@@ -266,6 +267,13 @@ impl Store {
         self.check_file()?;
         let mut conn = self.pool.acquire().await?;
         let result = async {
+            if checkpoint.is_some() {
+                // A checkpoint lets the journal delete what it covers, so its commit must
+                // survive a power cut, which NORMAL does not promise (the WAL is synced only
+                // at WAL checkpoints). FULL syncs the WAL at this commit, and with it every
+                // earlier commit in it: one fsync per checkpoint interval.
+                sqlx::Executor::execute(&mut *conn, "PRAGMA synchronous = FULL").await?;
+            }
             // IMMEDIATE takes the write lock up front, so the busy timeout applies to it
             // instead of a deferred transaction failing on a lock upgrade.
             let mut tx = sqlx::Connection::begin_with(&mut *conn, "BEGIN IMMEDIATE").await?;
@@ -275,6 +283,10 @@ impl Store {
                 write_checkpoint_in(&mut tx, c).await?;
             }
             tx.commit().await?;
+            if checkpoint.is_some() {
+                // Committed already: a failure here only leaves this connection slower.
+                let _ = sqlx::Executor::execute(&mut *conn, "PRAGMA synchronous = NORMAL").await;
+            }
             Ok::<_, StoreError>(Written { positions, frames })
         }
         .await;
