@@ -9,27 +9,19 @@ use std::time::Duration;
 
 use belfry_proto::codec;
 use belfry_proto::codec::GatewayKey;
-use belfry_testkit::{
-    KEY_HEX, Server, css_floor_config, css_floor_frames, datagrams, send_paced, temp_dir,
-};
+use belfry_testkit::{KEY_HEX, Server, css_floor_frames, datagrams, send_paced, temp_dir};
 
 use crate::common::{belfryd, stderr, stdout};
-use crate::gateway::{Gateway, free_udp_port, wait_stored};
+use crate::gateway::{Gateway, css_floor_config_on_port, free_udp_port, wait_stored};
 
 /// The css-floor facility on a fixed UDP port (a restarted server must be where the gateway
 /// sends), with a checkpoint every second so that restarts restore one.
 fn config(dir: &Path, port: u16) -> std::path::PathBuf {
-    let cfg = css_floor_config(dir);
-    let text = std::fs::read_to_string(&cfg)
-        .unwrap()
-        .replace(
-            "udp_listen = \"127.0.0.1:0\"",
-            &format!("udp_listen = \"127.0.0.1:{port}\""),
-        )
-        .replace(
-            "store_frames = true",
-            "store_frames = true\ncheckpoint_interval_s = 1.0",
-        );
+    let cfg = css_floor_config_on_port(dir, port);
+    let text = std::fs::read_to_string(&cfg).unwrap().replace(
+        "store_frames = true",
+        "store_frames = true\ncheckpoint_interval_s = 1.0",
+    );
     std::fs::write(&cfg, text).unwrap();
     cfg
 }

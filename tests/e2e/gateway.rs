@@ -480,17 +480,24 @@ pub(crate) fn free_udp_port() -> u16 {
         .port()
 }
 
-#[test]
-fn a_server_restart_mid_stream_loses_no_frame() {
-    let dir = temp_dir("gw-restart");
-    let cfg = css_floor_config(&dir);
-    // The gateway needs the server at the same address after the restart.
-    let port = free_udp_port();
+/// The css-floor facility in `dir` with its UDP ingest on `port` (a gateway started before
+/// the server, or a restarted server, must be where the gateway sends).
+pub(crate) fn css_floor_config_on_port(dir: &Path, port: u16) -> PathBuf {
+    let cfg = css_floor_config(dir);
     let text = std::fs::read_to_string(&cfg).unwrap().replace(
         "udp_listen = \"127.0.0.1:0\"",
         &format!("udp_listen = \"127.0.0.1:{port}\""),
     );
     std::fs::write(&cfg, text).unwrap();
+    cfg
+}
+
+#[test]
+fn a_server_restart_mid_stream_loses_no_frame() {
+    let dir = temp_dir("gw-restart");
+    // The gateway needs the server at the same address after the restart.
+    let port = free_udp_port();
+    let cfg = css_floor_config_on_port(&dir, port);
     let server = Server::start(&cfg);
     let udp = server.udp.clone();
 

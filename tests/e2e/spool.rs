@@ -9,9 +9,11 @@ use std::path::Path;
 use std::time::Duration;
 
 use belfry_proto::Frame;
-use belfry_testkit::{Server, css_floor_config, temp_dir};
+use belfry_testkit::{Server, temp_dir};
 
-use crate::gateway::{Gateway, css_floor, free_udp_port, sorted_keys, wait_stored};
+use crate::gateway::{
+    Gateway, css_floor, css_floor_config_on_port, free_udp_port, sorted_keys, wait_stored,
+};
 use crate::server::metric;
 
 /// Sends frames to a `udp` source as beacon hardware would: up to five lines a datagram.
@@ -54,14 +56,9 @@ fn stored_frames_json(db: &Path) -> Vec<Frame> {
 #[test]
 fn a_killed_gateway_restarted_on_its_spool_delivers_every_frame_once_the_server_is_up() {
     let dir = temp_dir("gw-spool");
-    let cfg = css_floor_config(&dir);
     // Nothing listens here until the end.
     let port = free_udp_port();
-    let text = std::fs::read_to_string(&cfg).unwrap().replace(
-        "udp_listen = \"127.0.0.1:0\"",
-        &format!("udp_listen = \"127.0.0.1:{port}\""),
-    );
-    std::fs::write(&cfg, text).unwrap();
+    let cfg = css_floor_config_on_port(&dir, port);
     let server_udp = format!("127.0.0.1:{port}");
     let spool = dir.join("spool");
     let args = [
