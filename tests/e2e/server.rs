@@ -306,6 +306,34 @@ fn auth_and_validation_give_json_errors_and_anchor_changes_apply() {
     // Health is open and says ok.
     let h = get(&server.url("/healthz"), None).unwrap();
     assert_eq!(h["status"], "ok");
+    // Every anchor but one may go; the last one is refused with a reason (a facility without
+    // anchors locates nothing, and a simulated one would not start again on this database).
+    let delete = |id: &str| match ureq::delete(&server.url(&format!("/api/v1/anchors/{id}")))
+        .set("Authorization", &format!("Bearer {ADMIN}"))
+        .call()
+    {
+        Ok(r) => (r.status(), serde_json::Value::Null),
+        Err(ureq::Error::Status(c, r)) => (c, r.into_json().unwrap()),
+        Err(e) => panic!("{e}"),
+    };
+    let ids: Vec<String> = get(&server.url("/api/v1/anchors"), Some(READ))
+        .unwrap()
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| a["id"].as_str().unwrap().to_owned())
+        .collect();
+    for id in &ids[1..] {
+        assert_eq!(delete(id).0, 204, "{id}");
+    }
+    let (status, body) = delete(&ids[0]);
+    assert_eq!(status, 409);
+    assert!(
+        body["error"].as_str().unwrap().contains("last anchor"),
+        "{body}"
+    );
+    let left = get(&server.url("/api/v1/anchors"), Some(READ)).unwrap();
+    assert_eq!(left.as_array().unwrap().len(), 1);
     server.stop();
 }
 
@@ -562,4 +590,54 @@ fn slow_subscriber_loses_oldest_and_shutdown_writes_everything_queued() {
         "every estimate stored despite the slow subscriber and the stop"
     );
     server.stop();
+}
+
+/// Tokens never reach the log, at any level: a server at `debug` (which logs every request's
+/// URI) is asked with `?token=` and with the header, right and wrong, and its whole log is
+/// searched for them afterwards.
+#[test]
+fn tokens_never_reach_the_log_even_at_debug_level() {
+    use std::io::{BufRead, BufReader};
+    use std::process::{Command, Stdio};
+    let dir = temp_dir("serve-redact");
+    let log = dir.join("serve.log");
+    let mut child = Command::new(crate::common::bin("belfryd"))
+        .args([
+            "serve",
+            "--config",
+            css_floor_config(&dir).to_str().unwrap(),
+        ])
+        .current_dir(repo_root())
+        .env("BELFRY_LOG", "debug")
+        .stdout(Stdio::piped())
+        .stderr(std::fs::File::create(&log).unwrap())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let http = line
+        .split_whitespace()
+        .find_map(|w| w.strip_prefix("http="))
+        .unwrap_or_else(|| panic!("no listening line: {line:?}"))
+        .to_owned();
+    let wrong = "wrong-token-never-logged-42";
+    let url = |path: &str| format!("http://{http}{path}");
+    assert!(get(&url(&format!("/api/v1/tags?token={READ}")), None).is_ok());
+    assert!(get(&url(&format!("/api/v1/tags?limit=5&token={wrong}")), None).is_err());
+    assert!(get(&url("/api/v1/tags"), Some(READ)).is_ok());
+    assert!(get(&url("/api/v1/tags"), Some(wrong)).is_err());
+    let _ = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status();
+    let _ = child.wait();
+    let text = std::fs::read_to_string(&log).unwrap();
+    assert!(
+        text.contains("token=REDACTED"),
+        "the requests were not logged at all, so nothing was tested:\n{text}"
+    );
+    for secret in [READ, wrong] {
+        assert!(!text.contains(secret), "{secret} is in the log:\n{text}");
+    }
 }

@@ -286,11 +286,12 @@ impl Facility {
         }
         let mut gw = HashSet::new();
         for (i, g) in self.gateways.iter().enumerate() {
-            let key = &g.key_hex;
-            if key.len() < 32 || key.len() % 2 != 0 || !key.bytes().all(|b| b.is_ascii_hexdigit()) {
+            // The codec's own rule (16 to 64 bytes), so that a key the file accepts is one the
+            // server can use: a 65-byte key used to pass here and fail after `listening:`.
+            if let Err(e) = belfry_proto::codec::GatewayKey::from_hex(&g.key_hex) {
                 return Err(invalid(
                     format!("gateways[{i}].key_hex"),
-                    "must be an even number of hex digits, at least 32 (16 bytes)",
+                    format!("{e} (16 to 64 bytes: 32 to 128 hex digits)"),
                 ));
             }
             if !gw.insert(g.id.as_str()) {
@@ -409,6 +410,21 @@ admin_tokens = ["admintoken1"]
     }
 
     #[test]
+    fn gateway_keys_of_16_and_64_bytes_are_taken() {
+        for bytes in [16, 64] {
+            let text = format!("[[gateways]]\nid='G'\nkey_hex='{}'", "ab".repeat(bytes));
+            let f = Facility::from_toml(&text).unwrap();
+            assert_eq!(f.gateways[0].key_hex.len(), 2 * bytes);
+        }
+        let err = Facility::from_toml(&format!(
+            "[[gateways]]\nid='G'\nkey_hex='{}'",
+            "ab".repeat(65)
+        ))
+        .unwrap_err();
+        assert!(err.to_string().contains("65 bytes"), "{err}");
+    }
+
+    #[test]
     fn a_floorplan_table_is_parsed_and_its_bounds_checked() {
         let text = format!(
             "{DESIGN_EXAMPLE}\n[floorplan]\nimage = \"plan.png\"\nbounds_m = [0.0, 0.0, 9.0, 9.0]\n"
@@ -488,6 +504,20 @@ odometry = { noise_fraction = 0.01 }
                 "anchors[0].position",
             ),
             ("[[gateways]]\nid='G'\nkey_hex='xyz'", "gateways[0].key_hex"),
+            // 15 and 65 bytes: outside what the codec takes.
+            (
+                "[[gateways]]\nid='G'\nkey_hex='000102030405060708090a0b0c0d0e'",
+                "gateways[0].key_hex",
+            ),
+            (
+                concat!(
+                    "[[gateways]]\nid='G'\nkey_hex='",
+                    "00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff",
+                    "00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff",
+                    "00'"
+                ),
+                "gateways[0].key_hex",
+            ),
             (
                 "[tracking]\ninitial_position=[1.0]",
                 "tracking.initial_position",

@@ -145,8 +145,10 @@ async fn put(
 
 /// Delete an anchor.
 ///
-/// Removed from the layout, the database and the running trackers at once. Needs an admin
-/// token.
+/// Removed from the layout, the database and the running trackers at once. The last anchor
+/// cannot be deleted (409): a facility without anchors locates nothing, and a simulated one
+/// (`belfryd demo`) would not start again on that database; replace it with `PUT` instead.
+/// Needs an admin token.
 #[utoipa::path(
     delete,
     path = "/api/v1/anchors/{id}",
@@ -159,6 +161,8 @@ async fn put(
         (status = 401, description = "Missing or invalid token", body = ErrorBody),
         (status = 403, description = "A read-only token", body = ErrorBody),
         (status = 404, description = "No such anchor", body = ErrorBody),
+        (status = 409, description = "The facility's last anchor", body = ErrorBody),
+        (status = 422, description = "The layout without it is invalid", body = ErrorBody),
         (status = 500, description = "The database failed", body = ErrorBody),
     )
 )]
@@ -170,8 +174,16 @@ async fn delete(
     if facility.anchor(&id).is_none() {
         return Err(ApiError::NotFound(format!("unknown anchor {id:?}")));
     }
+    if facility.anchors.len() == 1 {
+        return Err(ApiError::Conflict(format!(
+            "{id:?} is the facility's last anchor: a facility needs at least one (PUT a \
+             replacement instead)"
+        )));
+    }
     let mut next = facility.clone();
     next.anchors.retain(|a| a.id.as_str() != id);
+    next.validate()
+        .map_err(|e| ApiError::Invalid(e.to_string()))?;
     ctx.store.delete_anchor(&id).await?;
     publish(&ctx, &next);
     *facility = next;

@@ -89,6 +89,9 @@ pub enum ApiError {
     /// 404.
     #[error("{0}")]
     NotFound(String),
+    /// 409: the change conflicts with the facility's state (e.g. deleting its last anchor).
+    #[error("{0}")]
+    Conflict(String),
     /// 413: a body over the route's size limit.
     #[error("{0}")]
     TooLarge(String),
@@ -113,6 +116,7 @@ impl IntoResponse for ApiError {
             ApiError::Unauthorized(_) => StatusCode::UNAUTHORIZED,
             ApiError::Forbidden(_) => StatusCode::FORBIDDEN,
             ApiError::NotFound(_) => StatusCode::NOT_FOUND,
+            ApiError::Conflict(_) => StatusCode::CONFLICT,
             ApiError::TooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
             ApiError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ApiError::Invalid(_) => StatusCode::UNPROCESSABLE_ENTITY,
@@ -172,8 +176,43 @@ pub fn router(ctx: ApiContext) -> Router {
         .layer(openapi::Served::extension(doc))
         // axum answers a wrong method with an empty 405; every error here is JSON.
         .layer(axum::middleware::map_response(json_405))
-        .layer(tower_http::trace::TraceLayer::new_for_http())
+        .layer(
+            tower_http::trace::TraceLayer::new_for_http().make_span_with(
+                |req: &axum::http::Request<axum::body::Body>| {
+                    // tower-http's default span logs the whole URI, `?token=` included.
+                    tracing::debug_span!(
+                        "request",
+                        method = %req.method(),
+                        uri = %redacted_uri(req.uri()),
+                        version = ?req.version(),
+                    )
+                },
+            ),
+        )
         .with_state(ctx)
+}
+
+/// The URI as logged: the value of every `token` query parameter replaced by `REDACTED`, so
+/// that no token reaches a log at any level (the `Authorization` header is never logged).
+#[must_use]
+pub fn redacted_uri(uri: &axum::http::Uri) -> String {
+    let Some(query) = uri.query() else {
+        return uri.path().to_owned();
+    };
+    let pairs: Vec<String> = query
+        .split('&')
+        .map(|pair| {
+            let (name, _) = pair.split_once('=').unwrap_or((pair, ""));
+            // Percent-decoding is not needed for the name: `token` has no escapes, and an
+            // escaped spelling (`%74oken`) is not the parameter the server reads either.
+            if name == "token" {
+                "token=REDACTED".to_owned()
+            } else {
+                pair.to_owned()
+            }
+        })
+        .collect();
+    format!("{}?{}", uri.path(), pairs.join("&"))
 }
 
 /// Turns axum's empty 405 into the JSON error form, keeping its `Allow` header.
@@ -288,5 +327,31 @@ where
             .await
             .map(|p| Path(p.0))
             .map_err(|e| ApiError::BadRequest(e.body_text()))
+    }
+}
+
+#[cfg(test)]
+mod redaction_tests {
+    use super::redacted_uri;
+
+    #[test]
+    fn every_token_parameter_is_redacted_and_nothing_else() {
+        let cases = [
+            ("/api/v1/stream", "/api/v1/stream"),
+            (
+                "/api/v1/stream?token=s3cret",
+                "/api/v1/stream?token=REDACTED",
+            ),
+            (
+                "/api/v1/tags/R1/track?from=1&token=s3cret&limit=5&token=again",
+                "/api/v1/tags/R1/track?from=1&token=REDACTED&limit=5&token=REDACTED",
+            ),
+            ("/x?token", "/x?token=REDACTED"),
+            ("/x?tokens=kept&mytoken=kept", "/x?tokens=kept&mytoken=kept"),
+        ];
+        for (uri, want) in cases {
+            let uri: axum::http::Uri = uri.parse().unwrap();
+            assert_eq!(redacted_uri(&uri), want);
+        }
     }
 }
