@@ -263,6 +263,9 @@ fn auth_and_validation_give_json_errors_and_anchor_changes_apply() {
     assert_eq!(put(ADMIN, "A6", &anchor), 400, "id mismatch");
     let bad = serde_json::json!({"id": "A5", "position": [1.0, 2.0], "ranging": "css"});
     assert_eq!(put(ADMIN, "A5", &bad), 400, "two coordinates");
+    let huge = serde_json::json!({"id": "A5", "position": [0.0, 0.0, 0.0], "ranging": "css",
+        "pad": "x".repeat(3 << 20)});
+    assert_eq!(put(ADMIN, "A5", &huge), 413, "a 3 MB body");
     assert_eq!(put(ADMIN, "A5", &anchor), 201);
     assert_eq!(put(ADMIN, "A5", &anchor), 200);
     let list = get(&server.url("/api/v1/anchors"), Some(READ)).unwrap();
@@ -640,4 +643,32 @@ fn tokens_never_reach_the_log_even_at_debug_level() {
     for secret in [READ, wrong] {
         assert!(!text.contains(secret), "{secret} is in the log:\n{text}");
     }
+}
+
+/// The stream only sends; a client's message over 4 KiB ends its connection with 1009 and a
+/// reason (the library's default took up to 64 MiB per message and connection).
+#[test]
+fn an_oversized_client_message_on_the_stream_is_refused_with_1009() {
+    let dir = temp_dir("serve-ws-limit");
+    let server = Server::start(&css_floor_config(&dir));
+    let (mut ws, _) =
+        tungstenite::connect(format!("ws://{}/api/v1/stream?token={READ}", server.http)).unwrap();
+    if let tungstenite::stream::MaybeTlsStream::Plain(s) = ws.get_mut() {
+        s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    }
+    // Small messages are read and ignored.
+    ws.send(tungstenite::Message::Text("x".repeat(1_000)))
+        .unwrap();
+    ws.send(tungstenite::Message::Text("x".repeat(64 * 1024)))
+        .unwrap();
+    let frame = loop {
+        match ws.read() {
+            Ok(tungstenite::Message::Close(f)) => break f.expect("a close reason"),
+            Ok(_) => {}
+            Err(e) => panic!("no close frame before {e}"),
+        }
+    };
+    assert_eq!(u16::from(frame.code), 1009);
+    assert!(frame.reason.contains("4096 bytes"), "{}", frame.reason);
+    server.stop();
 }

@@ -100,6 +100,7 @@ fn publish(ctx: &ApiContext, facility: &Facility) {
             `id` other than the path's", body = ErrorBody),
         (status = 401, description = "Missing or invalid token", body = ErrorBody),
         (status = 403, description = "A read-only token", body = ErrorBody),
+        (status = 413, description = "A body over 2 MB", body = ErrorBody),
         (status = 422, description = "Well-formed but invalid (e.g. a non-finite position, \
             a layout the facility refuses)", body = ErrorBody),
         (status = 500, description = "The database failed", body = ErrorBody),
@@ -110,7 +111,14 @@ async fn put(
     Path(id): Path<String>,
     body: Result<Json<Anchor>, JsonRejection>,
 ) -> Result<impl IntoResponse, ApiError> {
-    let Json(anchor) = body.map_err(|e| ApiError::BadRequest(e.body_text()))?;
+    let Json(anchor) = body.map_err(|e| {
+        if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+            // axum's default body limit (2 MB); an anchor is a few hundred bytes.
+            ApiError::TooLarge(format!("the anchor body is too large: {}", e.body_text()))
+        } else {
+            ApiError::BadRequest(e.body_text())
+        }
+    })?;
     if anchor.id.as_str() != id {
         return Err(ApiError::BadRequest(format!(
             "the body's id {:?} differs from the path's {id:?}",

@@ -27,6 +27,9 @@ use crate::pipeline::StreamItem;
 
 /// Most messages fed before one flush.
 const MAX_BATCH_MESSAGES: usize = 256;
+/// Largest message (and frame) a client may send on the stream: it only sends pings, pongs
+/// and a close, which are far smaller.
+const MAX_CLIENT_MESSAGE_BYTES: usize = 4 * 1024;
 
 use super::{ApiContext, ApiError, Query};
 use utoipa_axum::router::OpenApiRouter;
@@ -84,7 +87,13 @@ async fn upgrade(
     // Subscribe before the 101 goes out: a client that starts sending frames as soon as its
     // handshake completes must not miss the first estimates.
     let rx = ctx.pipeline.stream.subscribe();
-    Ok(ws.on_upgrade(move |socket| serve(socket, ctx, filter, rx)))
+    // The stream only sends: a client's messages are read and ignored, so they are kept
+    // small (the library's defaults, 64 MiB a message and 16 MiB a frame, let a few
+    // connections take hundreds of megabytes).
+    Ok(ws
+        .max_message_size(MAX_CLIENT_MESSAGE_BYTES)
+        .max_frame_size(MAX_CLIENT_MESSAGE_BYTES)
+        .on_upgrade(move |socket| serve(socket, ctx, filter, rx)))
 }
 
 #[tracing::instrument(name = "ws", skip_all)]
@@ -104,10 +113,28 @@ async fn serve(
     let (mut sink, mut stream) = socket.split();
     let closed = CancellationToken::new();
     let reader_closed = closed.clone();
+    // Why the client's side ended: `Some` when the server must say why it closes.
+    let (why_tx, mut why_rx) = tokio::sync::oneshot::channel::<CloseFrame>();
     let reader = tokio::spawn(async move {
-        while let Some(Ok(msg)) = stream.next().await {
-            if matches!(msg, Message::Close(_)) {
-                break;
+        while let Some(msg) = stream.next().await {
+            match msg {
+                Ok(Message::Close(_)) => break,
+                Ok(_) => {}
+                Err(e) => {
+                    // tungstenite's capacity error ("Space limit exceeded: Message too
+                    // long"), boxed inside axum's error: matched by its text, the one thing
+                    // axum exposes of it.
+                    if e.to_string().contains("too long") {
+                        let _ = why_tx.send(CloseFrame {
+                            code: 1009,
+                            reason: format!(
+                                "client messages are limited to {MAX_CLIENT_MESSAGE_BYTES} bytes"
+                            )
+                            .into(),
+                        });
+                    }
+                    break;
+                }
             }
         }
         reader_closed.cancel();
@@ -156,7 +183,12 @@ async fn serve(
                     break;
                 }
             },
-            () = closed.cancelled() => break,
+            () = closed.cancelled() => {
+                if let Ok(frame) = why_rx.try_recv() {
+                    let _ = sink.send(Message::Close(Some(frame))).await;
+                }
+                break;
+            }
             _ = ping.tick() => {
                 if sink.send(Message::Ping(Default::default())).await.is_err() {
                     break;
