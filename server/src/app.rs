@@ -330,6 +330,7 @@ impl App {
         ));
 
         let ctx_store = store.clone();
+        let server_config = facility.server.clone();
         let ctx = ApiContext {
             pipeline,
             store,
@@ -342,6 +343,7 @@ impl App {
             configured_floorplan: floorplan,
             journal: journal_state,
             store_queue: store_tx,
+            ws_policy: Arc::new(http::stream::WsPolicy::new(&server_config)),
         };
         let app = http::router(ctx);
         let stop = cancel.clone();

@@ -672,3 +672,66 @@ fn an_oversized_client_message_on_the_stream_is_refused_with_1009() {
     assert!(frame.reason.contains("4096 bytes"), "{}", frame.reason);
     server.stop();
 }
+
+/// The stream refuses another site's page (403) and more connections per token than
+/// `server.max_ws_connections_per_token`, with the reason in the close frame (1013).
+#[test]
+fn the_stream_refuses_foreign_origins_and_connections_over_the_cap() {
+    let dir = temp_dir("serve-ws-policy");
+    let cfg = css_floor_config(&dir);
+    let text = std::fs::read_to_string(&cfg).unwrap().replacen(
+        "udp_listen = ",
+        "max_ws_connections_per_token = 2\nudp_listen = ",
+        1,
+    );
+    std::fs::write(&cfg, text).unwrap();
+    let server = Server::start(&cfg);
+    let url = format!("ws://{}/api/v1/stream?token={READ}", server.http);
+    let with_origin = |origin: &str| {
+        let mut req =
+            tungstenite::client::IntoClientRequest::into_client_request(url.as_str()).unwrap();
+        req.headers_mut().insert("Origin", origin.parse().unwrap());
+        tungstenite::connect(req)
+    };
+    match with_origin("http://evil.example") {
+        Err(tungstenite::Error::Http(r)) => assert_eq!(r.status(), 403),
+        other => panic!("a foreign origin was let in: {other:?}"),
+    }
+    // The server's own origin (what the dashboard sends) and a client without one.
+    let (own, _) = with_origin(&format!("http://{}", server.http)).unwrap();
+    let (second, _) = tungstenite::connect(url.as_str()).unwrap();
+    let (mut third, _) = tungstenite::connect(url.as_str()).unwrap();
+    if let tungstenite::stream::MaybeTlsStream::Plain(s) = third.get_mut() {
+        s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    }
+    match third.read() {
+        Ok(tungstenite::Message::Close(Some(f))) => {
+            assert_eq!(u16::from(f.code), 1013);
+            assert!(
+                f.reason.contains("max_ws_connections_per_token"),
+                "{}",
+                f.reason
+            );
+        }
+        other => panic!("a third connection of the token was served: {other:?}"),
+    }
+    // A slot comes back when a connection ends.
+    drop(own);
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    let mut admitted = false;
+    while std::time::Instant::now() < deadline && !admitted {
+        let (mut again, _) = tungstenite::connect(url.as_str()).unwrap();
+        if let tungstenite::stream::MaybeTlsStream::Plain(s) = again.get_mut() {
+            s.set_read_timeout(Some(Duration::from_millis(500)))
+                .unwrap();
+        }
+        // Served connections send nothing until there is data: a timeout means admitted.
+        admitted = !matches!(again.read(), Ok(tungstenite::Message::Close(_)));
+        if !admitted {
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+    assert!(admitted, "the closed connection's slot never came back");
+    drop(second);
+    server.stop();
+}

@@ -40,6 +40,15 @@ pub struct ServerConfig {
     pub http_listen: String,
     /// UDP ingest listen address.
     pub udp_listen: String,
+    /// Browser origins (`scheme://host[:port]`) allowed to open the WebSocket stream besides
+    /// the server's own; `"*"` allows any. Requests without an `Origin` (non-browser
+    /// clients) are not affected.
+    pub allowed_origins: Vec<String>,
+    /// WebSocket stream connections at once, over all clients.
+    pub max_ws_connections: usize,
+    /// WebSocket stream connections at once per token (or per client address when the API
+    /// is open).
+    pub max_ws_connections_per_token: usize,
 }
 
 impl Default for ServerConfig {
@@ -47,6 +56,9 @@ impl Default for ServerConfig {
         Self {
             http_listen: "127.0.0.1:8080".into(),
             udp_listen: "127.0.0.1:7700".into(),
+            allowed_origins: Vec::new(),
+            max_ws_connections: 1_000,
+            max_ws_connections_per_token: 100,
         }
     }
 }
@@ -264,6 +276,28 @@ impl Facility {
                     .map_err(|e| invalid(format!("{key}.match[{j}]"), e.to_string()))?;
             }
             validate_tracking(&self.tracking.profile(i)?, &key)?;
+        }
+        for (i, o) in self.server.allowed_origins.iter().enumerate() {
+            let ok = o == "*"
+                || ((o.starts_with("http://") || o.starts_with("https://"))
+                    && !o.ends_with('/')
+                    && o.split_once("://")
+                        .is_some_and(|(_, rest)| !rest.is_empty() && !rest.contains('/')));
+            if !ok {
+                return Err(invalid(
+                    format!("server.allowed_origins[{i}]"),
+                    "must be \"*\" or scheme://host[:port] (http or https, no path)",
+                ));
+            }
+        }
+        if self.server.max_ws_connections == 0 {
+            return Err(invalid("server.max_ws_connections", "must be at least 1"));
+        }
+        if self.server.max_ws_connections_per_token == 0 {
+            return Err(invalid(
+                "server.max_ws_connections_per_token",
+                "must be at least 1",
+            ));
         }
         if self.storage.path.is_empty() {
             return Err(invalid("storage.path", "must not be empty"));

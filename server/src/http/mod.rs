@@ -66,6 +66,8 @@ pub struct ApiContext {
     pub journal: Arc<crate::journal::JournalState>,
     /// The store queue (its depth, for `/healthz`).
     pub store_queue: tokio::sync::mpsc::Sender<crate::store::WriteItem>,
+    /// Who may open the stream, and how many at once.
+    pub ws_policy: Arc<stream::WsPolicy>,
 }
 
 impl std::fmt::Debug for ApiContext {
@@ -192,6 +194,26 @@ pub fn router(ctx: ApiContext) -> Router {
         .with_state(ctx)
 }
 
+/// The token a request carries: the `Authorization: Bearer` header, else `?token=`.
+pub(crate) fn request_token(
+    headers: &axum::http::HeaderMap,
+    uri: &axum::http::Uri,
+) -> Option<String> {
+    let header_token = headers
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "))
+        .map(str::to_owned);
+    header_token.or_else(|| {
+        uri.query().and_then(|q| {
+            q.split('&')
+                .filter_map(|kv| kv.split_once('='))
+                .find(|(k, _)| *k == "token")
+                .map(|(_, v)| v.to_owned())
+        })
+    })
+}
+
 /// The URI as logged: the value of every `token` query parameter replaced by `REDACTED`, so
 /// that no token reaches a log at any level (the `Authorization` header is never logged).
 #[must_use]
@@ -248,19 +270,7 @@ async fn authenticate(State(ctx): State<ApiContext>, req: Request, next: Next) -
     let Some(auth) = &ctx.auth else {
         return next.run(req).await;
     };
-    let header_token = req
-        .headers()
-        .get(header::AUTHORIZATION)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.strip_prefix("Bearer "))
-        .map(str::to_owned);
-    let query_token = req.uri().query().and_then(|q| {
-        q.split('&')
-            .filter_map(|kv| kv.split_once('='))
-            .find(|(k, _)| *k == "token")
-            .map(|(_, v)| v.to_owned())
-    });
-    let Some(token) = header_token.or(query_token) else {
+    let Some(token) = request_token(req.headers(), req.uri()) else {
         return ApiError::Unauthorized("missing bearer token (Authorization: Bearer <token>)")
             .into_response();
     };

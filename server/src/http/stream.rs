@@ -31,6 +31,120 @@ const MAX_BATCH_MESSAGES: usize = 256;
 /// and a close, which are far smaller.
 const MAX_CLIENT_MESSAGE_BYTES: usize = 4 * 1024;
 
+/// Who may open the stream and how many at once (`[server]` `allowed_origins`,
+/// `max_ws_connections`, `max_ws_connections_per_token`). The one owner of the connection
+/// counts: a [`WsSlot`] is taken before the upgrade and given back when the connection ends.
+#[derive(Debug)]
+pub struct WsPolicy {
+    allowed_origins: Vec<String>,
+    max_total: usize,
+    max_per_token: usize,
+    open: std::sync::Mutex<(usize, std::collections::HashMap<String, usize>)>,
+}
+
+/// Why a connection was not admitted.
+#[derive(Debug, PartialEq, Eq)]
+pub enum WsRefusal {
+    /// `server.max_ws_connections` connections are open.
+    Total(usize),
+    /// This token has `server.max_ws_connections_per_token` open.
+    PerToken(usize),
+}
+
+impl std::fmt::Display for WsRefusal {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            WsRefusal::Total(n) => write!(
+                f,
+                "too many stream connections: the server takes {n} (server.max_ws_connections)"
+            ),
+            WsRefusal::PerToken(n) => write!(
+                f,
+                "too many stream connections for this token: {n} at most \
+                 (server.max_ws_connections_per_token)"
+            ),
+        }
+    }
+}
+
+impl WsPolicy {
+    /// The policy of a `[server]` table.
+    #[must_use]
+    pub fn new(server: &belfry_core::config::ServerConfig) -> Self {
+        Self {
+            allowed_origins: server.allowed_origins.clone(),
+            max_total: server.max_ws_connections,
+            max_per_token: server.max_ws_connections_per_token,
+            open: std::sync::Mutex::new((0, std::collections::HashMap::new())),
+        }
+    }
+
+    /// Whether a browser at `origin` may open the stream of a server reached as `host` (the
+    /// request's `Host`): its own origin always, others when listed (or `*`).
+    #[must_use]
+    pub fn origin_allowed(&self, origin: &str, host: Option<&str>) -> bool {
+        if self.allowed_origins.iter().any(|o| o == "*" || o == origin) {
+            return true;
+        }
+        let authority = origin
+            .strip_prefix("http://")
+            .or_else(|| origin.strip_prefix("https://"));
+        matches!((authority, host), (Some(a), Some(h)) if a.eq_ignore_ascii_case(h))
+    }
+
+    /// Takes a connection slot for `token` (`None`: the API is open; only the total counts).
+    ///
+    /// # Errors
+    /// The cap that is reached.
+    pub fn admit(self: &Arc<Self>, token: Option<&str>) -> Result<WsSlot, WsRefusal> {
+        let mut open = self
+            .open
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        if open.0 >= self.max_total {
+            return Err(WsRefusal::Total(self.max_total));
+        }
+        if let Some(t) = token {
+            let n = open.1.entry(t.to_owned()).or_default();
+            if *n >= self.max_per_token {
+                return Err(WsRefusal::PerToken(self.max_per_token));
+            }
+            *n += 1;
+        }
+        open.0 += 1;
+        Ok(WsSlot {
+            policy: Arc::clone(self),
+            token: token.map(str::to_owned),
+        })
+    }
+}
+
+/// One admitted stream connection; dropping it gives the slot back.
+#[derive(Debug)]
+pub struct WsSlot {
+    policy: Arc<WsPolicy>,
+    token: Option<String>,
+}
+
+impl Drop for WsSlot {
+    fn drop(&mut self) {
+        let mut open = self
+            .policy
+            .open
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        open.0 = open.0.saturating_sub(1);
+        if let Some(t) = &self.token
+            && let Some(n) = open.1.get_mut(t)
+        {
+            *n -= 1;
+            if *n == 0 {
+                open.1.remove(t);
+            }
+        }
+    }
+}
+
 use super::{ApiContext, ApiError, Query};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
@@ -61,14 +175,37 @@ pub fn router() -> OpenApiRouter<ApiContext> {
         (status = 400, description = "Not a WebSocket upgrade request, or an invalid tag id \
             in `tags`", body = ErrorBody),
         (status = 401, description = "Missing or invalid token", body = ErrorBody),
+        (status = 403, description = "An `Origin` other than the server's own and not in \
+            `server.allowed_origins`", body = ErrorBody),
     )
 )]
 async fn upgrade(
     State(ctx): State<ApiContext>,
     Query(q): Query<StreamQuery>,
+    headers: axum::http::HeaderMap,
+    uri: axum::http::Uri,
     ws: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>,
 ) -> Result<Response, ApiError> {
     let ws = ws.map_err(|e| ApiError::BadRequest(e.body_text()))?;
+    // A page of another site must not read the stream with a visitor's credentials
+    // (cross-site WebSocket hijacking): browsers always send `Origin`, other clients need not.
+    if let Some(origin) = headers.get(axum::http::header::ORIGIN) {
+        let origin = origin.to_str().unwrap_or("");
+        let host = headers
+            .get(axum::http::header::HOST)
+            .and_then(|h| h.to_str().ok());
+        if !ctx.ws_policy.origin_allowed(origin, host) {
+            return Err(ApiError::Forbidden(
+                "this origin may not open the stream (server.allowed_origins)",
+            ));
+        }
+    }
+    let token = ctx
+        .auth
+        .is_some()
+        .then(|| super::request_token(&headers, &uri))
+        .flatten();
+    let slot = ctx.ws_policy.admit(token.as_deref());
     let filter: Option<HashSet<String>> = match q.tags.as_deref() {
         None | Some("") => None,
         Some(list) => {
@@ -93,7 +230,24 @@ async fn upgrade(
     Ok(ws
         .max_message_size(MAX_CLIENT_MESSAGE_BYTES)
         .max_frame_size(MAX_CLIENT_MESSAGE_BYTES)
-        .on_upgrade(move |socket| serve(socket, ctx, filter, rx)))
+        .on_upgrade(move |mut socket| async move {
+            match slot {
+                // Refused after the upgrade, so that a browser sees why (the close reason;
+                // a failed handshake only gives it an error event).
+                Err(refusal) => {
+                    let _ = socket
+                        .send(Message::Close(Some(CloseFrame {
+                            code: 1013,
+                            reason: refusal.to_string().into(),
+                        })))
+                        .await;
+                }
+                Ok(slot) => {
+                    serve(socket, ctx, filter, rx).await;
+                    drop(slot);
+                }
+            }
+        }))
 }
 
 #[tracing::instrument(name = "ws", skip_all)]
@@ -203,4 +357,57 @@ async fn serve(
         }
     }
     reader.abort();
+}
+
+#[cfg(test)]
+mod policy_tests {
+    use std::sync::Arc;
+
+    use belfry_core::config::ServerConfig;
+
+    use super::{WsPolicy, WsRefusal};
+
+    fn policy(origins: &[&str], total: usize, per_token: usize) -> Arc<WsPolicy> {
+        Arc::new(WsPolicy::new(&ServerConfig {
+            allowed_origins: origins.iter().map(|s| (*s).to_owned()).collect(),
+            max_ws_connections: total,
+            max_ws_connections_per_token: per_token,
+            ..ServerConfig::default()
+        }))
+    }
+
+    #[test]
+    fn the_servers_own_origin_and_the_listed_ones_are_allowed() {
+        let p = policy(&["https://ops.example.com"], 10, 10);
+        let host = Some("127.0.0.1:8080");
+        assert!(p.origin_allowed("http://127.0.0.1:8080", host));
+        assert!(p.origin_allowed("https://127.0.0.1:8080", host));
+        assert!(p.origin_allowed("https://ops.example.com", host));
+        assert!(
+            !p.origin_allowed("http://127.0.0.1:9999", host),
+            "another port"
+        );
+        assert!(!p.origin_allowed("http://evil.example", host));
+        assert!(!p.origin_allowed("null", host), "a sandboxed page");
+        assert!(!p.origin_allowed("http://127.0.0.1:8080", None), "no Host");
+        assert!(policy(&["*"], 1, 1).origin_allowed("http://evil.example", host));
+    }
+
+    #[test]
+    fn caps_count_open_connections_and_give_slots_back() {
+        let p = policy(&[], 3, 2);
+        let a1 = p.admit(Some("a")).unwrap();
+        let a2 = p.admit(Some("a")).unwrap();
+        assert_eq!(p.admit(Some("a")).unwrap_err(), WsRefusal::PerToken(2));
+        let b1 = p.admit(Some("b")).unwrap();
+        assert_eq!(p.admit(Some("c")).unwrap_err(), WsRefusal::Total(3));
+        assert_eq!(p.admit(None).unwrap_err(), WsRefusal::Total(3));
+        drop(a1);
+        let a3 = p.admit(Some("a")).unwrap();
+        drop((a2, a3, b1));
+        // Everything given back: the whole capacity again.
+        let all: Vec<_> = (0..3).map(|_| p.admit(None).unwrap()).collect();
+        assert_eq!(all.len(), 3);
+        assert!(p.open.lock().unwrap().1.is_empty());
+    }
 }
