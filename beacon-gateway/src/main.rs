@@ -1,9 +1,11 @@
 //! `belfry-gateway`: reads frames from beacon hardware (or a file, or a simulated facility)
 //! and streams them to `belfryd` over authenticated UDP.
 //!
-//! Exit codes: 0 done (for `replay` and `simulate`: everything sent was acknowledged),
-//! 1 error (bad settings, unreadable input), 2 usage (clap), 3 `replay`/`simulate` ended with frames still
-//! unacknowledged after the drain timeout.
+//! Exit codes: 0 done (for `replay` and `simulate`: everything sent was acknowledged and
+//! nothing refused), 1 error (bad settings, unreadable input), 2 usage (clap), 3
+//! `replay`/`simulate` ended with frames still unacknowledged after the drain timeout, 4
+//! `replay`/`simulate` delivered everything but the server refused frames (its acks report
+//! how many: a time more than 60 s ahead of its clock, an hour behind, a bad frame).
 
 use std::io::Write;
 use std::net::SocketAddr;
@@ -449,10 +451,59 @@ async fn shutdown_signal(source: CancellationToken, uplink: CancellationToken) {
     }
 }
 
+/// What a run promises about its end, for [`finish`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Ending {
+    /// A hardware source (`serial`, `udp`) that runs until stopped: refused frames are
+    /// warned about and counted, the exit code is about the drain only.
+    Service,
+    /// `replay`: success means every frame of the recording was delivered *and* taken.
+    Replay,
+    /// `simulate`: the same.
+    Simulate,
+}
+
+/// Exit code of a `replay` or `simulate` whose frames were all acknowledged but some refused.
+const EXIT_REFUSED: u8 = 4;
+
+/// The message of a finite run whose frames the server refused, naming the count, the cause
+/// and what to do about it.
+fn refused_message(ending: Ending, counters: &uplink::UplinkCounters) -> String {
+    use belfry_proto::codec::RefusalReason;
+    let advice = match (ending, counters.refused_reason) {
+        (Ending::Replay, Some(RefusalReason::TimeFuture)) => {
+            "; use --end-now or pace the replay (--speed), so that no frame is ahead of the \
+             server's clock"
+        }
+        (Ending::Replay, Some(RefusalReason::TimePast)) => {
+            "; the server takes frames up to an hour old: replay without --keep-time, or at \
+             most the last hour of a longer recording"
+        }
+        (Ending::Simulate, Some(RefusalReason::TimeFuture)) => {
+            "; faster than real time, give a finite --duration (the run then ends now) and no \
+             --keep-time"
+        }
+        (Ending::Simulate, Some(RefusalReason::TimePast)) => {
+            "; with --keep-time the scenario must start within the server's last hour"
+        }
+        (_, Some(RefusalReason::TimeFuture | RefusalReason::TimePast)) => {
+            "; check that this host's clock and the server's are synchronised"
+        }
+        _ => "",
+    };
+    format!(
+        "{} of {} frames refused by the server: {}{advice}",
+        counters.frames_refused,
+        counters.frames_acked,
+        uplink::refusal_cause(counters.refused_reason),
+    )
+}
+
 /// Waits for the uplink, reports, and turns the outcome into an exit code.
 async fn finish(
     up: tokio::task::JoinHandle<std::io::Result<UplinkOutcome>>,
     stats: &Stats,
+    ending: Ending,
 ) -> anyhow::Result<ExitCode> {
     let outcome = up.await.context("uplink task")?.context("uplink")?;
     let snap = stats.snapshot();
@@ -461,6 +512,7 @@ async fn finish(
         frames_read = snap.frames_read,
         malformed = snap.malformed,
         acked = outcome.counters.frames_acked,
+        refused = outcome.counters.frames_refused,
         dropped = outcome.counters.frames_dropped,
         spooled = spool.frames_held,
         evicted = spool.frames_evicted,
@@ -470,10 +522,17 @@ async fn finish(
     let mut out = std::io::stdout().lock();
     writeln!(out, "summary: {}", serde_json::to_string(&snap)?)?;
     out.flush()?;
-    Ok(if outcome.drained {
-        ExitCode::SUCCESS
-    } else {
+    drop(out);
+    let refused = outcome.counters.frames_refused > 0 && ending != Ending::Service;
+    if refused {
+        eprintln!("error: {}", refused_message(ending, &outcome.counters));
+    }
+    Ok(if !outcome.drained {
         ExitCode::from(3)
+    } else if refused {
+        ExitCode::from(EXIT_REFUSED)
+    } else {
+        ExitCode::SUCCESS
     })
 }
 
@@ -505,7 +564,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 cancel.clone(),
             )
             .await;
-            finish(up, &stats).await
+            finish(up, &stats, Ending::Service).await
         }
         Command::Udp {
             listen,
@@ -540,7 +599,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 cancel.clone(),
             )
             .await;
-            finish(up, &stats).await
+            finish(up, &stats, Ending::Service).await
         }
         Command::Replay {
             input,
@@ -570,7 +629,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             )
             .await
             .with_context(|| format!("cannot read {}", input.display()))?;
-            finish(up, &stats).await
+            finish(up, &stats, Ending::Replay).await
         }
         Command::Simulate {
             scenario,
@@ -659,7 +718,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 truth = counts.truth,
                 "simulation ended"
             );
-            finish(up, &stats).await
+            finish(up, &stats, Ending::Simulate).await
         }
     }
 }

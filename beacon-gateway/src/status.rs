@@ -57,6 +57,7 @@ pub async fn log_every(period: Duration, stats: Arc<Stats>, cancel: Cancellation
             acked = u.frames_acked,
             resent = u.datagrams_resent,
             dropped = u.frames_dropped,
+            refused = u.frames_refused,
             buffered = u.frames_buffered,
             spooled = spool.frames_held,
             spool_mib = spool.bytes_on_disk as f64 / f64::from(1 << 20),

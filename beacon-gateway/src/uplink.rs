@@ -13,13 +13,21 @@
 //! [`run_spooled`] puts the on-disk [`Spool`] between them: frames from the source are
 //! group-committed to the spool on a blocking thread, and the uplink is fed from the spool
 //! as it has room (see [`crate::spool`] for the design).
+//!
+//! Both report what the server refused: an ack may say how many frames of the session the
+//! server acknowledged but refused (a time too far from its clock, a bad frame;
+//! `docs/protocol.md`, "Ack datagram"). Acknowledged, they are never resent, so they are
+//! lost; the uplink keeps the count ([`UplinkCounters::frames_refused`]) and this shell logs a
+//! warning the first time and, at most every [`REFUSAL_WARN_INTERVAL`], when it grows
+//! ([`RefusalWarning`]). `replay` and `simulate` turn a count above 0 into a failure
+//! (`main.rs`).
 
 use std::collections::VecDeque;
 use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use belfry_proto::codec::GatewayKey;
+use belfry_proto::codec::{GatewayKey, RefusalReason};
 use belfry_proto::{Frame, GatewayId};
 pub use belfry_uplink::{
     DEFAULT_BUFFER_BYTES, DEFAULT_MAX_DELAY, Uplink, UplinkConfig, UplinkCounters, session_now,
@@ -47,6 +55,73 @@ const PENDING_MAX: usize = 65_536;
 /// configured bound (`--buffer-mb`) still caps memory if a disk error makes the spool hand
 /// frames over unspooled.
 const SPOOLED_MIN_BUFFER_BYTES: usize = 2 << 20;
+
+/// While the server keeps refusing frames, at most one warning per this interval.
+pub const REFUSAL_WARN_INTERVAL: Duration = Duration::from_secs(10);
+
+/// What a refusal reason means, for whoever runs the gateway: completes "N frames refused by
+/// the server: ...". The limits are the server's (60 s ahead, an hour behind its clock).
+#[must_use]
+pub fn refusal_cause(reason: Option<RefusalReason>) -> String {
+    match reason {
+        Some(RefusalReason::TimeFuture) => {
+            "timestamps more than 60 s ahead of its clock".to_owned()
+        }
+        Some(RefusalReason::TimePast) => "timestamps more than an hour behind its clock".to_owned(),
+        Some(RefusalReason::BadFrame) => {
+            "frames it could not decode (each such datagram is dropped whole)".to_owned()
+        }
+        Some(RefusalReason::Other(code)) => {
+            format!("reason code 0x{code:02x} (a server newer than this gateway)")
+        }
+        None => "no reason given".to_owned(),
+    }
+}
+
+/// The rate limit of the refusal warning: the first refusal the server reports is logged at
+/// once; while the count keeps growing, one line per [`REFUSAL_WARN_INTERVAL`]; at the end,
+/// one more line if it grew since the last. Time is an argument, as in the uplink.
+#[derive(Debug, Default)]
+pub struct RefusalWarning {
+    /// The count the last line showed.
+    logged: u64,
+    /// When that line was logged.
+    at: Option<Instant>,
+}
+
+impl RefusalWarning {
+    /// Whether to log a line now about `counters` (and, if so, records it as logged): the
+    /// count grew since the last line, and this is the first line, the interval has passed
+    /// since the last one, or `end`.
+    pub fn due(&mut self, counters: &UplinkCounters, now: Instant, end: bool) -> bool {
+        if counters.frames_refused <= self.logged {
+            return false;
+        }
+        if !end
+            && let Some(at) = self.at
+            && now.duration_since(at) < REFUSAL_WARN_INTERVAL
+        {
+            return false;
+        }
+        self.logged = counters.frames_refused;
+        self.at = Some(now);
+        true
+    }
+
+    /// Logs the warning if it is [`due`](Self::due).
+    pub fn check(&mut self, counters: &UplinkCounters, now: Instant, end: bool) {
+        if self.due(counters, now, end) {
+            let reason = counters.refused_reason;
+            tracing::warn!(
+                refused = counters.frames_refused,
+                reason = reason.map_or("none", RefusalReason::label),
+                "{} frames refused by the server so far: {}; acknowledged, so not resent",
+                counters.frames_refused,
+                refusal_cause(reason),
+            );
+        }
+    }
+}
 
 /// Where and how the uplink task sends.
 #[derive(Debug, Clone)]
@@ -92,10 +167,11 @@ pub async fn run(
         settings.config,
     );
     tracing::info!(gateway = %settings.gateway, server = %settings.server, session = up.session(), "uplink started");
+    let mut warning = RefusalWarning::default();
     let mut buf = vec![0_u8; 2048];
     let mut open = true;
     let mut drain_deadline: Option<tokio::time::Instant> = None;
-    loop {
+    let drained = loop {
         let now = Instant::now();
         while let Some(bytes) = up.poll_transmit(now) {
             // Errors (ICMP port unreachable while the server is down, a full socket buffer)
@@ -106,20 +182,19 @@ pub async fn run(
         }
         stats.set_uplink(up.counters());
         if !open && up.is_idle() {
-            return Ok(UplinkOutcome {
-                counters: up.counters(),
-                drained: true,
-            });
+            break true;
         }
         let deadline = up.next_deadline().map(tokio::time::Instant::from_std);
         tokio::select! {
             biased;
-            () = cancel.cancelled() => {
-                return Ok(UplinkOutcome { counters: up.counters(), drained: up.is_idle() });
-            }
+            () = cancel.cancelled() => break up.is_idle(),
             r = socket.recv(&mut buf) => {
                 match r {
-                    Ok(n) => up.on_datagram(&buf[..n], Instant::now()),
+                    Ok(n) => {
+                        let now = Instant::now();
+                        up.on_datagram(&buf[..n], now);
+                        warning.check(&up.counters(), now, false);
+                    }
                     // ECONNREFUSED from an earlier send: the server is not there yet.
                     Err(e) => tracing::trace!(error = %e, "uplink recv failed"),
                 }
@@ -147,10 +222,14 @@ pub async fn run(
             () = sleep_until_opt(deadline) => {}
             () = sleep_until_opt(drain_deadline) => {
                 tracing::warn!(held = up.counters().frames_buffered, "uplink drain timed out");
-                return Ok(UplinkOutcome { counters: up.counters(), drained: false });
+                break false;
             }
         }
-    }
+    };
+    let counters = up.counters();
+    warning.check(&counters, Instant::now(), true);
+    stats.set_uplink(counters);
+    Ok(UplinkOutcome { counters, drained })
 }
 
 /// A UDP socket connected to the server: only the server's datagrams arrive, and `send`
@@ -225,6 +304,7 @@ pub async fn run_spooled(
         "uplink started (spooled)"
     );
     stats.set_spool(start);
+    let mut warning = RefusalWarning::default();
     let mut release_to = spool.mark();
     let mut sent_release = release_to;
     let mut backlog = start.frames_backlog;
@@ -325,7 +405,11 @@ pub async fn run_spooled(
             () = cancel.cancelled() => ending = Some(false),
             r = socket.recv(&mut buf) => {
                 match r {
-                    Ok(n) => up.on_datagram(&buf[..n], Instant::now()),
+                    Ok(n) => {
+                        let now = Instant::now();
+                        up.on_datagram(&buf[..n], now);
+                        warning.check(&up.counters(), now, false);
+                    }
                     // ECONNREFUSED from an earlier send: the server is not there yet.
                     Err(e) => tracing::trace!(error = %e, "uplink recv failed"),
                 }
@@ -398,6 +482,7 @@ pub async fn run_spooled(
         .map_err(|e| job_panicked(&e))?;
         stats.set_spool(done.counters);
     }
+    warning.check(&up.counters(), Instant::now(), true);
     stats.set_uplink(up.counters());
     Ok(UplinkOutcome {
         counters: up.counters(),
@@ -513,6 +598,111 @@ mod tests {
         stop.cancel();
         let got = server.await.unwrap();
         (got, outcome, stats)
+    }
+
+    #[test]
+    fn the_refusal_warning_comes_at_once_then_at_most_every_interval_and_at_the_end() {
+        let t0 = Instant::now();
+        let mut w = RefusalWarning::default();
+        let at = |n| UplinkCounters {
+            frames_refused: n,
+            refused_reason: Some(RefusalReason::TimeFuture),
+            ..UplinkCounters::default()
+        };
+        assert!(!w.due(&at(0), t0, false), "nothing refused");
+        assert!(
+            !w.due(&at(0), t0, true),
+            "nothing refused, at the end either"
+        );
+        assert!(w.due(&at(3), t0, false), "the first refusal at once");
+        assert!(
+            !w.due(&at(3), t0 + Duration::from_secs(60), false),
+            "no growth"
+        );
+        let soon = t0 + Duration::from_secs(1);
+        assert!(!w.due(&at(9), soon, false), "grew, but too soon");
+        assert!(
+            w.due(&at(9), t0 + REFUSAL_WARN_INTERVAL, false),
+            "grew, later"
+        );
+        assert!(
+            w.due(&at(10), t0 + REFUSAL_WARN_INTERVAL, true),
+            "what is left, at the end"
+        );
+        assert!(!w.due(&at(10), t0 + REFUSAL_WARN_INTERVAL * 3, true));
+        assert_eq!(
+            refusal_cause(Some(RefusalReason::TimeFuture)),
+            "timestamps more than 60 s ahead of its clock"
+        );
+    }
+
+    /// A server like `belfryd` that refuses every frame later than `limit` (as its future
+    /// limit does) and reports the count in its acks, in both forms as it sends them.
+    async fn refusing_server(sock: UdpSocket, limit: f64, stop: CancellationToken) {
+        let key = GatewayKey::from_hex(KEY).unwrap();
+        let mut window = ReceiveWindow::new();
+        let mut buf = vec![0_u8; 2048];
+        loop {
+            let (len, from) = tokio::select! {
+                () = stop.cancelled() => return,
+                r = sock.recv_from(&mut buf) => r.unwrap(),
+            };
+            let d = decode_data(&buf[..len], &key).unwrap();
+            let h = &d.header;
+            if window.on_datagram(h.session, h.seq, h.floor) == Verdict::Accept {
+                let refused = d.frames.iter().filter(|f| f.t > limit).count() as u64;
+                window.on_refused(refused, RefusalReason::TimeFuture);
+            }
+            let ack = window.ack("G1".parse().unwrap()).unwrap();
+            if ack.refusals.is_some() {
+                sock.send_to(&encode_ack(&ack, &key), from).await.unwrap();
+            }
+            let short = belfry_proto::codec::Ack {
+                refusals: None,
+                ..ack
+            };
+            sock.send_to(&encode_ack(&short, &key), from).await.unwrap();
+        }
+    }
+
+    /// Everything is acknowledged, and the count of what the server refused reaches the
+    /// outcome and the status, exactly.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn the_servers_refusals_reach_the_outcome_and_the_status() {
+        let n = 3_000_u64;
+        let late = 1_234_u64;
+        let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+        let settings = UplinkSettings {
+            server: sock.local_addr().unwrap(),
+            gateway: "G1".parse().unwrap(),
+            key: GatewayKey::from_hex(KEY).unwrap(),
+            config: UplinkConfig::default(),
+            drain_timeout: Duration::from_secs(30),
+        };
+        let stats = Arc::new(Stats::default());
+        let (tx, rx) = mpsc::channel(1024);
+        let task = tokio::spawn(run(settings, rx, stats.clone(), CancellationToken::new()));
+        let stop = CancellationToken::new();
+        let limit = frame(n - late).t - 0.0005;
+        let server = tokio::spawn(refusing_server(sock, limit, stop.clone()));
+        for i in 0..n {
+            tx.send(frame(i)).await.unwrap();
+        }
+        drop(tx);
+        let outcome = task.await.unwrap().unwrap();
+        stop.cancel();
+        server.await.unwrap();
+        assert!(outcome.drained, "{outcome:?}");
+        let c = outcome.counters;
+        assert_eq!(c.frames_acked, n);
+        assert_eq!(
+            (c.frames_refused, c.refused_reason),
+            (late, Some(RefusalReason::TimeFuture))
+        );
+        assert_eq!(c.bad_acks, 0, "both forms are understood");
+        let status = serde_json::to_value(stats.snapshot()).unwrap();
+        assert_eq!(status["uplink"]["frames_refused"], late);
+        assert_eq!(status["uplink"]["refused_reason"], "time_future");
     }
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

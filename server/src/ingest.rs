@@ -11,6 +11,19 @@
 //! server's clock are dropped and counted: a gateway with a broken clock must not write
 //! tracks into another day.
 //!
+//! **Refusals are reported.** An acknowledged frame is never resent, so a refused one would
+//! be lost without the gateway knowing. Every frame of an accepted datagram that ingest
+//! refuses (`time_future`, `time_past`, all frames of a `bad_frame` datagram) is counted in
+//! the gateway's receive window, per session, and from the first one on every ack goes out
+//! twice: the extended form with the count and the latest reason, then the short form
+//! (`docs/protocol.md`, "Ack datagram"; an older gateway understands only the second). The
+//! count lives in the window, so it is checkpointed with it and a datagram is counted exactly
+//! when the window accepts it: journal replay at start recounts exactly the records after the
+//! checkpoint, judged against the receive time recorded with them (the same `now` the live
+//! decision used). Drops inside the trackers (`late`, `unknown_anchor`, `bad_range`) are not
+//! refusals: those frames were accepted, journaled and stored; the trackers decide about them
+//! later, after the ack.
+//!
 //! [`run`] owns the UDP socket: it reads the clock once per datagram, hands the datagram to
 //! [`Ingest::handle`], passes each accepted datagram and its ack to the frame journal
 //! ([`crate::journal`]), which sends the ack only once the datagram is on disk, routes the
@@ -35,7 +48,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
-use belfry_proto::codec::{self, DecodeError, GatewayKey};
+use belfry_proto::codec::{self, DecodeError, GatewayKey, RefusalReason};
 use belfry_proto::time::now_unix_s;
 use belfry_proto::{Frame, GatewayId};
 use belfry_uplink::{ReceiveWindow, Verdict};
@@ -196,8 +209,11 @@ impl DropReason {
 pub struct Handled {
     /// Its frames within the accepted time range, for the pipeline.
     pub frames: Vec<Frame>,
-    /// The ack to send back to the sender.
-    pub ack: Option<Vec<u8>>,
+    /// The acks to send back to the sender, in this order: once frames of the session were
+    /// refused, the ack extended with the refusal report; then always the ack in its short
+    /// form. Empty: nothing to acknowledge. The extended one goes first so that a gateway
+    /// which stops as soon as everything is acknowledged has the final count when it stops.
+    pub acks: Vec<Vec<u8>>,
     /// Authentic and answered, yet refused as a whole (`duplicate`, `bad_frame`,
     /// `out_of_window`): to be counted as dropped; `frames` is empty then.
     pub refused: Option<DropReason>,
@@ -208,6 +224,31 @@ pub struct Handled {
     pub frames_time_future: u64,
     /// Frames dropped because their time is too far in the past of `now`.
     pub frames_time_past: u64,
+    /// Frames of a `bad_frame` datagram (the count it declares), all dropped.
+    pub frames_bad: u64,
+}
+
+/// The acks for `window`'s state, as [`Handled::acks`] describes them.
+fn encode_acks(
+    window: &ReceiveWindow,
+    gateway: &GatewayId,
+    key: &GatewayKey,
+    counters: &GatewayCounters,
+) -> Vec<Vec<u8>> {
+    let Some(ack) = window.ack(gateway.clone()) else {
+        return Vec::new();
+    };
+    counters.acked.store(ack.cumulative, Ordering::Relaxed);
+    let mut out = Vec::with_capacity(2);
+    if ack.refusals.is_some() {
+        out.push(codec::encode_ack(&ack, key));
+    }
+    let short = codec::Ack {
+        refusals: None,
+        ..ack
+    };
+    out.push(codec::encode_ack(&short, key));
+    out
 }
 
 /// The sans-IO ingest state: every gateway's key and receive window, and the time checks.
@@ -282,16 +323,12 @@ impl Ingest {
             .store((now * 1000.0) as u64, Ordering::Relaxed);
         c.session
             .store(gw.window.session().unwrap_or(0), Ordering::Relaxed);
-        let ack = gw.window.ack(header.gateway.clone()).map(|a| {
-            c.acked.store(a.cumulative, Ordering::Relaxed);
-            codec::encode_ack(&a, &gw.key)
-        });
         match verdict {
             Verdict::Accept => {}
             Verdict::Duplicate => {
                 c.duplicates.fetch_add(1, Ordering::Relaxed);
                 return Ok(Handled {
-                    ack,
+                    acks: encode_acks(&gw.window, &header.gateway, &gw.key, c),
                     refused: Some(DropReason::Duplicate),
                     ..Handled::default()
                 });
@@ -305,42 +342,56 @@ impl Ingest {
                 // where the server stands instead of waiting for a timeout.
                 c.refused.fetch_add(1, Ordering::Relaxed);
                 return Ok(Handled {
-                    ack,
+                    acks: encode_acks(&gw.window, &header.gateway, &gw.key, c),
                     refused: Some(DropReason::OutOfWindow),
                     ..Handled::default()
                 });
             }
         }
+        // Accepted: new in the window. Its refused frames are counted now, once, and the
+        // acks below already report them.
         c.datagrams.fetch_add(1, Ordering::Relaxed);
         if let Some(e) = bad_frames {
             c.refused.fetch_add(1, Ordering::Relaxed);
+            let frames_bad = codec::declared_frames(bytes).map_or(0, u64::from);
+            gw.window.on_refused(frames_bad, RefusalReason::BadFrame);
             return Ok(Handled {
-                ack,
+                acks: encode_acks(&gw.window, &header.gateway, &gw.key, c),
                 refused: Some(DropReason::Decode(e)),
                 journal: true,
+                frames_bad,
                 ..Handled::default()
             });
         }
         let mut handled = Handled {
-            ack,
             journal: true,
             ..Handled::default()
         };
         let opts = &self.opts;
+        let mut last = None;
         handled.frames = frames
             .into_iter()
             .filter(|f| {
                 if f.t > now + opts.max_future_s {
                     handled.frames_time_future += 1;
+                    last = Some(RefusalReason::TimeFuture);
                     false
                 } else if f.t < now - opts.max_age_s {
                     handled.frames_time_past += 1;
+                    last = Some(RefusalReason::TimePast);
                     false
                 } else {
                     true
                 }
             })
             .collect();
+        if let Some(reason) = last {
+            gw.window.on_refused(
+                handled.frames_time_future + handled.frames_time_past,
+                reason,
+            );
+        }
+        handled.acks = encode_acks(&gw.window, &header.gateway, &gw.key, c);
         c.frames
             .fetch_add(handled.frames.len() as u64, Ordering::Relaxed);
         Ok(handled)
@@ -480,22 +531,27 @@ pub async fn run(
         };
         let received = Instant::now();
         metrics::counter!(DATAGRAMS_RECEIVED_TOTAL).increment(1);
-        match ingest.handle(&buf[..len], now_unix_s()) {
+        // One clock read for the decision and the journal record: a restart re-runs the
+        // record with this time, so it must be the time the decision was made with, or a
+        // frame at the edge of the time range would be judged differently (and a refusal
+        // counted differently) the second time.
+        let now = now_unix_s();
+        match ingest.handle(&buf[..len], now) {
             Ok(handled) => {
                 count_handled(&handled);
                 let Handled {
                     frames,
-                    ack,
+                    acks,
                     journal,
                     ..
                 } = handled;
-                let record = journal.then(|| (now_unix_s(), buf[..len].to_vec()));
+                let record = journal.then(|| (now, buf[..len].to_vec()));
                 if record.is_some() {
                     durable.next_seq += 1;
                 }
                 let append = Append {
                     record,
-                    ack: ack.map(|a| (a, peer)),
+                    acks: acks.into_iter().map(|a| (a, peer)).collect(),
                     received,
                 };
                 let mut waited = false;
@@ -576,7 +632,8 @@ async fn checkpoint(ingest: &Ingest, pipeline: &Pipeline, durable: &mut Durable)
 }
 
 /// Counts what an accepted datagram lost: the datagram itself when it was refused after the
-/// ack, frames outside the time range.
+/// ack, frames outside the time range. (The frames of a `bad_frame` datagram are counted
+/// with the datagram, under `belfry_datagrams_dropped_total{reason="bad_frame"}`.)
 fn count_handled(h: &Handled) {
     if let Some(reason) = &h.refused {
         metrics::counter!(DATAGRAMS_DROPPED_TOTAL, REASON => reason.label()).increment(1);
@@ -650,8 +707,33 @@ mod tests {
         b.finish(seq(n), seq(floor), key)
     }
 
+    /// The ack of `h` in its short form (the last), checked to be that form.
     fn ack_of(h: &Handled) -> codec::Ack {
-        codec::decode_ack(h.ack.as_deref().expect("an ack"), &key()).unwrap()
+        let ack = codec::decode_ack(h.acks.last().expect("an ack"), &key()).unwrap();
+        assert_eq!(ack.refusals, None, "the short form last");
+        ack
+    }
+
+    /// The refusal report of `h`'s extended ack (the first of two), after checking that it
+    /// is the short ack plus the report; `None` when only the short form goes out.
+    fn refusals_of(h: &Handled) -> Option<codec::Refusals> {
+        let short = ack_of(h);
+        match h.acks.as_slice() {
+            [_] => None,
+            [extended, _] => {
+                let ack = codec::decode_ack(extended, &key()).unwrap();
+                let report = ack.refusals.expect("the extended form first");
+                assert_eq!(
+                    codec::Ack {
+                        refusals: None,
+                        ..ack
+                    },
+                    short
+                );
+                Some(report)
+            }
+            more => panic!("{} acks", more.len()),
+        }
     }
 
     #[test]
@@ -842,6 +924,15 @@ mod tests {
         assert_eq!(h.refused.as_ref().map(DropReason::label), Some("bad_frame"));
         assert!(h.frames.is_empty());
         assert_eq!(ack_of(&h).cumulative, 1, "acknowledged so it is not resent");
+        // ... and its frame (the count it declares) reported refused.
+        assert_eq!(h.frames_bad, 1);
+        assert_eq!(
+            refusals_of(&h),
+            Some(codec::Refusals {
+                frames: 1,
+                last: Some(RefusalReason::BadFrame),
+            })
+        );
         let c = counters(&ingest);
         assert_eq!(c.datagrams.load(Ordering::Relaxed), 1);
         assert_eq!(c.refused.load(Ordering::Relaxed), 1);
@@ -864,8 +955,136 @@ mod tests {
         let kept: Vec<f64> = h.frames.iter().map(|f| f.t).collect();
         assert_eq!(kept, [NOW + 59.0, NOW - 3_599.0]);
         assert_eq!((h.frames_time_future, h.frames_time_past), (1, 2));
-        assert!(h.ack.is_some());
+        assert_eq!(
+            refusals_of(&h),
+            Some(codec::Refusals {
+                frames: 3,
+                last: Some(RefusalReason::TimePast),
+            })
+        );
         assert_eq!(counters(&ingest).frames.load(Ordering::Relaxed), 2);
+    }
+
+    /// Frames beyond the future limit are acknowledged with their count: the short ack, then
+    /// the extended one with the session's total so far. A resend of a datagram is not
+    /// counted again; a new session starts from nothing; the count survives a restore from
+    /// `windows_json` (a checkpoint).
+    #[test]
+    fn refused_frames_are_reported_in_the_ack_and_survive_a_checkpoint() {
+        let mut ingest = ingest();
+        let report = |frames, last| {
+            Some(codec::Refusals {
+                frames,
+                last: Some(last),
+            })
+        };
+        let ok = datagram("G1", 7, 1, 1, &[range(NOW), range(NOW + 30.0)], &key());
+        let h = ingest.handle(&ok, NOW).unwrap();
+        assert_eq!(
+            (h.frames.len(), h.acks.len()),
+            (2, 1),
+            "nothing refused yet"
+        );
+        assert_eq!(refusals_of(&h), None);
+
+        let future = [range(NOW + 61.0), range(NOW), range(NOW + 7_200.0)];
+        let d2 = datagram("G1", 7, 2, 1, &future, &key());
+        let h = ingest.handle(&d2, NOW).unwrap();
+        assert_eq!(h.frames.len(), 1);
+        assert_eq!(h.frames_time_future, 2);
+        assert!(h.journal);
+        assert_eq!(ack_of(&h).cumulative, 2);
+        assert_eq!(refusals_of(&h), report(2, RefusalReason::TimeFuture));
+
+        // The gateway resends it (its acks were lost): acknowledged again, not recounted.
+        let h = ingest.handle(&d2, NOW + 1.0).unwrap();
+        assert_eq!(h.refused, Some(DropReason::Duplicate));
+        assert_eq!(refusals_of(&h), report(2, RefusalReason::TimeFuture));
+        // A datagram that refuses nothing still reports the session's total.
+        let h = ingest
+            .handle(&datagram("G1", 7, 3, 1, &[range(NOW)], &key()), NOW)
+            .unwrap();
+        assert_eq!(refusals_of(&h), report(2, RefusalReason::TimeFuture));
+
+        let saved = ingest.windows_json();
+        let mut after = self::ingest();
+        assert_eq!(after.restore_windows(&saved).unwrap(), 1);
+        let h = after.handle(&d2, NOW + 2.0).unwrap();
+        assert_eq!(h.refused, Some(DropReason::Duplicate));
+        assert_eq!(
+            refusals_of(&h),
+            report(2, RefusalReason::TimeFuture),
+            "restored with the window"
+        );
+        let old = datagram("G1", 7, 4, 1, &[range(NOW - 7_200.0)], &key());
+        let h = after.handle(&old, NOW).unwrap();
+        assert_eq!(refusals_of(&h), report(3, RefusalReason::TimePast));
+
+        // The gateway restarted: a new session owes nothing of the old one.
+        let h = after
+            .handle(&datagram("G1", 8, 1, 1, &[range(NOW)], &key()), NOW)
+            .unwrap();
+        assert_eq!((h.acks.len(), refusals_of(&h)), (1, None));
+    }
+
+    /// A crash after a checkpoint: recovery restores the checkpoint's windows and re-handles
+    /// the journal records after it with their recorded receive times (what `recover` does),
+    /// and ends with the same windows and the same count as the run that crashed: each
+    /// refusal counted once, not once per life.
+    #[test]
+    fn journal_replay_after_a_checkpoint_recounts_refusals_exactly_once() {
+        let mut live = ingest();
+        let d1 = datagram(
+            "G1",
+            7,
+            1,
+            1,
+            &[range(NOW + 100.0), range(NOW + 100.5), range(NOW + 101.0)],
+            &key(),
+        );
+        let d2 = datagram(
+            "G1",
+            7,
+            2,
+            1,
+            &[range(NOW + 1.0), range(NOW + 70.0)],
+            &key(),
+        );
+        let d3 = datagram(
+            "G1",
+            7,
+            3,
+            1,
+            &[range(NOW - 4_000.0), range(NOW - 3_999.0)],
+            &key(),
+        );
+        assert!(live.handle(&d1, NOW).unwrap().journal);
+        let checkpoint = live.windows_json();
+        // Journaled after the checkpoint, with the receive time each was judged at. At its
+        // time d2's second frame is 69.5 s ahead: refused; judged 10 s later it would not be.
+        let journal = [(NOW + 0.5, d2), (NOW + 2.0, d3)];
+        let mut last = None;
+        for (now, bytes) in &journal {
+            let h = live.handle(bytes, *now).unwrap();
+            assert!(h.journal);
+            last = refusals_of(&h);
+        }
+        let want = Some(codec::Refusals {
+            frames: 3 + 1 + 2,
+            last: Some(RefusalReason::TimePast),
+        });
+        assert_eq!(last, want);
+
+        let mut recovered = ingest();
+        recovered.restore_windows(&checkpoint).unwrap();
+        for (now, bytes) in &journal {
+            assert!(recovered.handle(bytes, *now).unwrap().journal, "re-handled");
+        }
+        assert_eq!(recovered.windows_json(), live.windows_json());
+        // The gateway resends d3, whose ack the crash lost: the total, unchanged.
+        let h = recovered.handle(&journal[1].1, NOW + 3.0).unwrap();
+        assert_eq!(h.refused, Some(DropReason::Duplicate));
+        assert_eq!(refusals_of(&h), want);
     }
 
     /// The labels are the operations contract: each one is in the table of

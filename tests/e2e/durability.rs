@@ -1,7 +1,8 @@
 //! Acknowledged means stored: a real `belfryd serve` killed with SIGKILL in the middle of a
 //! real gateway's stream, restarted on the same database and journal, and the store checked
 //! afterwards against what the gateway read and against `belfryd replay` of the stored
-//! frames. Also: captured datagrams sent again after a restart are refused.
+//! frames. Also: captured datagrams sent again after a restart are refused, and the count of
+//! refused frames the acks report survives a crash and a restart exactly.
 
 use std::net::UdpSocket;
 use std::path::Path;
@@ -394,5 +395,107 @@ fn a_deleted_database_is_detected_and_acknowledged_frames_survive_in_the_journal
         std::thread::sleep(Duration::from_millis(200));
     }
     assert_eq!(health(&server).0, 200);
+    server.stop();
+}
+
+/// Sends each datagram and waits for the acks that cover it (stop and wait); returns the
+/// highest refusal count the acks reported (0: none reported).
+fn send_counting_refusals(sock: &UdpSocket, to: &str, grams: &[(u64, Vec<u8>)]) -> u64 {
+    let key = GatewayKey::from_hex(KEY_HEX).unwrap();
+    sock.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    let mut buf = [0_u8; 2048];
+    let mut refused = 0;
+    for (seq, g) in grams {
+        sock.send_to(g, to).unwrap();
+        loop {
+            let (n, _) = sock.recv_from(&mut buf).expect("an ack");
+            let ack = codec::decode_ack(&buf[..n], &key).unwrap();
+            if let Some(r) = ack.refusals {
+                refused = refused.max(r.frames);
+            }
+            // The short form comes last: it ends what this datagram gets.
+            if ack.refusals.is_none() && ack.covers(*seq) {
+                break;
+            }
+        }
+    }
+    refused
+}
+
+/// The refusal count of a session survives the server: killed (SIGKILL, no checkpoint, so
+/// the restart re-handles every journal record), the next server reports the same count,
+/// not twice it, and goes on counting; stopped (SIGTERM, a final checkpoint), the one after
+/// restores it from the checkpoint with nothing to re-handle, and goes on again. The
+/// expected counts come from the datagrams: every frame two hours in the future.
+#[test]
+fn the_refusal_count_survives_a_crash_and_a_restart_exactly() {
+    let dir = temp_dir("refused-restart");
+    let port = free_udp_port();
+    let cfg = config(&dir, port);
+    // No checkpoint but the one a graceful stop takes.
+    let text = std::fs::read_to_string(&cfg).unwrap().replace(
+        "checkpoint_interval_s = 1.0",
+        "checkpoint_interval_s = 3600.0",
+    );
+    std::fs::write(&cfg, text).unwrap();
+    let mut frames = css_floor_frames(20.0);
+    for f in frames.iter_mut().skip(2).step_by(3) {
+        f.t += 7_200.0;
+    }
+    let now = belfry_proto::time::now_unix_s();
+    let session = 9_000;
+    let key = GatewayKey::from_hex(KEY_HEX).unwrap();
+    let grams: Vec<(u64, Vec<u8>, u64)> = datagrams(&frames, session, KEY_HEX)
+        .into_iter()
+        .map(|g| {
+            let d = codec::decode_data(&g, &key).unwrap();
+            let future = d.frames.iter().filter(|f| f.t > now + 3_600.0).count() as u64;
+            (d.header.seq.get(), g, future)
+        })
+        .collect();
+    assert!(grams.len() >= 6, "{}", grams.len());
+    let (a, b) = (grams.len() / 3, 2 * grams.len() / 3);
+    let part = |r: std::ops::Range<usize>| -> Vec<(u64, Vec<u8>)> {
+        grams[r].iter().map(|(s, g, _)| (*s, g.clone())).collect()
+    };
+    let want = |upto: usize| grams[..upto].iter().map(|g| g.2).sum::<u64>();
+    assert!(want(a) > 0);
+    let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let udp = format!("127.0.0.1:{port}");
+
+    let server = Server::start(&cfg);
+    assert_eq!(send_counting_refusals(&sock, &udp, &part(0..a)), want(a));
+    drop(server); // SIGKILL
+
+    let server = Server::start(&cfg);
+    let replayed = crate::server::metric(&server, "belfry_journal_replayed_total", None);
+    assert_eq!(replayed, a as f64, "every record re-handled");
+    // The last datagram again (its ack lost, say): the same count.
+    assert_eq!(
+        send_counting_refusals(&sock, &udp, &part(a - 1..a)),
+        want(a),
+        "counted once, not once per life"
+    );
+    assert_eq!(send_counting_refusals(&sock, &udp, &part(a..b)), want(b));
+    server.stop(); // SIGTERM: a final checkpoint
+
+    let server = Server::start(&cfg);
+    let replayed = crate::server::metric(&server, "belfry_journal_replayed_total", None);
+    assert_eq!(replayed, 0.0, "the checkpoint covers everything");
+    assert_eq!(
+        send_counting_refusals(&sock, &udp, &part(b - 1..b)),
+        want(b)
+    );
+    let all = grams.len();
+    assert_eq!(
+        send_counting_refusals(&sock, &udp, &part(b..all)),
+        want(all)
+    );
+    let future = crate::server::metric(
+        &server,
+        "belfry_frames_dropped_total",
+        Some("reason=\"time_future\""),
+    );
+    assert_eq!(future, (want(all) - want(b)) as f64, "this life's own");
     server.stop();
 }

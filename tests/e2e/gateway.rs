@@ -3,7 +3,8 @@
 //! simulator) and a real `belfryd serve` with a real SQLite file. What arrives is checked in
 //! the server's own store (the raw `frames` table, keyed by measurement, so a duplicate
 //! cannot inflate a count) and in the positions it serves, against `belfryd replay` of the
-//! same frames and against the simulator's ground truth.
+//! same frames and against the simulator's ground truth; frames the server refuses are
+//! reported by the gateway, counted from the recording.
 
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
@@ -615,6 +616,7 @@ fn replay_streams_a_recording_and_exits_when_everything_is_acknowledged() {
     let (code, summary) = gw.wait_exit(Duration::from_secs(60));
     assert_eq!(code, Some(0), "{summary}");
     assert_eq!(summary["malformed"], 1, "{summary}");
+    assert_eq!(summary["uplink"]["frames_refused"], 0, "{summary}");
     assert_eq!(
         summary["uplink"]["frames_acked"].as_u64(),
         Some(frames.len() as u64)
@@ -661,6 +663,7 @@ fn replay_end_now_backfills_a_long_recording_without_running_into_the_future() {
     );
     let (code, summary) = gw.wait_exit(Duration::from_secs(60));
     assert_eq!(code, Some(0), "{summary}");
+    assert_eq!(summary["uplink"]["frames_refused"], 0, "{summary}");
     let stored = wait_stored(&dir.join("belfry.db"), frames.len());
     assert_eq!(
         stored.len(),
@@ -676,5 +679,114 @@ fn replay_end_now_backfills_a_long_recording_without_running_into_the_future() {
     for (got, w) in stored.iter().zip(&want) {
         assert!((got.0 - w.0 - shift).abs() < 1e-5, "{got:?} vs {w:?}");
     }
+    server.stop();
+}
+
+/// Runs `belfry-gateway replay ARGS` to its end against `server_udp`; its exit code, its
+/// `summary:` JSON and its stderr.
+fn replay_run(args: &[&str], server_udp: &str) -> (Option<i32>, serde_json::Value, String) {
+    let mut all = vec!["replay"];
+    all.extend_from_slice(args);
+    all.extend_from_slice(&["--server", server_udp, "--gateway-id", "G1"]);
+    all.extend_from_slice(&["--key-hex", KEY_HEX, "--status-interval-s", "0"]);
+    let o = crate::common::run(&bin("belfry-gateway"), &all, "");
+    let out = crate::common::stdout(&o);
+    let summary = out
+        .lines()
+        .find_map(|l| l.strip_prefix("summary: "))
+        .unwrap_or_else(|| panic!("summary line in {out}"));
+    (
+        o.status.code(),
+        serde_json::from_str(summary).unwrap(),
+        crate::common::stderr(&o),
+    )
+}
+
+/// `replay --fast` never loses frames silently. A recording that goes on for three hours
+/// after its first 20 s, replayed as fast as possible with its first frame shifted to now:
+/// its late part is hours in the server's future, far beyond the 60 s the server takes
+/// whatever the timing, so the server refuses exactly those frames (counted here from the
+/// file), acknowledges them, and reports them in its acks; the gateway reports the count and
+/// the reason in its summary and exits 4 with a message saying so. The first 20 s alone, the
+/// same way: exit 0, nothing refused.
+#[test]
+fn replay_fast_reports_the_frames_the_server_refused_and_fails() {
+    let dir = temp_dir("gw-replay-refused");
+    let cfg = css_floor_config(&dir);
+    let server = Server::start(&cfg);
+    let all =
+        std::fs::read_to_string(repo_root().join("scenarios/recordings/css-floor.jsonl")).unwrap();
+    let t0 = Frame::from_json(all.lines().next().unwrap()).unwrap().t;
+    let early: Vec<Frame> = all
+        .lines()
+        .map(|l| Frame::from_json(l).unwrap())
+        .filter(|f| f.t < t0 + 20.0)
+        .collect();
+    // The same 20 s again, three hours later.
+    let late: Vec<Frame> = early
+        .iter()
+        .map(|f| Frame {
+            t: f.t + 3.0 * 3600.0,
+            ..f.clone()
+        })
+        .collect();
+    let lines =
+        |frames: &[Frame]| -> String { frames.iter().map(|f| f.to_json() + "\n").collect() };
+    let short = dir.join("short.jsonl");
+    std::fs::write(&short, lines(&early)).unwrap();
+    let long = dir.join("long.jsonl");
+    std::fs::write(&long, lines(&early) + &lines(&late)).unwrap();
+    // Counted from the recording: every frame more than 60 s after the first is refused.
+    let want_refused = early
+        .iter()
+        .chain(&late)
+        .filter(|f| f.t - t0 > 60.0)
+        .count() as u64;
+    assert_eq!(want_refused, late.len() as u64);
+    assert!(want_refused > 100, "{want_refused}");
+
+    let (code, summary, err) =
+        replay_run(&["--input", short.to_str().unwrap(), "--fast"], &server.udp);
+    assert_eq!(code, Some(0), "{summary}\n{err}");
+    assert_eq!(summary["uplink"]["frames_refused"], 0, "{summary}");
+    assert_eq!(summary["uplink"]["refused_reason"], serde_json::Value::Null);
+    assert_eq!(
+        summary["uplink"]["frames_acked"].as_u64(),
+        Some(early.len() as u64)
+    );
+    assert!(!err.contains("refused by the server"), "{err}");
+
+    let (code, summary, err) =
+        replay_run(&["--input", long.to_str().unwrap(), "--fast"], &server.udp);
+    assert_eq!(code, Some(4), "{summary}\n{err}");
+    let total = (early.len() + late.len()) as u64;
+    assert_eq!(
+        summary["uplink"]["frames_acked"].as_u64(),
+        Some(total),
+        "{summary}"
+    );
+    assert_eq!(
+        summary["uplink"]["frames_refused"].as_u64(),
+        Some(want_refused),
+        "{summary}"
+    );
+    assert_eq!(summary["uplink"]["refused_reason"], "time_future");
+    assert_eq!(summary["uplink"]["frames_dropped"], 0);
+    let message = format!(
+        "error: {want_refused} of {total} frames refused by the server: timestamps more than 60 s \
+         ahead of its clock; use --end-now or pace the replay"
+    );
+    assert!(err.contains(&message), "{message:?} not in:\n{err}");
+    // And warned while it ran, from the first refusal on.
+    assert!(err.contains("frames refused by the server so far"), "{err}");
+    // The server agrees: it refused exactly those, and stored the rest of both runs.
+    let stored = wait_stored(&dir.join("belfry.db"), 2 * early.len());
+    assert_eq!(stored.len(), 2 * early.len());
+    let future = crate::server::metric(
+        &server,
+        "belfry_frames_dropped_total",
+        Some("reason=\"time_future\""),
+    );
+    assert_eq!(future, want_refused as f64);
     server.stop();
 }

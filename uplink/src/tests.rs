@@ -5,7 +5,9 @@
 use std::num::NonZeroU64;
 use std::time::{Duration, Instant};
 
-use belfry_proto::codec::{self, Ack, GatewayKey, MAX_IN_FLIGHT, decode_data, encode_ack};
+use belfry_proto::codec::{
+    self, Ack, GatewayKey, MAX_IN_FLIGHT, RefusalReason, Refusals, decode_data, encode_ack,
+};
 use belfry_proto::{Body, Frame, GatewayId};
 use proptest::prelude::*;
 
@@ -255,6 +257,7 @@ fn foreign_and_forged_acks_are_ignored() {
         session: 6,
         cumulative: 1,
         selective: 0,
+        refusals: None,
     };
     up.on_datagram(&encode_ack(&ack, &key()), t0);
     let other_key = GatewayKey::from_hex(&"ab".repeat(32)).unwrap();
@@ -308,6 +311,7 @@ fn the_released_prefix_follows_cumulative_acks_not_selective_ones() {
             session: 7,
             cumulative,
             selective,
+            refusals: None,
         };
         encode_ack(&a, &key())
     };
@@ -360,6 +364,89 @@ fn abandoned_datagrams_count_as_released() {
     assert_eq!(up.released_prefix(), c.frames_dropped);
 }
 
+/// The refusal count is the highest an ack of this session reported: a reordered older ack,
+/// the short form sent beside every extended one, and another session's ack change nothing.
+#[test]
+fn the_highest_refusal_count_of_the_session_is_kept() {
+    let t0 = Instant::now();
+    let mut up = uplink(UplinkConfig::default());
+    for i in 0..3 {
+        up.push(&frame(i), t0).unwrap();
+        up.flush();
+    }
+    assert_eq!(drain(&mut up, t0).len(), 3);
+    let ack = |session, cumulative, refused: Option<(u64, RefusalReason)>| {
+        let a = Ack {
+            gateway: "G1".parse().unwrap(),
+            session,
+            cumulative,
+            selective: 0,
+            refusals: refused.map(|(frames, r)| Refusals {
+                frames,
+                last: Some(r),
+            }),
+        };
+        encode_ack(&a, &key())
+    };
+    let c = up.counters();
+    assert_eq!((c.frames_refused, c.refused_reason), (0, None));
+    up.on_datagram(&ack(7, 1, None), t0);
+    assert_eq!(up.counters().frames_refused, 0);
+    up.on_datagram(&ack(7, 2, Some((5, RefusalReason::TimeFuture))), t0);
+    up.on_datagram(&ack(7, 2, None), t0);
+    up.on_datagram(&ack(7, 1, Some((3, RefusalReason::TimePast))), t0);
+    up.on_datagram(&ack(6, 3, Some((90, RefusalReason::BadFrame))), t0);
+    let c = up.counters();
+    assert_eq!(
+        (c.frames_refused, c.refused_reason),
+        (5, Some(RefusalReason::TimeFuture))
+    );
+    assert_eq!((c.acks, c.bad_acks), (4, 1));
+    up.on_datagram(&ack(7, 3, Some((6, RefusalReason::TimePast))), t0);
+    let c = up.counters();
+    assert_eq!(
+        (c.frames_refused, c.refused_reason),
+        (6, Some(RefusalReason::TimePast))
+    );
+    assert!(up.is_idle());
+}
+
+/// The uplink against a server that refuses every frame of every second datagram: the
+/// uplink's count is exactly what the server refused, and everything is still acknowledged.
+#[test]
+fn refused_frames_reported_by_the_window_reach_the_uplink() {
+    let t0 = Instant::now();
+    let mut up = uplink(UplinkConfig::default());
+    let mut server = Server::new();
+    let mut refused = 0;
+    for i in 0..500 {
+        up.push(&frame(i), t0).unwrap();
+    }
+    up.flush();
+    let mut n = 0;
+    for d in drain(&mut up, t0) {
+        let h = decode_data(&d, &key()).unwrap();
+        n += 1;
+        let ack = server.receive(&d);
+        if n % 2 == 0 {
+            // Refused after the ack above was made: the next ack reports it.
+            server
+                .window
+                .on_refused(h.frames.len() as u64, RefusalReason::TimeFuture);
+            refused += h.frames.len() as u64;
+        }
+        up.on_datagram(&ack, t0);
+    }
+    assert!(refused > 0);
+    // One more ack of what is known carries the final count.
+    let last = server.window.ack("G1".parse().unwrap()).unwrap();
+    up.on_datagram(&encode_ack(&last, &key()), t0);
+    let c = up.counters();
+    assert_eq!(c.frames_refused, refused);
+    assert_eq!(c.frames_acked, 500);
+    assert!(up.is_idle());
+}
+
 // ---------------------------------------------------------------------------------------------
 // The receive window (moved from `belfry_proto::codec` with the window)
 
@@ -402,6 +489,42 @@ fn window_accepts_once_in_any_order() {
     assert_eq!(late.on_datagram(SESSION, nz(500), nz(490)), Verdict::Accept);
     assert_eq!(late.cumulative(), 489);
     assert_eq!(late.session(), Some(SESSION));
+}
+
+/// The refusal count belongs to the session: it adds up over accepted datagrams, starts over
+/// with a new session, and survives serialisation (the server's checkpoint); a checkpoint
+/// written before the count existed restores with 0.
+#[test]
+fn window_counts_refusals_per_session_across_a_checkpoint() {
+    let mut w = ReceiveWindow::new();
+    assert_eq!(w.on_datagram(SESSION, nz(1), nz(1)), Verdict::Accept);
+    assert_eq!(w.ack(gw("G1")).unwrap().refusals, None, "the short form");
+    w.on_refused(0, RefusalReason::BadFrame);
+    assert_eq!(w.ack(gw("G1")).unwrap().refusals, None, "0 frames: nothing");
+    w.on_refused(4, RefusalReason::TimeFuture);
+    assert_eq!(w.on_datagram(SESSION, nz(2), nz(1)), Verdict::Accept);
+    w.on_refused(2, RefusalReason::TimePast);
+    let want = Some(Refusals {
+        frames: 6,
+        last: Some(RefusalReason::TimePast),
+    });
+    assert_eq!(w.ack(gw("G1")).unwrap().refusals, want);
+
+    let saved = serde_json::to_string(&w).unwrap();
+    let back: ReceiveWindow = serde_json::from_str(&saved).unwrap();
+    assert_eq!(back, w);
+    assert_eq!(back.ack(gw("G1")).unwrap().refusals, want);
+
+    let old: ReceiveWindow =
+        serde_json::from_str(r#"{"session":7,"cumulative":3,"selective":0}"#).unwrap();
+    assert_eq!((old.session(), old.cumulative()), (Some(7), 3));
+    assert_eq!(old.refusals().frames, 0);
+    assert_eq!(old.ack(gw("G1")).unwrap().refusals, None);
+
+    // The gateway restarted: a new session, nothing refused yet.
+    assert_eq!(w.on_datagram(SESSION + 1, nz(1), nz(1)), Verdict::Accept);
+    assert_eq!(w.refusals().frames, 0);
+    assert_eq!(w.ack(gw("G1")).unwrap().refusals, None);
 }
 
 proptest! {

@@ -26,6 +26,11 @@
 //!   a push would exceed it, the oldest datagram (in flight or queued) is abandoned and its
 //!   frames counted as dropped. That raises the floor, so the server stops waiting for it.
 //!
+//! - **Refusals**: an ack may report how many frames of the session the server refused
+//!   (acknowledged, so never resent, but not used: a time too far from its clock, a bad
+//!   frame). The highest count seen is kept in [`UplinkCounters::frames_refused`], for the
+//!   shell to report.
+//!
 //! For a caller that keeps its own durable copy of the frames (the gateway's on-disk spool),
 //! [`Uplink::released_prefix`] says how many of the frames pushed so far, counted from the
 //! first, are settled (acknowledged, abandoned or refused): datagrams hold consecutive pushes,
@@ -35,7 +40,9 @@ use std::collections::{BTreeMap, VecDeque};
 use std::num::NonZeroU64;
 use std::time::{Duration, Instant};
 
-use belfry_proto::codec::{self, DatagramBuilder, GatewayKey, MAX_IN_FLIGHT, PushError};
+use belfry_proto::codec::{
+    self, DatagramBuilder, GatewayKey, MAX_IN_FLIGHT, PushError, RefusalReason,
+};
 use belfry_proto::{Frame, GatewayId};
 use serde::Serialize;
 
@@ -104,6 +111,13 @@ pub struct UplinkCounters {
     pub bytes_buffered: u64,
     /// Smoothed round-trip time, microseconds (0: no sample yet).
     pub srtt_us: u64,
+    /// Frames the server acknowledged but refused (part of `frames_acked`; a time too far
+    /// from its clock, a bad frame): the highest count an ack of this session reported.
+    /// Acknowledged, they are not resent: they are lost, and this is how the gateway knows.
+    pub frames_refused: u64,
+    /// The reason the server gave for the latest of them (`null`: none refused, or a server
+    /// that does not report refusals).
+    pub refused_reason: Option<RefusalReason>,
 }
 
 #[derive(Debug)]
@@ -505,6 +519,14 @@ impl Uplink {
             }
         };
         self.counters.acks += 1;
+        // Cumulative on the server: the highest count wins, so a reordered older ack (or the
+        // short form that accompanies every extended one) cannot lower it.
+        if let Some(r) = ack.refusals
+            && r.frames > self.counters.frames_refused
+        {
+            self.counters.frames_refused = r.frames;
+            self.counters.refused_reason = r.last;
+        }
         let mut progress = false;
         let rest = self.in_flight.split_off(&ack.cumulative.saturating_add(1));
         for (_, d) in std::mem::replace(&mut self.in_flight, rest) {

@@ -1,5 +1,5 @@
-//! The server's side of the link: which datagrams of each gateway session have arrived, and
-//! the ack that says so.
+//! The server's side of the link: which datagrams of each gateway session have arrived, how
+//! many of the session's frames the server refused, and the ack that says so.
 //!
 //! [`ReceiveWindow`] is sans-IO like [`Uplink`](crate::Uplink): the server's ingest task feeds
 //! it the header of every authentic datagram and sends the ack it returns. Kept next to the
@@ -9,7 +9,7 @@
 use std::num::NonZeroU64;
 
 use belfry_proto::GatewayId;
-use belfry_proto::codec::Ack;
+use belfry_proto::codec::{Ack, RefusalReason, Refusals};
 
 /// What the server does with an authentic data datagram, per [`ReceiveWindow::on_datagram`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -30,7 +30,10 @@ pub enum Verdict {
 /// The server's record of which datagrams of a gateway's current session have arrived; the
 /// source of its acks. One per gateway. No clock, no I/O: the ingest task feeds it.
 /// Serialisable: the server keeps it across restarts, so that a replayed datagram of an
-/// older session or an already seen sequence number is refused after a restart too.
+/// older session or an already seen sequence number is refused after a restart too, and the
+/// session's refusal count goes on from where it was (the count is part of the window, not
+/// of a counter beside it, because it must be exactly as durable as the window: a datagram is
+/// counted when, and only when, the window accepts it).
 #[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct ReceiveWindow {
     /// The current session; `None` until the first authentic datagram.
@@ -39,6 +42,13 @@ pub struct ReceiveWindow {
     cumulative: u64,
     /// Bit `i` set: `cumulative + 2 + i` received (the same layout as [`Ack::selective`]).
     selective: u64,
+    /// Frames of the current session's accepted datagrams that the server refused
+    /// ([`Refusals::frames`]). Absent from checkpoints written before the count existed: 0.
+    #[serde(default)]
+    refused: u64,
+    /// The wire code of the latest refusal's reason ([`RefusalReason::code`]; 0: none).
+    #[serde(default)]
+    last_refusal: u8,
 }
 
 impl ReceiveWindow {
@@ -67,10 +77,10 @@ impl ReceiveWindow {
             Some(current) if session < current => return Verdict::StaleSession,
             Some(current) if session == current => {}
             _ => {
+                // A new session starts from nothing, its refusal count included.
                 *self = Self {
                     session: Some(session),
-                    cumulative: 0,
-                    selective: 0,
+                    ..Self::default()
                 };
             }
         }
@@ -95,7 +105,30 @@ impl ReceiveWindow {
         Verdict::Accept
     }
 
-    /// The ack to send for the current session; `None` before any datagram.
+    /// Frames of the current session refused so far, and the reason of the latest.
+    #[must_use]
+    pub fn refusals(&self) -> Refusals {
+        Refusals {
+            frames: self.refused,
+            last: RefusalReason::from_code(self.last_refusal),
+        }
+    }
+
+    /// Records that the server refused `frames` frames of the datagram just accepted
+    /// ([`Verdict::Accept`]), the last of them for `reason`. Call it only for an accepted
+    /// datagram: a duplicate's frames were counted when it was first accepted. Nothing
+    /// changes when `frames` is 0.
+    pub fn on_refused(&mut self, frames: u64, reason: RefusalReason) {
+        if frames == 0 {
+            return;
+        }
+        self.refused = self.refused.saturating_add(frames);
+        self.last_refusal = reason.code();
+    }
+
+    /// The ack to send for the current session; `None` before any datagram. Once frames of
+    /// the session were refused it carries the report ([`Ack::refusals`], the extended
+    /// form); before, it is the short form.
     #[must_use]
     pub fn ack(&self, gateway: GatewayId) -> Option<Ack> {
         Some(Ack {
@@ -103,6 +136,7 @@ impl ReceiveWindow {
             session: self.session?,
             cumulative: self.cumulative,
             selective: self.selective,
+            refusals: (self.refused > 0).then(|| self.refusals()),
         })
     }
 

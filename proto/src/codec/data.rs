@@ -54,6 +54,18 @@ pub fn peek_gateway(bytes: &[u8]) -> Result<DataHeader, DecodeError> {
     data_header(&mut env)
 }
 
+/// The frame count a data datagram declares (the field after the header), without
+/// verifying the MAC or reading a frame; `None` when the datagram's structure does not get
+/// that far. For the server's accounting of an authentic datagram that failed with
+/// [`DecodeError::BadFrame`]: every frame the gateway packed into it is refused, and the
+/// count says how many that is.
+#[must_use]
+pub fn declared_frames(bytes: &[u8]) -> Option<u16> {
+    let mut env = open(bytes, KIND_DATA).ok()?;
+    data_header(&mut env).ok()?;
+    env.fields.u16().ok()
+}
+
 /// Verifies and decodes a data datagram: structure, then the MAC, then the frames.
 ///
 /// # Errors

@@ -2,8 +2,9 @@
 //!
 //! This module owns the bytes on the UDP link, specified byte for byte in `docs/protocol.md`:
 //! the *data* datagram (gateway -> server: header, a batch of frames, an HMAC-SHA256 trailer),
-//! the *ack* datagram (server -> gateway: cumulative and selective acknowledgement, also
-//! authenticated), the keys ([`GatewayKey`]) and the gateway-side packer ([`DatagramBuilder`]).
+//! the *ack* datagram (server -> gateway: cumulative and selective acknowledgement and, in its
+//! extended form, the count of the session's frames the server refused; also authenticated),
+//! the keys ([`GatewayKey`]) and the gateway-side packer ([`DatagramBuilder`]).
 //! It does no I/O and reads no clock: the server's ingest task and the gateway's uplink drive
 //! it. Which datagrams were received, and what to acknowledge, is the link's bookkeeping, not
 //! the format's: it lives in `belfry-uplink` (`ReceiveWindow`, `Uplink`).
@@ -36,8 +37,11 @@ mod error;
 mod key;
 mod reader;
 
-pub use ack::{Ack, decode_ack, encode_ack};
-pub use data::{DataDatagram, DataHeader, DatagramBuilder, decode_data, encode_data, peek_gateway};
+pub use ack::{Ack, RefusalReason, Refusals, decode_ack, encode_ack};
+pub use data::{
+    DataDatagram, DataHeader, DatagramBuilder, declared_frames, decode_data, encode_data,
+    peek_gateway,
+};
 pub use error::{DecodeError, FrameFault, PushError};
 pub use key::{GatewayKey, KeyError};
 pub use reader::{ReadError, Reader, Writer};
@@ -71,6 +75,8 @@ const PREFIX_LEN: usize = 4;
 const DATA_FIXED_LEN: usize = PREFIX_LEN + 1 + 8 + 8 + 8 + 2;
 /// Ack without the gateway id bytes: prefix, id length, session, cumulative, selective, MAC.
 const ACK_FIXED_LEN: usize = PREFIX_LEN + 1 + 8 + 8 + 8 + MAC_LEN;
+/// The refusal report of an extended ack, after the bitmap: refused frames, last reason.
+const ACK_REFUSALS_LEN: usize = 8 + 1;
 /// Shortest possible data datagram: a one-character gateway id and no frames.
 const DATA_MIN_LEN: usize = DATA_FIXED_LEN + 1 + MAC_LEN;
 /// Shortest possible ack datagram: a one-character gateway id.

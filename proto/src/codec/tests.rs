@@ -74,7 +74,8 @@ const VECTOR_EMPTY: &str = concat!(
     "0000",                                                             // no frames
     "7569015bdccecd7ab3a5ed41ab77ba2d86625b998d624e726e7b458995257a38", // MAC
 );
-/// Vector 3: the ack for cumulative 41 with 43 and 45 received.
+/// Vector 3: the ack for cumulative 41 with 43 and 45 received (the short form, as every
+/// server sent it before the refusal report and as a server still sends it).
 const VECTOR_ACK: &str = concat!(
     "01",                                                               // version
     "02",                                                               // kind ACK
@@ -84,6 +85,20 @@ const VECTOR_ACK: &str = concat!(
     "2900000000000000",                                                 // cumulative 41
     "0500000000000000",                                                 // 43 and 45 too
     "435f793da1bbe1348bce65192b4e993f37b89ed7bfaa7f7bb6ddaf82a0610067", // MAC
+);
+/// Vector 4: the same ack extended with the refusal report: 120 frames of the session
+/// refused, the latest for a time too far in the future.
+const VECTOR_ACK_REFUSED: &str = concat!(
+    "01",                                                               // version
+    "02",                                                               // kind ACK
+    "4800",                                                             // length 72
+    "024731",                                                           // gateway "G1"
+    "00401e18240a0600",                                                 // session
+    "2900000000000000",                                                 // cumulative 41
+    "0500000000000000",                                                 // 43 and 45 too
+    "7800000000000000",                                                 // 120 frames refused
+    "01",                                                               // last: time_future
+    "4ef73299f8ba7a1b0b18744206973449203f43411d6c952bc79c0ed2bc6214a7", // MAC
 );
 
 fn key() -> GatewayKey {
@@ -133,7 +148,32 @@ fn vector_ack() -> Ack {
         session: SESSION,
         cumulative: 41,
         selective: 0b101,
+        refusals: None,
     }
+}
+
+fn vector_ack_refused() -> Ack {
+    Ack {
+        refusals: Some(Refusals {
+            frames: 120,
+            last: Some(RefusalReason::TimeFuture),
+        }),
+        ..vector_ack()
+    }
+}
+
+/// An ack assembled by hand: the short form's fields, then `extra` (the refusal report, or
+/// anything), with the declared length and MAC filled in.
+fn seal_raw_ack(extra: &[u8]) -> Vec<u8> {
+    let mut v: Vec<u8> = vec![0x01, 0x02, 0, 0, 0x02, b'G', b'1'];
+    v.extend_from_slice(&SESSION.to_le_bytes());
+    v.extend_from_slice(&41u64.to_le_bytes());
+    v.extend_from_slice(&5u64.to_le_bytes());
+    v.extend_from_slice(extra);
+    let total = u16::try_from(v.len() + MAC_LEN).unwrap();
+    v[2..4].copy_from_slice(&total.to_le_bytes());
+    v.extend_from_slice(&reference_mac(&hex::decode(KEY_HEX).unwrap(), &v));
+    v
 }
 
 /// The frames as the decoder returns them: stamped with the datagram's gateway.
@@ -293,6 +333,88 @@ fn ack_vector_matches_a_hand_assembled_datagram() {
     );
 }
 
+#[test]
+fn extended_ack_vector_matches_a_hand_assembled_datagram() {
+    let mut report = 120u64.to_le_bytes().to_vec();
+    report.push(0x01);
+    let v = seal_raw_ack(&report);
+    assert_eq!(v.len(), 72);
+    let built = encode_ack(&vector_ack_refused(), &key());
+    assert_eq!(hex::encode(&built), hex::encode(&v));
+    assert_eq!(hex::encode(&built), VECTOR_ACK_REFUSED);
+    assert_eq!(decode_ack(&built, &key()).unwrap(), vector_ack_refused());
+}
+
+/// The short form is what every server sent before the refusal report: its bytes (vector 3,
+/// pinned as hex, not re-encoded) still decode, as "no report".
+#[test]
+fn the_short_ack_of_before_the_report_still_decodes() {
+    let old = hex::decode(VECTOR_ACK).unwrap();
+    assert_eq!(old.len(), 63);
+    let ack = decode_ack(&old, &key()).unwrap();
+    assert_eq!(ack.refusals, None);
+    assert_eq!(ack, vector_ack());
+    assert_eq!(seal_raw_ack(&[]), old);
+}
+
+/// Only the two lengths exist: anything else after the bitmap is `bad_length`, checked
+/// before the MAC.
+#[test]
+fn an_ack_of_neither_length_is_refused() {
+    for extra in [1, 8, 10, 17] {
+        let bytes = seal_raw_ack(&vec![0x01; extra]);
+        assert_eq!(
+            decode_ack(&bytes, &key()),
+            Err(DecodeError::BadLength(u16::try_from(bytes.len()).unwrap())),
+            "{extra} extra bytes"
+        );
+    }
+}
+
+/// A reason code this build does not know is kept, not refused (a newer server's ack must
+/// still acknowledge), and "no reason" is 0x00.
+#[test]
+fn unknown_refusal_reasons_are_kept_and_zero_is_none() {
+    let mut report = 3u64.to_le_bytes().to_vec();
+    report.push(0x7f);
+    let bytes = seal_raw_ack(&report);
+    let ack = decode_ack(&bytes, &key()).unwrap();
+    let r = ack.refusals.unwrap();
+    assert_eq!((r.frames, r.last), (3, Some(RefusalReason::Other(0x7f))));
+    assert_eq!(encode_ack(&ack, &key()), bytes);
+    assert_eq!(RefusalReason::from_code(0), None);
+    for r in [
+        RefusalReason::TimeFuture,
+        RefusalReason::TimePast,
+        RefusalReason::BadFrame,
+        RefusalReason::Other(0x42),
+    ] {
+        assert_eq!(RefusalReason::from_code(r.code()), Some(r));
+    }
+    assert_eq!(
+        serde_json::to_string(&RefusalReason::TimeFuture).unwrap(),
+        r#""time_future""#
+    );
+    let none = Ack {
+        refusals: Some(Refusals {
+            frames: 0,
+            last: None,
+        }),
+        ..vector_ack()
+    };
+    let bytes = encode_ack(&none, &key());
+    assert_eq!(bytes[bytes.len() - MAC_LEN - 1], 0x00);
+    assert_eq!(decode_ack(&bytes, &key()).unwrap(), none);
+}
+
+#[test]
+fn declared_frames_reads_the_count_field() {
+    assert_eq!(declared_frames(&vector_data()), Some(5));
+    assert_eq!(declared_frames(&build("G1", &[], 2, 1)), Some(0));
+    assert_eq!(declared_frames(&vector_data()[..40]), None);
+    assert_eq!(declared_frames(&encode_ack(&vector_ack(), &key())), None);
+}
+
 // -----------------------------------------------------------------------------------------
 // Rejection
 
@@ -340,10 +462,12 @@ fn every_truncation_is_reported_as_truncated() {
             assert_eq!(e.reason(), "truncated");
         }
     }
-    let ack = encode_ack(&vector_ack(), &k);
-    for n in 0..ack.len() {
-        let e = decode_ack(&ack[..n], &k).unwrap_err();
-        assert!(matches!(e, DecodeError::Truncated { .. }), "{n}: {e}");
+    for ack in [vector_ack(), vector_ack_refused()] {
+        let ack = encode_ack(&ack, &k);
+        for n in 0..ack.len() {
+            let e = decode_ack(&ack[..n], &k).unwrap_err();
+            assert!(matches!(e, DecodeError::Truncated { .. }), "{n}: {e}");
+        }
     }
 }
 
@@ -379,10 +503,13 @@ fn every_single_bit_flip_is_refused_before_the_frames() {
         let e = decode_data(&d, &k).unwrap_err();
         assert!(!e.is_authentic(), "bit {bit}: {e}");
     }
-    for bit in 0..ack.len() * 8 {
-        let mut d = ack.clone();
-        d[bit / 8] ^= 1 << (bit % 8);
-        assert!(decode_ack(&d, &k).is_err(), "bit {bit}");
+    let extended = encode_ack(&vector_ack_refused(), &k);
+    for ack in [ack, extended] {
+        for bit in 0..ack.len() * 8 {
+            let mut d = ack.clone();
+            d[bit / 8] ^= 1 << (bit % 8);
+            assert!(decode_ack(&d, &k).is_err(), "bit {bit}");
+        }
     }
 }
 
@@ -602,10 +729,13 @@ proptest! {
     #[test]
     fn ack_encode_decode_is_the_identity(
         gateway in id(), session in any::<u64>(), cumulative in any::<u64>(), selective in any::<u64>(),
+        report in prop::option::of((any::<u64>(), any::<u8>())),
     ) {
-        let ack = Ack { gateway: gw(&gateway), session, cumulative, selective };
+        let refusals = report.map(|(frames, code)| Refusals { frames, last: RefusalReason::from_code(code) });
+        let ack = Ack { gateway: gw(&gateway), session, cumulative, selective, refusals };
         let bytes = encode_ack(&ack, &key());
-        prop_assert_eq!(bytes.len(), 61 + gateway.len());
+        let len = if refusals.is_some() { 70 } else { 61 };
+        prop_assert_eq!(bytes.len(), len + gateway.len());
         prop_assert_eq!(decode_ack(&bytes, &key()).unwrap(), ack);
     }
 

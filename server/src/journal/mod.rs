@@ -430,15 +430,16 @@ fn read_full(r: &mut impl Read, buf: &mut [u8]) -> std::io::Result<bool> {
     Ok(true)
 }
 
-/// One request to the committer: a record to make durable (if any) and the ack to send once
+/// One request to the committer: a record to make durable (if any) and the acks to send once
 /// it, and everything before it, is.
 #[derive(Debug)]
 pub struct Append {
     /// The datagram to journal and its receive time (`None`: only an ack, e.g. of a
     /// duplicate, which must not overtake the records it covers).
     pub record: Option<(f64, Vec<u8>)>,
-    /// The ack and where to send it.
-    pub ack: Option<(Vec<u8>, SocketAddr)>,
+    /// The acks and where to send them, in order: one, or two when the ack also goes in its
+    /// extended form (`docs/protocol.md`, "Ack datagram"); none for a record without one.
+    pub acks: Vec<(Vec<u8>, SocketAddr)>,
     /// When ingest received the datagram (for the ack latency).
     pub received: Instant,
 }
@@ -507,9 +508,11 @@ pub fn committer(
                 durable.send_replace(below);
                 let now = Instant::now();
                 for a in batch.drain(..) {
-                    if let Some(ack) = a.ack {
+                    if !a.acks.is_empty() {
                         metrics::histogram!(ACK_LATENCY_SECONDS)
                             .record(now.duration_since(a.received).as_secs_f64());
+                    }
+                    for ack in a.acks {
                         let _ = acks.send(ack);
                     }
                 }

@@ -161,7 +161,12 @@ fn the_committer_releases_acks_after_the_sync() {
     for i in 1..=20_u8 {
         tx.blocking_send(Append {
             record: (i % 5 != 0).then(|| (1.0, vec![i; 10])),
-            ack: Some((vec![i], peer)),
+            // An ack in both forms: the two go out together, in order.
+            acks: if i == 7 {
+                vec![(vec![i], peer), (vec![i + 100], peer)]
+            } else {
+                vec![(vec![i], peer)]
+            },
             received: Instant::now(),
         })
         .unwrap();
@@ -172,7 +177,10 @@ fn the_committer_releases_acks_after_the_sync() {
     while let Ok((a, _)) = acks_rx.try_recv() {
         acks.push(a[0]);
     }
-    assert_eq!(acks, (1..=20).collect::<Vec<u8>>(), "every ack, in order");
+    let want: Vec<u8> = (1..=20)
+        .flat_map(|i| if i == 7 { vec![7, 107] } else { vec![i] })
+        .collect();
+    assert_eq!(acks, want, "every ack, in order");
     assert_eq!(*durable_rx.borrow(), 17, "16 records, 1..=16");
     assert_eq!(state.durable_below.load(Ordering::Relaxed), 17);
     let (reopened, report) = Journal::open(JournalOptions::new(dir.0.clone()), 1).unwrap();
