@@ -56,7 +56,7 @@
 //! memory-only uplink instead of stopping it.
 //!
 //! Everything here is blocking file I/O, called from a blocking thread (`spawn_blocking` in
-//! `uplink::run_spooled`) and from tests; the bytes on disk are [`format`].
+//! `uplink::run_spooled`) and from tests; the bytes on disk are [`mod@format`].
 
 pub mod format;
 

@@ -247,9 +247,17 @@ fn system_bodies_round_trip() {
     );
     assert_eq!(gw.last_seen_t, None);
     let h: HealthBody = roundtrip(
-        r#"{"status":"ok","store":{"healthy":true,"consecutive_failures":0,"failures":0,"dropped_rows":0,"last_error":null,"last_error_t":null},"tags":1,"queue_depth":0}"#,
+        r#"{"status":"degraded","store":{"healthy":true,"consecutive_failures":0,"failures":0,"dropped_rows":0,"last_error":null,"last_error_t":null},"tags":1,"queue_depth":0,"store_queue":7,"journal_error":"No space left on device"}"#,
     );
-    assert_eq!(h.status, HealthStatus::Ok);
+    assert_eq!(h.status, HealthStatus::Degraded);
+    assert_eq!(h.store_queue, 7);
+    assert_eq!(h.journal_error.as_deref(), Some("No space left on device"));
+    // A body of a server from before the journal still reads.
+    let old: HealthBody = serde_json::from_str(
+        r#"{"status":"ok","store":{"healthy":true,"consecutive_failures":0,"failures":0,"dropped_rows":0,"last_error":null,"last_error_t":null},"tags":1,"queue_depth":0}"#,
+    )
+    .unwrap();
+    assert_eq!((old.status, old.store_queue, old.journal_error), (HealthStatus::Ok, 0, None));
     let e: ErrorBody = roundtrip(r#"{"error":"unknown tag \"NOPE\""}"#);
     assert_eq!(e, ErrorBody::new("unknown tag \"NOPE\""));
 }
