@@ -352,14 +352,18 @@ impl App {
             stop.cancel();
         });
         let serve_cancel = cancel.clone();
-        let listener = axum::serve::ListenerExt::tap_io(http, |tcp| {
-            // Nagle alone pushed p99 WebSocket delivery from ~0.6 ms to ~17 ms here.
-            let _ = tcp.set_nodelay(true);
-        });
-        axum::serve(listener, app)
-            .with_graceful_shutdown(async move { serve_cancel.cancelled().await })
-            .await
-            .context("HTTP server")?;
+        http::serve::serve(
+            http,
+            app,
+            http::serve::ServeLimits {
+                header_read_timeout: Duration::from_secs_f64(server_config.header_read_timeout_s),
+                max_connections: server_config.max_http_connections,
+                shutdown_grace: opts.shutdown_grace,
+            },
+            serve_cancel,
+        )
+        .await
+        .context("HTTP server")?;
         tasks.close();
         let grace = opts.shutdown_grace;
         if tokio::time::timeout(grace, tasks.wait()).await.is_err() {

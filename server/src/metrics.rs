@@ -49,6 +49,8 @@ pub const STORE_ERRORS_TOTAL: &str = "belfry_store_errors_total";
 pub const STORE_HEALTHY: &str = "belfry_store_healthy";
 /// WebSocket stream connections accepted.
 pub const WS_CONNECTIONS_TOTAL: &str = "belfry_ws_connections_total";
+/// HTTP connections closed at once because `server.max_http_connections` were open.
+pub const HTTP_CONNECTIONS_REFUSED_TOTAL: &str = "belfry_http_connections_refused_total";
 /// WebSocket stream subscribers now.
 pub const WS_SUBSCRIBERS: &str = "belfry_ws_subscribers";
 /// Stream messages a slow subscriber missed.
@@ -166,6 +168,10 @@ pub const ALL: &[Metric] = &[
         "WebSocket stream connections accepted.",
     ),
     gauge(WS_SUBSCRIBERS, "WebSocket stream subscribers now."),
+    counter(
+        HTTP_CONNECTIONS_REFUSED_TOTAL,
+        "HTTP connections closed at once: server.max_http_connections were open.",
+    ),
     counter(
         WS_DROPPED_TOTAL,
         "Stream messages slow WebSocket subscribers missed.",

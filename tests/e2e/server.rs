@@ -735,3 +735,69 @@ fn the_stream_refuses_foreign_origins_and_connections_over_the_cap() {
     drop(second);
     server.stop();
 }
+
+/// Slowloris and connection floods: headers sent a byte at a time are cut off after
+/// `server.header_read_timeout_s`, connections beyond `server.max_http_connections` are closed
+/// at once (counted), and the slots come back so that `/healthz` answers again.
+#[test]
+fn slow_headers_are_cut_off_and_connections_beyond_the_cap_closed() {
+    use std::io::{Read, Write};
+    use std::net::TcpStream;
+    let dir = temp_dir("serve-slowloris");
+    let cfg = css_floor_config(&dir);
+    let text = std::fs::read_to_string(&cfg).unwrap().replacen(
+        "udp_listen = ",
+        "header_read_timeout_s = 1.0\nmax_http_connections = 4\nudp_listen = ",
+        1,
+    );
+    std::fs::write(&cfg, text).unwrap();
+    let server = Server::start(&cfg);
+    // Whether the server ended the connection within `within` (EOF, a reset, or a 408).
+    let closed_within = |s: &mut TcpStream, within: Duration| {
+        s.set_read_timeout(Some(within)).unwrap();
+        let mut buf = [0u8; 512];
+        match s.read(&mut buf) {
+            Ok(0) => true,
+            Ok(n) => String::from_utf8_lossy(&buf[..n]).starts_with("HTTP/1.1 408"),
+            // A reset is closed; a read timeout means the server still holds it.
+            Err(e) => !matches!(
+                e.kind(),
+                std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+            ),
+        }
+    };
+    let started = Instant::now();
+    let mut slow: Vec<TcpStream> = (0..4)
+        .map(|_| {
+            let mut s = TcpStream::connect(&server.http).unwrap();
+            s.write_all(b"GET /healthz HTTP/1.1\r\nHost: a\r\n")
+                .unwrap();
+            s
+        })
+        .collect();
+    // Let the server take the four before the fifth comes.
+    std::thread::sleep(Duration::from_millis(200));
+    let mut fifth = TcpStream::connect(&server.http).unwrap();
+    assert!(
+        closed_within(&mut fifth, Duration::from_millis(800)),
+        "a fifth connection was held although the cap is 4"
+    );
+    for (i, s) in slow.iter_mut().enumerate() {
+        let _ = s.write_all(b"X-Slow: 1\r\n");
+        assert!(
+            closed_within(s, Duration::from_secs(5)),
+            "slow connection {i} still open after {:?}",
+            started.elapsed()
+        );
+    }
+    assert!(
+        started.elapsed() < Duration::from_secs(6),
+        "cut off only after {:?}",
+        started.elapsed()
+    );
+    // The slots are back.
+    let h = get(&server.url("/healthz"), None).unwrap();
+    assert_eq!(h["status"], "ok");
+    assert!(metric(&server, "belfry_http_connections_refused_total", None) >= 1.0);
+    server.stop();
+}

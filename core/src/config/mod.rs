@@ -46,6 +46,11 @@ pub struct ServerConfig {
     pub allowed_origins: Vec<String>,
     /// WebSocket stream connections at once, over all clients.
     pub max_ws_connections: usize,
+    /// HTTP connections open at once (streams included); keep it below the process's file
+    /// limit (`ulimit -n`), so that the server always has descriptors for its own files.
+    pub max_http_connections: usize,
+    /// Seconds a client has to send a request's headers once it started (slowloris).
+    pub header_read_timeout_s: f64,
     /// WebSocket stream connections at once per token (or per client address when the API
     /// is open).
     pub max_ws_connections_per_token: usize,
@@ -59,6 +64,8 @@ impl Default for ServerConfig {
             allowed_origins: Vec::new(),
             max_ws_connections: 1_000,
             max_ws_connections_per_token: 100,
+            max_http_connections: 1_000,
+            header_read_timeout_s: 10.0,
         }
     }
 }
@@ -289,6 +296,19 @@ impl Facility {
                     "must be \"*\" or scheme://host[:port] (http or https, no path)",
                 ));
             }
+        }
+        if self.server.max_http_connections == 0 {
+            return Err(invalid("server.max_http_connections", "must be at least 1"));
+        }
+        positive(
+            "server.header_read_timeout_s",
+            self.server.header_read_timeout_s,
+        )?;
+        if self.server.header_read_timeout_s > 3_600.0 {
+            return Err(invalid(
+                "server.header_read_timeout_s",
+                "must be at most 3600",
+            ));
         }
         if self.server.max_ws_connections == 0 {
             return Err(invalid("server.max_ws_connections", "must be at least 1"));

@@ -257,7 +257,10 @@ fn system_bodies_round_trip() {
         r#"{"status":"ok","store":{"healthy":true,"consecutive_failures":0,"failures":0,"dropped_rows":0,"last_error":null,"last_error_t":null},"tags":1,"queue_depth":0}"#,
     )
     .unwrap();
-    assert_eq!((old.status, old.store_queue, old.journal_error), (HealthStatus::Ok, 0, None));
+    assert_eq!(
+        (old.status, old.store_queue, old.journal_error),
+        (HealthStatus::Ok, 0, None)
+    );
     let e: ErrorBody = roundtrip(r#"{"error":"unknown tag \"NOPE\""}"#);
     assert_eq!(e, ErrorBody::new("unknown tag \"NOPE\""));
 }

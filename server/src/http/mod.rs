@@ -36,6 +36,7 @@ pub mod dashboard;
 pub mod floorplan;
 pub mod geometry;
 pub mod openapi;
+pub mod serve;
 pub mod stream;
 pub mod system;
 pub mod tags;

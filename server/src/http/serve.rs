@@ -1,0 +1,109 @@
+//! The HTTP accept loop: owns the listening socket and every connection's task. It is what
+//! `axum::serve` does, plus what a server on a shared network needs and `axum::serve` does
+//! not offer: a deadline for a request's headers (slowloris: connections that send headers a
+//! byte at a time were held open for as long as they liked) and a cap on open connections
+//! (each holds a file descriptor; with a low limit `/healthz` became unreachable).
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Duration;
+
+use axum::Router;
+use axum::body::Body;
+use axum::extract::Request;
+use hyper::body::Incoming;
+use hyper_util::rt::{TokioExecutor, TokioIo, TokioTimer};
+use hyper_util::server::conn::auto::Builder;
+use hyper_util::server::graceful::GracefulShutdown;
+use hyper_util::service::TowerToHyperService;
+use tokio::net::TcpListener;
+use tokio::sync::Semaphore;
+use tokio_util::sync::CancellationToken;
+use tower::ServiceExt;
+
+/// Limits of the accept loop (`[server]` `header_read_timeout_s`, `max_http_connections`).
+#[derive(Debug, Clone, Copy)]
+pub struct ServeLimits {
+    /// A request's headers must be complete this long after its first byte (HTTP/1).
+    pub header_read_timeout: Duration,
+    /// Open connections at once (WebSocket streams included); the next one is closed at once.
+    pub max_connections: usize,
+    /// How long open connections get to finish at shutdown.
+    pub shutdown_grace: Duration,
+}
+
+/// Serves `app` on `listener` until `cancel`, then lets open connections finish (bounded by
+/// `limits.shutdown_grace`).
+///
+/// # Errors
+/// None so far: accept errors (e.g. out of file descriptors) are logged and retried.
+pub async fn serve(
+    listener: TcpListener,
+    app: Router,
+    limits: ServeLimits,
+    cancel: CancellationToken,
+) -> anyhow::Result<()> {
+    let mut builder = Builder::new(TokioExecutor::new());
+    builder
+        .http1()
+        .timer(TokioTimer::new())
+        .header_read_timeout(limits.header_read_timeout);
+    // CONNECT for WebSockets over HTTP/2, as axum::serve has it.
+    builder.http2().enable_connect_protocol();
+    let builder = Arc::new(builder);
+    let slots = Arc::new(Semaphore::new(limits.max_connections));
+    let graceful = GracefulShutdown::new();
+    let refused = AtomicU64::new(0);
+    loop {
+        let (tcp, _peer) = tokio::select! {
+            () = cancel.cancelled() => break,
+            accepted = listener.accept() => match accepted {
+                Ok(a) => a,
+                Err(e) => {
+                    // EMFILE and friends: back off instead of spinning; the connections that
+                    // hold the descriptors finish or time out meanwhile.
+                    tracing::warn!(error = %e, "accepting an HTTP connection failed");
+                    tokio::time::sleep(Duration::from_millis(50)).await;
+                    continue;
+                }
+            },
+        };
+        let Ok(permit) = Arc::clone(&slots).try_acquire_owned() else {
+            // Logged at the 1st, 2nd, 4th, 8th, ... refusal: a flood must not flood the log.
+            let n = refused.fetch_add(1, Ordering::Relaxed) + 1;
+            if n.is_power_of_two() {
+                tracing::warn!(
+                    max = limits.max_connections,
+                    refused = n,
+                    "HTTP connection refused: server.max_http_connections are open"
+                );
+            }
+            metrics::counter!(crate::metrics::HTTP_CONNECTIONS_REFUSED_TOTAL).increment(1);
+            drop(tcp);
+            continue;
+        };
+        // Nagle alone pushed p99 WebSocket delivery from ~0.6 ms to ~17 ms here.
+        let _ = tcp.set_nodelay(true);
+        let service = app
+            .clone()
+            .map_request(|req: Request<Incoming>| req.map(Body::new));
+        let conn = builder
+            .serve_connection_with_upgrades(TokioIo::new(tcp), TowerToHyperService::new(service))
+            .into_owned();
+        let conn = graceful.watch(conn);
+        tokio::spawn(async move {
+            if let Err(e) = conn.await {
+                tracing::trace!(error = %e, "HTTP connection ended with an error");
+            }
+            drop(permit);
+        });
+    }
+    drop(listener);
+    if tokio::time::timeout(limits.shutdown_grace, graceful.shutdown())
+        .await
+        .is_err()
+    {
+        tracing::warn!("HTTP connections did not finish in time");
+    }
+    Ok(())
+}
