@@ -59,7 +59,7 @@ loadgen=target/release/belfry-loadgen
 
 # Starts a server with a fresh database; sets pid, http and udp.
 start_server() {
-  rm -f "$dir"/run.db*
+  rm -rf "$dir"/run.db*
   "$bin" serve --config "$dir/facility.toml" --db "$dir/run.db" > "$dir/serve.out" 2> "$dir/serve.err" &
   pid=$!
   for _ in $(seq 200); do
@@ -134,7 +134,7 @@ summary() {
   echo "   store dropped            $(median $(field "$n" .server.store_dropped))"
   echo "   ws dropped (all subs)    $(median $(field "$n" .server.ws_dropped))"
   echo "   latency p50/p99/max ms   $(median $(field "$n" .latency_ms.p50)) / $(median $(field "$n" .latency_ms.p99)) / $(median $(field "$n" .latency_ms.max))"
-  echo "   ack p50/p99/max ms       $(median $(field "$n" '.ack_latency_ms.p50 // 0')) / $(median $(field "$n" '.ack_latency_ms.p99 // 0')) / $(median $(field "$n" '.ack_latency_ms.max // 0'))"
+  echo "   ack p50/p99/max ms       $(median $(field "$n" .sender.ack_latency_ms.p50)) / $(median $(field "$n" .sender.ack_latency_ms.p99)) / $(median $(field "$n" .sender.ack_latency_ms.max))"
   echo "   backpressure s           $(median $(field "$n" '.server.backpressure_s // 0'))"
   echo "   server cores (load)      $(median $(field "$n" .server_process.load_cores))"
   echo "   server CPU ms / 1000 pos $(median $(field "$n" .server_process.cpu_ms_per_1000_positions))"
@@ -148,7 +148,7 @@ done
 if ls "$out"/ramp-*.json > /dev/null 2>&1; then
   echo "== ramp (tags x 10 Hz x 4 anchors; one run each)"
   for f in $(ls "$out"/ramp-*.json | sort -t- -k2 -g); do
-    jq -r '"   \(.load.frames_per_s) frames/s: loss-free \(.loss_free), sent \(.sender.frames_per_s | round)/s, ack p99 \(.ack_latency_ms.p99 // 0 | . * 10 | round / 10) ms, latency p99 \(.latency_ms.p99 | . * 10 | round / 10) ms, \(.problems | length) problems"' "$f"
+    jq -r '"   \(.load.frames_per_s) frames/s: loss-free \(.loss_free), sent \(.sender.frames_per_s | round)/s, ack p99 \(.sender.ack_latency_ms.p99 | . * 10 | round / 10) ms, latency p99 \(.latency_ms.p99 | . * 10 | round / 10) ms, \(.problems | length) problems"' "$f"
   done
 fi
 

@@ -116,7 +116,7 @@ pub(crate) async fn drive(
     };
     let load_wall_s = started.elapsed().as_secs_f64();
     let cpu_at_load_end = pid.as_deref().and_then(proc_cpu_s);
-    let ack_latency_ms = match &scraper {
+    let server_ack_latency_ms = match &scraper {
         Some(s) => Some(ack_quantiles_ms(&s.scrape().await?)),
         None => None,
     };
@@ -225,7 +225,7 @@ pub(crate) async fn drive(
         subscribers,
         latency_ms: latency.report(),
         epoch_latency_ms: epoch_latency.report(),
-        ack_latency_ms,
+        server_ack_latency_ms,
         server,
         server_process,
         loadgen_cpu_s,

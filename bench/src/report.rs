@@ -33,10 +33,11 @@ pub struct RunReport {
     pub latency_ms: LatencyReport,
     /// The epoch's last frame sent -> its estimate received: adds the wait for the next epoch.
     pub epoch_latency_ms: LatencyReport,
-    /// The server's `belfry_ack_latency_seconds` quantiles (its summary covers the last
-    /// minute or so), scraped when the load ended, milliseconds (absent without --http).
+    /// The server's `belfry_ack_latency_seconds` quantiles, scraped when the load ended,
+    /// milliseconds (absent without --http). Its summary covers only the last seconds; the
+    /// whole run's figure is `sender.ack_latency_ms`.
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub ack_latency_ms: Option<BTreeMap<String, f64>>,
+    pub server_ack_latency_ms: Option<BTreeMap<String, f64>>,
     /// The server's counters, after minus before (absent without --http).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub server: Option<ServerCounters>,
@@ -104,6 +105,9 @@ pub struct SenderReport {
     pub window_full_slices: u64,
     /// Most datagrams waiting for the window at once.
     pub max_queued_datagrams: u64,
+    /// Ack latency as the gateways see it: a datagram's first transmission -> the first ack
+    /// covering it, over every datagram of the run (resends included in the wait).
+    pub ack_latency_ms: LatencyReport,
     /// Latest the sending loop woke after its slice was due, ms (pacing quality).
     pub max_slice_lag_ms: f64,
     /// Acks that did not decode or were not for us.

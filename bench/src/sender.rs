@@ -82,6 +82,12 @@ pub(crate) struct Gateway {
     pushed: u64,
     /// Epochs not sent yet, oldest first: (index after the epoch's last frame, tag, epoch).
     pending: VecDeque<(u64, u32, u64)>,
+    /// The key, to read acks for the ack latency.
+    key: GatewayKey,
+    /// First transmission time of every datagram not yet acknowledged, by seq.
+    first_sent: std::collections::BTreeMap<u64, Instant>,
+    /// First transmission -> first ack covering it, µs: what the gateway waits.
+    pub(crate) ack_latency: crate::latency::Latency,
 }
 
 impl Gateway {
@@ -107,12 +113,15 @@ impl Gateway {
             .context("connect the uplink socket")?;
         socket.set_nonblocking(true)?;
         // The gateway's start time in µs: greater than any earlier run's, as the protocol asks.
-        let up = Uplink::new(id, session_now(), key, config);
+        let up = Uplink::new(id, session_now(), key.clone(), config);
         Ok(Self {
             socket,
             up,
             pushed: 0,
             pending: VecDeque::new(),
+            key,
+            first_sent: std::collections::BTreeMap::new(),
+            ack_latency: crate::latency::Latency::new(),
         })
     }
 
@@ -149,7 +158,26 @@ impl Gateway {
         // WouldBlock: nothing more to read; ICMP port unreachable (server gone) and the like:
         // nothing to read now either.
         while let Ok(n) = self.socket.recv(buf) {
-            self.up.on_datagram(&buf[..n], Instant::now());
+            let now = Instant::now();
+            self.up.on_datagram(&buf[..n], now);
+            // The uplink checks gateway and session; here an authentic ack is enough (one
+            // session per run).
+            if let Ok(ack) = belfry_proto::codec::decode_ack(&buf[..n], &self.key) {
+                let covered: Vec<u64> = self
+                    .first_sent
+                    .keys()
+                    .copied()
+                    .take_while(|&s| s <= ack.cumulative + 65)
+                    .filter(|&s| ack.covers(s))
+                    .collect();
+                for s in covered {
+                    if let Some(t) = self.first_sent.remove(&s) {
+                        self.ack_latency.add(
+                            u64::try_from(now.duration_since(t).as_micros()).unwrap_or(u64::MAX),
+                        );
+                    }
+                }
+            }
         }
     }
 
@@ -157,6 +185,9 @@ impl Gateway {
     /// records the send time of every epoch whose last frame went out.
     pub(crate) fn transmit(&mut self, shared: &Shared, now: Instant) {
         while let Some(bytes) = self.up.poll_transmit(now) {
+            if let Ok(h) = belfry_proto::codec::peek_gateway(&bytes) {
+                self.first_sent.entry(h.seq.get()).or_insert(now);
+            }
             // Frames abandoned to the buffer bound unsent also leave the unsent count; their
             // epochs are recorded with the next datagram (a run that abandons is not
             // loss-free, so its latencies matter less than its counts).
@@ -319,7 +350,9 @@ pub(crate) fn send_load(
         let lag = Instant::now().saturating_duration_since(due);
         stats.max_slice_lag_ms = stats.max_slice_lag_ms.max(lag.as_secs_f64() * 1e3);
     }
+    let mut ack_latency = crate::latency::Latency::new();
     for gw in &gateways {
+        ack_latency.merge(&gw.ack_latency);
         let c = gw.up.counters();
         stats.frames_sent += c.frames_sent;
         stats.datagrams_sent += c.datagrams_sent;
@@ -330,5 +363,6 @@ pub(crate) fn send_load(
         stats.unacked_at_end += (gw.up.in_flight_datagrams() + gw.up.queued_datagrams()) as u64;
     }
     stats.frames_per_s = stats.frames_sent as f64 / args.duration;
+    stats.ack_latency_ms = ack_latency.report();
     Ok(stats)
 }

@@ -380,7 +380,13 @@ fn a_burst_sends_its_extra_tags_only_during_the_burst() {
     assert_eq!(r.subscribers[0].estimates, 151);
     assert!(r.loss_free, "{:?}", r.problems);
     assert_eq!(r.load.burst_tags, 10);
-    assert!(r.ack_latency_ms.is_some_and(|q| q.contains_key("p99")));
+    assert!(
+        r.server_ack_latency_ms
+            .is_some_and(|q| q.contains_key("p99"))
+    );
+    // Every datagram sent was acknowledged, and each has its latency.
+    assert_eq!(r.sender.ack_latency_ms.count, r.sender.datagrams_sent);
+    assert!(r.sender.ack_latency_ms.p50 > 0.0);
 }
 
 #[test]
