@@ -26,6 +26,10 @@ fn demo_prints_a_dashboard_link_and_serves_moving_tags() {
     let line = lines
         .find(|l| l.starts_with("dashboard: "))
         .expect("a dashboard line");
+    let admin_line = lines
+        .find(|l| l.starts_with("admin token"))
+        .expect("an admin token line");
+    let admin = admin_line.rsplit(' ').next().unwrap().to_owned();
     // Keep reading (a closed pipe must not be what the test exercises).
     std::thread::spawn(move || for _ in lines {});
     // dashboard: http://ADDR/?token=TOKEN
@@ -89,6 +93,20 @@ fn demo_prints_a_dashboard_link_and_serves_moving_tags() {
         .call()
         .unwrap();
     assert_eq!(fp.content_type(), "image/svg+xml");
+    // The dashboard URL carries a read token: it reads, it cannot change anything; the admin
+    // token, printed apart, can.
+    assert_ne!(admin, token);
+    let anchor = serde_json::json!({"id": "AX", "position": [1.0, 1.0, 3.0], "ranging": "uwb"});
+    let put = |t: &str| match ureq::put(&format!("{base}/api/v1/anchors/AX"))
+        .set("Authorization", &format!("Bearer {t}"))
+        .send_json(anchor.clone())
+    {
+        Ok(r) => r.status(),
+        Err(ureq::Error::Status(c, _)) => c,
+        Err(e) => panic!("{e}"),
+    };
+    assert_eq!(put(token), 403, "the dashboard's token may only read");
+    assert_eq!(put(&admin), 201);
 
     let _ = Command::new("kill")
         .args(["-TERM", &child.id().to_string()])

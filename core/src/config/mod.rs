@@ -363,6 +363,15 @@ impl Facility {
                         "tokens need at least 8 characters",
                     ));
                 }
+                if let Some(i) = list.iter().position(|t| {
+                    t.strip_prefix("sha256:")
+                        .is_some_and(|h| h.len() != 64 || !h.bytes().all(|b| b.is_ascii_hexdigit()))
+                }) {
+                    return Err(invalid(
+                        format!("auth.{name}[{i}]"),
+                        "a hashed token is sha256: and 64 hex digits (printf %s TOKEN | sha256sum)",
+                    ));
+                }
             }
         }
         Ok(())
@@ -558,6 +567,10 @@ odometry = { noise_fraction = 0.01 }
                 "anchors[0].position",
             ),
             ("[[gateways]]\nid='G'\nkey_hex='xyz'", "gateways[0].key_hex"),
+            (
+                "[auth]\nread_tokens=['sha256:abcdef012345']",
+                "auth.read_tokens[0]",
+            ),
             // 15 and 65 bytes: outside what the codec takes.
             (
                 "[[gateways]]\nid='G'\nkey_hex='000102030405060708090a0b0c0d0e'",

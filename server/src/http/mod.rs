@@ -275,9 +275,18 @@ async fn authenticate(State(ctx): State<ApiContext>, req: Request, next: Next) -
         return ApiError::Unauthorized("missing bearer token (Authorization: Bearer <token>)")
             .into_response();
     };
-    let access = if auth.admin_tokens.iter().any(|t| ct_eq(t, &token)) {
+    let presented = token_digest(&token);
+    let access = if auth
+        .admin_tokens
+        .iter()
+        .any(|t| token_matches(t, &presented))
+    {
         Access::Admin
-    } else if auth.read_tokens.iter().any(|t| ct_eq(t, &token)) {
+    } else if auth
+        .read_tokens
+        .iter()
+        .any(|t| token_matches(t, &presented))
+    {
         Access::Read
     } else {
         return ApiError::Unauthorized("invalid token").into_response();
@@ -289,12 +298,30 @@ async fn authenticate(State(ctx): State<ApiContext>, req: Request, next: Next) -
     next.run(req).await
 }
 
-fn ct_eq(a: &str, b: &str) -> bool {
-    let (a, b) = (a.as_bytes(), b.as_bytes());
-    if a.len() != b.len() {
-        return false;
-    }
-    a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+/// SHA-256 of a token.
+fn token_digest(token: &str) -> [u8; 32] {
+    use sha2::Digest;
+    sha2::Sha256::digest(token.as_bytes()).into()
+}
+
+/// Whether a configured token (plain, or `sha256:` and the hex digest of the token, so that
+/// the facility file need not hold the secret) matches the presented token's digest.
+/// Digests are compared in constant time (`subtle`), and comparing digests also hides the
+/// configured token's length.
+fn token_matches(configured: &str, presented: &[u8; 32]) -> bool {
+    use subtle::ConstantTimeEq;
+    let want = match configured.strip_prefix("sha256:") {
+        Some(hex_digest) => {
+            let mut d = [0u8; 32];
+            // Validated at load (64 hex digits); a malformed one matches nothing.
+            if hex::decode_to_slice(hex_digest, &mut d).is_err() {
+                return false;
+            }
+            d
+        }
+        None => token_digest(configured),
+    };
+    bool::from(want.ct_eq(presented))
 }
 
 /// `Query<T>` whose rejection is a JSON 400.
@@ -338,6 +365,33 @@ where
             .await
             .map(|p| Path(p.0))
             .map_err(|e| ApiError::BadRequest(e.body_text()))
+    }
+}
+
+#[cfg(test)]
+mod token_tests {
+    use super::{token_digest, token_matches};
+
+    #[test]
+    fn plain_and_hashed_tokens_match_only_their_token() {
+        let presented = token_digest("read-token-123");
+        assert!(token_matches("read-token-123", &presented));
+        // `printf %s read-token-123 | sha256sum`, computed independently of this code.
+        let hashed = "sha256:5ab9450db49b9e40af821c3bbc1080fb4dd00454f57e8fe1da6f7ab89ad943a0";
+        assert_eq!(
+            hex::encode(presented),
+            hashed.strip_prefix("sha256:").unwrap()
+        );
+        assert!(token_matches(hashed, &presented));
+        assert!(token_matches(
+            &hashed.to_uppercase().replace("SHA256:", "sha256:"),
+            &presented
+        ));
+        assert!(!token_matches(hashed, &token_digest("read-token-124")));
+        assert!(!token_matches("read-token-12", &presented));
+        assert!(!token_matches("sha256:zz", &presented));
+        // The digest itself is not a token.
+        assert!(!token_matches(hashed, &token_digest(hashed)));
     }
 }
 

@@ -7,7 +7,8 @@
 //! path a hardware gateway's take (codec, MAC, acks, ingest), not a shortcut into the
 //! pipeline. The gateway key and the API tokens are random for each run, so a demo left
 //! running on a shared machine is not an open door. It prints
-//! `dashboard: http://ADDR/?token=TOKEN` and runs until Ctrl-C (or SIGTERM).
+//! `dashboard: http://ADDR/?token=TOKEN` (a read token: the page only reads) and the admin
+//! token on a line of its own, and runs until Ctrl-C (or SIGTERM).
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -190,8 +191,9 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         // serving.
         let banner = format!(
             "Belfry demo: {tags} simulated tags in a warehouse, stored in {}\n\
-             dashboard: http://{http}/?token={admin}\n\
+             dashboard: http://{http}/?token={read}\n\
              api: http://{http}/api/v1/tags  (Authorization: Bearer {read})\n\
+             admin token (anchor and floor plan changes; keep it out of URLs): {admin}\n\
              Ctrl-C to stop.\n",
             args.db.display()
         );
