@@ -110,6 +110,9 @@ pub struct SenderReport {
     pub ack_latency_ms: LatencyReport,
     /// Latest the sending loop woke after its slice was due, ms (pacing quality).
     pub max_slice_lag_ms: f64,
+    /// From the last epoch generated until everything was acknowledged (or the drain
+    /// timeout), seconds: how far behind the server was when the load ended.
+    pub drain_s: f64,
     /// Acks that did not decode or were not for us.
     pub bad_acks: u64,
 }

@@ -337,6 +337,7 @@ pub(crate) fn send_load(
                 || now.duration_since(last_epoch_at) >= args.drain
                 || stop.load(Ordering::Relaxed))
         {
+            stats.drain_s = now.duration_since(last_epoch_at).as_secs_f64();
             break;
         }
         // Sleep to the next slice boundary; a late wake-up is measured, not compensated

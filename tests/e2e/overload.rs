@@ -43,15 +43,15 @@ fn an_overload_then_a_light_load_loses_nothing_and_keeps_every_tag_in_order() {
         String::from_utf8_lossy(&st.stderr)
     );
     let server = Server::start(&cfg);
-    // 100 tags (4,000 frames/s) for 16 s, and 900 more (40,000 frames/s in all) for the first
-    // 6 s: a debug build on this machine tracks and stores ~20,000 frames/s, so the burst
-    // builds a backlog the light load then drains.
+    // 100 tags (4,000 frames/s) for 8 s, and 1,900 more (80,000 frames/s in all) for the
+    // first 5 s: a debug build on this machine tracks and stores ~20,000 frames/s, so the
+    // burst builds a backlog that is still draining when the load ends.
     let out = Command::new(bin("belfry-loadgen"))
         .args(common)
         .args(["--server", &server.udp, "--http", &server.http])
         .args(["--server-pid", &server.child.id().to_string()])
-        .args(["--tags", "100", "--burst-tags", "900", "--burst-s", "6"])
-        .args(["--duration", "16", "--subscribers", "1"])
+        .args(["--tags", "100", "--burst-tags", "1900", "--burst-s", "5"])
+        .args(["--duration", "8", "--subscribers", "1"])
         // Bounded, and generous: the suite's other tests share the two cores.
         .args(["--drain-s", "120", "--settle-s", "60"])
         .output()
@@ -64,17 +64,16 @@ fn an_overload_then_a_light_load_loses_nothing_and_keeps_every_tag_in_order() {
     let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let problems = &r["problems"];
     assert_eq!(problems, &serde_json::json!([]), "{r:#}");
-    // Overloaded indeed: the gateways had to hold thousands of frames back (the server's acks
-    // pace them; a server queue that fills stops the acks too, `backpressure_s`).
-    let queued = r["sender"]["max_queued_datagrams"].as_u64().unwrap();
+    // Overloaded indeed: the server was still working through the backlog (acknowledging it
+    // as its queues emptied) well after the last epoch was generated.
+    let drain = r["sender"]["drain_s"].as_f64().unwrap();
     assert!(
-        queued > 200,
-        "the burst never backed up in the gateways ({queued} datagrams at most): no overload \
-         was tested"
+        drain > 1.0,
+        "everything was acknowledged {drain:.2} s after the load: no overload was tested"
     );
-    // The schedule, by hand: tag i of 1,000 at (k + i/1000)/10 s. Steady tags over 16 s: tag 0
-    // has k = 0..=160, tags 1..99 k = 0..=159; burst tags 100..999 over 6 s: k = 0..=59.
-    let epochs = 161 + 99 * 160 + 900 * 60;
+    // The schedule, by hand: tag i of 2,000 at (k + i/2000)/10 s. Steady tags over 8 s: tag 0
+    // has k = 0..=80, tags 1..99 k = 0..=79; burst tags 100..1999 over 5 s: k = 0..=49.
+    let epochs = 81 + 99 * 80 + 1_900 * 50;
     assert_eq!(r["expected_estimates"], epochs);
     let frames = r["sender"]["frames_sent"].as_u64().unwrap();
     assert_eq!(frames, 4 * epochs);
@@ -84,6 +83,6 @@ fn an_overload_then_a_light_load_loses_nothing_and_keeps_every_tag_in_order() {
     assert_eq!(count(&db, "SELECT count(*) FROM positions"), epochs);
     assert_eq!(
         count(&db, "SELECT count(DISTINCT tag) FROM positions"),
-        1_000
+        2_000
     );
 }
