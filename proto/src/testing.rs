@@ -143,3 +143,44 @@ pub fn any_frame() -> impl Strategy<Value = Frame> {
         body,
     })
 }
+
+/// Feeds untrusted bytes to every parser of the API's inputs: as a query string into each
+/// query type (with `serde_urlencoded`, what axum's `Query` uses) and as a JSON body into an
+/// anchor. Nothing may panic, and whatever parses must serialize and parse back to the same
+/// text (a value the server accepted could otherwise be echoed or stored as something else).
+/// Shared by the fuzz target `api` and this crate's proptest over arbitrary bytes.
+///
+/// # Panics
+/// On a round trip that changes the value: a bug.
+pub fn check_api_input(bytes: &[u8]) {
+    use crate::api::{
+        Anchor, FloorplanGetQuery, FloorplanQuery, GeometryQuery, GridQuery, StreamQuery,
+        TrackQuery,
+    };
+    fn query<T: serde::Serialize + serde::de::DeserializeOwned>(bytes: &[u8]) {
+        if let Ok(q) = serde_urlencoded::from_bytes::<T>(bytes) {
+            let text = serde_urlencoded::to_string(&q).expect("a parsed query serializes");
+            let back: T = serde_urlencoded::from_str(&text).expect("its own query parses");
+            assert_eq!(
+                serde_urlencoded::to_string(&back).expect("serializes"),
+                text,
+                "query round trip"
+            );
+        }
+    }
+    query::<TrackQuery>(bytes);
+    query::<StreamQuery>(bytes);
+    query::<GeometryQuery>(bytes);
+    query::<GridQuery>(bytes);
+    query::<FloorplanQuery>(bytes);
+    query::<FloorplanGetQuery>(bytes);
+    if let Ok(a) = serde_json::from_slice::<Anchor>(bytes) {
+        let text = serde_json::to_string(&a).expect("a parsed anchor serializes");
+        let back: Anchor = serde_json::from_str(&text).expect("its own JSON parses");
+        assert_eq!(
+            serde_json::to_string(&back).expect("serializes"),
+            text,
+            "anchor round trip"
+        );
+    }
+}

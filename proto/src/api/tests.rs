@@ -264,3 +264,16 @@ fn system_bodies_round_trip() {
     let e: ErrorBody = roundtrip(r#"{"error":"unknown tag \"NOPE\""}"#);
     assert_eq!(e, ErrorBody::new("unknown tag \"NOPE\""));
 }
+
+proptest::proptest! {
+    /// Arbitrary bytes and near-valid query strings into every API input parser: no panic,
+    /// stable round trips (the stable-toolchain side of the fuzz target `api`).
+    #[test]
+    fn api_inputs_never_panic_and_round_trip(
+        bytes in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..200),
+        q in "(from|to|limit|after|format|tags|at|step_m|bounds|optional|x)=[-0-9a-zA-Z.,:%+eEnN]{0,12}(&(from|to|limit|after|format|tags|at|step_m|bounds|optional)=[-0-9a-zA-Z.,:%+eEnN]{0,12}){0,4}",
+    ) {
+        crate::testing::check_api_input(&bytes);
+        crate::testing::check_api_input(q.as_bytes());
+    }
+}
