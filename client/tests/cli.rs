@@ -888,6 +888,9 @@ struct TestPki {
     cert: rustls_pki_types::CertificateDer<'static>,
     /// The server's private key, PKCS#8 DER.
     key: Vec<u8>,
+    /// The server certificate and key, PEM (what `[server] tls_cert` / `tls_key` name).
+    cert_pem: String,
+    key_pem: String,
 }
 
 fn test_pki() -> TestPki {
@@ -906,6 +909,8 @@ fn test_pki() -> TestPki {
         ca_pem: ca.pem(),
         cert: cert.der().clone(),
         key: key.serialize_der(),
+        cert_pem: cert.pem(),
+        key_pem: key.serialize_pem(),
     }
 }
 
@@ -1141,4 +1146,72 @@ fn https_and_wss_through_a_tls_proxy_with_a_private_ca() {
         &["--ca-cert", not_pem.to_str().unwrap(), "tags"],
     );
     assert_eq!(bad_pem.status.code(), Some(2), "{}", stderr(&bad_pem));
+}
+
+/// `belfryd serve` itself on HTTPS (`[server] tls_cert`, `tls_key`, relative to the facility
+/// file): the CLI with `--ca-cert` reads the API and the stream (wss) as over plain HTTP;
+/// without the CA the certificate is refused (exit 6); plain HTTP to the TLS port gets
+/// nothing.
+#[test]
+fn belfryd_serves_https_and_wss_with_its_own_certificate() {
+    let dir = temp_dir("serve-tls");
+    let pki = test_pki();
+    std::fs::write(dir.join("server.pem"), &pki.cert_pem).unwrap();
+    std::fs::write(dir.join("server.key"), &pki.key_pem).unwrap();
+    let ca = dir.join("ca.pem");
+    std::fs::write(&ca, &pki.ca_pem).unwrap();
+    let ca = ca.to_str().unwrap();
+    let cfg = css_floor_config(&dir);
+    let text = std::fs::read_to_string(&cfg).unwrap().replacen(
+        "udp_listen = ",
+        "tls_cert = \"server.pem\"\ntls_key = \"server.key\"\nudp_listen = ",
+        1,
+    );
+    std::fs::write(&cfg, text).unwrap();
+    let server = Server::start(&cfg);
+    let https = format!("https://{}", server.http);
+
+    let watch = spawn_belfry(&[
+        "--url",
+        &https,
+        "--token",
+        READ,
+        "--ca-cert",
+        ca,
+        "--json",
+        "watch",
+        "R1",
+        "--count",
+        "2",
+    ]);
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    let sock = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let grams = datagrams(&css_floor_frames(20.0), 1, KEY_HEX);
+    send_paced(&sock, &server.udp, &grams, KEY_HEX);
+
+    let tags = belfry(&https, Some(READ), &["--ca-cert", ca, "--json", "tags"]);
+    assert_eq!(tags.status.code(), Some(0), "{}", stderr(&tags));
+    let list: serde_json::Value = serde_json::from_slice(&tags.stdout).unwrap();
+    assert!(
+        list.as_array().unwrap().iter().any(|t| t["id"] == "R1"),
+        "{list}"
+    );
+    let out = watch.wait_with_output().unwrap();
+    assert_eq!(
+        out.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let lines = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter(|l| l.contains("\"R1\""))
+        .count();
+    assert_eq!(lines, 2, "two estimates over wss");
+
+    let untrusted = belfry(&https, Some(READ), &["tags"]);
+    assert_eq!(untrusted.status.code(), Some(6), "{}", stderr(&untrusted));
+    let plain = belfry(&format!("http://{}", server.http), Some(READ), &["tags"]);
+    assert_ne!(plain.status.code(), Some(0), "plain HTTP on the TLS port");
+    server.stop();
 }

@@ -97,6 +97,8 @@ pub struct App {
     udp: UdpSocket,
     store: Store,
     floorplan: Option<Arc<Floorplan>>,
+    /// HTTPS (`server.tls_cert`, `tls_key`), loaded before anything is bound.
+    tls: Option<http::serve::Tls>,
 }
 
 impl App {
@@ -121,6 +123,11 @@ impl App {
                 facility.server.udp_listen
             )
         })?;
+        // A certificate that does not load fails the start before a port is bound.
+        let tls = match (&facility.server.tls_cert, &facility.server.tls_key) {
+            (Some(c), Some(k)) => Some(http::serve::tls_acceptor(c, k)?),
+            _ => None,
+        };
         let http = TcpListener::bind(http_addr)
             .await
             .with_context(|| format!("cannot listen on {http_addr} (server.http_listen)"))?;
@@ -158,6 +165,7 @@ impl App {
             udp,
             store,
             floorplan,
+            tls,
         })
     }
 
@@ -199,6 +207,7 @@ impl App {
             udp,
             store,
             floorplan,
+            tls,
         } = self;
         let metrics = metrics_handle();
         let cancel = CancellationToken::new();
@@ -359,6 +368,7 @@ impl App {
                 header_read_timeout: Duration::from_secs_f64(server_config.header_read_timeout_s),
                 max_connections: server_config.max_http_connections,
                 shutdown_grace: opts.shutdown_grace,
+                tls,
             },
             serve_cancel,
         )

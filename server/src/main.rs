@@ -62,9 +62,16 @@ struct ServeArgs {
 fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let mut facility = tools::load_facility(&args.config)?;
     // The floor plan's path is written relative to the facility file, like an include.
+    let base = args.config.parent().unwrap_or(std::path::Path::new(""));
     if let Some(fp) = &mut facility.floorplan {
-        let base = args.config.parent().unwrap_or(std::path::Path::new(""));
         fp.image = base.join(&fp.image).to_string_lossy().into_owned();
+    }
+    // So are the TLS certificate and key.
+    for p in [&mut facility.server.tls_cert, &mut facility.server.tls_key]
+        .into_iter()
+        .flatten()
+    {
+        *p = base.join(&*p).to_string_lossy().into_owned();
     }
     if let Some(v) = args.http_listen {
         facility.server.http_listen = v;

@@ -51,9 +51,13 @@ pub struct ServerConfig {
     pub max_http_connections: usize,
     /// Seconds a client has to send a request's headers once it started (slowloris).
     pub header_read_timeout_s: f64,
-    /// WebSocket stream connections at once per token (or per client address when the API
-    /// is open).
+    /// WebSocket stream connections at once per token (with `[auth]`; an open API has only
+    /// the global cap).
     pub max_ws_connections_per_token: usize,
+    /// PEM certificate chain for HTTPS (with `tls_key`); relative to the facility file.
+    pub tls_cert: Option<String>,
+    /// PEM private key of `tls_cert` (PKCS#8, PKCS#1 or SEC1).
+    pub tls_key: Option<String>,
 }
 
 impl Default for ServerConfig {
@@ -66,6 +70,8 @@ impl Default for ServerConfig {
             max_ws_connections_per_token: 100,
             max_http_connections: 1_000,
             header_read_timeout_s: 10.0,
+            tls_cert: None,
+            tls_key: None,
         }
     }
 }
@@ -296,6 +302,18 @@ impl Facility {
                     "must be \"*\" or scheme://host[:port] (http or https, no path)",
                 ));
             }
+        }
+        match (&self.server.tls_cert, &self.server.tls_key) {
+            (Some(_), None) => {
+                return Err(invalid("server.tls_key", "tls_cert needs tls_key too"));
+            }
+            (None, Some(_)) => {
+                return Err(invalid("server.tls_cert", "tls_key needs tls_cert too"));
+            }
+            (Some(c), Some(k)) if c.is_empty() || k.is_empty() => {
+                return Err(invalid("server.tls_cert", "paths must not be empty"));
+            }
+            _ => {}
         }
         if self.server.max_http_connections == 0 {
             return Err(invalid("server.max_http_connections", "must be at least 1"));
@@ -571,6 +589,8 @@ odometry = { noise_fraction = 0.01 }
                 "[auth]\nread_tokens=['sha256:abcdef012345']",
                 "auth.read_tokens[0]",
             ),
+            ("[server]\ntls_cert='c.pem'", "server.tls_key"),
+            ("[server]\ntls_key='k.pem'", "server.tls_cert"),
             // 15 and 65 bytes: outside what the codec takes.
             (
                 "[[gateways]]\nid='G'\nkey_hex='000102030405060708090a0b0c0d0e'",

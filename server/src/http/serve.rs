@@ -18,11 +18,13 @@ use hyper_util::server::graceful::GracefulShutdown;
 use hyper_util::service::TowerToHyperService;
 use tokio::net::TcpListener;
 use tokio::sync::Semaphore;
+use tokio_util::either::Either;
 use tokio_util::sync::CancellationToken;
 use tower::ServiceExt;
 
-/// Limits of the accept loop (`[server]` `header_read_timeout_s`, `max_http_connections`).
-#[derive(Debug, Clone, Copy)]
+/// Limits of the accept loop (`[server]` `header_read_timeout_s`, `max_http_connections`)
+/// and its TLS (`tls_cert`, `tls_key`).
+#[derive(Debug, Clone)]
 pub struct ServeLimits {
     /// A request's headers must be complete this long after its first byte (HTTP/1).
     pub header_read_timeout: Duration,
@@ -30,6 +32,49 @@ pub struct ServeLimits {
     pub max_connections: usize,
     /// How long open connections get to finish at shutdown.
     pub shutdown_grace: Duration,
+    /// HTTPS: the handshake runs first (within `header_read_timeout`).
+    pub tls: Option<Tls>,
+}
+
+/// The server's TLS configuration, ready to accept (see [`tls_acceptor`]).
+#[derive(Clone)]
+pub struct Tls(tokio_rustls::TlsAcceptor);
+
+impl std::fmt::Debug for Tls {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Tls(..)")
+    }
+}
+
+/// The server's TLS configuration from a PEM certificate chain and key (rustls on ring, as
+/// the client; HTTP/2 and HTTP/1.1 offered by ALPN).
+///
+/// # Errors
+/// A file that cannot be read, holds no certificate or key, or a key that does not fit.
+pub fn tls_acceptor(cert_path: &str, key_path: &str) -> anyhow::Result<Tls> {
+    use anyhow::Context;
+    use rustls_pki_types::pem::PemObject;
+    use rustls_pki_types::{CertificateDer, PrivateKeyDer};
+    let certs: Vec<CertificateDer<'static>> = CertificateDer::pem_file_iter(cert_path)
+        .with_context(|| format!("server.tls_cert {cert_path}"))?
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("server.tls_cert {cert_path}: not PEM"))?;
+    anyhow::ensure!(
+        !certs.is_empty(),
+        "server.tls_cert {cert_path}: no BEGIN CERTIFICATE block"
+    );
+    let key = PrivateKeyDer::from_pem_file(key_path)
+        .with_context(|| format!("server.tls_key {key_path}: no private key in PEM"))?;
+    // ring, as the client (client/src/tls.rs says why).
+    #[allow(deprecated)]
+    let provider = Arc::new(rustls::crypto::ring::default_provider());
+    let mut config = rustls::ServerConfig::builder_with_provider(provider)
+        .with_safe_default_protocol_versions()?
+        .with_no_client_auth()
+        .with_single_cert(certs, key)
+        .context("server.tls_cert and server.tls_key do not make a certificate")?;
+    config.alpn_protocols = vec![b"h2".to_vec(), b"http/1.1".to_vec()];
+    Ok(Tls(tokio_rustls::TlsAcceptor::from(Arc::new(config))))
 }
 
 /// Serves `app` on `listener` until `cancel`, then lets open connections finish (bounded by
@@ -87,12 +132,32 @@ pub async fn serve(
         let service = app
             .clone()
             .map_request(|req: Request<Incoming>| req.map(Body::new));
-        let conn = builder
-            .serve_connection_with_upgrades(TokioIo::new(tcp), TowerToHyperService::new(service))
-            .into_owned();
-        let conn = graceful.watch(conn);
+        let builder = Arc::clone(&builder);
+        let watcher = graceful.watcher();
+        let tls = limits.tls.clone();
+        let handshake_deadline = limits.header_read_timeout;
         tokio::spawn(async move {
-            if let Err(e) = conn.await {
+            let io = match tls {
+                None => Either::Left(tcp),
+                Some(Tls(acceptor)) => {
+                    match tokio::time::timeout(handshake_deadline, acceptor.accept(tcp)).await {
+                        Ok(Ok(tls)) => Either::Right(tls),
+                        Ok(Err(e)) => {
+                            tracing::debug!(error = %e, "TLS handshake failed");
+                            return;
+                        }
+                        Err(_) => {
+                            tracing::debug!("TLS handshake timed out");
+                            return;
+                        }
+                    }
+                }
+            };
+            let conn = builder.serve_connection_with_upgrades(
+                TokioIo::new(io),
+                TowerToHyperService::new(service),
+            );
+            if let Err(e) = watcher.watch(conn.into_owned()).await {
                 tracing::trace!(error = %e, "HTTP connection ended with an error");
             }
             drop(permit);
