@@ -1,4 +1,4 @@
-//! Shared helpers: locating and running the workspace binaries.
+//! Shared helpers: locating and running the workspace binaries, reading their database.
 
 use std::io::Write;
 use std::path::Path;
@@ -39,4 +39,23 @@ pub fn stdout(o: &Output) -> String {
 /// Stderr as text.
 pub fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Runs a query on a database file, read-only (the server may be running on it), and returns
+/// its rows.
+pub fn db_query<T>(db: &Path, sql: &str) -> Vec<T>
+where
+    T: for<'r> sqlx::FromRow<'r, sqlx::sqlite::SqliteRow> + Send + Unpin,
+{
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let url = format!("sqlite://{}?mode=ro", db.display());
+        let pool = sqlx::SqlitePool::connect(&url).await.expect("open the db");
+        let rows = sqlx::query_as(sql).fetch_all(&pool).await.expect(sql);
+        pool.close().await;
+        rows
+    })
 }

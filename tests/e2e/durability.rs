@@ -27,23 +27,7 @@ fn config(dir: &Path, port: u16) -> std::path::PathBuf {
     cfg
 }
 
-/// Runs a query on the database file (read-only) and returns its rows.
-fn query<T>(db: &Path, sql: &str) -> Vec<T>
-where
-    T: for<'r> sqlx::FromRow<'r, sqlx::sqlite::SqliteRow> + Send + Unpin,
-{
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap();
-    rt.block_on(async {
-        let url = format!("sqlite://{}?mode=ro", db.display());
-        let pool = sqlx::SqlitePool::connect(&url).await.expect("open the db");
-        let rows = sqlx::query_as(sql).fetch_all(&pool).await.expect(sql);
-        pool.close().await;
-        rows
-    })
-}
+use crate::common::db_query as query;
 
 #[test]
 fn kill_9_three_times_mid_stream_loses_nothing_and_positions_equal_the_offline_replay() {

@@ -158,21 +158,10 @@ impl Drop for Gateway {
 
 /// Every frame the server stored: `(t, tag, kind, anchor)` keys, sorted.
 pub(crate) fn stored_frames(db: &Path) -> Vec<(f64, String, String, String)> {
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap();
-    rt.block_on(async {
-        let url = format!("sqlite://{}?mode=ro", db.display());
-        let pool = sqlx::SqlitePool::connect(&url).await.expect("open the db");
-        let rows: Vec<(f64, String, String, String)> =
-            sqlx::query_as("SELECT t, tag, kind, anchor FROM frames ORDER BY t, tag, kind, anchor")
-                .fetch_all(&pool)
-                .await
-                .expect("query frames");
-        pool.close().await;
-        rows
-    })
+    crate::common::db_query(
+        db,
+        "SELECT t, tag, kind, anchor FROM frames ORDER BY t, tag, kind, anchor",
+    )
 }
 
 /// Polls the store until it holds at least `n` frames (the writer batches for up to 1 s).

@@ -10,19 +10,10 @@ use std::process::Command;
 
 use belfry_testkit::{Server, bin, temp_dir};
 
-/// Runs a query on the database file (read-only) and returns one number.
+/// One number from the database file.
 fn count(db: &Path, sql: &str) -> u64 {
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap();
-    rt.block_on(async {
-        let url = format!("sqlite://{}?mode=ro", db.display());
-        let pool = sqlx::SqlitePool::connect(&url).await.expect("open the db");
-        let n: i64 = sqlx::query_scalar(sql).fetch_one(&pool).await.expect(sql);
-        pool.close().await;
-        u64::try_from(n).unwrap()
-    })
+    let rows: Vec<(i64,)> = crate::common::db_query(db, sql);
+    u64::try_from(rows[0].0).unwrap()
 }
 
 #[test]

@@ -29,28 +29,18 @@ fn feed(listen: &str, frames: &[Frame]) {
 
 /// Every stored frame, decoded from the store's `frame_json`, sorted like [`sorted_keys`].
 fn stored_frames_json(db: &Path) -> Vec<Frame> {
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap();
-    rt.block_on(async {
-        let url = format!("sqlite://{}?mode=ro", db.display());
-        let pool = sqlx::SqlitePool::connect(&url).await.expect("open the db");
-        let rows: Vec<(String,)> =
-            sqlx::query_as("SELECT frame_json FROM frames ORDER BY t, tag, kind, anchor")
-                .fetch_all(&pool)
-                .await
-                .expect("query frames");
-        pool.close().await;
-        rows.iter()
-            .map(|(j,)| {
-                let mut f = Frame::from_json(j).expect("stored frame_json is a frame");
-                // The server notes which gateway sent it.
-                f.gateway = None;
-                f
-            })
-            .collect()
-    })
+    let rows: Vec<(String,)> = crate::common::db_query(
+        db,
+        "SELECT frame_json FROM frames ORDER BY t, tag, kind, anchor",
+    );
+    rows.iter()
+        .map(|(j,)| {
+            let mut f = Frame::from_json(j).expect("stored frame_json is a frame");
+            // The server notes which gateway sent it.
+            f.gateway = None;
+            f
+        })
+        .collect()
 }
 
 #[test]
