@@ -147,8 +147,10 @@ pub(crate) async fn drive(
                 tokio::time::sleep(Duration::from_millis(300)).await;
                 break;
             }
-            // Nothing moved for a while after the silence timer had its chance: done.
-            if last_change.elapsed() > Duration::from_secs(3) {
+            // Nothing moved for a while after the silence timer had its chance: done. Not
+            // while only the store is behind: a batch commit may take seconds, and the rows
+            // follow until the settle deadline.
+            if last_change.elapsed() > Duration::from_secs(3) && est < expected as f64 {
                 break;
             }
             tokio::time::sleep(Duration::from_millis(200)).await;
