@@ -111,8 +111,10 @@ fn kill_9_three_times_mid_stream_loses_nothing_and_positions_equal_the_offline_r
         })
         .collect();
     reference.sort_by(|a, b| (&a.0, a.1).partial_cmp(&(&b.0, b.1)).unwrap());
-    let served: Vec<(String, f64, f64, f64)> =
-        query(&db, "SELECT tag, t, x, y FROM positions ORDER BY tag, t");
+    let served: Vec<(String, f64, f64, f64)> = query(
+        &db,
+        "SELECT tag, t, x, y FROM tag_positions ORDER BY tag, t",
+    );
     assert!(reference.len() > 150, "{}", reference.len());
     assert_eq!(
         served.len(),

@@ -73,7 +73,7 @@ fn an_overload_then_a_light_load_loses_nothing_and_keeps_every_tag_in_order() {
     assert_eq!(count(&db, "SELECT count(*) FROM frames"), frames);
     assert_eq!(count(&db, "SELECT count(*) FROM positions"), epochs);
     assert_eq!(
-        count(&db, "SELECT count(DISTINCT tag) FROM positions"),
+        count(&db, "SELECT count(DISTINCT tag_num) FROM positions"),
         2_000
     );
 }

@@ -4,7 +4,9 @@
 //! methods are the only SQL in the server: track rows (`positions`), raw frames (`frames`,
 //! with `store_frames = true`), tag and gateway bookkeeping, the anchor layout and retention.
 //! The schema and the meaning of every column are in `migrations/0001_initial.sql` and the
-//! later migrations beside it (`0002_floorplan.sql`: the uploaded floor plan).
+//! later migrations beside it (`0002_floorplan.sql`: the uploaded floor plan;
+//! `0003_checkpoint.sql`: the checkpoint of the live state; `0004_compact_positions.sql`:
+//! the compact track rows, keyed on a tag number, whose old rows `Store::open` converts).
 //!
 //! **Writing.** The pipeline never waits for the disk: it hands estimates and frames to the
 //! writer task ([`spawn_writer`]) over a bounded `tokio::sync::mpsc` channel. The channel's
@@ -15,9 +17,12 @@
 //! The writer collects items for up to `max_delay` or `max_batch` items and writes them in
 //! one transaction of multi-row `INSERT`s of up to 1,000 rows, sorted by key: sqlx runs every
 //! statement through a worker thread, so one statement per row tops out around 15,000
-//! rows/s. Because `positions` is keyed on (tag, t), a commit rewrites about one B-tree page
+//! rows/s. Because `positions` is clustered by tag, a commit rewrites about one B-tree page
 //! per tag in the batch; with thousands of tags, rows per transaction is what throughput
-//! scales with (see [`WriterConfig::default`]).
+//! scales with (see [`WriterConfig::default`]). The bulk writes (the batches, retention)
+//! have a connection of their own (`writer_options`): its page cache holds a batch's pages
+//! and stays valid between batches, it checkpoints the WAL less often and keeps statement
+//! journals in memory (the figures are in `docs/performance.md`, "Store layout").
 //!
 //! **Failing.** Storing never stops silently. A failed batch is kept and retried with
 //! exponential backoff a bounded number of times; every failure is logged, counted in
@@ -30,10 +35,12 @@
 //! everything that was queued and returns its [`WriterStats`].
 //!
 //! **Layout.** One file per concept: this file opens and migrates the database and holds the
-//! helpers every table shares (multi-row statements, the write transaction); `positions`,
-//! `tags`, `frames`, `anchors`, `gateways` and `floorplan` each own one table family and its
-//! SQL; `retention` deletes old rows; `health` is what `/healthz` reads; `writer` is the
-//! batching writer task. The modules are private: everything public is re-exported here.
+//! helpers every table shares (multi-row statements, the write transaction, the connection
+//! settings); `positions`, `tags`, `frames`, `anchors`, `gateways`, `floorplan` and
+//! `checkpoint` each own one table family and its SQL; `extra` is the binary format of a
+//! position's ranges and rare fields; `retention` deletes old rows and gives the space back;
+//! `health` is what `/healthz` reads; `writer` is the batching writer task. The modules are
+//! private: everything public is re-exported here.
 
 use std::borrow::Borrow;
 use std::path::{Path, PathBuf};
@@ -44,12 +51,14 @@ use belfry_proto::Frame;
 use belfry_proto::api::Estimate;
 use sqlx::migrate::Migrator;
 use sqlx::sqlite::{
-    SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteRow, SqliteSynchronous,
+    SqliteAutoVacuum, SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteRow,
+    SqliteSynchronous,
 };
 use sqlx::{Row, SqlitePool};
 
 mod anchors;
 mod checkpoint;
+mod extra;
 #[cfg(test)]
 mod fault_tests;
 mod floorplan;
@@ -88,6 +97,27 @@ const BUSY_TIMEOUT: Duration = Duration::from_secs(5);
 /// Connections in the pool. SQLite has one writer at a time; in WAL mode readers do not block
 /// it, so a few connections let HTTP reads run beside the writer and retention.
 const POOL_CONNECTIONS: u32 = 4;
+
+/// The page cache of the write connection, KiB (`cache_size`). One commit of a batch
+/// dirties about one leaf of `positions` per tag in it, plus the leaves it splits; when they
+/// do not fit, SQLite writes pages to the WAL in the middle of the transaction and reads
+/// them back (measured: a fifth of the writer's time with 5,000 tags and the 2 MiB default).
+/// 64 MiB holds the pages of a commit of 10,000 tags and the interior pages above them.
+const WRITER_CACHE_KIB: u32 = 65_536;
+
+/// WAL pages after which a commit of the write connection copies the WAL back into the
+/// file (`wal_autocheckpoint`; SQLite's default is 1,000, 4 MiB). A batch of thousands of
+/// tags writes more than that (40 MiB with 5,000 tags), so the default checkpointed after
+/// every batch, copying the same leaves again each time; with 256 MiB of WAL between
+/// checkpoints each is copied once per several batches (measured: 1.2-1.45x the rows/s of
+/// 64 MiB, 5,000 tags). The WAL file grows to about that size under such a load and stays
+/// so; a lighter load checkpoints every [`WAL_CHECKPOINT_INTERVAL`] instead.
+const WRITER_CHECKPOINT_PAGES: u32 = 65_536;
+
+/// The longest time between two checkpoints of the WAL: after a batch committed this long
+/// after the last checkpoint, the writer runs one (`PASSIVE`), so that a light load keeps a
+/// small WAL instead of growing it to [`WRITER_CHECKPOINT_PAGES`] over hours.
+const WAL_CHECKPOINT_INTERVAL: Duration = Duration::from_secs(10);
 
 /// Most bound parameters one SQLite statement takes (`SQLITE_MAX_VARIABLE_NUMBER`, 32,766
 /// since SQLite 3.32; the bundled library is newer).
@@ -160,8 +190,14 @@ pub enum StoreError {
 /// The database: a cloneable handle on the connection pool and the writer's health.
 #[derive(Debug, Clone)]
 pub struct Store {
-    /// Connections to the one file; SQLite serialises the writers.
+    /// Connections to the one file for reads and the occasional small write (anchors,
+    /// gateways, the floor plan); SQLite serialises the writers.
     pool: SqlitePool,
+    /// The one connection of the bulk writes (the writer task's batches, retention, the
+    /// conversion of old rows), with its own settings (`writer_options`). Only one
+    /// connection writes the big tables, so its page cache stays valid from one batch to the
+    /// next: SQLite drops a connection's cache whenever another connection wrote the file.
+    writer: SqlitePool,
     /// The file, for messages.
     path: Arc<PathBuf>,
     /// Shared with the writer task, which reports into it, and with `/healthz`.
@@ -169,6 +205,8 @@ pub struct Store {
     /// The file's (device, inode) when it was opened: a deleted or replaced file is told
     /// apart by it before every write.
     identity: Option<(u64, u64)>,
+    /// When the writer last checkpointed the WAL by time (see [`WAL_CHECKPOINT_INTERVAL`]).
+    last_wal_checkpoint: Arc<std::sync::Mutex<std::time::Instant>>,
 }
 
 /// The (device, inode) of a file, if it exists.
@@ -182,38 +220,50 @@ impl Store {
     /// migrations. Connections use WAL (readers never block the writer), `synchronous =
     /// NORMAL` (durable across process crashes; a power cut may lose the last transactions,
     /// never corrupt the file; a transaction carrying a checkpoint is committed with `FULL`,
-    /// see `write_batch`), a busy timeout and foreign keys.
+    /// see `write_batch`), a busy timeout, foreign keys and incremental auto-vacuum.
+    ///
+    /// The first start on a file from before migration 0004 also converts its positions to
+    /// the compact layout and rewrites the file once for incremental auto-vacuum (logged;
+    /// minutes for a file of gigabytes; see `docs/operations.md`, "Database"). A start
+    /// interrupted meanwhile resumes the conversion where it stopped.
     ///
     /// # Errors
     /// [`StoreError::Open`] when the file cannot be opened or created (e.g. its directory is
     /// missing), [`StoreError::Migrate`] when the migrations fail; both name the file.
+    /// [`StoreError::Sql`] when the conversion or the rewrite fails (e.g. the disk is full);
+    /// what was converted stays converted.
     pub async fn open(path: &Path) -> Result<Store, StoreError> {
-        let options = SqliteConnectOptions::new()
-            .filename(path)
-            .create_if_missing(true)
-            .journal_mode(SqliteJournalMode::Wal)
-            .synchronous(SqliteSynchronous::Normal)
-            .busy_timeout(BUSY_TIMEOUT)
-            .foreign_keys(true);
+        let open_error = |source| StoreError::Open {
+            path: path.to_owned(),
+            source,
+        };
         // `connect_with` opens a first connection, so a bad path fails here and not later.
-        let pool = SqlitePoolOptions::new()
-            .max_connections(POOL_CONNECTIONS)
-            .connect_with(options)
+        let writer = SqlitePoolOptions::new()
+            .max_connections(1)
+            .connect_with(writer_options(path))
             .await
-            .map_err(|source| StoreError::Open {
-                path: path.to_owned(),
-                source,
-            })?;
+            .map_err(open_error)?;
         MIGRATOR
-            .run(&pool)
+            .run(&writer)
             .await
             .map_err(|source| StoreError::Migrate {
                 path: path.to_owned(),
                 source,
             })?;
+        // Once per file: rows of the old layout into the compact one (migration 0004), then
+        // the incremental auto-vacuum that lets retention shrink the file.
+        positions::convert_legacy_positions(&writer).await?;
+        retention::ensure_incremental_vacuum(&writer).await?;
+        let pool = SqlitePoolOptions::new()
+            .max_connections(POOL_CONNECTIONS)
+            .connect_with(connect_options(path))
+            .await
+            .map_err(open_error)?;
         Ok(Store {
             identity: file_identity(path),
+            last_wal_checkpoint: Arc::new(std::sync::Mutex::new(std::time::Instant::now())),
             pool,
+            writer,
             path: Arc::new(path.to_owned()),
             health: Arc::new(StoreHealth::default()),
         })
@@ -248,6 +298,7 @@ impl Store {
     /// writer task has returned; later calls on any clone fail.
     pub async fn close(&self) {
         self.pool.close().await;
+        self.writer.close().await;
     }
 
     /// Positions, frames and (if given) a checkpoint in one transaction: the writer's unit
@@ -265,7 +316,7 @@ impl Store {
         checkpoint: Option<&Checkpoint>,
     ) -> Result<Written, StoreError> {
         self.check_file()?;
-        let mut conn = self.pool.acquire().await?;
+        let mut conn = self.writer.acquire().await?;
         let result = async {
             if checkpoint.is_some() {
                 // A checkpoint lets the journal delete what it covers, so its commit must
@@ -287,6 +338,15 @@ impl Store {
                 // Committed already: a failure here only leaves this connection slower.
                 let _ = sqlx::Executor::execute(&mut *conn, "PRAGMA synchronous = NORMAL").await;
             }
+            if self.wal_checkpoint_due() {
+                // Committed already: a checkpoint that fails (or cannot finish past a reader)
+                // leaves the pages in the WAL for the next one.
+                if let Err(e) =
+                    sqlx::Executor::execute(&mut *conn, "PRAGMA wal_checkpoint(PASSIVE)").await
+                {
+                    tracing::warn!(error = %e, "WAL checkpoint failed");
+                }
+            }
             Ok::<_, StoreError>(Written { positions, frames })
         }
         .await;
@@ -297,6 +357,50 @@ impl Store {
         }
         result
     }
+}
+
+impl Store {
+    /// Whether [`WAL_CHECKPOINT_INTERVAL`] has passed since the last time this returned
+    /// `true` (or since the store opened).
+    fn wal_checkpoint_due(&self) -> bool {
+        let now = std::time::Instant::now();
+        let mut last = self
+            .last_wal_checkpoint
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        if now.duration_since(*last) < WAL_CHECKPOINT_INTERVAL {
+            return false;
+        }
+        *last = now;
+        true
+    }
+}
+
+/// The settings of the write connection: those of every connection, a page cache that holds
+/// a batch ([`WRITER_CACHE_KIB`]), checkpoints of the WAL less often
+/// ([`WRITER_CHECKPOINT_PAGES`]) and statement journals in memory (`temp_store`: every
+/// multi-row `INSERT OR REPLACE` inside a transaction keeps a copy of each page it changes
+/// until it ends, so that it alone can be undone; in a file, that was another fifth of the
+/// writer's time). `ensure_incremental_vacuum` sets `temp_store` back to a file for its
+/// VACUUM, whose copy of the whole database must not be in memory.
+fn writer_options(path: &Path) -> SqliteConnectOptions {
+    connect_options(path)
+        .pragma("cache_size", format!("-{WRITER_CACHE_KIB}"))
+        .pragma("wal_autocheckpoint", WRITER_CHECKPOINT_PAGES.to_string())
+        .pragma("temp_store", "MEMORY")
+}
+
+/// The settings of every connection (see [`Store::open`]).
+fn connect_options(path: &Path) -> SqliteConnectOptions {
+    SqliteConnectOptions::new()
+        .filename(path)
+        .create_if_missing(true)
+        // Before `journal_mode` (sqlx orders it so): a new file is created with it.
+        .auto_vacuum(SqliteAutoVacuum::Incremental)
+        .journal_mode(SqliteJournalMode::Wal)
+        .synchronous(SqliteSynchronous::Normal)
+        .busy_timeout(BUSY_TIMEOUT)
+        .foreign_keys(true)
 }
 
 /// What one write batch stored.

@@ -1,5 +1,6 @@
 //! The `tags` table: one bookkeeping row per tag (first and last time seen, last position and
-//! status), upserted with every batch of positions.
+//! status), upserted with every batch of positions, and the tag's number (`num`), the key
+//! that `positions` is clustered on instead of the id (migration 0004).
 
 use std::collections::HashMap;
 use std::sync::OnceLock;
@@ -77,18 +78,21 @@ fn tags_sql(rows: usize) -> String {
            z = CASE WHEN excluded.last_seen_t >= tags.last_seen_t THEN excluded.z ELSE tags.z END, \
            status = CASE WHEN excluded.last_seen_t >= tags.last_seen_t \
                     THEN excluded.status ELSE tags.status END, \
-           last_seen_t = max(tags.last_seen_t, excluded.last_seen_t)",
+           last_seen_t = max(tags.last_seen_t, excluded.last_seen_t) \
+         RETURNING id, num",
     )
 }
 
 /// One bookkeeping row per tag of the batch: its earliest time and its latest estimate.
-pub(super) async fn upsert_tags_in(
+/// Returns every tag's number (a new tag gets the next free one), read back from the same
+/// statement (`RETURNING`), so a batch costs no extra query for its tags' numbers.
+pub(super) async fn upsert_tags_in<'a>(
     conn: &mut SqliteConnection,
-    batch: &[&Estimate],
-) -> Result<(), StoreError> {
+    batch: &[&'a Estimate],
+) -> Result<HashMap<&'a str, i64>, StoreError> {
     static FULL: OnceLock<String> = OnceLock::new();
-    let mut by_tag: HashMap<&str, (f64, &Estimate)> = HashMap::new();
-    let mut order: Vec<&str> = Vec::new();
+    let mut by_tag: HashMap<&'a str, (f64, &'a Estimate)> = HashMap::new();
+    let mut order: Vec<&'a str> = Vec::new();
     for e in batch {
         by_tag
             .entry(e.tag.as_str())
@@ -104,6 +108,7 @@ pub(super) async fn upsert_tags_in(
                 (e.t, e)
             });
     }
+    let mut nums = HashMap::with_capacity(order.len());
     for chunk in order.chunks(TAG_ROWS) {
         let sql = chunk_sql(&FULL, TAG_ROWS, chunk.len(), tags_sql);
         let mut q = sqlx::query(&sql).persistent(chunk.len() == TAG_ROWS);
@@ -120,7 +125,23 @@ pub(super) async fn upsert_tags_in(
                 .bind(last.z)
                 .bind(last.status.as_str());
         }
-        q.execute(&mut *conn).await?;
+        // RETURNING gives the rows in no particular order: matched by id.
+        for r in q.fetch_all(&mut *conn).await? {
+            let id: &str = r.try_get(0)?;
+            let Some((&tag, _)) = by_tag.get_key_value(id) else {
+                return Err(StoreError::Decode {
+                    what: "tag number",
+                    detail: format!("upsert returned tag {id:?}, not of the batch"),
+                });
+            };
+            nums.insert(tag, r.try_get::<i64, _>(1)?);
+        }
     }
-    Ok(())
+    if nums.len() != order.len() {
+        return Err(StoreError::Decode {
+            what: "tag number",
+            detail: format!("{} of {} tags numbered", nums.len(), order.len()),
+        });
+    }
+    Ok(nums)
 }

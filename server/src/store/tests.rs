@@ -22,6 +22,10 @@ use super::retention::{DELETE_FRAMES_SQL, DELETE_POSITIONS_SQL};
 use super::*;
 use crate::floorplan::Floorplan;
 
+mod bench;
+mod layout;
+mod legacy;
+
 /// A fresh directory under the system temp dir, removed (with the database, its WAL and
 /// shared-memory files) when dropped.
 struct TempDir(PathBuf);
@@ -222,7 +226,16 @@ async fn migrations_create_the_tables_and_a_restart_reopens_the_file() {
     // Restart: the migration is recorded as applied, the data is still there.
     let store = Store::open(&dir.db()).await.unwrap();
     assert_eq!(count(&store, "positions").await, 10);
-    assert_eq!(count(&store, "_sqlx_migrations").await, 3);
+    // Every embedded migration, each recorded once and as successful (a new migration
+    // changes the count, so it is taken from the embedded list rather than written here).
+    let applied: Vec<(i64, bool)> =
+        sqlx::query_as("SELECT version, success FROM _sqlx_migrations ORDER BY version")
+            .fetch_all(&store.pool)
+            .await
+            .unwrap();
+    let embedded: Vec<(i64, bool)> = MIGRATOR.iter().map(|m| (m.version, true)).collect();
+    assert_eq!(applied, embedded);
+    assert!(applied.iter().any(|&(v, _)| v == 4), "{applied:?}");
     store.close().await;
 }
 

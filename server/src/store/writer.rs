@@ -98,10 +98,12 @@ impl Default for WriterConfig {
     /// 50,000 items or 1 s per batch. With thousands of tags every commit rewrites about one
     /// B-tree page per tag, so throughput scales with rows per commit (measured on 2 cores,
     /// 5,000 tags interleaved, database growing to 1 M rows: ~25,000 rows/s with 5,000-row
-    /// batches, ~50,000 with 20,000, ~90,000 with 50,000). Attempts without end, 0.1, 0.2, ..
-    /// up to 5 s apart: the rows are derived from acknowledged frames, so giving them up would
-    /// break the promise of the ack; a disk that does not come back backs the queue up into
-    /// ingest, which stops acknowledging, and `/healthz` says why.
+    /// batches, ~50,000 with 20,000, ~90,000 with 50,000; that was the layout before
+    /// migration 0004, which the compact one writes 2.6x as fast at 1 s batches:
+    /// `docs/performance.md`). Attempts without end, 0.1, 0.2, .. up to 5 s apart: the rows
+    /// are derived from acknowledged frames, so giving them up would break the promise of
+    /// the ack; a disk that does not come back backs the queue up into ingest, which stops
+    /// acknowledging, and `/healthz` says why.
     fn default() -> Self {
         Self {
             max_batch: 50_000,
