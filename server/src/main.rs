@@ -98,14 +98,15 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
     rt.block_on(async move {
         let app = belfry_server::app::App::build(facility, opts).await?;
         let (http, udp) = (app.http_addr()?, app.udp_addr()?);
+        // Before the listening line: a SIGTERM from then on is a graceful stop.
+        let shutdown = belfry_server::app::shutdown_signal();
         tracing::info!(%http, %udp, "belfryd listening");
         // A machine-readable line for scripts and tests that bind port 0.
         let mut out = std::io::stdout().lock();
         writeln!(out, "listening: http={http} udp={udp}")?;
         out.flush()?;
         drop(out);
-        app.run_until_stopped(belfry_server::app::shutdown_signal())
-            .await
+        app.run_until_stopped(shutdown).await
     })
 }
 

@@ -186,6 +186,8 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
 
         let read = &auth.read_tokens[0];
         let admin = &auth.admin_tokens[0];
+        // Before the banner: a signal from then on is a graceful stop.
+        let shutdown = crate::app::shutdown_signal();
         tracing::info!(%http, %udp, tags, db = %args.db.display(), "demo running");
         // One write, and a closed stdout (`belfryd demo | head -2`) is no reason to stop
         // serving.
@@ -205,7 +207,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
 
         let duration = args.duration.map(Duration::from_secs_f64);
         tokio::select! {
-            () = crate::app::shutdown_signal() => {}
+            () = shutdown => {}
             () = async {
                 match duration {
                     Some(d) => tokio::time::sleep(d).await,
