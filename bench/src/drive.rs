@@ -24,6 +24,10 @@ use crate::sender::{Gateway, SenderArgs, send_load, uplink_config};
 use crate::subscriber::subscriber;
 use crate::world::World;
 
+/// The server's gauges of the work it holds (set when `/metrics` is read).
+const PIPELINE_QUEUE: &str = "belfry_pipeline_queue_batches";
+const STORE_QUEUE: &str = "belfry_store_queue_items";
+
 pub(crate) async fn drive(
     args: &LoadgenArgs,
     server: SocketAddr,
@@ -150,6 +154,13 @@ pub(crate) async fn drive(
             // Nothing moved for a while after the silence timer had its chance: done. Not
             // while only the store is behind: a batch commit may take seconds, and the rows
             // follow until the settle deadline.
+            // Nor while the server still holds work in its queues: a stalled store (a held
+            // lock, a slow disk) stops the count too, and what is queued is not lost.
+            let queued = m.get(PIPELINE_QUEUE).copied().unwrap_or(0.0)
+                + m.get(STORE_QUEUE).copied().unwrap_or(0.0);
+            if queued > 0.0 {
+                last_change = Instant::now();
+            }
             if last_change.elapsed() > Duration::from_secs(3) && est < expected as f64 {
                 break;
             }

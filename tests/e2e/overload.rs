@@ -1,12 +1,13 @@
-//! Backpressure instead of drops: `belfry-loadgen` drives a real `belfryd serve` at several
-//! times what it can track and store for a while, then at a light load; the server
-//! acknowledges only what is in its journal and stops reading while a queue behind it is full,
-//! so the load generator's gateways keep what is not acknowledged and send it later, and in the end every frame sent is stored once and every
-//! epoch of every tag has its position (none dropped as late: each tag's frames arrived in
-//! order).
+//! Backpressure instead of drops: `belfry-loadgen` drives a real `belfryd serve` at a burst of
+//! 80,000 frames/s while another process holds the database's write lock for 7 s, then at a
+//! light load. The server acknowledges only what is in its journal and stops reading while a
+//! queue behind it is full, so the load generator's gateways keep what is not acknowledged and
+//! send it later; in the end every frame sent is stored once and every epoch of every tag has
+//! its position (none dropped as late: each tag's frames arrived in order).
 
 use std::path::Path;
 use std::process::Command;
+use std::time::{Duration, Instant};
 
 use belfry_testkit::{Server, bin, temp_dir};
 
@@ -14,6 +15,47 @@ use belfry_testkit::{Server, bin, temp_dir};
 fn count(db: &Path, sql: &str) -> u64 {
     let rows: Vec<(i64,)> = crate::common::db_query(db, sql);
     u64::try_from(rows[0].0).unwrap()
+}
+
+/// Takes the database's write lock (`BEGIN IMMEDIATE` on a connection of its own) `after` from
+/// now and holds it for `hold`; returns how long it was held.
+fn hold_write_lock(
+    db: &Path,
+    after: Duration,
+    hold: Duration,
+) -> std::thread::JoinHandle<Duration> {
+    let url = format!("sqlite://{}", db.display());
+    std::thread::spawn(move || {
+        std::thread::sleep(after);
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        rt.block_on(async {
+            use sqlx::Connection;
+            let mut conn = sqlx::SqliteConnection::connect(&url)
+                .await
+                .expect("open the db");
+            // The server holds the lock for a batch commit at most: wait for it.
+            sqlx::query("PRAGMA busy_timeout = 30000")
+                .execute(&mut conn)
+                .await
+                .unwrap();
+            sqlx::raw_sql("BEGIN IMMEDIATE")
+                .execute(&mut conn)
+                .await
+                .expect("lock");
+            let t0 = Instant::now();
+            tokio::time::sleep(hold).await;
+            let held = t0.elapsed();
+            sqlx::raw_sql("COMMIT")
+                .execute(&mut conn)
+                .await
+                .expect("unlock");
+            conn.close().await.unwrap();
+            held
+        })
+    })
 }
 
 #[test]
@@ -35,8 +77,12 @@ fn an_overload_then_a_light_load_loses_nothing_and_keeps_every_tag_in_order() {
     );
     let server = Server::start(&cfg);
     // 100 tags (4,000 frames/s) for 8 s, and 1,900 more (80,000 frames/s in all) for the
-    // first 5 s: a debug build on this machine tracks and stores ~20,000 frames/s, so the
-    // burst builds a backlog that is still draining when the load ends.
+    // first 5 s. A faster build can track and store that, so the overload is made certain:
+    // another process (as an operator's `sqlite3` backup would) holds the database's write
+    // lock from 3 s to 10 s after the start, longer than the server's busy timeout, so the
+    // store's writes fail and are retried, its queue fills, and ingest must stop reading and
+    // acknowledging while the gateways keep sending.
+    let locker = hold_write_lock(&db, Duration::from_secs(3), Duration::from_secs(7));
     let out = Command::new(bin("belfry-loadgen"))
         .args(common)
         .args(["--server", &server.udp, "--http", &server.http])
@@ -47,6 +93,8 @@ fn an_overload_then_a_light_load_loses_nothing_and_keeps_every_tag_in_order() {
         .args(["--drain-s", "120", "--settle-s", "60"])
         .output()
         .unwrap();
+    let held = locker.join().expect("the lock holder");
+    assert!(held >= Duration::from_secs(7), "the lock was held {held:?}");
     assert!(
         out.status.success(),
         "{}",
