@@ -7,7 +7,7 @@ use std::collections::BTreeMap;
 use std::sync::Arc;
 
 use belfry_core::Vector3;
-use belfry_core::accuracy::{ErrorSummary, Tally, TruthTrack};
+use belfry_core::accuracy::{ConsistencySummary, ErrorSummary, Tally, TruthTrack};
 use belfry_core::config::{Facility, NlosMethod};
 use belfry_core::sim::{self, Scenario};
 use belfry_core::tracker::{Layout, TrackerSet};
@@ -17,12 +17,13 @@ fn scenario(text: &str) -> Scenario {
     Scenario::from_toml(text).expect("scenario parses")
 }
 
-/// Tracks the scenario's frames with `facility`'s settings and summarises the error.
+/// Tracks the scenario's frames with `facility`'s settings and summarises the error, the
+/// statuses, and the consistency of the reported covariance.
 fn track(
     facility: &Facility,
     frames: &[belfry_proto::Frame],
     truth: &[sim::TruthSample],
-) -> (ErrorSummary, Vec<Status>) {
+) -> (ErrorSummary, Vec<Status>, ConsistencySummary) {
     let mut tracks: BTreeMap<String, Vec<(f64, Vector3<f64>)>> = BTreeMap::new();
     for s in truth {
         tracks
@@ -54,6 +55,7 @@ fn track(
     (
         tally.errors().expect("errors"),
         out.iter().map(|e| e.status).collect(),
+        tally.consistency().expect("covariances"),
     )
 }
 
@@ -65,8 +67,8 @@ fn css_floor_scale_correction_removes_the_proportional_bias() {
         let (frames, truth) = sim::run_all(&sc, Some(seed)).expect("simulate");
         let mut plain = base.clone();
         plain.tracking.scale_correction = false;
-        let (p, _) = track(&plain, &frames, &truth);
-        let (c, _) = track(&base, &frames, &truth);
+        let (p, _, _) = track(&plain, &frames, &truth);
+        let (c, _, consistency) = track(&base, &frames, &truth);
         // Published: 1-2 m off without the correction, about 0.2-0.5 m with it.
         assert!(
             p.mean_m > 0.8,
@@ -80,6 +82,11 @@ fn css_floor_scale_correction_removes_the_proportional_bias() {
         );
         assert!(c.p95_m < 0.6, "seed {seed}: corrected p95 {:.3} m", c.p95_m);
         assert!(c.mean_m < p.mean_m / 3.0);
+        assert!(
+            (90.0..=98.0).contains(&consistency.coverage_95_pct),
+            "seed {seed}: {:.1} % in the 95 % ellipse",
+            consistency.coverage_95_pct
+        );
     }
 }
 
@@ -92,8 +99,8 @@ fn ultrasonic_room_etoa_survives_nlos_where_plain_toa_fails() {
         let (frames, truth) = sim::run_all(&sc, Some(seed)).expect("simulate");
         let mut plain = base.clone();
         plain.tracking.nlos.method = NlosMethod::None;
-        let (p, _) = track(&plain, &frames, &truth);
-        let (e, statuses) = track(&base, &frames, &truth);
+        let (p, _, _) = track(&plain, &frames, &truth);
+        let (e, statuses, _) = track(&base, &frames, &truth);
         // Published: plain TOA unusable under NLOS; ETOA about 20 cm mean (10 cm LOS).
         assert!(
             p.mean_m > 0.3,
@@ -118,10 +125,17 @@ fn ceiling_room_tracks_in_3d_to_the_wavelength() {
     let base = sc.facility.clone();
     for seed in 1..=3 {
         let (frames, truth) = sim::run_all(&sc, Some(seed)).expect("simulate");
-        let (e, _) = track(&base, &frames, &truth);
+        let (e, _, c) = track(&base, &frames, &truth);
         // Ranges are late by up to one wavelength (1.4 cm); the 3-D position error stays at
         // that scale under the ceiling.
         assert!(e.mean_m < 0.03, "seed {seed}: mean {:.4} m", e.mean_m);
         assert!(e.max_m < 0.1, "seed {seed}: max {:.4} m", e.max_m);
+        // The configured range variance is the detector's: the ellipse is honest, neither
+        // overconfident nor (as with 1e-4 m^2, 100 %) needlessly wide.
+        assert!(
+            (90.0..=98.0).contains(&c.coverage_95_pct),
+            "seed {seed}: {:.1} % in the 95 % ellipse",
+            c.coverage_95_pct
+        );
     }
 }
