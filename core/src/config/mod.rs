@@ -625,6 +625,7 @@ odometry = { noise_fraction = 0.01 }
                 "[tracking.nlos]\nmax_hypothesis_links = 9",
                 "tracking.nlos.max_hypothesis_links",
             ),
+            ("[tracking.nlos]\nreach_m = 0.0", "tracking.nlos.reach_m"),
             (
                 "[[tracking.profiles]]\nname = 'r'\nmatch = ['R*']\nprocess_noise = -1.0",
                 "tracking.profiles[0].process_noise",

@@ -334,6 +334,51 @@ impl<const N: usize> Ekf<N> {
         }
     }
 
+    /// Reflects the x-y position across the line through `centre` with unit normal `normal`
+    /// (the mirror image of an estimate across a row of anchors), the x-y velocity with it,
+    /// and the covariance by the same map (`P = T P T^T`), so the filter's confidence moves to
+    /// the mirror side unchanged. Not for the odometry-driven model, whose heading offset ties
+    /// the position to the odometry's frame: returns `false` there, and for a degenerate
+    /// normal, and changes nothing.
+    pub fn reflect_xy(&mut self, centre: [f64; 2], normal: [f64; 2]) -> bool {
+        let [nx, ny] = normal;
+        let len = nx.hypot(ny);
+        if self.shape == Shape::Odometry || !len.is_finite() || len <= 1e-12 {
+            return false;
+        }
+        let (nx, ny) = (nx / len, ny / len);
+        // T = I - 2 n n^T on each x-y pair (position, then velocity).
+        let mut t = SMatrix::<f64, N, N>::identity();
+        let pairs: &[usize] = if self.has_velocity() {
+            &[0, self.d]
+        } else {
+            &[0]
+        };
+        for &k in pairs {
+            t[(k, k)] = 1.0 - 2.0 * nx * nx;
+            t[(k, k + 1)] = -2.0 * nx * ny;
+            t[(k + 1, k)] = -2.0 * nx * ny;
+            t[(k + 1, k + 1)] = 1.0 - 2.0 * ny * ny;
+        }
+        let off = (self.x[0] - centre[0]) * nx + (self.x[1] - centre[1]) * ny;
+        let mut x = t * self.x;
+        // The position reflects about the line, not the origin: x' = x - 2 ((x - c) . n) n.
+        x[0] = self.x[0] - 2.0 * off * nx;
+        x[1] = self.x[1] - 2.0 * off * ny;
+        self.x = x;
+        self.p = t * self.p * t.transpose();
+        true
+    }
+
+    /// Adds `variance_m2` to the variance of each x-y position coordinate: less confidence
+    /// after a jump the measurements did not make (a reflection, a re-acquisition).
+    pub fn inflate_xy(&mut self, variance_m2: f64) {
+        if variance_m2.is_finite() && variance_m2 > 0.0 {
+            self.p[(0, 0)] += variance_m2;
+            self.p[(1, 1)] += variance_m2;
+        }
+    }
+
     /// Keeps the position on the floor `b` (x and y): a coordinate outside is moved to the
     /// edge and its variance grows by the square of the move, so the covariance still covers
     /// where the unclamped estimate thought the tag was. Returns whether it moved.

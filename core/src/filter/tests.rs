@@ -469,3 +469,43 @@ mod prop {
         }
     }
 }
+
+/// The reflection by hand, across the line x + y = 4 (centre (2, 2), normal (1, 1)/sqrt 2):
+/// T = I - 2 n n^T = [[0, -1], [-1, 0]], so (x, y) -> (4 - y, 4 - x) for the position and
+/// (vx, vy) -> (-vy, -vx) for the velocity; the covariance's x-y variances swap and the
+/// covariances change sign with one of the two swapped axes (`T P T^T` by hand).
+#[test]
+fn reflection_by_hand() {
+    let mut ekf = Ekf::<4>::new(2, 1.0, Vector3::new(1.0, 0.5, 1.0), 1.0);
+    ekf.x[2] = 0.3;
+    ekf.x[3] = -0.2;
+    ekf.p = SMatrix::<f64, 4, 4>::from_row_slice(&[
+        0.5, 0.1, 0.02, 0.0, //
+        0.1, 0.2, 0.0, 0.03, //
+        0.02, 0.0, 0.4, 0.05, //
+        0.0, 0.03, 0.05, 0.6,
+    ]);
+    let normal = [std::f64::consts::FRAC_1_SQRT_2; 2];
+    assert!(ekf.reflect_xy([2.0, 2.0], normal));
+    assert_relative_eq!(ekf.x[0], 3.5, epsilon = 1e-12);
+    assert_relative_eq!(ekf.x[1], 3.0, epsilon = 1e-12);
+    assert_relative_eq!(ekf.x[2], 0.2, epsilon = 1e-12);
+    assert_relative_eq!(ekf.x[3], -0.3, epsilon = 1e-12);
+    // By hand: P'[0][0] = P[1][1], P'[1][1] = P[0][0], P'[0][1] = P[1][0], P'[0][2] = P[1][3],
+    // P'[0][3] = P[1][2], P'[1][2] = P[0][3], P'[1][3] = P[0][2], P'[2][2] = P[3][3],
+    // P'[3][3] = P[2][2], P'[2][3] = P[3][2].
+    let by_hand = SMatrix::<f64, 4, 4>::from_row_slice(&[
+        0.2, 0.1, 0.03, 0.0, //
+        0.1, 0.5, 0.0, 0.02, //
+        0.03, 0.0, 0.6, 0.05, //
+        0.0, 0.02, 0.05, 0.4,
+    ]);
+    assert_relative_eq!(ekf.p, by_hand, epsilon = 1e-12);
+    // Twice is the identity; the odometry model refuses.
+    assert!(ekf.reflect_xy([2.0, 2.0], normal));
+    assert_relative_eq!(ekf.x[0], 1.0, epsilon = 1e-12);
+    let mut odo = Ekf::<3>::odometry(2, 1.0, Vector3::new(1.0, 0.5, 1.0), 1.0, 0.01);
+    let before = odo.clone();
+    assert!(!odo.reflect_xy([2.0, 2.0], normal));
+    assert_eq!(odo, before);
+}

@@ -128,31 +128,7 @@ impl Tracker {
             return false;
         };
         let t = &profile.tracking;
-        // CSS ranges carry their scale error: correct them with the last factor applied.
-        let ranges: Vec<f64> = open
-            .ranges
-            .iter()
-            .map(|&(i, r)| {
-                if profile.links[i].scale_corrected {
-                    r * self.scale_factor.unwrap_or(1.0)
-                } else {
-                    r
-                }
-            })
-            .collect();
-        let sigmas: Vec<f64> = open
-            .ranges
-            .iter()
-            .map(|&(i, _)| profile.links[i].variance_m2.sqrt())
-            .collect();
-        let excess: Vec<solve::ExcessInterval> = open
-            .ranges
-            .iter()
-            .map(|&(i, _)| {
-                let [lo, hi] = t.nlos.excess_m.of(layout.anchors[i].config.ranging);
-                solve::ExcessInterval::new(lo, hi)
-            })
-            .collect();
+        let (ranges, sigmas, excess) = self.robust_inputs(layout, profile, open);
         let current = self
             .filter
             .as_ref()
@@ -214,6 +190,142 @@ impl Tracker {
         self.emit_fix(open.t0, reports, out);
         true
     }
+
+    /// The inputs of the robust cost for this epoch's ranges: the ranges (CSS ones corrected
+    /// by the last scale factor applied), their noise sigmas and their NLOS excess intervals.
+    fn robust_inputs(
+        &self,
+        layout: &Layout,
+        profile: &Profile,
+        open: &OpenEpoch,
+    ) -> (Vec<f64>, Vec<f64>, Vec<solve::ExcessInterval>) {
+        let t = &profile.tracking;
+        // CSS ranges carry their scale error: correct them with the last factor applied.
+        let ranges: Vec<f64> = open
+            .ranges
+            .iter()
+            .map(|&(i, r)| {
+                if profile.links[i].scale_corrected {
+                    r * self.scale_factor.unwrap_or(1.0)
+                } else {
+                    r
+                }
+            })
+            .collect();
+        let sigmas: Vec<f64> = open
+            .ranges
+            .iter()
+            .map(|&(i, _)| profile.links[i].variance_m2.sqrt())
+            .collect();
+        let excess: Vec<solve::ExcessInterval> = open
+            .ranges
+            .iter()
+            .map(|&(i, _)| {
+                let [lo, hi] = t.nlos.excess_m.of(layout.anchors[i].config.ranging);
+                solve::ExcessInterval::new(lo, hi)
+            })
+            .collect();
+        (ranges, sigmas, excess)
+    }
+
+    /// The mirror watch of the hypotheses method. Where the anchors whose ranges the filter
+    /// takes as line of sight lie on one line in the floor plane (an aisle along a row of
+    /// anchors), their ranges fit the tag's position and its mirror image across that line
+    /// equally well, and a track that has crossed to the wrong side (after a stretch of NLOS
+    /// links, say) stays there: nothing in the filter pulls it back. Each such epoch the
+    /// robust cost of the epoch's ranges (all of them, NLOS ones with their excess interval,
+    /// the cost [`solve::robust_snapshot`] minimises) is compared at the estimate and at its
+    /// mirror image; the half difference is a log-likelihood ratio, summed as a CUSUM (never
+    /// below zero, reset when the geometry is no longer ambiguous). When the mirror side
+    /// leads by [`MIRROR_SWITCH_LLR`], the filter's state is reflected across the line
+    /// ([`crate::filter::Ekf::reflect_xy`]) and the epoch counts as a re-acquisition. Returns
+    /// whether it reflected. 2-D position and constant-velocity models only: the odometry
+    /// model's heading offset ties its position to the odometry frame, which a reflection
+    /// would break (and its odometry keeps it on its side).
+    pub(super) fn watch_mirror(
+        &mut self,
+        layout: &Layout,
+        open: &OpenEpoch,
+        outcomes: &[RangeOutcome],
+    ) -> bool {
+        let profile = &layout.profiles[self.profile];
+        let t = &profile.tracking;
+        let Dims::Two { .. } = t.dims() else {
+            return false;
+        };
+        let Some(p) = self.filter.as_ref().and_then(|f| {
+            with_ekf!(f, ekf => (ekf.shape() != crate::filter::Shape::Odometry).then(|| ekf.position()))
+        }) else {
+            return false;
+        };
+        let Some((centre, normal)) = los_line(layout, open, outcomes) else {
+            self.mirror_evidence = 0.0;
+            return false;
+        };
+        let off = (p.x - centre[0]) * normal[0] + (p.y - centre[1]) * normal[1];
+        let mirror = Vector3::new(
+            p.x - 2.0 * off * normal[0],
+            p.y - 2.0 * off * normal[1],
+            p.z,
+        );
+        let off_floor = profile.floor.is_some_and(|b| {
+            !(b.xmin..=b.xmax).contains(&mirror.x) || !(b.ymin..=b.ymax).contains(&mirror.y)
+        });
+        if 2.0 * off.abs() < MIRROR_MIN_SEPARATION_M || off_floor {
+            self.mirror_evidence = 0.0;
+            return false;
+        }
+        let (ranges, sigmas, excess) = self.robust_inputs(layout, profile, open);
+        let anchors = epoch_anchors(layout, open);
+        let cost = |x: &Vector3<f64>| {
+            solve::robust_cost(
+                &anchors,
+                &ranges,
+                &sigmas,
+                &excess,
+                x,
+                solve::DEFAULT_NLOS_COST,
+            )
+        };
+        let (here_cost, mirror_cost) = (cost(&p), cost(&mirror));
+        // The mirror must explain the ranges itself (each at worst at the NLOS price, plus
+        // 3 sigma of slack), not merely less badly than a lost track: that is the
+        // consistency watch's case, and the robust fix's.
+        #[allow(clippy::cast_precision_loss)]
+        let acceptable = solve::DEFAULT_NLOS_COST * ranges.len() as f64 + 9.0;
+        if mirror_cost > acceptable || self.nis_avg > t.nlos.reacquire_nis {
+            self.mirror_evidence = 0.0;
+            return false;
+        }
+        let llr = (here_cost - mirror_cost) / 2.0
+            + t.nlos
+                .reach_m
+                .map_or(0.0, |reach| unheard_llr(layout, open, &p, &mirror, reach));
+        self.mirror_evidence = (self.mirror_evidence + llr).max(0.0);
+        if self.mirror_evidence < MIRROR_SWITCH_LLR {
+            return false;
+        }
+        self.mirror_evidence = 0.0;
+        let reflected = self
+            .filter
+            .as_mut()
+            .is_some_and(|f| with_ekf!(f, ekf => ekf.reflect_xy(centre, normal)));
+        // The consistency watch goes on: if neither side fits (a tag carried elsewhere), it
+        // still trips and the robust fix searches the floor.
+        if reflected {
+            self.stats.reacquired += 1;
+            // The links' LOS/NLOS memory belongs to the side the track left, and the
+            // reflected covariance to where it was confident: both start again, so the next
+            // epochs settle the position on the new side from all of its ranges.
+            for g in &mut self.nlos_posterior {
+                *g = None;
+            }
+            if let Some(f) = self.filter.as_mut() {
+                with_ekf!(f, ekf => ekf.inflate_xy(MIRROR_RESET_VARIANCE_M2));
+            }
+        }
+        reflected
+    }
 }
 
 /// The positions of the anchors of an epoch's ranges, in order.
@@ -222,4 +334,100 @@ fn epoch_anchors(layout: &Layout, open: &OpenEpoch) -> Vec<Vector3<f64>> {
         .iter()
         .map(|&(i, _)| layout.anchors[i].position)
         .collect()
+}
+
+/// How far apart (metres) the estimate and its mirror image must be for the mirror watch to
+/// compare them *(choice)*: closer, the two hypotheses are one within the filter's spread.
+const MIRROR_MIN_SEPARATION_M: f64 = 1.0;
+
+/// How far (metres, perpendicular) from their common line the LOS anchors may lie for the
+/// geometry to count as ambiguous *(choice)*: a few times the anchors' survey error; farther,
+/// the off-line anchor decides the side itself.
+const MIRROR_COLLINEAR_M: f64 = 0.5;
+
+/// The log-likelihood ratio for the mirror side at which the watch reflects the track
+/// *(choice)*: e^8, about 3,000 to 1. One range from across the aisle that the estimate's
+/// side cannot explain (beyond its excess interval) reaches it in an epoch; the symmetric
+/// ranges of the anchor row add nothing either way.
+const MIRROR_SWITCH_LLR: f64 = 8.0;
+
+/// Margin on the reach (metres) within which an anchor's distance says nothing about whether
+/// it should have been heard *(choice)*: about the spread of a track's position.
+const REACH_MARGIN_M: f64 = 0.5;
+
+/// Probability that an anchor within reach is not heard in an epoch *(choice)*: a rack, a
+/// body or a collision hides it now and then.
+const MISS_WITHIN_REACH: f64 = 0.25;
+
+/// The log-likelihood ratio for `mirror` against `here` of the anchors *not* heard this
+/// epoch: one within reach of `here` and beyond it from `mirror` favours the mirror by
+/// `ln(1 / MISS_WITHIN_REACH)`, and the other way round.
+fn unheard_llr(
+    layout: &Layout,
+    open: &OpenEpoch,
+    here: &Vector3<f64>,
+    mirror: &Vector3<f64>,
+    reach_m: f64,
+) -> f64 {
+    let per_anchor = (1.0 / MISS_WITHIN_REACH).ln();
+    let (near, far) = (reach_m - REACH_MARGIN_M, reach_m + REACH_MARGIN_M);
+    let mut llr = 0.0;
+    for (i, a) in layout.anchors.iter().enumerate() {
+        if open.ranges.iter().any(|&(j, _)| j == i) {
+            continue;
+        }
+        let (dh, dm) = ((a.position - here).norm(), (a.position - mirror).norm());
+        if dh < near && dm > far {
+            llr += per_anchor;
+        } else if dm < near && dh > far {
+            llr -= per_anchor;
+        }
+    }
+    llr
+}
+
+/// The x-y variance added to a reflected track, m^2 *(choice)*: half a metre of spread, so
+/// that the new side's ranges place it rather than the old side's confidence.
+const MIRROR_RESET_VARIANCE_M2: f64 = 0.25;
+
+/// The line (a point on it and its unit normal, floor plane) of the anchors of the ranges the
+/// filter used as line of sight this epoch (NLOS probability below one half), when there are
+/// at least two and they lie within [`MIRROR_COLLINEAR_M`] of one line.
+fn los_line(
+    layout: &Layout,
+    open: &OpenEpoch,
+    outcomes: &[RangeOutcome],
+) -> Option<([f64; 2], [f64; 2])> {
+    let mut pts = [[0.0f64; 2]; crate::tracker::MAX_EPOCH_RANGES];
+    let mut n = 0;
+    for (&(i, _), o) in open.ranges.iter().zip(outcomes) {
+        if o.fate == Fate::Used && o.nlos_probability.is_none_or(|g| g < 0.5) && n < pts.len() {
+            let a = layout.anchors[i].position;
+            pts[n] = [a.x, a.y];
+            n += 1;
+        }
+    }
+    if n < 2 {
+        return None;
+    }
+    let pts = &pts[..n];
+    #[allow(clippy::cast_precision_loss)]
+    let inv = 1.0 / n as f64;
+    let cx = pts.iter().map(|q| q[0]).sum::<f64>() * inv;
+    let cy = pts.iter().map(|q| q[1]).sum::<f64>() * inv;
+    let (mut sxx, mut sxy, mut syy) = (0.0, 0.0, 0.0);
+    for q in pts {
+        let (dx, dy) = (q[0] - cx, q[1] - cy);
+        sxx += dx * dx;
+        sxy += dx * dy;
+        syy += dy * dy;
+    }
+    // The principal direction of the points: the line's direction; its normal is across.
+    let angle = 0.5 * (2.0 * sxy).atan2(sxx - syy);
+    let normal = [-angle.sin(), angle.cos()];
+    let spread = pts
+        .iter()
+        .map(|q| ((q[0] - cx) * normal[0] + (q[1] - cy) * normal[1]).abs())
+        .fold(0.0, f64::max);
+    (spread <= MIRROR_COLLINEAR_M).then_some(([cx, cy], normal))
 }

@@ -187,6 +187,9 @@ pub struct Tracker {
     /// The consistency watch: the ranges' normalised innovation squared, averaged over
     /// `nlos.reacquire_after_s`.
     nis_avg: f64,
+    /// The mirror watch: the log-likelihood ratio for the estimate's mirror image across
+    /// the row of its LOS anchors, summed while the geometry is ambiguous.
+    mirror_evidence: f64,
     last_measured_t: Option<f64>,
     /// The CSS scale factor applied last (smoothing memory).
     scale_factor: Option<f64>,
@@ -219,6 +222,7 @@ impl Tracker {
             nlos_posterior: vec![None; n],
             walk_heading: None,
             nis_avg: 0.0,
+            mirror_evidence: 0.0,
             last_measured_t: None,
             scale_factor: None,
             status: Status::Ok,
@@ -568,6 +572,11 @@ impl Tracker {
         }
         if let (Some(floor), Some(f)) = (&profile.floor, self.filter.as_mut()) {
             with_ekf!(f, ekf => ekf.clamp_to(floor));
+        }
+        if profile.tracking.nlos.method == NlosMethod::Hypotheses
+            && profile.tracking.nlos.mirror_watch
+        {
+            self.watch_mirror(layout, open, &outcomes);
         }
         self.stats.replaced += summary.replaced as u64;
         self.stats.gated += summary.gated as u64;

@@ -90,6 +90,9 @@ struct TrackerState {
     nlos_posterior: Vec<Option<(f64, f64)>>,
     walk_heading: Option<(f64, f64)>,
     nis_avg: f64,
+    /// Absent from checkpoints written before the mirror watch: no evidence yet.
+    #[serde(default)]
+    mirror_evidence: f64,
     last_measured_t: Option<f64>,
     scale_factor: Option<f64>,
     status: Status,
@@ -113,6 +116,7 @@ impl Tracker {
             nlos_posterior: self.nlos_posterior.clone(),
             walk_heading: self.walk_heading,
             nis_avg: self.nis_avg,
+            mirror_evidence: self.mirror_evidence,
             last_measured_t: self.last_measured_t,
             scale_factor: self.scale_factor,
             status: self.status,
@@ -173,6 +177,7 @@ impl Tracker {
         tr.nlos_posterior.resize(count, None);
         tr.walk_heading = state.walk_heading;
         tr.nis_avg = state.nis_avg;
+        tr.mirror_evidence = state.mirror_evidence;
         tr.last_measured_t = state.last_measured_t;
         tr.scale_factor = state.scale_factor;
         tr.status = state.status;

@@ -572,8 +572,9 @@ process_noise = 0.0001
 
 /// Epochs (10 Hz) until the estimate is within 0.1 m of a tag that jumped from (2, 2) to
 /// (7, 6.5) at 5 s (a kidnapped tag: carried away while its radio was off), with the
-/// consistency watch set to `reacquire_nis`; `None` if it never gets there in 20 s.
-fn epochs_to_reacquire(reacquire_nis: f64) -> (Option<usize>, u64) {
+/// consistency watch set to `reacquire_nis` and the mirror watch on or off; `None` if it
+/// never gets there in 20 s.
+fn epochs_to_reacquire(reacquire_nis: f64, mirror_watch: bool) -> (Option<usize>, u64) {
     let f = facility(&format!(
         r#"
 [tracking]
@@ -584,6 +585,7 @@ init = "snapshot"
 [tracking.nlos]
 method = "hypotheses"
 reacquire_nis = {reacquire_nis:e}
+mirror_watch = {mirror_watch}
 "#
     ));
     let mut tr = tracker(&f);
@@ -602,11 +604,12 @@ reacquire_nis = {reacquire_nis:e}
 /// Issue 11, item 4, time to re-acquire: the watch sees the innovations stay large, a robust
 /// fix over the floor finds the tag where it is now, and the track restarts there within
 /// the watch's averaging time (measured: 17 epochs, 1.7 s); without the watch the filter
-/// stays on the mirror image of the two ranges it still accepts, for good.
+/// stays on the mirror image of the two ranges it still accepts, for good. (The mirror watch,
+/// off here, would take it there sooner: the next test.)
 #[test]
 fn a_kidnapped_tag_is_reacquired_within_the_watchs_averaging_time() {
-    let (with_watch, reacquired) = epochs_to_reacquire(6.0);
-    let (without, none) = epochs_to_reacquire(1e12);
+    let (with_watch, reacquired) = epochs_to_reacquire(6.0, false);
+    let (without, none) = epochs_to_reacquire(1e12, false);
     let with_watch = with_watch.expect("re-acquired with the watch");
     eprintln!("epochs to re-acquire: {with_watch} with the watch, {without:?} without");
     assert_eq!(reacquired, 1, "one restart");
@@ -707,4 +710,114 @@ method = "none"
         without > 3.0 * with && without > 0.1,
         "without: {without:.3} m, with {with:.3} m"
     );
+}
+
+/// A row of UWB anchors on x = 3 and one CSS anchor across the hall at x = 15, whose range
+/// crosses racks (0.8 m excess). The tag walks north along x = 1 at 1 m/s, 10 Hz; the filter
+/// starts on the mirror side of the row, at x = 5, confident. Returns the mean x-y error over
+/// the last 5 s and the re-acquisitions.
+fn mirror_run(watch: bool) -> (f64, u64) {
+    let text = format!(
+        r#"
+[[anchors]]
+id = "A1"
+position = [3.0, 2.0, 6.0]
+ranging = "uwb"
+[[anchors]]
+id = "A2"
+position = [3.0, 10.0, 6.0]
+ranging = "uwb"
+[[anchors]]
+id = "A3"
+position = [3.0, 18.0, 6.0]
+ranging = "uwb"
+[[anchors]]
+id = "B"
+position = [15.0, 10.0, 6.0]
+ranging = "css"
+range_variance = 1.2
+[tracking]
+model = "position"
+dims = 2
+tag_height_m = 1.0
+process_noise = 0.1
+range_variance = 0.01
+initial_position = [5.0, 4.0]
+initial_variance = 0.05
+init = "fixed"
+scale_correction = false
+[tracking.nlos]
+method = "hypotheses"
+mirror_watch = {watch}
+"#
+    );
+    let f = Facility::from_toml(&text).unwrap();
+    let mut tr = tracker(&f);
+    let truth = |k: u32| Vector3::new(1.0, 4.0 + 0.1 * f64::from(k), 1.0);
+    let mut frames = Vec::new();
+    for k in 0..120 {
+        let t = T0 + 0.1 * f64::from(k);
+        let p = truth(k);
+        for (j, (id, a, excess)) in [
+            ("A1", Vector3::new(3.0, 2.0, 6.0), 0.0),
+            ("A2", Vector3::new(3.0, 10.0, 6.0), 0.0),
+            ("A3", Vector3::new(3.0, 18.0, 6.0), 0.0),
+            ("B", Vector3::new(15.0, 10.0, 6.0), 0.8),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            #[allow(clippy::cast_precision_loss)]
+            let dt = 0.001 * j as f64;
+            frames.push(range(t + dt, id, (a - p).norm() + excess));
+        }
+    }
+    let out = run(&mut tr, frames);
+    let tail: Vec<f64> = out
+        .iter()
+        .filter(|e| e.t >= T0 + 7.0)
+        .map(|e| {
+            let k = ((e.t - T0) / 0.1).round() as u32;
+            let p = truth(k);
+            (e.x - p.x).hypot(e.y - p.y)
+        })
+        .collect();
+    assert!(tail.len() >= 45, "{} estimates in the last 5 s", tail.len());
+    #[allow(clippy::cast_precision_loss)]
+    let mean = tail.iter().sum::<f64>() / tail.len() as f64;
+    (mean, tr.stats().reacquired)
+}
+
+/// Issue 11, the warehouse's largest errors: beside a row of anchors the row's ranges fit the
+/// tag and its mirror image alike. Without the mirror watch the filter stays on the wrong
+/// side (the one range from across the hall is taken as NLOS and cannot pull it through the
+/// row); with it, the robust cost of that range (4 m too long for the mirror side, beyond
+/// its excess interval) moves the track across, once.
+#[test]
+fn the_mirror_watch_moves_a_track_to_the_side_of_the_row_the_ranges_explain() {
+    let (with, flips) = mirror_run(true);
+    let (without, none) = mirror_run(false);
+    eprintln!("mean error over the last 5 s: {with:.3} m with the watch, {without:.3} m without");
+    assert_eq!(none, 0);
+    assert_eq!(flips, 1, "one reflection");
+    assert!(with < 0.2, "with the watch: {with:.3} m");
+    assert!(without > 3.0, "without the watch: {without:.3} m");
+}
+
+/// The kidnapped tag of the consistency watch's test, with both watches on (the default):
+/// the two ranges the filter still accepts after the jump fit its mirror image across their
+/// anchors' diagonal, which is near where the tag went; the mirror watch moves the track
+/// there in the first epochs, and the new side's four ranges place it (measured: 2 epochs,
+/// against 17 for the consistency watch alone).
+#[test]
+fn the_mirror_watch_also_catches_a_kidnapped_tag_and_hands_it_to_its_ranges() {
+    let (alone, _) = epochs_to_reacquire(6.0, false);
+    let (both, restarts) = epochs_to_reacquire(6.0, true);
+    let both = both.expect("re-acquired with both watches");
+    eprintln!(
+        "epochs to re-acquire: {both} with both watches, {alone:?} with the consistency watch"
+    );
+    assert!(restarts >= 1);
+    assert!(both <= 5, "{both} epochs");
+    assert!(alone.is_some_and(|a| a > both), "{alone:?} against {both}");
 }
