@@ -290,10 +290,12 @@ impl Tracker {
         let (here_cost, mirror_cost) = (cost(&p), cost(&mirror));
         // The mirror must explain the ranges itself (each at worst at the NLOS price, plus
         // 3 sigma of slack), not merely less badly than a lost track: that is the
-        // consistency watch's case, and the robust fix's.
+        // consistency watch's case, and the robust fix's. (Whether the consistency watch is
+        // tripping does not matter: the ranges a mirrored track refuses trip it, and its
+        // robust fix needs more LOS ranges than a row gives.)
         #[allow(clippy::cast_precision_loss)]
         let acceptable = solve::DEFAULT_NLOS_COST * ranges.len() as f64 + 9.0;
-        if mirror_cost > acceptable || self.nis_avg > t.nlos.reacquire_nis {
+        if mirror_cost > acceptable {
             self.mirror_evidence = 0.0;
             return false;
         }

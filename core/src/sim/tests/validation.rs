@@ -292,7 +292,12 @@ fn warehouse_hard_has_what_it_promises() {
             .collect()
     };
     assert_eq!(places(&full), places(&plain));
-    assert_eq!(full.facility.tracking.nlos, plain.facility.tracking.nlos);
+    // The same NLOS settings but the outlier threshold: the hard world's excess has a
+    // log-normal tail (5 % above 3 m) that the hypotheses' excess interval cannot explain.
+    let mut nlos = full.facility.tracking.nlos.clone();
+    assert!(nlos.outlier_threshold < plain.facility.tracking.nlos.outlier_threshold);
+    nlos.outlier_threshold = plain.facility.tracking.nlos.outlier_threshold;
+    assert_eq!(nlos, plain.facility.tracking.nlos);
     let names = |s: &Scenario| -> Vec<String> {
         s.facility
             .tracking
