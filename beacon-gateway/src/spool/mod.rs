@@ -58,19 +58,22 @@
 //! Everything here is blocking file I/O, called from a blocking thread (`spawn_blocking` in
 //! `uplink::run_spooled`) and from tests; the bytes on disk are [`mod@format`].
 
+mod feed;
 pub mod format;
+use feed::Reader;
+mod mark;
+mod write;
 
 use std::collections::VecDeque;
 use std::fs::{self, File, OpenOptions};
-use std::io::{self, BufReader, Read as _, Write};
-use std::os::unix::fs::FileExt;
+use std::io::{self, Read as _};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use belfry_proto::Frame;
 use serde::Serialize;
 
-use format::{HEADER_LEN, RECORD_HEADER_LEN, SLOT_LEN, Scan};
+use format::{HEADER_LEN, Scan};
 
 /// 1 GiB: about 9 million frames in their JSON form (about 120 bytes a record), over an hour
 /// and a half of the 56-tag demo warehouse (1,564 frames/s).
@@ -185,14 +188,6 @@ struct Segment {
     /// File length, bytes.
     bytes: u64,
     path: PathBuf,
-}
-
-/// A sequential reader of one segment, positioned before record `next`.
-#[derive(Debug)]
-struct Reader {
-    segment_first: u64,
-    next: u64,
-    file: BufReader<File>,
 }
 
 /// A batch of work for [`Spool::run_job`]: what the uplink task hands to the blocking thread
@@ -528,321 +523,6 @@ impl Spool {
         c
     }
 
-    /// Appends a frame (in memory until [`commit`](Self::commit)); returns its index.
-    pub fn append(&mut self, frame: &Frame) -> u64 {
-        format::encode_record(frame, &mut self.pending);
-        let i = self.next_index;
-        self.next_index += 1;
-        i
-    }
-
-    /// Writes and syncs what was appended: one `write` and one `fdatasync`. Makes room
-    /// first, evicting the oldest segments when the bound would be crossed.
-    ///
-    /// # Errors
-    /// The write or sync failed: the appended frames are not in the spool (their indices are
-    /// reused); the segment is closed, so the next commit starts a new file.
-    pub fn commit(&mut self) -> Result<(), SpoolError> {
-        if self.pending.is_empty() {
-            return Ok(());
-        }
-        let started = Instant::now();
-        let incoming = self.pending.len() as u64
-            + if self.active.is_none() {
-                HEADER_LEN as u64
-            } else {
-                0
-            };
-        self.evict_for(incoming);
-        let result = self.write_pending();
-        let frames = self.next_index - self.committed_end;
-        self.pending.clear();
-        match result {
-            Ok(()) => {
-                self.committed_end = self.next_index;
-                self.counters.frames_spooled += frames;
-                self.counters.commits += 1;
-                let us = started.elapsed().as_micros() as u64;
-                self.counters.commit_us_last = us;
-                self.counters.commit_us_max = self.counters.commit_us_max.max(us);
-                if self
-                    .segments
-                    .back()
-                    .is_some_and(|s| s.bytes >= self.config.segment_bytes)
-                {
-                    // Full: the next commit starts a new segment, and this one can be deleted
-                    // as a whole once released.
-                    self.active = None;
-                }
-                Ok(())
-            }
-            Err(e) => {
-                self.counters.write_errors += 1;
-                self.next_index = self.committed_end;
-                // What is on disk past the last commit is unknown: cut it, start afresh.
-                if let (Some(f), Some(s)) = (self.active.take(), self.segments.back()) {
-                    let _ = f.set_len(s.bytes);
-                }
-                if let Some(s) = self.segments.back()
-                    && s.end == s.first
-                {
-                    let _ = fs::remove_file(&s.path);
-                    self.total_bytes -= s.bytes;
-                    self.segments.pop_back();
-                }
-                Err(e)
-            }
-        }
-    }
-
-    fn write_pending(&mut self) -> Result<(), SpoolError> {
-        let mut created = false;
-        if self.active.is_none() {
-            let first = self.committed_end;
-            let path = self.config.dir.join(segment_name(first));
-            let mut f = OpenOptions::new()
-                .create(true)
-                .truncate(true)
-                .write(true)
-                .open(&path)
-                .map_err(io_err("create", &path))?;
-            f.write_all(&format::encode_header(first))
-                .map_err(io_err("write", &path))?;
-            self.total_bytes += HEADER_LEN as u64;
-            self.segments.push_back(Segment {
-                first,
-                end: first,
-                bytes: HEADER_LEN as u64,
-                path,
-            });
-            self.active = Some(f);
-            created = true;
-        }
-        let (Some(f), Some(seg)) = (self.active.as_mut(), self.segments.back_mut()) else {
-            unreachable!("an active segment was just ensured");
-        };
-        f.write_all(&self.pending)
-            .and_then(|()| f.sync_data())
-            .map_err(io_err("write", &seg.path))?;
-        seg.bytes += self.pending.len() as u64;
-        seg.end = self.next_index;
-        self.total_bytes += self.pending.len() as u64;
-        if created && let Err(e) = sync_dir(&self.config.dir) {
-            // The records are synced; only the new file's name might not survive a power cut.
-            self.counters.write_errors += 1;
-            tracing::warn!(error = %e, "spool: cannot sync the directory");
-        }
-        Ok(())
-    }
-
-    /// Deletes the oldest closed segments until `incoming` more bytes fit the bound.
-    fn evict_for(&mut self, incoming: u64) {
-        while self.total_bytes + incoming > self.config.max_bytes {
-            let closed = self.segments.len() - usize::from(self.active.is_some());
-            if closed == 0 {
-                break;
-            }
-            let Some(s) = self.segments.pop_front() else {
-                break;
-            };
-            let lost = s.end.saturating_sub(s.first.max(self.mark));
-            self.remove_segment(&s);
-            self.counters.frames_evicted += lost;
-            self.counters.segments_evicted += 1;
-            self.mark = self.mark.max(s.end);
-            self.feed = self.feed.max(s.end);
-            if self
-                .reader
-                .as_ref()
-                .is_some_and(|r| r.segment_first == s.first)
-            {
-                self.reader = None;
-            }
-            let n = self.counters.segments_evicted;
-            if n.is_power_of_two() {
-                tracing::warn!(
-                    dir = %self.config.dir.display(),
-                    frames = lost,
-                    frames_evicted_total = self.counters.frames_evicted,
-                    segments_evicted_total = n,
-                    "spool full: the oldest unacknowledged frames dropped"
-                );
-            } else {
-                tracing::debug!(frames = lost, "spool full: oldest segment dropped");
-            }
-        }
-    }
-
-    fn remove_segment(&mut self, s: &Segment) {
-        self.total_bytes -= s.bytes;
-        if let Err(e) = fs::remove_file(&s.path) {
-            self.counters.write_errors += 1;
-            tracing::warn!(path = %s.path.display(), error = %e, "spool: cannot delete a segment");
-        }
-    }
-
-    /// Deletes the closed segments entirely below the mark.
-    fn delete_released(&mut self) {
-        while self.segments.len() > usize::from(self.active.is_some()) {
-            match self.segments.front() {
-                Some(s) if s.end <= self.mark => {
-                    if let Some(s) = self.segments.pop_front() {
-                        self.remove_segment(&s);
-                    }
-                }
-                _ => break,
-            }
-        }
-    }
-
-    /// Releases every frame with an index below `upto` (the server has them): moves the
-    /// mark, deletes segments that are entirely released and writes the mark (not synced:
-    /// see [`sync_mark`](Self::sync_mark)). Only committed frames can be released.
-    ///
-    /// # Errors
-    /// The mark cannot be written.
-    pub fn release(&mut self, upto: u64) -> Result<(), SpoolError> {
-        let upto = upto.min(self.committed_end);
-        if upto <= self.mark {
-            return Ok(());
-        }
-        self.counters.frames_released += self.held() - self.count_from(upto);
-        self.mark = upto;
-        self.delete_released();
-        self.write_mark()
-    }
-
-    fn write_mark(&mut self) -> Result<(), SpoolError> {
-        if self.mark == self.mark_written {
-            return Ok(());
-        }
-        let generation = self.mark_generation + 1;
-        let slot = format::encode_slot(generation, self.mark);
-        let at = (generation % 2) * SLOT_LEN as u64;
-        self.mark_file
-            .write_all_at(&slot, at)
-            .map_err(io_err("write", &self.mark_path))?;
-        self.mark_generation = generation;
-        self.mark_written = self.mark;
-        self.mark_synced = false;
-        Ok(())
-    }
-
-    /// Writes the mark if it moved (an eviction moves it too) and syncs it to disk.
-    ///
-    /// # Errors
-    /// The mark cannot be written or synced.
-    pub fn sync_mark(&mut self) -> Result<(), SpoolError> {
-        self.write_mark()?;
-        if !self.mark_synced {
-            self.mark_file
-                .sync_data()
-                .map_err(io_err("sync", &self.mark_path))?;
-            self.mark_synced = true;
-        }
-        Ok(())
-    }
-
-    /// Reads up to `max` committed frames from the feed cursor on, for the uplink, with their
-    /// indices. Damaged records end their segment (counted, logged); reading goes on with the
-    /// next.
-    ///
-    /// # Errors
-    /// A segment cannot be opened or read.
-    pub fn read_feed(
-        &mut self,
-        max: usize,
-        out: &mut Vec<(Option<u64>, Frame)>,
-    ) -> Result<(), SpoolError> {
-        let mut payload = Vec::new();
-        let mut taken = 0;
-        while taken < max && self.feed < self.committed_end {
-            let Some(seg) = self
-                .segments
-                .iter()
-                .position(|s| s.end > self.feed && s.end > s.first)
-            else {
-                self.feed = self.committed_end;
-                break;
-            };
-            let (seg_first, seg_end) = (self.segments[seg].first, self.segments[seg].end);
-            if self.feed < seg_first {
-                // A gap (a segment lost at start): skip to what is there.
-                self.feed = seg_first;
-            }
-            let positioned = self
-                .reader
-                .as_ref()
-                .is_some_and(|r| r.segment_first == seg_first && r.next == self.feed);
-            if !positioned {
-                self.reader = Some(self.position(seg)?);
-            }
-            let Some(r) = self.reader.as_mut() else {
-                break;
-            };
-            match read_record(&mut r.file, &mut payload) {
-                Ok(Read::Record) => {
-                    let i = r.next;
-                    r.next += 1;
-                    self.feed = r.next;
-                    match format::decode_payload(&payload) {
-                        Some(f) => {
-                            out.push((Some(i), f));
-                            taken += 1;
-                        }
-                        None => {
-                            // A valid CRC over something that is not a frame: written by
-                            // another program, or a bug. Skip it, keep going.
-                            self.counters.frames_corrupt += 1;
-                            tracing::error!(index = i, "spool record is not a frame, skipped");
-                        }
-                    }
-                }
-                Ok(problem) => {
-                    let lost = seg_end - r.next;
-                    self.counters.frames_corrupt += lost;
-                    let path = self.segments[seg].path.display().to_string();
-                    tracing::error!(
-                        path,
-                        index = r.next,
-                        frames_lost = lost,
-                        ?problem,
-                        "spool segment damaged: the rest of it is skipped"
-                    );
-                    self.feed = seg_end;
-                    self.reader = None;
-                }
-                Err(e) => return Err(io_err("read", &self.segments[seg].path)(e)),
-            }
-        }
-        Ok(())
-    }
-
-    /// A reader of segment `seg` positioned at the feed cursor (records before it skipped).
-    fn position(&mut self, seg: usize) -> Result<Reader, SpoolError> {
-        let s = &self.segments[seg];
-        let file = File::open(&s.path).map_err(io_err("open", &s.path))?;
-        let mut r = Reader {
-            segment_first: s.first,
-            next: s.first,
-            file: BufReader::with_capacity(64 << 10, file),
-        };
-        let mut header = [0_u8; HEADER_LEN];
-        r.file
-            .read_exact(&mut header)
-            .map_err(io_err("read", &s.path))?;
-        let mut skip = Vec::new();
-        while r.next < self.feed {
-            match read_record(&mut r.file, &mut skip).map_err(io_err("read", &s.path))? {
-                Read::Record => r.next += 1,
-                // Damage before the cursor: reading on from here reports it.
-                _ => break,
-            }
-        }
-        self.feed = r.next;
-        Ok(r)
-    }
-
     /// One group commit and what goes with it: release, append, commit, the mark, and the
     /// frames for the uplink. Errors are counted and logged, never returned: a batch that
     /// cannot be written is handed to the uplink from memory.
@@ -893,62 +573,6 @@ impl Spool {
             tracing::debug!(error = %e, "spool error");
         }
     }
-}
-
-/// What [`read_record`] found.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Read {
-    /// A whole record with a valid CRC; its payload is in the buffer.
-    Record,
-    /// The end of the file.
-    End,
-    /// A record cut short, an implausible length or a CRC that does not match.
-    Damaged(&'static str),
-}
-
-/// Reads the record at the reader's position; its payload goes into `payload`.
-fn read_record(r: &mut impl io::Read, payload: &mut Vec<u8>) -> io::Result<Read> {
-    let mut head = [0_u8; RECORD_HEADER_LEN];
-    let got = read_full(r, &mut head)?;
-    if got == 0 {
-        return Ok(Read::End);
-    }
-    if got < head.len() {
-        return Ok(Read::Damaged("truncated header"));
-    }
-    let mut len = [0_u8; 4];
-    len.copy_from_slice(&head[..4]);
-    let n = u32::from_le_bytes(len) as usize;
-    if n > format::MAX_PAYLOAD {
-        return Ok(Read::Damaged("implausible length"));
-    }
-    payload.clear();
-    payload.extend_from_slice(&head);
-    payload.resize(RECORD_HEADER_LEN + n, 0);
-    if read_full(r, &mut payload[RECORD_HEADER_LEN..])? < n {
-        return Ok(Read::Damaged("truncated record"));
-    }
-    match format::scan_record(payload) {
-        Scan::Record(..) => {
-            payload.drain(..RECORD_HEADER_LEN);
-            Ok(Read::Record)
-        }
-        _ => Ok(Read::Damaged("bad CRC")),
-    }
-}
-
-/// Reads until `buf` is full or the file ends; how many bytes were read.
-fn read_full(r: &mut impl io::Read, buf: &mut [u8]) -> io::Result<usize> {
-    let mut at = 0;
-    while at < buf.len() {
-        match r.read(&mut buf[at..]) {
-            Ok(0) => break,
-            Ok(n) => at += n,
-            Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
-            Err(e) => return Err(e),
-        }
-    }
-    Ok(at)
 }
 
 #[cfg(test)]
