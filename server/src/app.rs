@@ -353,6 +353,7 @@ impl App {
             journal: journal_state,
             store_queue: store_tx,
             ws_policy: Arc::new(http::stream::WsPolicy::new(&server_config)),
+            request_timeout: std::time::Duration::from_secs_f64(server_config.request_timeout_s),
         };
         let app = http::router(ctx);
         let stop = cancel.clone();

@@ -55,6 +55,11 @@ pub const HTTP_CONNECTIONS_REFUSED_TOTAL: &str = "belfry_http_connections_refuse
 pub const WS_SUBSCRIBERS: &str = "belfry_ws_subscribers";
 /// Stream messages a slow subscriber missed.
 pub const WS_DROPPED_TOTAL: &str = "belfry_ws_dropped_total";
+/// WebSocket streams closed by a timeout (`kind`: `pong`, no answer to the pings; `write`, a
+/// client that stopped reading).
+pub const WS_TIMEOUTS_TOTAL: &str = "belfry_ws_timeouts_total";
+/// HTTP requests not answered within `server.request_timeout_s` (answered 503).
+pub const HTTP_REQUEST_TIMEOUTS_TOTAL: &str = "belfry_http_request_timeouts_total";
 /// Frame batches waiting for the pipeline workers.
 pub const PIPELINE_QUEUE_BATCHES: &str = "belfry_pipeline_queue_batches";
 /// Time from a datagram's arrival to its ack leaving (after the journal sync), seconds.
@@ -175,6 +180,14 @@ pub const ALL: &[Metric] = &[
     counter(
         WS_DROPPED_TOTAL,
         "Stream messages slow WebSocket subscribers missed.",
+    ),
+    counter(
+        WS_TIMEOUTS_TOTAL,
+        "WebSocket streams closed by a timeout (kind: pong, write).",
+    ),
+    counter(
+        HTTP_REQUEST_TIMEOUTS_TOTAL,
+        "HTTP requests not answered within server.request_timeout_s (503).",
     ),
     gauge(
         PIPELINE_QUEUE_BATCHES,

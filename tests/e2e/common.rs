@@ -3,6 +3,7 @@
 use std::io::Write;
 use std::path::Path;
 use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
 
 pub use belfry_testkit::{bin, repo_root, temp_dir};
 
@@ -57,5 +58,46 @@ where
         let rows = sqlx::query_as(sql).fetch_all(&pool).await.expect(sql);
         pool.close().await;
         rows
+    })
+}
+
+/// Takes the database's write lock (`BEGIN IMMEDIATE` on a connection of its own) `after` from
+/// now and holds it for `hold`; returns how long it was held.
+pub fn hold_write_lock(
+    db: &Path,
+    after: Duration,
+    hold: Duration,
+) -> std::thread::JoinHandle<Duration> {
+    let url = format!("sqlite://{}", db.display());
+    std::thread::spawn(move || {
+        std::thread::sleep(after);
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        rt.block_on(async {
+            use sqlx::Connection;
+            let mut conn = sqlx::SqliteConnection::connect(&url)
+                .await
+                .expect("open the db");
+            // The server holds the lock for a batch commit at most: wait for it.
+            sqlx::query("PRAGMA busy_timeout = 30000")
+                .execute(&mut conn)
+                .await
+                .unwrap();
+            sqlx::raw_sql("BEGIN IMMEDIATE")
+                .execute(&mut conn)
+                .await
+                .expect("lock");
+            let t0 = Instant::now();
+            tokio::time::sleep(hold).await;
+            let held = t0.elapsed();
+            sqlx::raw_sql("COMMIT")
+                .execute(&mut conn)
+                .await
+                .expect("unlock");
+            conn.close().await.unwrap();
+            held
+        })
     })
 }

@@ -2,6 +2,7 @@
 //! file; authenticated datagrams over real UDP; positions read back over REST and WebSocket
 //! and compared with `belfryd replay` of the same frames.
 
+use std::io::{Read as _, Write as _};
 use std::net::UdpSocket;
 use std::num::NonZeroU64;
 use std::path::Path;
@@ -799,5 +800,162 @@ fn slow_headers_are_cut_off_and_connections_beyond_the_cap_closed() {
     let h = get(&server.url("/healthz"), None).unwrap();
     assert_eq!(h["status"], "ok");
     assert!(metric(&server, "belfry_http_connections_refused_total", None) >= 1.0);
+    server.stop();
+}
+
+/// A WebSocket client that answers no ping (gone without closing, or reading nothing) is
+/// closed with 1011 once `server.ws_pong_timeout_s` passes; one that reads (and so answers
+/// the pings) stays. Short timeouts, as a facility file may set them.
+#[test]
+fn a_stream_client_that_answers_no_ping_is_closed_and_one_that_reads_stays() {
+    let dir = temp_dir("serve-ws-pong");
+    let cfg = css_floor_config(&dir);
+    let text = std::fs::read_to_string(&cfg).unwrap().replacen(
+        "udp_listen = ",
+        "ws_ping_interval_s = 0.2\nws_pong_timeout_s = 1.0\nudp_listen = ",
+        1,
+    );
+    std::fs::write(&cfg, text).unwrap();
+    let server = Server::start(&cfg);
+    let url = format!("ws://{}/api/v1/stream?token={READ}", server.http);
+    // The silent client: the handshake by hand on a plain socket, then nothing read or
+    // written (tungstenite would answer the pings as it reads).
+    let mut silent = std::net::TcpStream::connect(&server.http).unwrap();
+    write!(
+        silent,
+        "GET /api/v1/stream?token={READ} HTTP/1.1\r\nHost: {}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n",
+        server.http
+    )
+    .unwrap();
+    let (mut reading, _) = tungstenite::connect(url.as_str()).unwrap();
+    if let tungstenite::stream::MaybeTlsStream::Plain(s) = reading.get_mut() {
+        s.set_read_timeout(Some(Duration::from_millis(100)))
+            .unwrap();
+    }
+    // The reading client reads (and so answers each ping) for 3 s; the silent one does not.
+    let t0 = std::time::Instant::now();
+    let mut pings = 0;
+    while t0.elapsed() < Duration::from_secs(3) {
+        match reading.read() {
+            Ok(tungstenite::Message::Ping(_)) => pings += 1,
+            Ok(tungstenite::Message::Close(f)) => panic!("the reading client was closed: {f:?}"),
+            Ok(_) => {}
+            Err(tungstenite::Error::Io(e))
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) => {}
+            Err(e) => panic!("the reading client's stream ended: {e}"),
+        }
+    }
+    assert!(pings >= 5, "{pings} pings in 3 s at 0.2 s");
+    // What the server sent the silent client: the 101, pings, then a close frame, then EOF.
+    silent
+        .set_read_timeout(Some(Duration::from_secs(10)))
+        .unwrap();
+    let mut bytes = Vec::new();
+    silent.read_to_end(&mut bytes).unwrap();
+    let head_end = bytes
+        .windows(4)
+        .position(|w| w == b"\r\n\r\n")
+        .expect("a response head")
+        + 4;
+    assert!(
+        bytes.starts_with(b"HTTP/1.1 101"),
+        "{:?}",
+        String::from_utf8_lossy(&bytes[..head_end])
+    );
+    // Server frames are unmasked; these are all short (7-bit lengths).
+    let (mut at, mut close) = (head_end, None);
+    while at + 2 <= bytes.len() {
+        let (opcode, len) = (bytes[at] & 0x0f, usize::from(bytes[at + 1] & 0x7f));
+        let payload = &bytes[at + 2..(at + 2 + len).min(bytes.len())];
+        if opcode == 0x8 {
+            close = Some(payload.to_vec());
+        }
+        at += 2 + len;
+    }
+    let close = close.expect("a close frame");
+    assert_eq!(u16::from_be_bytes([close[0], close[1]]), 1011);
+    let reason = String::from_utf8_lossy(&close[2..]);
+    assert!(reason.contains("ws_pong_timeout_s"), "{reason}");
+    let metrics = ureq::get(&server.url("/metrics"))
+        .call()
+        .unwrap()
+        .into_string()
+        .unwrap();
+    assert!(
+        metrics.contains("belfry_ws_timeouts_total{kind=\"pong\"} 1"),
+        "{}",
+        metrics
+            .lines()
+            .filter(|l| l.contains("timeouts"))
+            .collect::<Vec<_>>()
+            .join("\n")
+    );
+    server.stop();
+}
+
+/// A read that cannot be answered in `server.request_timeout_s` gets 503 and a JSON error:
+/// here `GET /api/v1/anchors` waits behind an anchor change that waits for the database,
+/// whose write lock another process holds (an operator's `sqlite3` shell). The change itself
+/// is not cut: it completes once the lock is released.
+#[test]
+fn a_read_stuck_behind_a_locked_database_times_out_with_a_json_503() {
+    let dir = temp_dir("serve-request-timeout");
+    let cfg = css_floor_config(&dir);
+    let text = std::fs::read_to_string(&cfg).unwrap().replacen(
+        "udp_listen = ",
+        "request_timeout_s = 1.0\nudp_listen = ",
+        1,
+    );
+    std::fs::write(&cfg, text).unwrap();
+    let server = Server::start(&cfg);
+    let locker = crate::common::hold_write_lock(
+        &dir.join("belfry.db"),
+        Duration::ZERO,
+        Duration::from_secs(4),
+    );
+    std::thread::sleep(Duration::from_millis(500));
+    let url = server.url("/api/v1/anchors/A5");
+    let change = std::thread::spawn(move || {
+        let anchor = serde_json::json!({"id": "A5", "position": [4.5, 0.0, 0.0], "ranging": "css"});
+        match ureq::put(&url)
+            .set("Authorization", &format!("Bearer {ADMIN}"))
+            .timeout(Duration::from_secs(30))
+            .send_json(anchor)
+        {
+            Ok(r) => r.status(),
+            Err(ureq::Error::Status(c, _)) => c,
+            Err(e) => panic!("{e}"),
+        }
+    });
+    std::thread::sleep(Duration::from_millis(300));
+    let t0 = Instant::now();
+    let (status, body) = match ureq::get(&server.url("/api/v1/anchors"))
+        .set("Authorization", &format!("Bearer {READ}"))
+        .timeout(Duration::from_secs(30))
+        .call()
+    {
+        Ok(r) => (r.status(), r.into_string().unwrap()),
+        Err(ureq::Error::Status(c, r)) => (c, r.into_string().unwrap()),
+        Err(e) => panic!("{e}"),
+    };
+    let waited = t0.elapsed();
+    assert_eq!(status, 503, "{body}");
+    let err: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert!(
+        err["error"].as_str().unwrap().contains("request_timeout_s"),
+        "{body}"
+    );
+    assert!(waited < Duration::from_secs(3), "answered after {waited:?}");
+    // The change went through once the lock was gone (or was refused by the store's own
+    // busy timeout, 503): either way it was not cut half-way.
+    let put = change.join().unwrap();
+    locker.join().unwrap();
+    assert!(matches!(put, 201 | 503), "{put}");
+    let anchors = get(&server.url("/api/v1/anchors"), Some(READ)).unwrap();
+    let has_a5 = anchors.as_array().unwrap().iter().any(|a| a["id"] == "A5");
+    assert_eq!(has_a5, put == 201, "{anchors}");
     server.stop();
 }

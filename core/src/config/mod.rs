@@ -58,6 +58,18 @@ pub struct ServerConfig {
     pub tls_cert: Option<String>,
     /// PEM private key of `tls_cert` (PKCS#8, PKCS#1 or SEC1).
     pub tls_key: Option<String>,
+    /// Seconds a read (`GET`) has to be answered (the response's head; a streamed body, an
+    /// export or the WebSocket after its upgrade are not cut): then 503 with a JSON error.
+    /// Changes are bounded by the store's busy timeout instead.
+    pub request_timeout_s: f64,
+    /// Seconds between the server's pings on a WebSocket stream.
+    pub ws_ping_interval_s: f64,
+    /// Seconds a WebSocket client may stay silent (no pong, no message) before the server
+    /// closes its stream (1011): a peer that vanished without closing.
+    pub ws_pong_timeout_s: f64,
+    /// Seconds one write to a WebSocket client may take before the server gives the client
+    /// up: a client that stopped reading (its TCP window full) holds no task for ever.
+    pub ws_write_timeout_s: f64,
 }
 
 impl Default for ServerConfig {
@@ -72,6 +84,10 @@ impl Default for ServerConfig {
             header_read_timeout_s: 10.0,
             tls_cert: None,
             tls_key: None,
+            request_timeout_s: 30.0,
+            ws_ping_interval_s: 15.0,
+            ws_pong_timeout_s: 60.0,
+            ws_write_timeout_s: 30.0,
         }
     }
 }
@@ -326,6 +342,23 @@ impl Facility {
             return Err(invalid(
                 "server.header_read_timeout_s",
                 "must be at most 3600",
+            ));
+        }
+        for (key, v) in [
+            ("server.request_timeout_s", self.server.request_timeout_s),
+            ("server.ws_ping_interval_s", self.server.ws_ping_interval_s),
+            ("server.ws_pong_timeout_s", self.server.ws_pong_timeout_s),
+            ("server.ws_write_timeout_s", self.server.ws_write_timeout_s),
+        ] {
+            positive(key, v)?;
+            if v > 86_400.0 {
+                return Err(invalid(key, "must be at most 86400 (a day)"));
+            }
+        }
+        if self.server.ws_pong_timeout_s <= self.server.ws_ping_interval_s {
+            return Err(invalid(
+                "server.ws_pong_timeout_s",
+                "must be longer than server.ws_ping_interval_s (a client answers a ping)",
             ));
         }
         if self.server.max_ws_connections == 0 {
@@ -626,6 +659,14 @@ odometry = { noise_fraction = 0.01 }
                 "tracking.nlos.max_hypothesis_links",
             ),
             ("[tracking.nlos]\nreach_m = 0.0", "tracking.nlos.reach_m"),
+            (
+                "[server]\nws_ping_interval_s = 30.0\nws_pong_timeout_s = 20.0",
+                "server.ws_pong_timeout_s",
+            ),
+            (
+                "[server]\nrequest_timeout_s = 0.0",
+                "server.request_timeout_s",
+            ),
             (
                 "[[tracking.profiles]]\nname = 'r'\nmatch = ['R*']\nprocess_noise = -1.0",
                 "tracking.profiles[0].process_noise",

@@ -69,6 +69,8 @@ pub struct ApiContext {
     pub store_queue: tokio::sync::mpsc::Sender<crate::store::WriteItem>,
     /// Who may open the stream, and how many at once.
     pub ws_policy: Arc<stream::WsPolicy>,
+    /// `server.request_timeout_s`.
+    pub request_timeout: std::time::Duration,
 }
 
 impl std::fmt::Debug for ApiContext {
@@ -176,6 +178,10 @@ pub fn router(ctx: ApiContext) -> Router {
         .merge(public)
         .merge(api)
         .fallback(|| async { json_error(StatusCode::NOT_FOUND, "no such path") })
+        .layer(axum::middleware::from_fn_with_state(
+            ctx.request_timeout,
+            request_timeout,
+        ))
         .layer(openapi::Served::extension(doc))
         // axum answers a wrong method with an empty 405; every error here is JSON.
         .layer(axum::middleware::map_response(json_405))
@@ -193,6 +199,38 @@ pub fn router(ctx: ApiContext) -> Router {
             ),
         )
         .with_state(ctx)
+}
+
+/// Answers a read (`GET`, `HEAD`) with 503 and a JSON error when its handler has not produced
+/// the response's head within `server.request_timeout_s` (waiting behind a change that waits
+/// for a locked database, a query far too large). A body streamed after the head (an
+/// export, the WebSocket after its upgrade) is not cut. Changes are not cut either: dropped
+/// half-way, a change could reach the database and not the running server; they are bounded
+/// by the store's busy timeout instead.
+async fn request_timeout(
+    State(limit): State<std::time::Duration>,
+    req: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> Response {
+    if !matches!(
+        *req.method(),
+        axum::http::Method::GET | axum::http::Method::HEAD
+    ) {
+        return next.run(req).await;
+    }
+    match tokio::time::timeout(limit, next.run(req)).await {
+        Ok(response) => response,
+        Err(_) => {
+            metrics::counter!(crate::metrics::HTTP_REQUEST_TIMEOUTS_TOTAL).increment(1);
+            json_error(
+                StatusCode::SERVICE_UNAVAILABLE,
+                &format!(
+                    "the request took longer than {} s (server.request_timeout_s); try again, or ask for less",
+                    limit.as_secs_f64()
+                ),
+            )
+        }
+    }
 }
 
 /// The token a request carries: the `Authorization: Bearer` header, else `?token=`.

@@ -39,6 +39,10 @@ pub struct WsPolicy {
     allowed_origins: Vec<String>,
     max_total: usize,
     max_per_token: usize,
+    /// `server.ws_ping_interval_s`, `ws_pong_timeout_s`, `ws_write_timeout_s`.
+    ping_interval: Duration,
+    pong_timeout: Duration,
+    write_timeout: Duration,
     open: std::sync::Mutex<(usize, std::collections::HashMap<String, usize>)>,
 }
 
@@ -75,6 +79,9 @@ impl WsPolicy {
             allowed_origins: server.allowed_origins.clone(),
             max_total: server.max_ws_connections,
             max_per_token: server.max_ws_connections_per_token,
+            ping_interval: Duration::from_secs_f64(server.ws_ping_interval_s),
+            pong_timeout: Duration::from_secs_f64(server.ws_pong_timeout_s),
+            write_timeout: Duration::from_secs_f64(server.ws_write_timeout_s),
             open: std::sync::Mutex::new((0, std::collections::HashMap::new())),
         }
     }
@@ -258,8 +265,17 @@ async fn serve(
     mut rx: broadcast::Receiver<Arc<StreamItem>>,
 ) {
     use futures_util::{SinkExt, StreamExt};
-    let mut ping = tokio::time::interval(Duration::from_secs(15));
+    let (ping_every, pong_timeout, write_timeout) = (
+        ctx.ws_policy.ping_interval,
+        ctx.ws_policy.pong_timeout,
+        ctx.ws_policy.write_timeout,
+    );
+    let mut ping = tokio::time::interval(ping_every);
     ping.tick().await;
+    // When the client last sent anything (a pong, a message), in milliseconds since `born`.
+    let born = tokio::time::Instant::now();
+    let heard_ms = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let reader_heard = Arc::clone(&heard_ms);
     metrics::counter!(crate::metrics::WS_CONNECTIONS_TOTAL).increment(1);
     // The client's side is read by its own task: polling the read half in the send loop
     // zero-filled tungstenite's read buffer on every message (7.6 % of the server's CPU under
@@ -271,6 +287,9 @@ async fn serve(
     let (why_tx, mut why_rx) = tokio::sync::oneshot::channel::<CloseFrame>();
     let reader = tokio::spawn(async move {
         while let Some(msg) = stream.next().await {
+            #[allow(clippy::cast_possible_truncation)]
+            let ms = born.elapsed().as_millis() as u64;
+            reader_heard.store(ms, std::sync::atomic::Ordering::Relaxed);
             match msg {
                 Ok(Message::Close(_)) => break,
                 Ok(_) => {}
@@ -318,7 +337,10 @@ async fn serve(
                         }
                     };
                     if let Some(m) = msg {
-                        if sink.feed(m).await.is_err() {
+                        // A client that stopped reading fills its TCP window and the write
+                        // waits: bounded, then the client is given up.
+                        if !matches!(tokio::time::timeout(write_timeout, sink.feed(m)).await, Ok(Ok(()))) {
+                            metrics::counter!(crate::metrics::WS_TIMEOUTS_TOTAL, "kind" => "write").increment(1);
                             reader.abort();
                             return;
                         }
@@ -333,7 +355,8 @@ async fn serve(
                         };
                     }
                 }
-                if sink.flush().await.is_err() {
+                if !matches!(tokio::time::timeout(write_timeout, sink.flush()).await, Ok(Ok(()))) {
+                    metrics::counter!(crate::metrics::WS_TIMEOUTS_TOTAL, "kind" => "write").increment(1);
                     break;
                 }
             },
@@ -344,7 +367,19 @@ async fn serve(
                 break;
             }
             _ = ping.tick() => {
-                if sink.send(Message::Ping(Default::default())).await.is_err() {
+                let heard = Duration::from_millis(heard_ms.load(std::sync::atomic::Ordering::Relaxed));
+                if born.elapsed().saturating_sub(heard) > pong_timeout {
+                    // The peer answers no ping: gone without closing (a laptop closed, a
+                    // network cut), or a client that reads nothing.
+                    metrics::counter!(crate::metrics::WS_TIMEOUTS_TOTAL, "kind" => "pong").increment(1);
+                    let close = Message::Close(Some(CloseFrame {
+                        code: 1011,
+                        reason: format!("no pong for {} s (server.ws_pong_timeout_s)", pong_timeout.as_secs_f64()).into(),
+                    }));
+                    let _ = tokio::time::timeout(write_timeout, sink.send(close)).await;
+                    break;
+                }
+                if !matches!(tokio::time::timeout(write_timeout, sink.send(Message::Ping(Default::default()))).await, Ok(Ok(()))) {
                     break;
                 }
             }
