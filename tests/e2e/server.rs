@@ -959,3 +959,33 @@ fn a_read_stuck_behind_a_locked_database_times_out_with_a_json_503() {
     assert_eq!(has_a5, put == 201, "{anchors}");
     server.stop();
 }
+
+/// An oversized URI gets 414 and oversized headers 431, each with a JSON error (the API's
+/// promise for every error), before any route or token check runs.
+#[test]
+fn oversized_uris_and_headers_get_json_414_and_431() {
+    let dir = temp_dir("serve-sizes");
+    let server = Server::start(&css_floor_config(&dir));
+    let call = |req: ureq::Request| match req.timeout(Duration::from_secs(10)).call() {
+        Ok(r) => (r.status(), r.into_string().unwrap()),
+        Err(ureq::Error::Status(c, r)) => (c, r.into_string().unwrap()),
+        Err(e) => panic!("{e}"),
+    };
+    let long = format!("/api/v1/tags?token={READ}&pad={}", "x".repeat(20_000));
+    let (status, body) = call(ureq::get(&server.url(&long)));
+    assert_eq!(status, 414, "{body}");
+    let err: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert!(err["error"].as_str().unwrap().contains("16384"), "{body}");
+    let (status, body) = call(
+        ureq::get(&server.url("/api/v1/tags"))
+            .set("Authorization", &format!("Bearer {READ}"))
+            .set("X-Pad", &"y".repeat(40_000)),
+    );
+    assert_eq!(status, 431, "{body}");
+    let err: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert!(err["error"].as_str().unwrap().contains("32768"), "{body}");
+    // Below the limits the same requests are served.
+    let ok = format!("/api/v1/tags?token={READ}&pad={}", "x".repeat(10_000));
+    assert_eq!(call(ureq::get(&server.url(&ok))).0, 200);
+    server.stop();
+}

@@ -185,6 +185,7 @@ pub fn router(ctx: ApiContext) -> Router {
         .layer(openapi::Served::extension(doc))
         // axum answers a wrong method with an empty 405; every error here is JSON.
         .layer(axum::middleware::map_response(json_405))
+        .layer(axum::middleware::from_fn(request_size))
         .layer(
             tower_http::trace::TraceLayer::new_for_http().make_span_with(
                 |req: &axum::http::Request<axum::body::Body>| {
@@ -199,6 +200,36 @@ pub fn router(ctx: ApiContext) -> Router {
             ),
         )
         .with_state(ctx)
+}
+
+/// The longest URI (path and query) a request may have, bytes: far beyond any query of the
+/// API, and below hyper's own limit (64 KiB), past which hyper answers 414 without a body.
+pub const MAX_URI_BYTES: usize = 16 * 1024;
+
+/// The most header bytes (names and values) a request may carry.
+pub const MAX_HEADER_BYTES: usize = 32 * 1024;
+
+/// Refuses an oversized URI (414) or header block (431) with a JSON error before routing.
+async fn request_size(req: axum::extract::Request, next: axum::middleware::Next) -> Response {
+    let uri_len = req.uri().path_and_query().map_or(0, |pq| pq.as_str().len());
+    if uri_len > MAX_URI_BYTES {
+        return json_error(
+            StatusCode::URI_TOO_LONG,
+            &format!("the URI is {uri_len} bytes; at most {MAX_URI_BYTES}"),
+        );
+    }
+    let header_len: usize = req
+        .headers()
+        .iter()
+        .map(|(k, v)| k.as_str().len() + v.len())
+        .sum();
+    if header_len > MAX_HEADER_BYTES {
+        return json_error(
+            StatusCode::REQUEST_HEADER_FIELDS_TOO_LARGE,
+            &format!("the headers are {header_len} bytes; at most {MAX_HEADER_BYTES}"),
+        );
+    }
+    next.run(req).await
 }
 
 /// Answers a read (`GET`, `HEAD`) with 503 and a JSON error when its handler has not produced
