@@ -547,8 +547,15 @@ async fn run(cli: Cli) -> Result<(), Failure> {
             } else {
                 writeln!(
                     out,
-                    "{:<16} {:>17} {:>9} {:>9} {:>9} {:>9} {:>9}",
-                    "ID", "LAST SEEN", "DATAGRAMS", "FRAMES", "DUPS", "REFUSED", "ACKED"
+                    "{:<16} {:>17} {:>9} {:>9} {:>9} {:>9} {:>9} {:>10}",
+                    "ID",
+                    "LAST SEEN",
+                    "DATAGRAMS",
+                    "FRAMES",
+                    "DUPS",
+                    "REFUSED",
+                    "ACKED",
+                    "FR REFUSED"
                 )?;
                 for g in &gws {
                     let seen = g
@@ -556,14 +563,15 @@ async fn run(cli: Cli) -> Result<(), Failure> {
                         .map_or_else(|| "never".to_owned(), |t| format!("{t:.3}"));
                     writeln!(
                         out,
-                        "{:<16} {:>17} {:>9} {:>9} {:>9} {:>9} {:>9}",
+                        "{:<16} {:>17} {:>9} {:>9} {:>9} {:>9} {:>9} {:>10}",
                         g.id.as_str(),
                         seen,
                         g.datagrams,
                         g.frames,
                         g.duplicates,
                         g.refused,
-                        g.acked
+                        g.acked,
+                        g.frames_refused
                     )?;
                 }
             }

@@ -115,6 +115,8 @@ pub struct GatewayCounters {
     pub duplicates: AtomicU64,
     /// Datagrams refused after authentication (stale session, out of window, bad frames).
     pub refused: AtomicU64,
+    /// Frames of accepted datagrams refused (bad frames, time out of bounds).
+    pub frames_refused: AtomicU64,
     /// Unix time of the last authentic datagram, in milliseconds (0: never).
     pub last_seen_ms: AtomicU64,
     /// The gateway's current session.
@@ -355,6 +357,7 @@ impl Ingest {
             c.refused.fetch_add(1, Ordering::Relaxed);
             let frames_bad = codec::declared_frames(bytes).map_or(0, u64::from);
             gw.window.on_refused(frames_bad, RefusalReason::BadFrame);
+            c.frames_refused.fetch_add(frames_bad, Ordering::Relaxed);
             return Ok(Handled {
                 acks: encode_acks(&gw.window, &header.gateway, &gw.key, c),
                 refused: Some(DropReason::Decode(e)),
@@ -386,10 +389,9 @@ impl Ingest {
             })
             .collect();
         if let Some(reason) = last {
-            gw.window.on_refused(
-                handled.frames_time_future + handled.frames_time_past,
-                reason,
-            );
+            let n = handled.frames_time_future + handled.frames_time_past;
+            gw.window.on_refused(n, reason);
+            c.frames_refused.fetch_add(n, Ordering::Relaxed);
         }
         handled.acks = encode_acks(&gw.window, &header.gateway, &gw.key, c);
         c.frames

@@ -784,5 +784,12 @@ fn replay_fast_reports_the_frames_the_server_refused_and_fails() {
         Some("reason=\"time_future\""),
     );
     assert_eq!(future, want_refused as f64);
+    // And says so per gateway in the API.
+    let gateways = crate::server::get(&server.url("/api/v1/gateways"), Some(READ)).unwrap();
+    assert_eq!(
+        gateways[0]["frames_refused"].as_u64(),
+        Some(want_refused),
+        "{gateways}"
+    );
     server.stop();
 }

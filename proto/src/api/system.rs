@@ -21,6 +21,11 @@ pub struct GatewayStatus {
     pub duplicates: u64,
     /// Datagrams refused after authentication.
     pub refused: u64,
+    /// Frames of accepted datagrams refused since the server started: undecodable frames,
+    /// or a time too far in the future or past of the server's clock. Each was reported to
+    /// the gateway in the acks (it does not resend them); `docs/operations.md`.
+    #[serde(default)]
+    pub frames_refused: u64,
     /// Highest cumulative sequence number acknowledged.
     pub acked: u64,
 }

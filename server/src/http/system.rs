@@ -123,6 +123,7 @@ async fn gateways(State(ctx): State<ApiContext>) -> Json<Vec<GatewayStatus>> {
                 frames: c.frames.load(Ordering::Relaxed),
                 duplicates: c.duplicates.load(Ordering::Relaxed),
                 refused: c.refused.load(Ordering::Relaxed),
+                frames_refused: c.frames_refused.load(Ordering::Relaxed),
                 acked: c.acked.load(Ordering::Relaxed),
             }
         })
