@@ -658,7 +658,6 @@ odometry = { noise_fraction = 0.01 }
                 "[tracking.nlos]\nmax_hypothesis_links = 9",
                 "tracking.nlos.max_hypothesis_links",
             ),
-            ("[tracking.nlos]\nreach_m = 0.0", "tracking.nlos.reach_m"),
             (
                 "[server]\nws_ping_interval_s = 30.0\nws_pong_timeout_s = 20.0",
                 "server.ws_pong_timeout_s",

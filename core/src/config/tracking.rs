@@ -122,15 +122,9 @@ pub struct NlosConfig {
     pub reacquire_nis: f64,
     /// With `method = "hypotheses"`: the averaging time of the consistency watch, s.
     pub reacquire_after_s: f64,
-    /// With `method = "hypotheses"`: the anchors' radio reach, metres (3-D distance): an
-    /// anchor farther from the tag is not heard. Unset (the default), an anchor missing from
-    /// an epoch says nothing; set, the mirror watch counts it: a track beside a row of
-    /// anchors whose ranges fit both sides takes the side that explains which anchors it did
-    /// not hear.
-    pub reach_m: Option<f64>,
     /// With `method = "hypotheses"`: the mirror watch (on by default): where the LOS anchors
     /// stand in one row, a track whose mirror image across the row explains the epoch's
-    /// ranges (and, with `reach_m`, the anchors not heard) clearly better is moved there.
+    /// ranges clearly better is moved there.
     pub mirror_watch: bool,
 }
 
@@ -188,7 +182,6 @@ impl Default for NlosConfig {
             iterations: 1,
             reacquire_nis: 6.0,
             reacquire_after_s: 2.0,
-            reach_m: None,
             mirror_watch: true,
         }
     }
@@ -564,9 +557,6 @@ pub(super) fn validate_tracking(t: &TrackingConfig, key: &str) -> Result<(), Con
         &format!("{key}.nlos.reacquire_after_s"),
         t.nlos.reacquire_after_s,
     )?;
-    if let Some(r) = t.nlos.reach_m {
-        positive(&format!("{key}.nlos.reach_m"), r)?;
-    }
     non_negative(&format!("{key}.range_bias_m"), t.range_bias_m)?;
     if let Some(b) = &t.body_shadowing {
         let [lo, hi] = b.excess_m;

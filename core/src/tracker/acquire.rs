@@ -299,10 +299,7 @@ impl Tracker {
             self.mirror_evidence = 0.0;
             return false;
         }
-        let llr = (here_cost - mirror_cost) / 2.0
-            + t.nlos
-                .reach_m
-                .map_or(0.0, |reach| unheard_llr(layout, open, &p, &mirror, reach));
+        let llr = (here_cost - mirror_cost) / 2.0;
         self.mirror_evidence = (self.mirror_evidence + llr).max(0.0);
         if self.mirror_evidence < MIRROR_SWITCH_LLR {
             return false;
@@ -352,41 +349,6 @@ const MIRROR_COLLINEAR_M: f64 = 0.5;
 /// side cannot explain (beyond its excess interval) reaches it in an epoch; the symmetric
 /// ranges of the anchor row add nothing either way.
 const MIRROR_SWITCH_LLR: f64 = 8.0;
-
-/// Margin on the reach (metres) within which an anchor's distance says nothing about whether
-/// it should have been heard *(choice)*: about the spread of a track's position.
-const REACH_MARGIN_M: f64 = 0.5;
-
-/// Probability that an anchor within reach is not heard in an epoch *(choice)*: a rack, a
-/// body or a collision hides it now and then.
-const MISS_WITHIN_REACH: f64 = 0.25;
-
-/// The log-likelihood ratio for `mirror` against `here` of the anchors *not* heard this
-/// epoch: one within reach of `here` and beyond it from `mirror` favours the mirror by
-/// `ln(1 / MISS_WITHIN_REACH)`, and the other way round.
-fn unheard_llr(
-    layout: &Layout,
-    open: &OpenEpoch,
-    here: &Vector3<f64>,
-    mirror: &Vector3<f64>,
-    reach_m: f64,
-) -> f64 {
-    let per_anchor = (1.0 / MISS_WITHIN_REACH).ln();
-    let (near, far) = (reach_m - REACH_MARGIN_M, reach_m + REACH_MARGIN_M);
-    let mut llr = 0.0;
-    for (i, a) in layout.anchors.iter().enumerate() {
-        if open.ranges.iter().any(|&(j, _)| j == i) {
-            continue;
-        }
-        let (dh, dm) = ((a.position - here).norm(), (a.position - mirror).norm());
-        if dh < near && dm > far {
-            llr += per_anchor;
-        } else if dm < near && dh > far {
-            llr -= per_anchor;
-        }
-    }
-    llr
-}
 
 /// The x-y variance added to a reflected track, m^2 *(choice)*: half a metre of spread, so
 /// that the new side's ranges place it rather than the old side's confidence.
