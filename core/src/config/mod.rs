@@ -407,10 +407,13 @@ impl Facility {
 /// # Errors
 /// [`ConfigError::Invalid`] naming the bad key.
 pub fn validate_anchor(a: &Anchor, key: &str) -> Result<(), ConfigError> {
-    if a.position.iter().any(|v| !v.is_finite() || v.abs() > 1e6) {
+    if a.position
+        .iter()
+        .any(|v| !v.is_finite() || v.abs() > belfry_proto::api::MAX_ANCHOR_COORDINATE_M)
+    {
         return Err(invalid(
             format!("{key}.position"),
-            "must be three finite coordinates in metres",
+            "must be three finite coordinates in metres, each within +-1e6",
         ));
     }
     if let Some(v) = a.range_variance {

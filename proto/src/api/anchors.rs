@@ -45,24 +45,30 @@ pub enum TwrFormula {
 pub struct Anchor {
     /// The anchor's id, as frames name it; must equal the path's `{id}` in a `PUT`.
     pub id: AnchorId,
-    /// Position `[x, y, z]` in the facility frame, metres.
-    #[cfg_attr(feature = "openapi", schema(min_items = 3, max_items = 3))]
+    /// Position `[x, y, z]` in the facility frame, metres, each within +-1e6 (1,000 km).
+    #[cfg_attr(feature = "openapi", schema(schema_with = position_schema))]
     pub position: [f64; 3],
     /// Ranging technology.
     pub ranging: Ranging,
-    /// Range variance of this anchor's measurements, m^2; default `tracking.range_variance`.
+    /// Range variance of this anchor's measurements, m^2 (> 0); default
+    /// `tracking.range_variance`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(exclusive_minimum = 0))]
     pub range_variance: Option<f64>,
     /// Worst-case range error for the geometry bound, metres; default one ultrasonic
     /// wavelength (`c / frequency_hz`) for ultrasonic anchors, `3 * sqrt(range_variance)`
-    /// otherwise.
+    /// otherwise; > 0.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(exclusive_minimum = 0))]
     pub range_error_m: Option<f64>,
-    /// Air temperature at this anchor when frames carry none, degrees Celsius (default 20).
+    /// Air temperature at this anchor when frames carry none, degrees Celsius, -60 to 90
+    /// (default 20).
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(minimum = -60, maximum = 90))]
     pub temperature_c: Option<f64>,
-    /// Ultrasonic carrier frequency, Hz (default 25 kHz); sets the default range error.
+    /// Ultrasonic carrier frequency, Hz (> 0; default 25 kHz); sets the default range error.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(exclusive_minimum = 0))]
     pub frequency_hz: Option<f64>,
     /// Two-way ranging formula for `twr` frames (default `asymmetric`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -70,4 +76,30 @@ pub struct Anchor {
     /// Override of `tracking.scale_correction` for this anchor.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub scale_correction: Option<bool>,
+}
+
+/// Largest coordinate of an anchor's position, metres (the facility's validation refuses
+/// more).
+pub const MAX_ANCHOR_COORDINATE_M: f64 = 1e6;
+
+/// The schema of [`Anchor::position`]: three numbers within +-[`MAX_ANCHOR_COORDINATE_M`].
+#[cfg(feature = "openapi")]
+fn position_schema() -> utoipa::openapi::schema::Array {
+    use utoipa::openapi::schema::{ArrayBuilder, ObjectBuilder, Type};
+    ArrayBuilder::new()
+        .items(
+            ObjectBuilder::new()
+                .schema_type(Type::Number)
+                .format(Some(utoipa::openapi::SchemaFormat::KnownFormat(
+                    utoipa::openapi::KnownFormat::Double,
+                )))
+                .minimum(Some(-MAX_ANCHOR_COORDINATE_M))
+                .maximum(Some(MAX_ANCHOR_COORDINATE_M)),
+        )
+        .min_items(Some(3))
+        .max_items(Some(3))
+        .description(Some(
+            "Position `[x, y, z]` in the facility frame, metres, each within +-1e6 (1,000 km).",
+        ))
+        .build()
 }

@@ -3,16 +3,44 @@
 
 use serde::{Deserialize, Serialize};
 
+/// One number of a query parameter's comma-separated text form (`at`, `bounds`), as a
+/// regular expression without anchors (ECMA-262 and Rust's `regex` read it alike): a decimal
+/// with an optional sign and fraction (as Rust's `{}` prints any finite `f64` below 1e308),
+/// or one with an exponent (as JavaScript prints 1e21 and above), spaces around it allowed.
+/// The digit counts are bounded so that every number of this form is finite (below 1e308,
+/// or 1e115 with an exponent): what matches always parses, `1e400` does not match.
+macro_rules! number_pattern {
+    () => {
+        r" *[+-]?([0-9]{1,308}(\.[0-9]*)?|\.[0-9]+|([0-9]{1,15}(\.[0-9]*)?|\.[0-9]+)[eE](\+?[0-9]{1,2}|-[0-9]+)) *"
+    };
+}
+
+/// The form of `at` (`x,y,z`): three numbers. The `at` parameter's `pattern` in the OpenAPI
+/// document is this text (the server's tests compare them), and the server refuses any
+/// other text with a 400.
+pub const POINT_PATTERN: &str = concat!("^", number_pattern!(), "(,", number_pattern!(), "){2}$");
+
+/// The form of `bounds` (`xmin,ymin,xmax,ymax`): four numbers; as [`POINT_PATTERN`] for the
+/// `bounds` parameters of the geometry grid and the floor plan.
+pub const BOUNDS_PATTERN: &str = concat!("^", number_pattern!(), "(,", number_pattern!(), "){3}$");
+
 /// The query string of `GET /api/v1/geometry`.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::IntoParams))]
 #[cfg_attr(feature = "openapi", into_params(parameter_in = Query))]
 pub struct GeometryQuery {
-    /// The point `x,y,z`, metres (e.g. `4.5,4.5,0`).
-    #[cfg_attr(feature = "openapi", param(example = "4.5,4.5,0"))]
+    /// The point `x,y,z`, metres (e.g. `4.5,4.5,0`): three decimal numbers.
+    #[cfg_attr(
+        feature = "openapi",
+        param(
+            example = "4.5,4.5,0",
+            pattern = r"^ *[+-]?([0-9]{1,308}(\.[0-9]*)?|\.[0-9]+|([0-9]{1,15}(\.[0-9]*)?|\.[0-9]+)[eE](\+?[0-9]{1,2}|-[0-9]+)) *(, *[+-]?([0-9]{1,308}(\.[0-9]*)?|\.[0-9]+|([0-9]{1,15}(\.[0-9]*)?|\.[0-9]+)[eE](\+?[0-9]{1,2}|-[0-9]+)) *){2}$"
+        )
+    )]
     pub at: String,
     /// Worst-case range error, metres (> 0); default: the largest of the anchors'.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", param(exclusive_minimum = 0))]
     pub range_error: Option<f64>,
     /// Estimated coordinates, 2 or 3; default: `tracking.dims`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -56,18 +84,28 @@ pub struct GeometryPoint {
 #[cfg_attr(feature = "openapi", derive(utoipa::IntoParams))]
 #[cfg_attr(feature = "openapi", into_params(parameter_in = Query))]
 pub struct GridQuery {
-    /// Spacing, metres (> 0); default 0.5.
+    /// Spacing, metres (> 0); default 0.5. The grid may have at most 40,000 points
+    /// (`(width / step + 1) * (height / step + 1)`), else 400.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", param(exclusive_minimum = 0))]
     pub step: Option<f64>,
     /// Height of the grid plane, metres; default `tracking.tag_height_m`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub z: Option<f64>,
-    /// `xmin,ymin,xmax,ymax`, metres; default: the anchors' bounding box plus 1 m.
+    /// `xmin,ymin,xmax,ymax`, metres, four decimal numbers with `xmin <= xmax` and
+    /// `ymin <= ymax`; default: the anchors' bounding box plus 1 m.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    #[cfg_attr(feature = "openapi", param(example = "0,0,9,9"))]
+    #[cfg_attr(
+        feature = "openapi",
+        param(
+            example = "0,0,9,9",
+            pattern = r"^ *[+-]?([0-9]{1,308}(\.[0-9]*)?|\.[0-9]+|([0-9]{1,15}(\.[0-9]*)?|\.[0-9]+)[eE](\+?[0-9]{1,2}|-[0-9]+)) *(, *[+-]?([0-9]{1,308}(\.[0-9]*)?|\.[0-9]+|([0-9]{1,15}(\.[0-9]*)?|\.[0-9]+)[eE](\+?[0-9]{1,2}|-[0-9]+)) *){3}$"
+        )
+    )]
     pub bounds: Option<String>,
     /// Worst-case range error, metres (> 0); default: the largest of the anchors'.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", param(exclusive_minimum = 0))]
     pub range_error: Option<f64>,
 }
 

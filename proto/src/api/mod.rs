@@ -33,10 +33,12 @@ pub mod stream;
 pub mod system;
 pub mod tags;
 
-pub use anchors::{Anchor, Ranging, TwrFormula};
+pub use anchors::{Anchor, MAX_ANCHOR_COORDINATE_M, Ranging, TwrFormula};
 pub use estimate::{Estimate, Fate, RangeReport, Status, TrackRow, UnknownStatus};
 pub use floorplan::{BOUNDS_HEADER, FLOORPLAN_SOURCE_HEADER, FloorplanGetQuery, FloorplanQuery};
-pub use geometry::{GeometryGrid, GeometryPoint, GeometryQuery, GridQuery};
+pub use geometry::{
+    BOUNDS_PATTERN, GeometryGrid, GeometryPoint, GeometryQuery, GridQuery, POINT_PATTERN,
+};
 #[cfg(feature = "openapi")]
 pub use schema::ID_PATTERN;
 pub use stream::{StreamMessage, StreamNotice, StreamQuery};

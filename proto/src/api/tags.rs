@@ -95,10 +95,11 @@ pub const NEXT_HEADER: &str = "x-belfry-next";
 #[cfg_attr(feature = "openapi", derive(utoipa::IntoParams))]
 #[cfg_attr(feature = "openapi", into_params(parameter_in = Query))]
 pub struct TrackQuery {
-    /// Start, Unix seconds, inclusive; default: the beginning.
+    /// Start, Unix seconds, inclusive, a finite number not above `to`; default 0 (the
+    /// beginning).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub from: Option<f64>,
-    /// End, Unix seconds, inclusive; default: no end.
+    /// End, Unix seconds, inclusive, a finite number not below `from`; default: no end.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub to: Option<f64>,
     /// Rows per page, 1..=10000; default 1000.
@@ -106,7 +107,7 @@ pub struct TrackQuery {
     #[cfg_attr(feature = "openapi", param(minimum = 1, maximum = 10000))]
     pub limit: Option<u32>,
     /// Cursor: the `next` of the previous page (or its `X-Belfry-Next` header); the page
-    /// holds rows strictly after this time.
+    /// holds rows strictly after this time (a finite number).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub after: Option<f64>,
     /// `json` (default), `csv` or `geojson`.

@@ -43,6 +43,27 @@ impl From<FloorplanError> for ApiError {
     }
 }
 
+/// An image file as a body: bytes (`format: binary`), what `PUT` takes and `GET` serves. No
+/// JSON Schema can say "a PNG": the server checks the content against the declared type.
+struct ImageFile;
+
+impl utoipa::PartialSchema for ImageFile {
+    fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+        use utoipa::openapi::schema::{ObjectBuilder, Type};
+        use utoipa::openapi::{KnownFormat, SchemaFormat};
+        ObjectBuilder::new()
+            .schema_type(Type::String)
+            .format(Some(SchemaFormat::KnownFormat(KnownFormat::Binary)))
+            .description(Some(
+                "The image file's bytes: a PNG, JPEG or SVG image of the declared \
+                 `Content-Type`, at most 4 MiB",
+            ))
+            .into()
+    }
+}
+
+impl utoipa::ToSchema for ImageFile {}
+
 /// The floor plan image.
 ///
 /// The uploaded image, or else the one of the facility file's `[floorplan]` table, as its
@@ -60,9 +81,9 @@ impl From<FloorplanError> for ApiError {
     responses(
         (status = 200, description = "The image",
             content(
-                (Vec<u8> = "image/png"),
-                (Vec<u8> = "image/jpeg"),
-                (String = "image/svg+xml"),
+                (ImageFile = "image/png"),
+                (ImageFile = "image/jpeg"),
+                (ImageFile = "image/svg+xml"),
             ),
             headers(
                 ("x-belfry-bounds" = String,
@@ -70,6 +91,7 @@ impl From<FloorplanError> for ApiError {
                 ("x-belfry-floorplan-source" = String, description = "`api` or `config`"),
             )),
         (status = 204, description = "No floor plan, and `optional=true`"),
+        (status = 400, description = "`optional` other than `true` or `false`", body = ErrorBody),
         (status = 304, description = "Unchanged since the `ETag` given in `If-None-Match`"),
         (status = 401, description = "Missing or invalid token", body = ErrorBody),
         (status = 404, description = "No floor plan is configured or uploaded", body = ErrorBody),
@@ -152,16 +174,18 @@ async fn get(
     tag = "floorplan",
     security(("bearer" = [])),
     params(FloorplanQuery),
-    request_body(description = "The image file, at most 4 MiB",
+    request_body(description = "The image file, at most 4 MiB: a PNG, JPEG or SVG image, its \
+        content of the type its `Content-Type` declares",
         content(
-            (Vec<u8> = "image/png"),
-            (Vec<u8> = "image/jpeg"),
-            (String = "image/svg+xml"),
+            (ImageFile = "image/png"),
+            (ImageFile = "image/jpeg"),
+            (ImageFile = "image/svg+xml"),
         )),
     responses(
         (status = 204, description = "Stored"),
-        (status = 400, description = "Missing or invalid `bounds`, an empty body, or a body \
-            that is not an image of its declared type", body = ErrorBody),
+        (status = 400, description = "Missing `bounds`, `bounds` not of its pattern or without \
+            `xmin < xmax` and `ymin < ymax`, an empty body, or a body that is not an image of \
+            its declared type", body = ErrorBody),
         (status = 401, description = "Missing or invalid token", body = ErrorBody),
         (status = 403, description = "A read-only token", body = ErrorBody),
         (status = 413, description = "The image is larger than 4 MiB", body = ErrorBody),
@@ -194,6 +218,12 @@ async fn put(
             ApiError::BadRequest(e.body_text())
         }
     })?;
+    super::check_form(
+        &q.bounds,
+        belfry_proto::api::BOUNDS_PATTERN,
+        belfry_proto::Bounds::FORM,
+        "bounds",
+    )?;
     let bounds = Floorplan::parse_bounds(&q.bounds)?;
     let fp = Floorplan::check(
         body,

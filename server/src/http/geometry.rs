@@ -8,10 +8,12 @@
 use axum::Json;
 use axum::extract::State;
 use belfry_core::geometry::Planner;
-use belfry_proto::api::{ErrorBody, GeometryGrid, GeometryPoint, GeometryQuery, GridQuery};
+use belfry_proto::api::{
+    BOUNDS_PATTERN, ErrorBody, GeometryGrid, GeometryPoint, GeometryQuery, GridQuery, POINT_PATTERN,
+};
 use belfry_proto::{Bounds, Point3};
 
-use super::{ApiContext, ApiError, Query};
+use super::{ApiContext, ApiError, Query, check_form};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
@@ -65,7 +67,8 @@ async fn setup(
     params(GeometryQuery),
     responses(
         (status = 200, description = "The geometry at the point", body = GeometryPoint),
-        (status = 400, description = "Invalid `at`, `range_error` or `dims`", body = ErrorBody),
+        (status = 400, description = "`at` not of its pattern, `range_error` not a positive \
+            number, `dims` neither 2 nor 3, or a parameter of the wrong type", body = ErrorBody),
         (status = 401, description = "Missing or invalid token", body = ErrorBody),
         (status = 422, description = "The layout cannot be analysed there (too few anchors, \
             singular geometry)", body = ErrorBody),
@@ -75,6 +78,7 @@ async fn point(
     State(ctx): State<ApiContext>,
     Query(q): Query<GeometryQuery>,
 ) -> Result<Json<GeometryPoint>, ApiError> {
+    check_form(&q.at, POINT_PATTERN, Point3::FORM, "at")?;
     let at: Point3 = parse(&q.at, "at")?;
     let s = setup(&ctx, q.range_error, q.dims).await?;
     s.report(at.to_array())
@@ -95,8 +99,9 @@ async fn point(
     params(GridQuery),
     responses(
         (status = 200, description = "The grid, row-major from (xmin, ymin)", body = GeometryGrid),
-        (status = 400, description = "Invalid `step`, `bounds` or `range_error`, or too many \
-            points", body = ErrorBody),
+        (status = 400, description = "`bounds` not of its pattern or not ordered, `step` or \
+            `range_error` not a positive number, `z` not a finite number, a parameter of the \
+            wrong type, or more than 40,000 points", body = ErrorBody),
         (status = 401, description = "Missing or invalid token", body = ErrorBody),
         (status = 422, description = "The layout cannot be analysed (too few anchors)",
             body = ErrorBody),
@@ -109,11 +114,18 @@ async fn grid(
 ) -> Result<Json<GeometryGrid>, ApiError> {
     let s = setup(&ctx, q.range_error, None).await?;
     let bounds = match &q.bounds {
-        Some(b) => parse::<Bounds>(b, "bounds")?,
+        Some(b) => {
+            check_form(b, BOUNDS_PATTERN, Bounds::FORM, "bounds")?;
+            parse::<Bounds>(b, "bounds")?
+        }
         None => s.default_bounds(),
     };
     let step = q.step.unwrap_or(0.5);
     let z = match q.z {
+        // `inf` and `NaN` parse as numbers, but are none in the document (nor in JSON).
+        Some(z) if !z.is_finite() => {
+            return Err(ApiError::BadRequest("`z` must be a finite number".into()));
+        }
         Some(z) => z,
         None => ctx.facility.lock().await.tracking.tag_height_m,
     };

@@ -324,6 +324,41 @@ fn token_matches(configured: &str, presented: &[u8; 32]) -> bool {
     bool::from(want.ct_eq(presented))
 }
 
+/// Whether `text` has the form of `pattern` (one of `belfry_proto::api`'s `*_PATTERN`s, which
+/// the OpenAPI document states for the parameter), so that what the document forbids is
+/// refused and not merely what fails to parse (`1e400`, `inf`, a tab).
+fn has_form(text: &str, pattern: &'static str) -> bool {
+    use std::sync::LazyLock;
+    static FORMS: LazyLock<[(&str, regex::Regex); 2]> = LazyLock::new(|| {
+        [
+            belfry_proto::api::POINT_PATTERN,
+            belfry_proto::api::BOUNDS_PATTERN,
+        ]
+        .map(|p| (p, regex::Regex::new(p).expect("the API's patterns compile")))
+    });
+    FORMS
+        .iter()
+        .find(|(p, _)| *p == pattern)
+        .is_some_and(|(_, re)| re.is_match(text))
+}
+
+/// A 400 naming the parameter `what` and its `form` (`X,Y,Z`) unless `text` has the form of
+/// `pattern` (see [`has_form`]).
+pub(crate) fn check_form(
+    text: &str,
+    pattern: &'static str,
+    form: &str,
+    what: &str,
+) -> Result<(), ApiError> {
+    if has_form(text, pattern) {
+        Ok(())
+    } else {
+        Err(ApiError::BadRequest(format!(
+            "`{what}`: expected {form}, decimal numbers, got {text:?}"
+        )))
+    }
+}
+
 /// `Query<T>` whose rejection is a JSON 400.
 #[derive(Debug)]
 pub struct Query<T>(pub T);
@@ -417,6 +452,61 @@ mod redaction_tests {
         for (uri, want) in cases {
             let uri: axum::http::Uri = uri.parse().unwrap();
             assert_eq!(redacted_uri(&uri), want);
+        }
+    }
+}
+
+#[cfg(test)]
+mod form_tests {
+    use belfry_proto::api::{BOUNDS_PATTERN, POINT_PATTERN};
+    use belfry_proto::{Bounds, Point3};
+    use proptest::prelude::*;
+
+    use super::has_form;
+
+    #[test]
+    fn the_forms_take_decimals_and_nothing_else() {
+        for ok in [
+            "1,2,3",
+            " 1, 2.5,-3",
+            "+1.,.5,-0",
+            "1e5,-2.5E-07,3e+99",
+            "4.5,4.5,0",
+        ] {
+            assert!(has_form(ok, POINT_PATTERN), "{ok}");
+        }
+        for bad in [
+            "",
+            "1,2",
+            "1,2,3,4",
+            "1,2,inf",
+            "NaN,1,2",
+            "1e400,0,0",
+            "1,\t2,3",
+            "1,2,3\n",
+            "0x1,2,3",
+            "1,,3",
+            "1 2,3,4",
+        ] {
+            assert!(!has_form(bad, POINT_PATTERN), "{bad:?}");
+        }
+        assert!(has_form("0,0,9,9", BOUNDS_PATTERN));
+        assert!(!has_form("0,0,9", BOUNDS_PATTERN));
+    }
+
+    // Generated from the patterns themselves (without their anchors): every text the
+    // document allows is one the server's parsers take, so a valid request is never refused
+    // for its spelling (`1e400` would be: the digit counts are what keep it out).
+    proptest! {
+        #[test]
+        fn what_has_the_form_parses(
+            point in proptest::string::string_regex(&POINT_PATTERN[1..POINT_PATTERN.len() - 1]).unwrap(),
+            bounds in proptest::string::string_regex(&BOUNDS_PATTERN[1..BOUNDS_PATTERN.len() - 1]).unwrap(),
+        ) {
+            prop_assert!(has_form(&point, POINT_PATTERN));
+            prop_assert!(point.parse::<Point3>().is_ok(), "{point:?}");
+            prop_assert!(has_form(&bounds, BOUNDS_PATTERN));
+            prop_assert!(Bounds::parse_unordered(&bounds).is_ok(), "{bounds:?}");
         }
     }
 }

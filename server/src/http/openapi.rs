@@ -427,4 +427,130 @@ mod tests {
             );
         }
     }
+
+    /// The operation `method path` of the document.
+    fn operation(doc: &Value, method: &str, path: &str) -> Value {
+        doc["paths"][path][method].clone()
+    }
+
+    /// The schema of the parameter `name` of an operation.
+    fn param_schema(op: &Value, name: &str) -> Value {
+        op["parameters"]
+            .as_array()
+            .expect("parameters")
+            .iter()
+            .find(|p| p["name"] == name)
+            .unwrap_or_else(|| panic!("no parameter {name}"))["schema"]
+            .clone()
+    }
+
+    /// What the server enforces is stated in the document (issue 13: Schemathesis found the
+    /// document allowing what the server refuses), so that a client, or a generated one, can
+    /// know it; `scripts/schemathesis.sh` checks the whole API against the document, this
+    /// test the constraints that once were missing.
+    #[test]
+    fn the_document_states_what_the_server_enforces() {
+        use belfry_proto::api::{BOUNDS_PATTERN, MAX_TRACK_LIMIT, POINT_PATTERN};
+        let doc = document();
+        let point = operation(&doc, "get", "/api/v1/geometry");
+        let grid = operation(&doc, "get", "/api/v1/geometry/grid");
+        for op in [&point, &grid] {
+            assert_eq!(param_schema(op, "range_error")["exclusiveMinimum"], 0);
+        }
+        assert_eq!(param_schema(&grid, "step")["exclusiveMinimum"], 0);
+        assert_eq!(param_schema(&point, "dims")["minimum"], 2);
+        assert_eq!(param_schema(&point, "dims")["maximum"], 3);
+        // The very patterns the server checks the text against (`super::super::check_form`).
+        assert_eq!(param_schema(&point, "at")["pattern"], POINT_PATTERN);
+        assert_eq!(param_schema(&grid, "bounds")["pattern"], BOUNDS_PATTERN);
+        let put_plan = operation(&doc, "put", "/api/v1/floorplan");
+        assert_eq!(param_schema(&put_plan, "bounds")["pattern"], BOUNDS_PATTERN);
+
+        let track = operation(&doc, "get", "/api/v1/tags/{id}/track");
+        assert_eq!(param_schema(&track, "limit")["minimum"], 1);
+        assert_eq!(param_schema(&track, "limit")["maximum"], MAX_TRACK_LIMIT);
+        let format = param_schema(&track, "format");
+        let format = serde_json::to_string(&format).unwrap();
+        assert!(format.contains("TrackFormat"), "{format}");
+        assert_eq!(
+            doc["components"]["schemas"]["TrackFormat"]["enum"],
+            serde_json::json!(["json", "csv", "geojson"])
+        );
+
+        let anchor = &doc["components"]["schemas"]["AnchorBody"];
+        assert_eq!(anchor["additionalProperties"], false);
+        for key in ["range_variance", "range_error_m", "frequency_hz"] {
+            assert_eq!(anchor["properties"][key]["exclusiveMinimum"], 0, "{key}");
+        }
+        assert_eq!(anchor["properties"]["temperature_c"]["minimum"], -60);
+        assert_eq!(anchor["properties"]["temperature_c"]["maximum"], 90);
+        let position = &anchor["properties"]["position"];
+        assert_eq!(position["minItems"], 3);
+        assert_eq!(position["maxItems"], 3);
+        assert_eq!(position["items"]["minimum"], -1e6);
+        assert_eq!(position["items"]["maximum"], 1e6);
+
+        // The floor plan is bytes, in each of the three types.
+        for (method, body) in [
+            ("put", &put_plan["requestBody"]["content"]),
+            (
+                "get",
+                &operation(&doc, "get", "/api/v1/floorplan")["responses"]["200"]["content"],
+            ),
+        ] {
+            for mime in ["image/png", "image/jpeg", "image/svg+xml"] {
+                assert_eq!(
+                    body[mime]["schema"]["$ref"], "#/components/schemas/ImageFile",
+                    "{method} {mime}"
+                );
+            }
+        }
+        let image = &doc["components"]["schemas"]["ImageFile"];
+        assert_eq!(image["type"], "string");
+        assert_eq!(image["format"], "binary");
+
+        // Each refusal the handlers can answer, documented where it can happen.
+        for (method, path, statuses) in [
+            ("get", "/api/v1/floorplan", &["400", "401", "404"][..]),
+            (
+                "put",
+                "/api/v1/floorplan",
+                &["400", "401", "403", "413", "415"][..],
+            ),
+            (
+                "put",
+                "/api/v1/anchors/{id}",
+                &["400", "401", "403", "413", "422"][..],
+            ),
+            (
+                "delete",
+                "/api/v1/anchors/{id}",
+                &["401", "403", "404", "409"][..],
+            ),
+            ("get", "/api/v1/geometry", &["400", "401", "422"][..]),
+            ("get", "/api/v1/geometry/grid", &["400", "401", "422"][..]),
+            ("get", "/api/v1/tags/{id}/track", &["400", "401"][..]),
+        ] {
+            let responses = &operation(&doc, method, path)["responses"];
+            for status in statuses {
+                assert!(
+                    responses.get(*status).is_some(),
+                    "{method} {path}: {status} undocumented"
+                );
+            }
+        }
+        // A query string or a body that does not deserialise is a 400 (the `Query` and
+        // `Json` extractors' rejections), wherever there is one.
+        for ((method, path), op) in operations(&doc) {
+            let has_query = op["parameters"]
+                .as_array()
+                .is_some_and(|ps| ps.iter().any(|p| p["in"] == "query"));
+            if has_query || op.get("requestBody").is_some() {
+                assert!(
+                    op["responses"].get("400").is_some(),
+                    "{method} {path}: takes input but documents no 400"
+                );
+            }
+        }
+    }
 }

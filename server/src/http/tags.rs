@@ -155,8 +155,8 @@ async fn position(
             ),
             headers(("x-belfry-next" = f64,
                 description = "Cursor of the next page (`after=`); absent on the last page"))),
-        (status = 400, description = "Invalid id, time range, limit, cursor or format",
-            body = ErrorBody),
+        (status = 400, description = "An invalid tag id, `from` above `to`, a parameter of \
+            the wrong type or out of its range, or an unknown `format`", body = ErrorBody),
         (status = 401, description = "Missing or invalid token", body = ErrorBody),
         (status = 500, description = "The database failed", body = ErrorBody),
     )
