@@ -1,0 +1,153 @@
+"""Schemathesis hooks for Belfry's API (loaded by scripts/schemathesis.sh).
+
+The OpenAPI document states every rule of a single value (types, ranges, patterns, enums).
+A few rules relate two values, which JSON Schema cannot state; the document says them in
+words, the server answers 400, and Schemathesis would otherwise call that a schema-valid
+request refused. These hooks make Schemathesis's *positive* cases (the ones it claims are
+valid) obey those rules too, so that the check that valid data is accepted stays on for
+every operation. Negative cases are left alone: they are meant to be refused.
+
+The rules (docs/api.md has them for people):
+- PUT /api/v1/anchors/{id}: the body's `id` is the path's.
+- GET /api/v1/tags/{id}/track: `from <= to` (`from` defaults to 0).
+- GET /api/v1/geometry/grid: `bounds` ordered (`xmin <= xmax`, `ymin <= ymax`); at most
+  40,000 grid points.
+- PUT /api/v1/floorplan: `bounds` with `xmin < xmax` and `ymin < ymax`; the body is an
+  image of its declared type (by its content, which a schema cannot say).
+
+Where a case cannot be made to obey a rule (an image's content, the layout of the moment),
+`filter_failure` drops exactly that documented refusal (STATE_DEPENDENT) and nothing else.
+"""
+
+import schemathesis
+
+# The smallest SVG the server takes as one (it checks the content: an `<svg` root element).
+# Schemathesis validates a case again after a hook changed it, and takes bytes for invalid
+# there, so only a text body can be made valid this way: PNG and JPEG bodies stay as
+# generated, and their refusal is one of STATE_DEPENDENT's content rules below.
+SVG = '<svg xmlns="http://www.w3.org/2000/svg" width="9" height="9"/>'
+
+# The server's grid limit (server/src/http/geometry.rs, MAX_API_GRID_POINTS).
+MAX_GRID_POINTS = 40_000
+
+
+def _positive(case):
+    """Whether the case and each of its parts (path, query, body) are meant to be valid: a
+    case of the coverage phase may be negative in its body alone."""
+    meta = case.meta
+    return (
+        meta is not None
+        and meta.generation.mode.is_positive
+        and all(c.mode.is_positive for c in meta.components.values())
+    )
+
+
+def _number(value):
+    """A query value as a number (the coverage phase hands them over as text), else None."""
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, (int, float)):
+        return float(value)
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            return None
+    return None
+
+
+def _ordered(text, strict):
+    """`bounds` text with each axis's two numbers in order (their own spelling kept, since
+    the pattern bounds the spelling); None when a strict rectangle cannot be had by swapping."""
+    parts = text.split(",")
+    if len(parts) != 4:
+        return text
+    try:
+        xmin, ymin, xmax, ymax = (float(p) for p in parts)
+    except ValueError:
+        return text
+    if xmin > xmax:
+        parts[0], parts[2] = parts[2], parts[0]
+    if ymin > ymax:
+        parts[1], parts[3] = parts[3], parts[1]
+    if strict and (xmin == xmax or ymin == ymax):
+        return None
+    return ",".join(parts)
+
+
+@schemathesis.hook
+def before_call(context, case, kwargs):
+    """Makes a valid case obey the rules that relate two values, right before it is sent:
+    after the stateful phase has filled in values from earlier responses (a path id from
+    `GET /api/v1/anchors`), which a `map_case` hook would not see."""
+    if not _positive(case):
+        return
+    label = f"{case.operation.method.upper()} {case.operation.path}"
+    if label == "PUT /api/v1/anchors/{id}":
+        body, path = case.body, case.path_parameters or {}
+        if isinstance(body, dict) and isinstance(path.get("id"), str):
+            case.body = {**body, "id": path["id"]}
+    elif label == "GET /api/v1/tags/{id}/track":
+        q = case.query or {}
+        lo, hi = _number(q.get("from")), _number(q.get("to"))
+        if hi is not None:
+            if lo is not None:
+                if lo > hi:
+                    case.query = {**q, "from": q["to"], "to": q["from"]}
+            elif "from" not in q and hi < 0:
+                # `from` defaults to 0.
+                case.query = {**q, "from": q["to"]}
+    elif label == "GET /api/v1/geometry/grid":
+        q = dict(case.query or {})
+        bounds = q.get("bounds")
+        if isinstance(bounds, str):
+            q["bounds"] = _ordered(bounds, strict=False)
+            try:
+                xmin, ymin, xmax, ymax = (float(p) for p in q["bounds"].split(","))
+                step = _number(q.get("step", 0.5))
+            except ValueError:
+                xmin = None
+            if xmin is not None and step is not None and step > 0:
+                points = ((xmax - xmin) / step + 1) * ((ymax - ymin) / step + 1)
+                if points > MAX_GRID_POINTS:
+                    # The smallest step that fits, with room for rounding.
+                    side = max(xmax - xmin, ymax - ymin)
+                    q["step"] = side / (MAX_GRID_POINTS**0.5 - 2) * 1.01
+        case.query = q
+    elif label == "PUT /api/v1/floorplan":
+        if (case.media_type or "").split(";")[0].strip() == "image/svg+xml":
+            case.body = SVG
+        q = dict(case.query or {})
+        if isinstance(q.get("bounds"), str):
+            q["bounds"] = _ordered(q["bounds"], strict=True) or "0,0,9,9"
+        case.query = q
+
+
+# Documented refusals of schema-valid requests that no generated case can foresee:
+# (operation, status, what the error says).
+STATE_DEPENDENT = [
+    # An image's content: no schema can say "a PNG" (the body is `format: binary`).
+    ("PUT /api/v1/floorplan", 400, b"the floor plan image is empty"),
+    ("PUT /api/v1/floorplan", 400, b"is not a PNG, JPEG or SVG image (by its content)"),
+    ("PUT /api/v1/floorplan", 400, b"but was declared as"),
+    # Without `bounds`, the grid covers the anchors' bounding box, which the run itself
+    # changes (it puts anchors anywhere within +-1e6 m).
+    ("GET /api/v1/geometry/grid", 400, b"the grid would exceed"),
+    # A 422 of the geometry is the layout's, never the request's: the geometry is singular
+    # at the point (far away from every anchor, or on one), or the run has deleted all
+    # anchors but one or two.
+    ("GET /api/v1/geometry", 422, b""),
+    ("GET /api/v1/geometry/grid", 422, b""),
+]
+
+
+@schemathesis.hook
+def filter_failure(context, failure, case, response):
+    """Keeps every failure but the documented refusals of STATE_DEPENDENT."""
+    if response is None:
+        return True
+    label = f"{case.operation.method.upper()} {case.operation.path}"
+    return not any(
+        label == op and response.status_code == status and what in response.content
+        for op, status, what in STATE_DEPENDENT
+    )
