@@ -31,6 +31,8 @@ pub const RANGES_REPLACED_TOTAL: &str = "belfry_ranges_replaced_total";
 pub const RANGES_GATED_TOTAL: &str = "belfry_ranges_gated_total";
 /// Tracks re-acquired from a snapshot fix.
 pub const REACQUISITIONS_TOTAL: &str = "belfry_reacquisitions_total";
+/// Estimates withheld because a tag's filter diverged (the tag then starts afresh).
+pub const ESTIMATES_DIVERGED_TOTAL: &str = "belfry_estimates_diverged_total";
 /// Rows committed, by `table`.
 pub const STORE_ROWS_WRITTEN_TOTAL: &str = "belfry_store_rows_written_total";
 /// Rows that cannot be keyed (a non-finite `t`) and were not stored.
@@ -142,6 +144,10 @@ pub const ALL: &[Metric] = &[
     counter(
         REACQUISITIONS_TOTAL,
         "Tracks re-acquired from a snapshot fix.",
+    ),
+    counter(
+        ESTIMATES_DIVERGED_TOTAL,
+        "Estimates withheld because a tag's filter diverged; the tag starts afresh.",
     ),
     counter(STORE_ROWS_WRITTEN_TOTAL, "Rows committed, by table."),
     counter(

@@ -34,8 +34,8 @@ use tokio::sync::{broadcast, mpsc, watch};
 use tokio_util::sync::CancellationToken;
 
 use crate::metrics::{
-    EPOCHS_TOTAL, ESTIMATES_TOTAL, FRAMES_DROPPED_TOTAL, FRAMES_TRACKED_TOTAL, RANGES_GATED_TOTAL,
-    RANGES_REPLACED_TOTAL, REACQUISITIONS_TOTAL, REASON,
+    EPOCHS_TOTAL, ESTIMATES_DIVERGED_TOTAL, ESTIMATES_TOTAL, FRAMES_DROPPED_TOTAL,
+    FRAMES_TRACKED_TOTAL, RANGES_GATED_TOTAL, RANGES_REPLACED_TOTAL, REACQUISITIONS_TOTAL, REASON,
 };
 use crate::store::{CheckpointPart, WriteItem};
 
@@ -377,5 +377,6 @@ fn export_stats(set: &TrackerSet, seen: &mut belfry_core::tracker::TrackerStats)
     metrics::counter!(RANGES_REPLACED_TOTAL).increment(d(now.replaced, seen.replaced));
     metrics::counter!(RANGES_GATED_TOTAL).increment(d(now.gated, seen.gated));
     metrics::counter!(REACQUISITIONS_TOTAL).increment(d(now.reacquired, seen.reacquired));
+    metrics::counter!(ESTIMATES_DIVERGED_TOTAL).increment(d(now.diverged, seen.diverged));
     *seen = now;
 }

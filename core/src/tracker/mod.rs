@@ -61,6 +61,10 @@ pub struct TrackerStats {
     pub replaced: u64,
     /// Ranges refused by the gate.
     pub gated: u64,
+    /// Estimates withheld because the filter had diverged to a non-finite state (extreme
+    /// anchor settings can do that); the tag's filter then starts afresh.
+    #[serde(default)]
+    pub diverged: u64,
 }
 
 impl TrackerStats {
@@ -75,6 +79,7 @@ impl TrackerStats {
         self.reacquired += o.reacquired;
         self.replaced += o.replaced;
         self.gated += o.gated;
+        self.diverged += o.diverged;
     }
 }
 
@@ -417,7 +422,35 @@ impl Tracker {
         }
     }
 
+    /// Closes the open epoch into `out`, never with a non-finite estimate: the API, the
+    /// stream and the store hold positions as numbers, and a diverged filter (NaN or infinite
+    /// state, e.g. after an anchor's `range_variance` of 1e-300 was put) would only go on
+    /// diverging. Its estimate is withheld and counted, and the tag starts afresh with its
+    /// next epoch (`init`), as a new tag does.
     fn close_epoch(&mut self, out: &mut Vec<Estimate>) {
+        let start = out.len();
+        self.close_epoch_unchecked(out);
+        let finite = |e: &Estimate| {
+            [e.x, e.y, e.z].iter().chain(&e.cov).all(|v| v.is_finite())
+                && e.velocity.is_none_or(|v| v.iter().all(|c| c.is_finite()))
+                && e.scale_factor.is_none_or(f64::is_finite)
+        };
+        if out[start..].iter().all(finite) {
+            return;
+        }
+        let closed: Vec<Estimate> = out.drain(start..).collect();
+        for e in closed {
+            if finite(&e) {
+                out.push(e);
+            } else {
+                self.stats.diverged += 1;
+            }
+        }
+        self.filter = None;
+        self.scale_factor = None;
+    }
+
+    fn close_epoch_unchecked(&mut self, out: &mut Vec<Estimate>) {
         let Some(open) = self.open.take() else { return };
         let odo = std::mem::take(&mut self.odo_current);
         self.odo_current = std::mem::take(&mut self.odo_next);

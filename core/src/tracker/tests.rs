@@ -708,3 +708,40 @@ method = "none"
         "without: {without:.3} m, with {with:.3} m"
     );
 }
+
+/// A filter driven to a non-finite state (here by a process noise of 1e300 m^2/s: valid,
+/// absurd) never publishes it: those estimates are withheld and counted, and the tag starts
+/// afresh with its next epoch, which is published again.
+#[test]
+fn a_diverged_filter_is_withheld_and_starts_afresh() {
+    let f = facility(
+        "[tracking]\ninitial_position = [4.5, 4.5]\nreorder_window_s = 0.0\n\
+         process_noise = 1e300\n[tracking.nlos]\nmethod = \"none\"",
+    );
+    let mut tr = tracker(&f);
+    let mut frames = Vec::new();
+    for i in 0..40 {
+        frames.extend(epoch_frames(
+            T0 + f64::from(i),
+            &true_ranges(Vector3::new(3.0, 6.0, 0.0)),
+        ));
+    }
+    let out = run(&mut tr, frames);
+    let diverged = tr.stats().diverged;
+    assert!(diverged > 0, "{:?}", tr.stats());
+    assert_eq!(
+        out.len() as u64 + diverged,
+        40,
+        "every epoch published or withheld"
+    );
+    for e in &out {
+        assert!(
+            [e.x, e.y, e.z].iter().chain(&e.cov).all(|v| v.is_finite()),
+            "{e:?}"
+        );
+    }
+    assert!(
+        out.last().is_some_and(|e| e.t > T0 + 35.0),
+        "not published again"
+    );
+}
