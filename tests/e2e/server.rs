@@ -556,7 +556,19 @@ fn slow_subscriber_loses_oldest_and_shutdown_writes_everything_queued() {
     let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
     let grams = datagrams(&frames, 9, &facility.gateways[0].key_hex);
     send_paced(&sock, &server.udp, &grams, &facility.gateways[0].key_hex);
-    // Stop at once: the pipeline and the writer must still store every estimate.
+    // Every datagram read (this sender, unlike a gateway, does not resend what a busy server
+    // had not read yet when it stopped), then stop at once: the pipeline and the writer must
+    // still store every estimate.
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let gws = get(&server.url("/api/v1/gateways"), None).unwrap();
+        let read =
+            gws[0]["datagrams"].as_u64().unwrap_or(0) + gws[0]["duplicates"].as_u64().unwrap_or(0);
+        if read >= grams.len() as u64 || Instant::now() > deadline {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
     std::thread::sleep(Duration::from_millis(300));
     let mut lagged = 0u64;
     let mut got = 0usize;
