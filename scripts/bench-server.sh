@@ -27,6 +27,8 @@
 # settling; every server is stopped with SIGTERM (SIGKILL after 30 s).
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# shellcheck source=scripts/lib.sh
+source scripts/lib.sh
 duration=${1:-20}
 [[ "$duration" =~ ^[0-9]+$ ]] && [ "$duration" -ge 4 ] && [ "$duration" -le 600 ] \
   || { echo "DURATION_S must be whole seconds, 4 to 600" >&2; exit 2; }
@@ -39,14 +41,7 @@ dir=$(mktemp -d)
 pid=""
 
 stop_server() {
-  [ -n "$pid" ] || return 0
-  kill -TERM "$pid" 2>/dev/null || true
-  for _ in $(seq 300); do
-    kill -0 "$pid" 2>/dev/null || break
-    sleep 0.1
-  done
-  kill -KILL "$pid" 2>/dev/null || true
-  wait "$pid" 2>/dev/null || true
+  stop_pid "$pid" 30
   pid=""
 }
 trap 'stop_server; rm -rf "$dir"' EXIT

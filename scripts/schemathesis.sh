@@ -17,6 +17,8 @@
 # the last anchor is a documented 409).
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# shellcheck source=scripts/lib.sh
+source scripts/lib.sh
 
 # Pinned: a newer Schemathesis adds checks and generators, which is welcome, but as a change
 # of its own, not as a CI failure out of the blue.
@@ -40,14 +42,7 @@ fi
 dir=$(mktemp -d)
 pid=""
 stop_demo() {
-  [ -n "$pid" ] || return 0
-  kill -TERM "$pid" 2>/dev/null || true
-  for _ in $(seq 150); do
-    kill -0 "$pid" 2>/dev/null || break
-    sleep 0.1
-  done
-  kill -KILL "$pid" 2>/dev/null || true
-  wait "$pid" 2>/dev/null || true
+  stop_pid "$pid" 15
   pid=""
 }
 trap 'stop_demo; rm -rf "$dir"' EXIT
