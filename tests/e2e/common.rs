@@ -62,14 +62,19 @@ where
 }
 
 /// Takes the database's write lock (`BEGIN IMMEDIATE` on a connection of its own) `after` from
-/// now and holds it for `hold`; returns how long it was held.
+/// now and holds it for `hold`. Returns the thread (it answers how long the lock was held) and
+/// a receiver that gets `()` once the lock is held.
 pub fn hold_write_lock(
     db: &Path,
     after: Duration,
     hold: Duration,
-) -> std::thread::JoinHandle<Duration> {
+) -> (
+    std::thread::JoinHandle<Duration>,
+    std::sync::mpsc::Receiver<()>,
+) {
     let url = format!("sqlite://{}", db.display());
-    std::thread::spawn(move || {
+    let (held_tx, held_rx) = std::sync::mpsc::channel();
+    let handle = std::thread::spawn(move || {
         std::thread::sleep(after);
         let rt = tokio::runtime::Builder::new_current_thread()
             .enable_all()
@@ -90,6 +95,7 @@ pub fn hold_write_lock(
                 .await
                 .expect("lock");
             let t0 = Instant::now();
+            let _ = held_tx.send(());
             tokio::time::sleep(hold).await;
             let held = t0.elapsed();
             sqlx::raw_sql("COMMIT")
@@ -99,5 +105,6 @@ pub fn hold_write_lock(
             conn.close().await.unwrap();
             held
         })
-    })
+    });
+    (handle, held_rx)
 }

@@ -43,7 +43,7 @@ fn an_overload_then_a_light_load_loses_nothing_and_keeps_every_tag_in_order() {
     // lock from 3 s to 10 s after the start, longer than the server's busy timeout, so the
     // store's writes fail and are retried, its queue fills, and ingest must stop reading and
     // acknowledging while the gateways keep sending.
-    let locker = hold_write_lock(&db, Duration::from_secs(3), Duration::from_secs(7));
+    let (locker, _) = hold_write_lock(&db, Duration::from_secs(3), Duration::from_secs(7));
     let out = Command::new(bin("belfry-loadgen"))
         .args(common)
         .args(["--server", &server.udp, "--http", &server.http])

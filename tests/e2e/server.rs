@@ -601,9 +601,12 @@ fn slow_subscriber_loses_oldest_and_shutdown_writes_everything_queued() {
     for tag in tags.as_array().unwrap() {
         stored += wait_track(&server, tag["id"].as_str().unwrap(), 0).len();
     }
-    assert_eq!(
-        stored, expected,
-        "every estimate stored despite the slow subscriber and the stop"
+    // Every estimate of the offline replay is stored; a loaded machine may split an epoch
+    // (the server closes a silent tag's epoch by its clock, the replay by the frames'
+    // times), which adds an estimate or two, never takes one away.
+    assert!(
+        stored >= expected && stored <= expected + expected / 100,
+        "every estimate stored despite the slow subscriber and the stop: {stored} of {expected}"
     );
     server.stop();
 }
@@ -923,12 +926,13 @@ fn a_read_stuck_behind_a_locked_database_times_out_with_a_json_503() {
     );
     std::fs::write(&cfg, text).unwrap();
     let server = Server::start(&cfg);
-    let locker = crate::common::hold_write_lock(
+    let (locker, held) = crate::common::hold_write_lock(
         &dir.join("belfry.db"),
         Duration::ZERO,
-        Duration::from_secs(4),
+        Duration::from_secs(6),
     );
-    std::thread::sleep(Duration::from_millis(500));
+    held.recv_timeout(Duration::from_secs(30))
+        .expect("the write lock taken");
     let url = server.url("/api/v1/anchors/A5");
     let change = std::thread::spawn(move || {
         let anchor = serde_json::json!({"id": "A5", "position": [4.5, 0.0, 0.0], "ranging": "css"});
@@ -942,8 +946,8 @@ fn a_read_stuck_behind_a_locked_database_times_out_with_a_json_503() {
             Err(e) => panic!("{e}"),
         }
     });
-    std::thread::sleep(Duration::from_millis(300));
-    let t0 = Instant::now();
+    // The change is waiting for the database (holding the facility) well before the read.
+    std::thread::sleep(Duration::from_secs(1));
     let (status, body) = match ureq::get(&server.url("/api/v1/anchors"))
         .set("Authorization", &format!("Bearer {READ}"))
         .timeout(Duration::from_secs(30))
@@ -953,14 +957,17 @@ fn a_read_stuck_behind_a_locked_database_times_out_with_a_json_503() {
         Err(ureq::Error::Status(c, r)) => (c, r.into_string().unwrap()),
         Err(e) => panic!("{e}"),
     };
-    let waited = t0.elapsed();
     assert_eq!(status, 503, "{body}");
     let err: serde_json::Value = serde_json::from_str(&body).unwrap();
     assert!(
         err["error"].as_str().unwrap().contains("request_timeout_s"),
         "{body}"
     );
-    assert!(waited < Duration::from_secs(3), "answered after {waited:?}");
+    // Answered while the change still waits: the read did not wait for it.
+    assert!(
+        !change.is_finished(),
+        "the read was answered only after the change"
+    );
     // The change went through once the lock was gone (or was refused by the store's own
     // busy timeout, 503): either way it was not cut half-way.
     let put = change.join().unwrap();

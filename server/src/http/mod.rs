@@ -137,6 +137,15 @@ impl IntoResponse for ApiError {
 
 impl From<crate::store::StoreError> for ApiError {
     fn from(e: crate::store::StoreError) -> Self {
+        // A database locked by another process past the busy timeout (a backup, an
+        // operator's `sqlite3` shell) is temporary: 503, try again; anything else is ours.
+        if let crate::store::StoreError::Sql(sqlx::Error::Database(d)) = &e
+            && matches!(d.code().as_deref(), Some("5" | "6" | "517"))
+        {
+            return ApiError::Unavailable(
+                "the database is locked by another process; try again".to_owned(),
+            );
+        }
         ApiError::Internal(e.into())
     }
 }
