@@ -243,9 +243,16 @@ fn geometry_bodies_round_trip() {
 #[test]
 fn system_bodies_round_trip() {
     let gw: GatewayStatus = roundtrip(
-        r#"{"id":"G1","last_seen_t":null,"datagrams":0,"frames":0,"duplicates":0,"refused":0,"acked":0}"#,
+        r#"{"id":"G1","last_seen_t":null,"datagrams":0,"frames":0,"duplicates":0,"refused":0,"acked":0,"frames_refused":2}"#,
     );
     assert_eq!(gw.last_seen_t, None);
+    assert_eq!(gw.frames_refused, 2);
+    // A server from before `frames_refused` answers without it: read as 0.
+    let older: GatewayStatus = serde_json::from_str(
+        r#"{"id":"G1","last_seen_t":null,"datagrams":0,"frames":0,"duplicates":0,"refused":0,"acked":0}"#,
+    )
+    .unwrap();
+    assert_eq!(older.frames_refused, 0);
     let h: HealthBody = roundtrip(
         r#"{"status":"degraded","store":{"healthy":true,"consecutive_failures":0,"failures":0,"dropped_rows":0,"last_error":null,"last_error_t":null},"tags":1,"queue_depth":0,"store_queue":7,"journal_error":"No space left on device"}"#,
     );
