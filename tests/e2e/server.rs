@@ -894,7 +894,10 @@ fn a_stream_client_that_answers_no_ping_is_closed_and_one_that_reads_stays() {
     assert_eq!(u16::from_be_bytes([close[0], close[1]]), 1011);
     let reason = String::from_utf8_lossy(&close[2..]);
     assert!(reason.contains("ws_pong_timeout_s"), "{reason}");
-    let metrics = ureq::get(&server.url("/metrics"))
+    // An agent of its own (no connection pooled to an earlier test's server on this port).
+    let metrics = ureq::AgentBuilder::new()
+        .build()
+        .get(&server.url("/metrics"))
         .call()
         .unwrap()
         .into_string()
@@ -926,6 +929,9 @@ fn a_read_stuck_behind_a_locked_database_times_out_with_a_json_503() {
     );
     std::fs::write(&cfg, text).unwrap();
     let server = Server::start(&cfg);
+    // An agent of its own: ureq's shared one may hold a pooled connection to a port an
+    // earlier test's server had (ports are reused), which this server resets.
+    let agent = ureq::AgentBuilder::new().build();
     let (locker, held) = crate::common::hold_write_lock(
         &dir.join("belfry.db"),
         Duration::ZERO,
@@ -934,9 +940,11 @@ fn a_read_stuck_behind_a_locked_database_times_out_with_a_json_503() {
     held.recv_timeout(Duration::from_secs(30))
         .expect("the write lock taken");
     let url = server.url("/api/v1/anchors/A5");
+    let put_agent = agent.clone();
     let change = std::thread::spawn(move || {
         let anchor = serde_json::json!({"id": "A5", "position": [4.5, 0.0, 0.0], "ranging": "css"});
-        match ureq::put(&url)
+        match put_agent
+            .put(&url)
             .set("Authorization", &format!("Bearer {ADMIN}"))
             .timeout(Duration::from_secs(30))
             .send_json(anchor)
@@ -948,7 +956,8 @@ fn a_read_stuck_behind_a_locked_database_times_out_with_a_json_503() {
     });
     // The change is waiting for the database (holding the facility) well before the read.
     std::thread::sleep(Duration::from_secs(1));
-    let (status, body) = match ureq::get(&server.url("/api/v1/anchors"))
+    let (status, body) = match agent
+        .get(&server.url("/api/v1/anchors"))
         .set("Authorization", &format!("Bearer {READ}"))
         .timeout(Duration::from_secs(30))
         .call()
@@ -973,7 +982,13 @@ fn a_read_stuck_behind_a_locked_database_times_out_with_a_json_503() {
     let put = change.join().unwrap();
     locker.join().unwrap();
     assert!(matches!(put, 201 | 503), "{put}");
-    let anchors = get(&server.url("/api/v1/anchors"), Some(READ)).unwrap();
+    let anchors: serde_json::Value = agent
+        .get(&server.url("/api/v1/anchors"))
+        .set("Authorization", &format!("Bearer {READ}"))
+        .call()
+        .unwrap()
+        .into_json()
+        .unwrap();
     let has_a5 = anchors.as_array().unwrap().iter().any(|a| a["id"] == "A5");
     assert_eq!(has_a5, put == 201, "{anchors}");
     server.stop();
@@ -985,18 +1000,21 @@ fn a_read_stuck_behind_a_locked_database_times_out_with_a_json_503() {
 fn oversized_uris_and_headers_get_json_414_and_431() {
     let dir = temp_dir("serve-sizes");
     let server = Server::start(&css_floor_config(&dir));
+    // An agent of its own (no connection pooled to an earlier test's server on this port).
+    let agent = ureq::AgentBuilder::new().build();
     let call = |req: ureq::Request| match req.timeout(Duration::from_secs(10)).call() {
         Ok(r) => (r.status(), r.into_string().unwrap()),
         Err(ureq::Error::Status(c, r)) => (c, r.into_string().unwrap()),
         Err(e) => panic!("{e}"),
     };
     let long = format!("/api/v1/tags?token={READ}&pad={}", "x".repeat(20_000));
-    let (status, body) = call(ureq::get(&server.url(&long)));
+    let (status, body) = call(agent.get(&server.url(&long)));
     assert_eq!(status, 414, "{body}");
     let err: serde_json::Value = serde_json::from_str(&body).unwrap();
     assert!(err["error"].as_str().unwrap().contains("16384"), "{body}");
     let (status, body) = call(
-        ureq::get(&server.url("/api/v1/tags"))
+        agent
+            .get(&server.url("/api/v1/tags"))
             .set("Authorization", &format!("Bearer {READ}"))
             .set("X-Pad", &"y".repeat(40_000)),
     );
@@ -1005,6 +1023,6 @@ fn oversized_uris_and_headers_get_json_414_and_431() {
     assert!(err["error"].as_str().unwrap().contains("32768"), "{body}");
     // Below the limits the same requests are served.
     let ok = format!("/api/v1/tags?token={READ}&pad={}", "x".repeat(10_000));
-    assert_eq!(call(ureq::get(&server.url(&ok))).0, 200);
+    assert_eq!(call(agent.get(&server.url(&ok))).0, 200);
     server.stop();
 }
