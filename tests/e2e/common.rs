@@ -108,3 +108,13 @@ pub fn hold_write_lock(
     });
     (handle, held_rx)
 }
+
+/// The HTTP client of the tests: no pooled connections. ureq's shared agent keeps idle
+/// connections per host and port, and ports are reused across the servers the tests start:
+/// a request could go out on a connection to an earlier, stopped server, and the new server
+/// on that port resets it ("connection reset by peer" in CI).
+pub fn agent() -> &'static ureq::Agent {
+    static AGENT: std::sync::LazyLock<ureq::Agent> =
+        std::sync::LazyLock::new(|| ureq::AgentBuilder::new().max_idle_connections(0).build());
+    &AGENT
+}

@@ -197,7 +197,8 @@ impl Browser {
 
 impl Drop for Browser {
     fn drop(&mut self) {
-        let _ = ureq::delete(&self.session)
+        let _ = crate::common::agent()
+            .delete(&self.session)
             .timeout(Duration::from_secs(10))
             .call();
         let _ = self.driver.kill();
@@ -208,7 +209,9 @@ impl Drop for Browser {
 
 /// One WebDriver call; the answer's `value`, or the WebDriver error as text.
 fn call(method: &str, url: &str, body: Option<Value>) -> Result<Value, String> {
-    let req = ureq::request(method, url).timeout(Duration::from_secs(30));
+    let req = crate::common::agent()
+        .request(method, url)
+        .timeout(Duration::from_secs(30));
     let resp = match body {
         Some(b) => req.send_json(b),
         None => req.call(),
@@ -330,7 +333,8 @@ fn floorplan_svg() -> String {
 }
 
 fn http_get(url: &str) -> Result<Value, (u16, Value)> {
-    match ureq::get(url)
+    match crate::common::agent()
+        .get(url)
         .set("Authorization", &format!("Bearer {READ}"))
         .timeout(Duration::from_secs(10))
         .call()
@@ -348,7 +352,8 @@ fn put_floorplan(
     content_type: Option<&str>,
     body: &[u8],
 ) -> (u16, Value) {
-    let mut req = ureq::put(&s.url(&format!("/api/v1/floorplan?bounds={bounds}")))
+    let mut req = crate::common::agent()
+        .put(&s.url(&format!("/api/v1/floorplan?bounds={bounds}")))
         .set("Authorization", &format!("Bearer {token}"))
         .timeout(Duration::from_secs(10));
     if let Some(ct) = content_type {
@@ -855,7 +860,8 @@ fn floor_plan_uploads_are_checked_stored_and_survive_a_restart() {
     assert_eq!(code, 404, "{body}");
     assert!(body["error"].as_str().unwrap().contains("floor plan"));
     // What the page asks: "none" without an error status the browser would log.
-    let none = ureq::get(&server.url("/api/v1/floorplan?optional=true"))
+    let none = crate::common::agent()
+        .get(&server.url("/api/v1/floorplan?optional=true"))
         .set("Authorization", &format!("Bearer {READ}"))
         .call()
         .unwrap();
@@ -938,7 +944,8 @@ fn floor_plan_uploads_are_checked_stored_and_survive_a_restart() {
 
     // After a restart the same image and bounds are served.
     let server = Server::start(&cfg);
-    let resp = ureq::get(&server.url("/api/v1/floorplan"))
+    let resp = crate::common::agent()
+        .get(&server.url("/api/v1/floorplan"))
         .set("Authorization", &format!("Bearer {READ}"))
         .call()
         .expect("floor plan");
@@ -951,13 +958,15 @@ fn floor_plan_uploads_are_checked_stored_and_survive_a_restart() {
     std::io::Read::read_to_end(&mut resp.into_reader(), &mut got).unwrap();
     assert_eq!(got, png);
     // The page polls with the ETag: unchanged is a bodiless 304.
-    let again = ureq::get(&server.url("/api/v1/floorplan?optional=true"))
+    let again = crate::common::agent()
+        .get(&server.url("/api/v1/floorplan?optional=true"))
         .set("Authorization", &format!("Bearer {READ}"))
         .set("If-None-Match", &etag)
         .call()
         .expect("conditional GET");
     assert_eq!(again.status(), 304);
-    let stale = ureq::get(&server.url("/api/v1/floorplan"))
+    let stale = crate::common::agent()
+        .get(&server.url("/api/v1/floorplan"))
         .set("Authorization", &format!("Bearer {READ}"))
         .set("If-None-Match", "\"api-0-0\"")
         .call()
@@ -965,7 +974,8 @@ fn floor_plan_uploads_are_checked_stored_and_survive_a_restart() {
     assert_eq!(stale.status(), 200);
 
     // Deleted: 404 again (no [floorplan] in this facility), then 404 for a second delete.
-    let del = |token: &str| match ureq::delete(&server.url("/api/v1/floorplan"))
+    let del = |token: &str| match crate::common::agent()
+        .delete(&server.url("/api/v1/floorplan"))
         .set("Authorization", &format!("Bearer {token}"))
         .call()
     {
@@ -982,7 +992,10 @@ fn floor_plan_uploads_are_checked_stored_and_survive_a_restart() {
     );
 
     // The page itself needs no token.
-    let page = ureq::get(&server.base()).call().expect("GET /");
+    let page = crate::common::agent()
+        .get(&server.base())
+        .call()
+        .expect("GET /");
     assert!(page.content_type().starts_with("text/html"));
     assert!(page.header("content-security-policy").is_some());
     assert!(page.into_string().unwrap().contains("/dashboard/app.js"));
@@ -999,7 +1012,8 @@ fn a_configured_floor_plan_is_served_relative_to_the_facility_file() {
     text.push_str("\n[floorplan]\nimage = \"plans/room.svg\"\nbounds_m = [0.0, 0.0, 10.0, 8.0]\n");
     std::fs::write(&cfg, text).unwrap();
     let server = Server::start(&cfg);
-    let resp = ureq::get(&server.url("/api/v1/floorplan"))
+    let resp = crate::common::agent()
+        .get(&server.url("/api/v1/floorplan"))
         .set("Authorization", &format!("Bearer {READ}"))
         .call()
         .expect("floor plan");

@@ -82,13 +82,15 @@ fn demo_prints_a_dashboard_link_and_serves_moving_tags() {
     assert!(gw[0]["datagrams"].as_u64() > Some(10), "{gw}");
     assert_eq!(gw[0]["refused"], 0);
     // The dashboard and its floor plan are served.
-    let page = ureq::get(&format!("{base}/"))
+    let page = crate::common::agent()
+        .get(&format!("{base}/"))
         .call()
         .unwrap()
         .into_string()
         .unwrap();
     assert!(page.contains("<html"), "{page}");
-    let fp = ureq::get(&format!("{base}/api/v1/floorplan"))
+    let fp = crate::common::agent()
+        .get(&format!("{base}/api/v1/floorplan"))
         .set("Authorization", &format!("Bearer {token}"))
         .call()
         .unwrap();
@@ -97,7 +99,8 @@ fn demo_prints_a_dashboard_link_and_serves_moving_tags() {
     // token, printed apart, can.
     assert_ne!(admin, token);
     let anchor = serde_json::json!({"id": "AX", "position": [1.0, 1.0, 3.0], "ranging": "uwb"});
-    let put = |t: &str| match ureq::put(&format!("{base}/api/v1/anchors/AX"))
+    let put = |t: &str| match crate::common::agent()
+        .put(&format!("{base}/api/v1/anchors/AX"))
         .set("Authorization", &format!("Bearer {t}"))
         .send_json(anchor.clone())
     {

@@ -159,7 +159,8 @@ fn replayed_datagrams_are_refused_after_a_restart() {
         assert_eq!(ack.session, session);
         assert_eq!(ack.cumulative, grams.len() as u64);
     }
-    let metrics = ureq::get(&server.url("/metrics"))
+    let metrics = crate::common::agent()
+        .get(&server.url("/metrics"))
         .call()
         .unwrap()
         .into_string()

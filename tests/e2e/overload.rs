@@ -1,5 +1,5 @@
 //! Backpressure instead of drops: `belfry-loadgen` drives a real `belfryd serve` at a burst of
-//! 80,000 frames/s while another process holds the database's write lock for 7 s, then at a
+//! 80,000 frames/s while another process holds the database's write lock for 9 s, then at a
 //! light load. The server acknowledges only what is in its journal and stops reading while a
 //! queue behind it is full, so the load generator's gateways keep what is not acknowledged and
 //! send it later; in the end every frame sent is stored once and every epoch of every tag has
@@ -40,10 +40,35 @@ fn an_overload_then_a_light_load_loses_nothing_and_keeps_every_tag_in_order() {
     // 100 tags (4,000 frames/s) for 8 s, and 1,900 more (80,000 frames/s in all) for the
     // first 5 s. A faster build can track and store that, so the overload is made certain:
     // another process (as an operator's `sqlite3` backup would) holds the database's write
-    // lock from 3 s to 10 s after the start, longer than the server's busy timeout, so the
-    // store's writes fail and are retried, its queue fills, and ingest must stop reading and
-    // acknowledging while the gateways keep sending.
-    let (locker, _) = hold_write_lock(&db, Duration::from_secs(3), Duration::from_secs(7));
+    // lock for 9 s from the load's first frames, longer than the server's busy timeout, so
+    // the store's writes fail and are retried, its queue fills, and ingest must stop reading
+    // and acknowledging while the gateways keep sending.
+    // The lock is taken as soon as the load has begun (the server counts its first frames)
+    // and held 9 s, past the end of the 8 s load wherever the load generator's start falls.
+    let metrics_url = format!("http://{}/metrics", server.http);
+    let lock_db = db.clone();
+    let locker = std::thread::spawn(move || {
+        let deadline = std::time::Instant::now() + Duration::from_secs(120);
+        while std::time::Instant::now() < deadline {
+            let text = crate::common::agent()
+                .get(&metrics_url)
+                .call()
+                .ok()
+                .and_then(|r| r.into_string().ok())
+                .unwrap_or_default();
+            let received = text
+                .lines()
+                .find(|l| l.starts_with("belfry_frames_received_total"))
+                .and_then(|l| l.split_whitespace().last()?.parse::<f64>().ok())
+                .unwrap_or(0.0);
+            if received > 0.0 {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let (holder, _) = hold_write_lock(&lock_db, Duration::ZERO, Duration::from_secs(9));
+        holder.join().expect("the lock holder")
+    });
     let out = Command::new(bin("belfry-loadgen"))
         .args(common)
         .args(["--server", &server.udp, "--http", &server.http])
@@ -55,7 +80,7 @@ fn an_overload_then_a_light_load_loses_nothing_and_keeps_every_tag_in_order() {
         .output()
         .unwrap();
     let held = locker.join().expect("the lock holder");
-    assert!(held >= Duration::from_secs(7), "the lock was held {held:?}");
+    assert!(held >= Duration::from_secs(9), "the lock was held {held:?}");
     assert!(
         out.status.success(),
         "{}",

@@ -22,7 +22,9 @@ pub(crate) fn get(
     url: &str,
     token: Option<&str>,
 ) -> Result<serde_json::Value, (u16, serde_json::Value)> {
-    let mut req = ureq::get(url).timeout(Duration::from_secs(10));
+    let mut req = crate::common::agent()
+        .get(url)
+        .timeout(Duration::from_secs(10));
     if let Some(t) = token {
         req = req.set("Authorization", &format!("Bearer {t}"));
     }
@@ -157,7 +159,8 @@ fn served_positions_equal_replay_and_survive_a_restart() {
     let tags = get(&server.url("/api/v1/tags"), Some(READ)).unwrap();
     assert_eq!(tags.as_array().unwrap().len(), 1);
     // Metrics counted each kind of bad datagram once.
-    let metrics = ureq::get(&server.url("/metrics"))
+    let metrics = crate::common::agent()
+        .get(&server.url("/metrics"))
         .call()
         .unwrap()
         .into_string()
@@ -250,11 +253,10 @@ fn auth_and_validation_give_json_errors_and_anchor_changes_apply() {
 
     // A read token cannot change anchors; an admin token can, with validation.
     let anchor = serde_json::json!({"id": "A5", "position": [4.5, 0.0, 0.0], "ranging": "css"});
-    let put = |token: &str, id: &str, body: &serde_json::Value| match ureq::put(
-        &server.url(&format!("/api/v1/anchors/{id}")),
-    )
-    .set("Authorization", &format!("Bearer {token}"))
-    .send_json(body.clone())
+    let put = |token: &str, id: &str, body: &serde_json::Value| match crate::common::agent()
+        .put(&server.url(&format!("/api/v1/anchors/{id}")))
+        .set("Authorization", &format!("Bearer {token}"))
+        .send_json(body.clone())
     {
         Ok(r) => r.status(),
         Err(ureq::Error::Status(c, _)) => c,
@@ -271,7 +273,8 @@ fn auth_and_validation_give_json_errors_and_anchor_changes_apply() {
     assert_eq!(put(ADMIN, "A5", &anchor), 200);
     let list = get(&server.url("/api/v1/anchors"), Some(READ)).unwrap();
     assert_eq!(list.as_array().unwrap().len(), 5);
-    let del = ureq::delete(&server.url("/api/v1/anchors/A5"))
+    let del = crate::common::agent()
+        .delete(&server.url("/api/v1/anchors/A5"))
         .set("Authorization", &format!("Bearer {ADMIN}"))
         .call()
         .unwrap();
@@ -283,7 +286,8 @@ fn auth_and_validation_give_json_errors_and_anchor_changes_apply() {
         404
     );
     // A wrong method is a JSON 405 too.
-    match ureq::post(&server.url("/api/v1/tags"))
+    match crate::common::agent()
+        .post(&server.url("/api/v1/tags"))
         .set("Authorization", &format!("Bearer {ADMIN}"))
         .call()
     {
@@ -312,7 +316,8 @@ fn auth_and_validation_give_json_errors_and_anchor_changes_apply() {
     assert_eq!(h["status"], "ok");
     // Every anchor but one may go; the last one is refused with a reason (a facility without
     // anchors locates nothing, and a simulated one would not start again on this database).
-    let delete = |id: &str| match ureq::delete(&server.url(&format!("/api/v1/anchors/{id}")))
+    let delete = |id: &str| match crate::common::agent()
+        .delete(&server.url(&format!("/api/v1/anchors/{id}")))
         .set("Authorization", &format!("Bearer {ADMIN}"))
         .call()
     {
@@ -342,7 +347,8 @@ fn auth_and_validation_give_json_errors_and_anchor_changes_apply() {
 }
 
 pub(crate) fn metric(s: &Server, name: &str, label: Option<&str>) -> f64 {
-    let text = ureq::get(&s.url("/metrics"))
+    let text = crate::common::agent()
+        .get(&s.url("/metrics"))
         .call()
         .unwrap()
         .into_string()
@@ -400,7 +406,8 @@ fn reordered_frames_silent_tags_unknown_gateways_and_live_anchor_changes() {
 
     // Remove an anchor live; then one more epoch for a new tag, alone, with nothing after it:
     // the silence timeout closes it, and it uses only the three remaining anchors.
-    let del = ureq::delete(&server.url("/api/v1/anchors/A4"))
+    let del = crate::common::agent()
+        .delete(&server.url("/api/v1/anchors/A4"))
         .set("Authorization", &format!("Bearer {ADMIN}"))
         .call()
         .unwrap();
