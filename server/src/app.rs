@@ -99,6 +99,9 @@ pub struct App {
     floorplan: Option<Arc<Floorplan>>,
     /// HTTPS (`server.tls_cert`, `tls_key`), loaded before anything is bound.
     tls: Option<http::serve::Tls>,
+    /// What the last run left, read before the listening line: a database that cannot be
+    /// read (locked past the busy timeout) fails the start, not a server already listening.
+    checkpoint: Option<store::Checkpoint>,
 }
 
 impl App {
@@ -158,6 +161,10 @@ impl App {
         if facility.auth.is_none() && !http.local_addr()?.ip().is_loopback() {
             tracing::warn!("no [auth] table: the API is open to anyone who can reach it");
         }
+        let checkpoint = store
+            .load_checkpoint()
+            .await
+            .context("tracker checkpoint")?;
         Ok(Self {
             facility,
             opts,
@@ -166,6 +173,7 @@ impl App {
             store,
             floorplan,
             tls,
+            checkpoint,
         })
     }
 
@@ -208,6 +216,7 @@ impl App {
             store,
             floorplan,
             tls,
+            checkpoint,
         } = self;
         let metrics = metrics_handle();
         let cancel = CancellationToken::new();
@@ -220,8 +229,7 @@ impl App {
         let health = store.health();
         let workers = opts.workers.max(1);
 
-        // What the last run left: its checkpoint and the journal after it.
-        let checkpoint = store.load_checkpoint().await?;
+        // What the last run left: its checkpoint (read in `build`) and the journal after it.
         let (journal, report) = Journal::open(
             JournalOptions::new(facility.storage.journal_dir()),
             checkpoint.as_ref().map_or(1, |c| c.journal_seq),
