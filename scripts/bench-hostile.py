@@ -5,7 +5,8 @@ cost: the server's resident memory before and with them, and the latency of `GET
 from a well-behaved client while they are open. Loopback only, bounded in time and count.
 
 Usage: scripts/bench-hostile.py [N] [BELFRYD]   (N default 900, below the default
-server.max_http_connections of 1,000; BELFRYD default target/release/belfryd)
+server.max_http_connections of 1,000, at most 900: from nine addresses, 100 each, the default
+server.max_http_connections_per_client; BELFRYD default target/release/belfryd)
 """
 
 import os
@@ -44,6 +45,7 @@ def healthz_ms(addr, n=30):
 
 def main():
     n = int(sys.argv[1]) if len(sys.argv) > 1 else 900
+    assert 1 <= n <= 900, "N: 1 to 900 (nine source addresses of 100 connections each)"
     belfryd = sys.argv[2] if len(sys.argv) > 2 else "target/release/belfryd"
     tmp = tempfile.mkdtemp()
     proc = subprocess.Popen(
@@ -66,8 +68,11 @@ def main():
         base = healthz_ms(addr)
         host, port = addr.split(":")
         socks = []
-        for _ in range(n):
-            s = socket.create_connection((host, int(port)), timeout=5)
+        for i in range(n):
+            # From 127.0.0.2-127.0.0.10: one address has at most
+            # server.max_http_connections_per_client (100) open; /healthz comes from 127.0.0.1.
+            source = (f"127.0.0.{2 + i // 100}", 0)
+            s = socket.create_connection((host, int(port)), timeout=5, source_address=source)
             s.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")  # never finished
             socks.append(s)
         time.sleep(1)

@@ -376,6 +376,7 @@ impl App {
             http::serve::ServeLimits {
                 header_read_timeout: Duration::from_secs_f64(server_config.header_read_timeout_s),
                 max_connections: server_config.max_http_connections,
+                max_connections_per_client: server_config.max_http_connections_per_client,
                 shutdown_grace: opts.shutdown_grace,
                 tls,
             },

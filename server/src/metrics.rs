@@ -53,6 +53,10 @@ pub const STORE_HEALTHY: &str = "belfry_store_healthy";
 pub const WS_CONNECTIONS_TOTAL: &str = "belfry_ws_connections_total";
 /// HTTP connections closed at once because `server.max_http_connections` were open.
 pub const HTTP_CONNECTIONS_REFUSED_TOTAL: &str = "belfry_http_connections_refused_total";
+/// HTTP connections closed at once because their client address had
+/// `server.max_http_connections_per_client` open.
+pub const HTTP_CLIENT_CONNECTIONS_REFUSED_TOTAL: &str =
+    "belfry_http_client_connections_refused_total";
 /// WebSocket stream subscribers now.
 pub const WS_SUBSCRIBERS: &str = "belfry_ws_subscribers";
 /// Stream messages a slow subscriber missed.
@@ -182,6 +186,10 @@ pub const ALL: &[Metric] = &[
     counter(
         HTTP_CONNECTIONS_REFUSED_TOTAL,
         "HTTP connections closed at once: server.max_http_connections were open.",
+    ),
+    counter(
+        HTTP_CLIENT_CONNECTIONS_REFUSED_TOTAL,
+        "HTTP connections closed at once: their client address had server.max_http_connections_per_client open.",
     ),
     counter(
         WS_DROPPED_TOTAL,

@@ -825,6 +825,83 @@ fn slow_headers_are_cut_off_and_connections_beyond_the_cap_closed() {
     server.stop();
 }
 
+/// One client address cannot take every connection slot: past
+/// `server.max_http_connections_per_client` its next connection is closed at once (counted),
+/// while another address (127.0.0.2) is still served, and a slot given back is usable again.
+#[test]
+fn one_client_address_cannot_take_every_connection_slot() {
+    use std::io::{Read, Write};
+    use std::net::{SocketAddr, TcpStream};
+    let dir = temp_dir("serve-per-client");
+    let cfg = css_floor_config(&dir);
+    let text = std::fs::read_to_string(&cfg).unwrap().replacen(
+        "udp_listen = ",
+        "header_read_timeout_s = 30.0\nmax_http_connections = 10\nmax_http_connections_per_client = 3\nudp_listen = ",
+        1,
+    );
+    std::fs::write(&cfg, text).unwrap();
+    let server = Server::start(&cfg);
+    let addr: SocketAddr = server.http.parse().unwrap();
+    let connect_from = |source: &str| -> TcpStream {
+        let s = socket2::Socket::new(socket2::Domain::IPV4, socket2::Type::STREAM, None).unwrap();
+        let from: SocketAddr = format!("{source}:0").parse().unwrap();
+        s.bind(&from.into()).unwrap();
+        s.connect(&addr.into()).unwrap();
+        s.into()
+    };
+    // A plain GET /healthz on `s`: the status line's code, or None when the server closed it.
+    let healthz = |s: &mut TcpStream| -> Option<u16> {
+        s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+        s.write_all(b"GET /healthz HTTP/1.1\r\nHost: a\r\nConnection: close\r\n\r\n")
+            .ok()?;
+        let mut buf = Vec::new();
+        let _ = s.read_to_end(&mut buf);
+        let text = String::from_utf8_lossy(&buf);
+        text.strip_prefix("HTTP/1.1 ")
+            .and_then(|r| r.get(..3))
+            .and_then(|c| c.parse().ok())
+    };
+    // Three connections from 127.0.0.1 that send half a request and hold on.
+    let mut held: Vec<TcpStream> = (0..3)
+        .map(|_| {
+            let mut s = connect_from("127.0.0.1");
+            s.write_all(b"GET /healthz HTTP/1.1\r\n").unwrap();
+            s
+        })
+        .collect();
+    std::thread::sleep(Duration::from_millis(300));
+    // The fourth from the same address is closed without an answer.
+    let mut fourth = connect_from("127.0.0.1");
+    assert_eq!(
+        healthz(&mut fourth),
+        None,
+        "a fourth connection from 127.0.0.1 was served"
+    );
+    // Another address is served although the first holds its three.
+    let mut other = connect_from("127.0.0.2");
+    assert_eq!(healthz(&mut other), Some(200), "127.0.0.2 was locked out");
+    // A slot given back is usable again.
+    drop(held.pop());
+    std::thread::sleep(Duration::from_millis(300));
+    let mut again = connect_from("127.0.0.1");
+    assert_eq!(
+        healthz(&mut again),
+        Some(200),
+        "the freed slot was not given back"
+    );
+    // The metric reads come from 127.0.0.1 too: give its slots back first.
+    drop(held);
+    std::thread::sleep(Duration::from_millis(300));
+    let refused = metric(
+        &server,
+        "belfry_http_client_connections_refused_total",
+        None,
+    );
+    assert!((refused - 1.0).abs() < 1e-9, "refused {refused}");
+    assert!(metric(&server, "belfry_http_connections_refused_total", None).abs() < 1e-9);
+    server.stop();
+}
+
 /// A WebSocket client that answers no ping (gone without closing, or reading nothing) is
 /// closed with 1011 once `server.ws_pong_timeout_s` passes; one that reads (and so answers
 /// the pings) stays. Short timeouts, as a facility file may set them.

@@ -49,6 +49,10 @@ pub struct ServerConfig {
     /// HTTP connections open at once (streams included); keep it below the process's file
     /// limit (`ulimit -n`), so that the server always has descriptors for its own files.
     pub max_http_connections: usize,
+    /// HTTP connections open at once from one client address (an IPv6 client by its /64):
+    /// one host cannot take every slot. Behind a reverse proxy every connection comes from
+    /// the proxy: raise it to `max_http_connections` there.
+    pub max_http_connections_per_client: usize,
     /// Seconds a client has to send a request's headers once it started (slowloris).
     pub header_read_timeout_s: f64,
     /// WebSocket stream connections at once per token (with `[auth]`; an open API has only
@@ -81,6 +85,7 @@ impl Default for ServerConfig {
             max_ws_connections: 1_000,
             max_ws_connections_per_token: 100,
             max_http_connections: 1_000,
+            max_http_connections_per_client: 100,
             header_read_timeout_s: 10.0,
             tls_cert: None,
             tls_key: None,
@@ -333,6 +338,12 @@ impl Facility {
         }
         if self.server.max_http_connections == 0 {
             return Err(invalid("server.max_http_connections", "must be at least 1"));
+        }
+        if self.server.max_http_connections_per_client == 0 {
+            return Err(invalid(
+                "server.max_http_connections_per_client",
+                "must be at least 1",
+            ));
         }
         positive(
             "server.header_read_timeout_s",

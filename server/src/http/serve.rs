@@ -2,10 +2,14 @@
 //! `axum::serve` does, plus what a server on a shared network needs and `axum::serve` does
 //! not offer: a deadline for a request's headers (slowloris: connections that send headers a
 //! byte at a time were held open for as long as they liked) and a cap on open connections
-//! (each holds a file descriptor; with a low limit `/healthz` became unreachable).
+//! (each holds a file descriptor; with a low limit `/healthz` became unreachable), overall
+//! and per client address (one host holding every slot locked every other client out until
+//! its connections timed out).
 
-use std::sync::Arc;
+use std::collections::HashMap;
+use std::net::IpAddr;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use axum::Router;
@@ -30,6 +34,8 @@ pub struct ServeLimits {
     pub header_read_timeout: Duration,
     /// Open connections at once (WebSocket streams included); the next one is closed at once.
     pub max_connections: usize,
+    /// Open connections at once from one client address (`max_http_connections_per_client`).
+    pub max_connections_per_client: usize,
     /// How long open connections get to finish at shutdown.
     pub shutdown_grace: Duration,
     /// HTTPS: the handshake runs first (within `header_read_timeout`).
@@ -77,6 +83,70 @@ pub fn tls_acceptor(cert_path: &str, key_path: &str) -> anyhow::Result<Tls> {
     Ok(Tls(tokio_rustls::TlsAcceptor::from(Arc::new(config))))
 }
 
+/// Open connections per client address; a [`ClientPermit`] gives its slot back when dropped.
+#[derive(Debug, Default)]
+struct ClientSlots {
+    open: Mutex<HashMap<IpAddr, usize>>,
+}
+
+/// One open connection of a client address.
+struct ClientPermit {
+    slots: Arc<ClientSlots>,
+    ip: IpAddr,
+}
+
+impl ClientSlots {
+    /// A slot for `ip` when it has fewer than `max` open.
+    fn try_acquire(self: &Arc<Self>, ip: IpAddr, max: usize) -> Option<ClientPermit> {
+        let mut open = self
+            .open
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        let n = open.entry(ip).or_insert(0);
+        if *n >= max {
+            return None;
+        }
+        *n += 1;
+        Some(ClientPermit {
+            slots: Arc::clone(self),
+            ip,
+        })
+    }
+}
+
+impl Drop for ClientPermit {
+    fn drop(&mut self) {
+        let mut open = self
+            .slots
+            .open
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        // The entry goes with the last connection: the map holds open clients only.
+        if let Some(n) = open.get_mut(&self.ip) {
+            *n -= 1;
+            if *n == 0 {
+                open.remove(&self.ip);
+            }
+        }
+    }
+}
+
+/// The client address a per-client cap counts: an IPv4 address, or an IPv6 address mapped
+/// from one, as itself; other IPv6 addresses by their /64 (one host picks any address of
+/// its /64 at will).
+fn client_key(ip: IpAddr) -> IpAddr {
+    match ip {
+        IpAddr::V4(_) => ip,
+        IpAddr::V6(v6) => match v6.to_ipv4_mapped() {
+            Some(v4) => IpAddr::V4(v4),
+            None => {
+                let s = v6.segments();
+                IpAddr::V6(std::net::Ipv6Addr::new(s[0], s[1], s[2], s[3], 0, 0, 0, 0))
+            }
+        },
+    }
+}
+
 /// Serves `app` on `listener` until `cancel`, then lets open connections finish (bounded by
 /// `limits.shutdown_grace`).
 ///
@@ -99,8 +169,10 @@ pub async fn serve(
     let slots = Arc::new(Semaphore::new(limits.max_connections));
     let graceful = GracefulShutdown::new();
     let refused = AtomicU64::new(0);
+    let clients = Arc::new(ClientSlots::default());
+    let refused_client = AtomicU64::new(0);
     loop {
-        let (tcp, _peer) = tokio::select! {
+        let (tcp, peer) = tokio::select! {
             () = cancel.cancelled() => break,
             accepted = listener.accept() => match accepted {
                 Ok(a) => a,
@@ -124,6 +196,22 @@ pub async fn serve(
                 );
             }
             metrics::counter!(crate::metrics::HTTP_CONNECTIONS_REFUSED_TOTAL).increment(1);
+            drop(tcp);
+            continue;
+        };
+        let client = client_key(peer.ip());
+        let Some(client_permit) = clients.try_acquire(client, limits.max_connections_per_client)
+        else {
+            let n = refused_client.fetch_add(1, Ordering::Relaxed) + 1;
+            if n.is_power_of_two() {
+                tracing::warn!(
+                    %client,
+                    max = limits.max_connections_per_client,
+                    refused = n,
+                    "HTTP connection refused: server.max_http_connections_per_client are open from this client"
+                );
+            }
+            metrics::counter!(crate::metrics::HTTP_CLIENT_CONNECTIONS_REFUSED_TOTAL).increment(1);
             drop(tcp);
             continue;
         };
@@ -161,6 +249,7 @@ pub async fn serve(
                 tracing::trace!(error = %e, "HTTP connection ended with an error");
             }
             drop(permit);
+            drop(client_permit);
         });
     }
     drop(listener);
@@ -171,4 +260,38 @@ pub async fn serve(
         tracing::warn!("HTTP connections did not finish in time");
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn client_keys_group_an_ipv6_host_by_its_64_and_unmap_ipv4() {
+        let a: IpAddr = "2001:db8:1:2:aaaa::1".parse().unwrap();
+        let b: IpAddr = "2001:db8:1:2:ffff:1:2:3".parse().unwrap();
+        let c: IpAddr = "2001:db8:1:3::1".parse().unwrap();
+        assert_eq!(client_key(a), client_key(b));
+        assert_ne!(client_key(a), client_key(c));
+        assert_eq!(client_key(a), "2001:db8:1:2::".parse::<IpAddr>().unwrap());
+        let mapped: IpAddr = "::ffff:10.0.0.7".parse().unwrap();
+        assert_eq!(client_key(mapped), "10.0.0.7".parse::<IpAddr>().unwrap());
+        let v4: IpAddr = "10.0.0.7".parse().unwrap();
+        assert_eq!(client_key(v4), v4);
+    }
+
+    #[test]
+    fn a_client_gets_max_slots_and_each_one_given_back_is_usable_again() {
+        let slots = Arc::new(ClientSlots::default());
+        let a: IpAddr = "10.0.0.1".parse().unwrap();
+        let b: IpAddr = "10.0.0.2".parse().unwrap();
+        let mut held: Vec<_> = (0..3).map(|_| slots.try_acquire(a, 3).unwrap()).collect();
+        assert!(slots.try_acquire(a, 3).is_none(), "a fourth for a");
+        let other = slots.try_acquire(b, 3).expect("b is not limited by a");
+        held.pop();
+        let again = slots.try_acquire(a, 3).expect("the slot given back");
+        drop((held, again, other));
+        // Nothing left behind for clients that are gone.
+        assert!(slots.open.lock().unwrap().is_empty());
+    }
 }
