@@ -55,8 +55,7 @@ pub const WS_CONNECTIONS_TOTAL: &str = "belfry_ws_connections_total";
 pub const HTTP_CONNECTIONS_REFUSED_TOTAL: &str = "belfry_http_connections_refused_total";
 /// HTTP connections closed at once because their client address had
 /// `server.max_http_connections_per_client` open.
-pub const HTTP_CLIENT_CONNECTIONS_REFUSED_TOTAL: &str =
-    "belfry_http_client_connections_refused_total";
+pub const HTTP_PER_CLIENT_REFUSED: &str = "belfry_http_client_connections_refused_total";
 /// WebSocket stream subscribers now.
 pub const WS_SUBSCRIBERS: &str = "belfry_ws_subscribers";
 /// Stream messages a slow subscriber missed.
@@ -188,7 +187,7 @@ pub const ALL: &[Metric] = &[
         "HTTP connections closed at once: server.max_http_connections were open.",
     ),
     counter(
-        HTTP_CLIENT_CONNECTIONS_REFUSED_TOTAL,
+        HTTP_PER_CLIENT_REFUSED,
         "HTTP connections closed at once: their client address had server.max_http_connections_per_client open.",
     ),
     counter(

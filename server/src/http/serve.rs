@@ -211,7 +211,7 @@ pub async fn serve(
                     "HTTP connection refused: server.max_http_connections_per_client are open from this client"
                 );
             }
-            metrics::counter!(crate::metrics::HTTP_CLIENT_CONNECTIONS_REFUSED_TOTAL).increment(1);
+            metrics::counter!(crate::metrics::HTTP_PER_CLIENT_REFUSED).increment(1);
             drop(tcp);
             continue;
         };
