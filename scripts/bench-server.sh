@@ -7,6 +7,7 @@
 # Environment: RUNS (above), REPEAT (runs of each measured load, default 3; medians are printed),
 # GATEWAYS (default 4), SUBSCRIBERS (default 10), PERF=0 to skip the profile,
 # OUT (directory for the JSON reports and the profile, default target/bench-server),
+# BELFRYD (the server binary, default target/release/belfryd: to compare builds),
 # NLOS (the facility's tracking.nlos.method: etoa (default), none or hypotheses).
 #
 # Runs, each against a freshly started server with a fresh database (RUNS selects them,
@@ -47,7 +48,7 @@ stop_server() {
 trap 'stop_server; rm -rf "$dir"' EXIT
 
 cargo build --release -q -p belfry-server -p belfry-loadgen
-bin=target/release/belfryd
+bin=${BELFRYD:-target/release/belfryd}
 loadgen=target/release/belfry-loadgen
 "$loadgen" --write-facility "$dir/facility.toml" --anchors 4 --gateways "$gateways" \
   --nlos-method "${NLOS:-etoa}" --db "$dir/unused.db" > /dev/null

@@ -11,9 +11,9 @@
 //! the data (backpressure instead of loss).
 //!
 //! **Checkpoints.** Ingest puts a [`Work::Barrier`] into every worker's queue when it takes a
-//! checkpoint; a worker that reaches it sends the state of its trackers (after the estimates
-//! of every frame before the barrier) to the store writer, which commits the checkpoint once
-//! all parts are in. [`Pipeline::start`] restores such a state: each worker takes the tags
+//! checkpoint; a worker that reaches it sends a copy of the state of its trackers (after the
+//! estimates of every frame before the barrier) to the store writer, which serialises it and
+//! commits the checkpoint once all parts are in. [`Pipeline::start`] restores such a state: each worker takes the tags
 //! that hash to it.
 //!
 //! A tag's open epoch is closed by its window in frame time, and also when the tag has sent
@@ -323,17 +323,15 @@ impl Worker {
                 }
                 self.publish(out).await;
             }
-            Work::Barrier(number) => match serde_json::to_string(&self.set.snapshot()) {
-                Ok(state) => {
-                    let part = CheckpointPart::Trackers {
-                        number,
-                        shard: self.shard,
-                        state,
-                    };
-                    let _ = self.store.send(WriteItem::Checkpoint(part)).await;
-                }
-                Err(e) => tracing::error!(error = %e, "tracker state did not serialise"),
-            },
+            Work::Barrier(number) => {
+                // A copy only: the writer serialises it (off this worker's queue).
+                let part = CheckpointPart::Trackers {
+                    number,
+                    shard: self.shard,
+                    state: Box::new(self.set.snapshot()),
+                };
+                let _ = self.store.send(WriteItem::Checkpoint(part)).await;
+            }
         }
     }
 

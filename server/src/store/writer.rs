@@ -7,6 +7,7 @@ use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
+use belfry_core::tracker::TrackerSetSnapshot;
 use belfry_proto::Frame;
 use belfry_proto::api::Estimate;
 use serde::Serialize;
@@ -58,8 +59,9 @@ pub enum CheckpointPart {
         number: u64,
         /// The worker.
         shard: usize,
-        /// Its `TrackerSetSnapshot`, JSON.
-        state: String,
+        /// Its trackers' state: serialised by the writer, off the worker (a worker that
+        /// wrote a few MB of JSON held back every estimate queued behind the barrier).
+        state: Box<TrackerSetSnapshot>,
     },
 }
 
@@ -186,6 +188,8 @@ struct Writer {
     fail_fast: bool,
     /// Checkpoints being assembled, by number: ingest's part and the workers' parts so far.
     assembling: BTreeMap<u64, Assembly>,
+    /// A complete checkpoint, its trackers not serialised yet.
+    complete: Option<(u64, Assembly)>,
     /// A complete checkpoint waiting for the next commit.
     ready: Option<Checkpoint>,
 }
@@ -193,7 +197,7 @@ struct Writer {
 #[derive(Debug, Default)]
 struct Assembly {
     ingest: Option<(u64, f64, String)>,
-    trackers: BTreeMap<usize, String>,
+    trackers: BTreeMap<usize, Box<TrackerSetSnapshot>>,
 }
 
 impl Writer {
@@ -209,11 +213,12 @@ impl Writer {
             draining: false,
             fail_fast: false,
             assembling: BTreeMap::new(),
+            complete: None,
             ready: None,
         }
     }
 
-    /// Files a checkpoint part; a checkpoint whose parts are all in becomes `ready` (and
+    /// Files a checkpoint part; a checkpoint whose parts are all in becomes `complete` (and
     /// supersedes older ones, complete or not).
     fn assemble(&mut self, part: CheckpointPart) {
         let Some(link) = &self.config.checkpoints else {
@@ -252,16 +257,41 @@ impl Writer {
         // Older checkpoints are superseded: this one covers more.
         let newer = self.assembling.split_off(&(number + 1));
         let mut done = std::mem::replace(&mut self.assembling, newer);
-        if let Some(a) = done.remove(&number)
-            && let Some((journal_seq, t, ingest)) = a.ingest
-        {
-            self.ready = Some(Checkpoint {
-                number,
-                journal_seq,
-                t,
-                ingest,
-                trackers: a.trackers.into_values().collect(),
-            });
+        if let Some(a) = done.remove(&number) {
+            self.complete = Some((number, a));
+        }
+    }
+
+    /// The complete checkpoint, serialised on the blocking pool (a few MB of JSON at
+    /// thousands of tags: on a runtime thread it would stall the pipeline's tasks). It
+    /// replaces a `ready` one not committed yet: it covers more.
+    async fn serialise_complete(&mut self) {
+        let Some((number, a)) = self.complete.take() else {
+            return;
+        };
+        let Some((journal_seq, t, ingest)) = a.ingest else {
+            return;
+        };
+        let snapshots: Vec<Box<TrackerSetSnapshot>> = a.trackers.into_values().collect();
+        let json = tokio::task::spawn_blocking(move || {
+            snapshots
+                .iter()
+                .map(|s| serde_json::to_string(s))
+                .collect::<Result<Vec<String>, _>>()
+        })
+        .await;
+        match json {
+            Ok(Ok(trackers)) => {
+                self.ready = Some(Checkpoint {
+                    number,
+                    journal_seq,
+                    t,
+                    ingest,
+                    trackers,
+                });
+            }
+            Ok(Err(e)) => tracing::error!(error = %e, number, "tracker state did not serialise"),
+            Err(e) => tracing::error!(error = %e, number, "checkpoint serialisation failed"),
         }
     }
 
@@ -331,6 +361,7 @@ impl Writer {
         for p in parts {
             self.assemble(p);
         }
+        self.serialise_complete().await;
         if positions.is_empty() && frames.is_empty() && self.ready.is_none() {
             return;
         }
