@@ -276,7 +276,7 @@ impl Writer {
         let json = tokio::task::spawn_blocking(move || {
             snapshots
                 .iter()
-                .map(|s| serde_json::to_string(s))
+                .map(serde_json::to_string)
                 .collect::<Result<Vec<String>, _>>()
         })
         .await;
