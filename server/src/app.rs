@@ -102,6 +102,8 @@ pub struct App {
     /// What the last run left, read before the listening line: a database that cannot be
     /// read (locked past the busy timeout) fails the start, not a server already listening.
     checkpoint: Option<store::Checkpoint>,
+    /// `[mqtt]`, its client options built (and its CA file read) before the listening line.
+    mqtt: Option<(belfry_core::config::MqttConfig, rumqttc::MqttOptions)>,
 }
 
 impl App {
@@ -165,6 +167,10 @@ impl App {
             .load_checkpoint()
             .await
             .context("tracker checkpoint")?;
+        let mqtt = match &facility.mqtt {
+            Some(m) => Some((m.clone(), crate::mqtt::options(m, site(&facility))?)),
+            None => None,
+        };
         Ok(Self {
             facility,
             opts,
@@ -174,6 +180,7 @@ impl App {
             floorplan,
             tls,
             checkpoint,
+            mqtt,
         })
     }
 
@@ -217,6 +224,7 @@ impl App {
             floorplan,
             tls,
             checkpoint,
+            mqtt,
         } = self;
         let metrics = metrics_handle();
         let cancel = CancellationToken::new();
@@ -346,6 +354,20 @@ impl App {
             cancel.clone(),
         ));
 
+        if let Some((config, options)) = mqtt {
+            let sources = crate::mqtt::Sources {
+                positions: pipeline.stream.subscribe(),
+                events: None,
+            };
+            let site = site(&facility).to_owned();
+            tasks.spawn(crate::mqtt::run(
+                config,
+                options,
+                site,
+                sources,
+                cancel.clone(),
+            ));
+        }
         let ctx_store = store.clone();
         let server_config = facility.server.clone();
         let ctx = ApiContext {
@@ -495,4 +517,9 @@ pub fn shutdown_signal() -> impl Future<Output = ()> + Send + 'static {
         }
         tracing::info!("shutting down");
     }
+}
+
+/// The facility's site id (MQTT topics, client id).
+fn site(_facility: &Facility) -> &str {
+    "default"
 }

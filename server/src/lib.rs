@@ -4,6 +4,7 @@
 //! - [`ingest`]: authenticated UDP datagrams in, acks out.
 //! - [`metrics`]: the name, kind and help text of every metric the server emits.
 //! - [`pipeline`]: per-tag trackers on N workers; latest view, stream, store queue.
+//! - [`mqtt`]: publishing positions and events to an MQTT broker.
 //! - [`floorplan`]: the dashboard's floor plan image: accepted types, limits, bounds.
 //! - [`store`]: SQLite through sqlx: migrations, batched writer, queries.
 //! - [`http`]: the REST and WebSocket API.
@@ -15,6 +16,7 @@ pub mod http;
 pub mod ingest;
 pub mod journal;
 pub mod metrics;
+pub mod mqtt;
 pub mod pipeline;
 pub mod store;
 pub mod tools;

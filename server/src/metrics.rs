@@ -56,6 +56,13 @@ pub const HTTP_CONNECTIONS_REFUSED_TOTAL: &str = "belfry_http_connections_refuse
 /// HTTP connections closed at once because their client address had
 /// `server.max_http_connections_per_client` open.
 pub const HTTP_PER_CLIENT_REFUSED: &str = "belfry_http_client_connections_refused_total";
+/// Messages handed to the MQTT client (`[mqtt]`).
+pub const MQTT_PUBLISHED_TOTAL: &str = "belfry_mqtt_published_total";
+/// Messages not published, by reason (`buffer_full`: the broker away past `mqtt.buffer`;
+/// `lagged`: the publisher fell behind the stream).
+pub const MQTT_DROPPED_TOTAL: &str = "belfry_mqtt_dropped_total";
+/// 1 while the MQTT broker is connected.
+pub const MQTT_CONNECTED: &str = "belfry_mqtt_connected";
 /// WebSocket stream subscribers now.
 pub const WS_SUBSCRIBERS: &str = "belfry_ws_subscribers";
 /// Stream messages a slow subscriber missed.
@@ -190,6 +197,15 @@ pub const ALL: &[Metric] = &[
         HTTP_PER_CLIENT_REFUSED,
         "HTTP connections closed at once: their client address had server.max_http_connections_per_client open.",
     ),
+    counter(
+        MQTT_PUBLISHED_TOTAL,
+        "Messages handed to the MQTT client ([mqtt]).",
+    ),
+    counter(
+        MQTT_DROPPED_TOTAL,
+        "MQTT messages not published, by reason: buffer_full (the broker away past mqtt.buffer), lagged (the publisher behind the stream).",
+    ),
+    gauge(MQTT_CONNECTED, "1 while the MQTT broker is connected."),
     counter(
         WS_DROPPED_TOTAL,
         "Stream messages slow WebSocket subscribers missed.",

@@ -17,8 +17,10 @@ use belfry_proto::api::Anchor;
 use belfry_proto::api::Ranging;
 use serde::{Deserialize, Serialize};
 
+mod mqtt;
 mod tracking;
 
+pub use mqtt::{BrokerAddr, MqttConfig};
 use tracking::validate_tracking;
 pub use tracking::{
     BodyShadowingConfig, EtoaWindow, ExcessConfig, GateConfig, Init, Model, NlosConfig, NlosMethod,
@@ -219,6 +221,9 @@ pub struct Facility {
     /// The dashboard's floor plan image; ignored by the tracker.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub floorplan: Option<FloorplanConfig>,
+    /// Publishing to an MQTT broker; absent: none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mqtt: Option<MqttConfig>,
 }
 
 /// What is wrong with a facility file.
@@ -399,6 +404,9 @@ impl Facility {
                 return Err(invalid("floorplan.image", "must not be empty"));
             }
             validate_floorplan_bounds("floorplan.bounds_m", fp.bounds_m)?;
+        }
+        if let Some(m) = &self.mqtt {
+            m.validate()?;
         }
         let mut gw = HashSet::new();
         for (i, g) in self.gateways.iter().enumerate() {
