@@ -1,4 +1,4 @@
-//! Validated identifiers for tags, anchors and gateways.
+//! Validated identifiers for tags, anchors, gateways and zones.
 //!
 //! An id is 1-64 characters from `[A-Za-z0-9._:-]` (see `design.md`). The newtypes make it
 //! impossible to pass an anchor id where a tag id is expected, and the validation happens once,
@@ -127,6 +127,11 @@ id_type!(
 id_type!(
     /// A beacon gateway that forwards frames to the server.
     GatewayId
+);
+id_type!(
+    /// A zone of the facility (a named polygon on the floor), as `/api/v1/zones/{id}` and
+    /// events name it; the same rules as the other ids, since it is a URL path segment.
+    ZoneId
 );
 
 #[cfg(test)]

@@ -19,4 +19,4 @@ pub mod time;
 
 pub use frame::{Body, Frame, FrameError, Odometry};
 pub use geom::{Bounds, GeomParseError, Point3};
-pub use ids::{AnchorId, GatewayId, IdError, TagId};
+pub use ids::{AnchorId, GatewayId, IdError, TagId, ZoneId};

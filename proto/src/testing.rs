@@ -146,7 +146,7 @@ pub fn any_frame() -> impl Strategy<Value = Frame> {
 
 /// Feeds untrusted bytes to every parser of the API's inputs: as a query string into each
 /// query type (with `serde_urlencoded`, what axum's `Query` uses) and as a JSON body into an
-/// anchor. Nothing may panic, and whatever parses must serialize and parse back to the same
+/// anchor and a zone. Nothing may panic, and whatever parses must serialize and parse back to the same
 /// text (a value the server accepted could otherwise be echoed or stored as something else).
 /// Shared by the fuzz target `api` and this crate's proptest over arbitrary bytes.
 ///
@@ -155,7 +155,7 @@ pub fn any_frame() -> impl Strategy<Value = Frame> {
 pub fn check_api_input(bytes: &[u8]) {
     use crate::api::{
         Anchor, FloorplanGetQuery, FloorplanQuery, GeometryQuery, GridQuery, StreamQuery,
-        TrackQuery,
+        TrackQuery, ZoneBody,
     };
     fn query<T: serde::Serialize + serde::de::DeserializeOwned>(bytes: &[u8]) {
         if let Ok(q) = serde_urlencoded::from_bytes::<T>(bytes) {
@@ -182,5 +182,15 @@ pub fn check_api_input(bytes: &[u8]) {
             text,
             "anchor round trip"
         );
+    }
+    // A zone body: validation (the self-intersection check included) never panics, and a
+    // body it accepts round-trips.
+    if let Ok(z) = serde_json::from_slice::<ZoneBody>(bytes) {
+        let id = crate::ZoneId::new("z").expect("a valid id");
+        if let Ok(zone) = z.clone().into_zone(id) {
+            let text = serde_json::to_string(&zone).expect("a zone serializes");
+            let back: crate::api::Zone = serde_json::from_str(&text).expect("its JSON parses");
+            assert_eq!(back.validate(), Ok(()), "a valid zone stays valid");
+        }
     }
 }

@@ -21,10 +21,13 @@
 //!
 //! One concept per file: [`estimate`] (an estimate, its status and ranges, a track row),
 //! [`tags`] (the tag list and tracks), [`anchors`], [`geometry`], [`floorplan`], [`stream`]
-//! (the WebSocket), [`system`] (health, gateways, the error body).
+//! (the WebSocket), [`system`] (health, gateways, the error body), [`zone`] (a zone, the
+//! body that changes one, their validation), [`event`] (zone, presence and equipment
+//! events).
 
 pub mod anchors;
 pub mod estimate;
+pub mod event;
 pub mod floorplan;
 pub mod geometry;
 #[cfg(feature = "openapi")]
@@ -32,9 +35,11 @@ mod schema;
 pub mod stream;
 pub mod system;
 pub mod tags;
+pub mod zone;
 
 pub use anchors::{Anchor, MAX_ANCHOR_COORDINATE_M, Ranging, TwrFormula};
 pub use estimate::{Estimate, Fate, RangeReport, Status, TrackRow, UnknownStatus};
+pub use event::{Event, EventKind, UnknownEventKind};
 pub use floorplan::{BOUNDS_HEADER, FLOORPLAN_SOURCE_HEADER, FloorplanGetQuery, FloorplanQuery};
 pub use geometry::{
     BOUNDS_PATTERN, GeometryGrid, GeometryPoint, GeometryQuery, GridQuery, POINT_PATTERN,
@@ -46,6 +51,10 @@ pub use system::{ErrorBody, GatewayStatus, HealthBody, HealthStatus, StoreHealth
 pub use tags::{
     DEFAULT_TRACK_LIMIT, MAX_TRACK_LIMIT, NEXT_HEADER, PositionResponse, TRACK_CSV_HEADER,
     TagSummary, TrackFormat, TrackPage, TrackQuery,
+};
+pub use zone::{
+    MAX_ZONE_KIND_LEN, MAX_ZONE_NAME_LEN, MAX_ZONE_VERTICES, MIN_ZONE_AREA_M2, Zone, ZoneBody,
+    ZoneError, is_css_hex_colour, polygon_signed_area_m2, validate_polygon,
 };
 
 #[cfg(test)]

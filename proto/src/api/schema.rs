@@ -6,7 +6,7 @@ use utoipa::openapi::RefOr;
 use utoipa::openapi::schema::{ObjectBuilder, Schema, Type};
 
 use crate::ids::MAX_ID_LEN;
-use crate::{AnchorId, GatewayId, TagId};
+use crate::{AnchorId, GatewayId, TagId, ZoneId};
 
 /// The id pattern, as an ECMA-262 regular expression.
 pub const ID_PATTERN: &str = "^[A-Za-z0-9._:-]{1,64}$";
@@ -43,3 +43,4 @@ macro_rules! id_schema {
 id_schema!(TagId, "TagId", "tag", "R1");
 id_schema!(AnchorId, "AnchorId", "anchor", "A1");
 id_schema!(GatewayId, "GatewayId", "gateway", "G1");
+id_schema!(ZoneId, "ZoneId", "zone", "dock-1");

@@ -284,3 +284,29 @@ proptest::proptest! {
         crate::testing::check_api_input(q.as_bytes());
     }
 }
+
+#[test]
+fn events_are_flat_and_leave_out_what_their_kind_does_not_use() {
+    let enter: Event = roundtrip(
+        r#"{"t":1767225600.5,"kind":"enter","tag":"R1","zone":"dock","x":1.5,"y":2.0,"z":0.0}"#,
+    );
+    assert_eq!(enter.kind, EventKind::Enter);
+    assert_eq!(enter.zone.as_ref().map(crate::ZoneId::as_str), Some("dock"));
+    let exit: Event = roundtrip(
+        r#"{"t":1767225610.5,"kind":"exit","tag":"R1","zone":"dock","x":1.5,"y":2.0,"z":0.0,"duration_s":10.0}"#,
+    );
+    assert_eq!(exit.duration_s, Some(10.0));
+    let down: Event = roundtrip(r#"{"t":1.0,"kind":"anchor_down","anchor":"A1"}"#);
+    assert_eq!(down.kind, EventKind::AnchorDown);
+    // The stream adds its tag beside the fields: the flat shape allows it, and a client that
+    // reads the message as an event ignores it.
+    let mut v = serde_json::to_value(&exit).unwrap();
+    v["type"] = json!("event");
+    let back: Event = serde_json::from_value(v).unwrap();
+    assert_eq!(back, exit);
+    for k in EventKind::ALL {
+        assert_eq!(serde_json::to_value(k).unwrap(), json!(k.as_str()));
+        assert_eq!(k.as_str().parse::<EventKind>(), Ok(k));
+    }
+    assert!("entered".parse::<EventKind>().is_err());
+}
