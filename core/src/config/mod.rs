@@ -15,6 +15,7 @@ use std::collections::HashSet;
 use belfry_proto::GatewayId;
 use belfry_proto::api::Anchor;
 use belfry_proto::api::Ranging;
+use belfry_proto::api::Zone;
 use serde::{Deserialize, Serialize};
 
 mod tracking;
@@ -184,10 +185,53 @@ pub struct AuthConfig {
     pub admin_tokens: Vec<String>,
 }
 
+/// `[facility]`: what names this facility to the outside.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FacilityMeta {
+    /// The site's name in MQTT topics (`belfry/{site}/...`): 1-64 characters of
+    /// `[A-Za-z0-9_-]`, since it is one topic level (no `/`, `+`, `#`, no spaces).
+    pub site: String,
+}
+
+impl Default for FacilityMeta {
+    fn default() -> Self {
+        Self {
+            site: "default".into(),
+        }
+    }
+}
+
+/// Checks a site name: 1-64 characters of `[A-Za-z0-9_-]`.
+///
+/// # Errors
+/// [`ConfigError::Invalid`] naming `facility.site`.
+pub fn validate_site(site: &str) -> Result<(), ConfigError> {
+    if site.is_empty() || site.len() > 64 {
+        return Err(invalid(
+            "facility.site",
+            format!("must be 1-64 characters, is {}", site.chars().count()),
+        ));
+    }
+    if let Some(c) = site
+        .chars()
+        .find(|c| !(c.is_ascii_alphanumeric() || matches!(c, '_' | '-')))
+    {
+        return Err(invalid(
+            "facility.site",
+            format!("contains {c:?}; allowed are A-Z a-z 0-9 _ - (it is an MQTT topic level)"),
+        ));
+    }
+    Ok(())
+}
+
 /// The whole facility file.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Facility {
+    /// The facility's name to the outside (`[facility] site`).
+    #[serde(default)]
+    pub facility: FacilityMeta,
     /// The anchors.
     #[serde(default)]
     pub anchors: Vec<Anchor>,
@@ -214,6 +258,9 @@ pub struct Facility {
     /// The dashboard's floor plan image; ignored by the tracker.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub floorplan: Option<FloorplanConfig>,
+    /// The zones (`[[zones]]`) the zone engine (`crate::zones`) tells enters and exits of.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub zones: Vec<Zone>,
 }
 
 /// What is wrong with a facility file.
@@ -274,6 +321,8 @@ impl Facility {
     /// # Errors
     /// [`ConfigError::Invalid`] naming the first bad key.
     pub fn validate(&self) -> Result<(), ConfigError> {
+        validate_site(&self.facility.site)?;
+        validate_zones(&self.zones)?;
         let mut ids = HashSet::new();
         for (i, a) in self.anchors.iter().enumerate() {
             validate_anchor(a, &format!("anchors[{i}]"))?;
@@ -433,6 +482,25 @@ impl Facility {
     pub fn anchor(&self, id: &str) -> Option<&Anchor> {
         self.anchors.iter().find(|a| a.id.as_str() == id)
     }
+}
+
+/// Validates the `[[zones]]`: each one ([`Zone::validate`]) and their ids (no duplicates).
+///
+/// # Errors
+/// [`ConfigError::Invalid`] naming the bad key (`zones[2].polygon`).
+pub fn validate_zones(zones: &[Zone]) -> Result<(), ConfigError> {
+    let mut ids = HashSet::new();
+    for (i, z) in zones.iter().enumerate() {
+        z.validate()
+            .map_err(|e| invalid(format!("zones[{i}].{}", e.field()), e.to_string()))?;
+        if !ids.insert(z.id.as_str()) {
+            return Err(invalid(
+                format!("zones[{i}].id"),
+                format!("duplicate zone id {:?}", z.id.as_str()),
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// Validates one anchor; `key` is its prefix (`anchors[2]`).
@@ -713,6 +781,70 @@ odometry = { noise_fraction = 0.01 }
             msg.contains("etoa_window") && msg.contains("previous"),
             "{msg}"
         );
+    }
+
+    #[test]
+    fn zones_and_the_site_are_parsed_and_checked() {
+        // A file without them still loads, with the default site.
+        let f = Facility::from_toml(DESIGN_EXAMPLE).unwrap();
+        assert_eq!(f.facility.site, "default");
+        assert!(f.zones.is_empty());
+        let text = format!(
+            r##"{DESIGN_EXAMPLE}
+[facility]
+site = "plant_7-north"
+
+[[zones]]
+id = "dock"
+name = "Loading dock"
+polygon = [[0.0, 0.0], [4.0, 0.0], [4.0, 3.0], [0.0, 3.0]]
+dwell_s = 30.0
+colour = "#3366ff"
+
+[[zones]]
+id = "mezzanine"
+name = "Mezzanine"
+polygon = [[5, 0], [9, 0], [9, 9]]
+z_min_m = 2.5
+kind = "restricted"
+"##
+        );
+        let f = Facility::from_toml(&text).unwrap();
+        assert_eq!(f.facility.site, "plant_7-north");
+        assert_eq!(f.zones.len(), 2);
+        assert_eq!(f.zones[0].polygon[2], [4.0, 3.0]);
+        assert_eq!(f.zones[0].dwell_s, Some(30.0));
+        assert_eq!(f.zones[1].z_min_m, Some(2.5));
+        assert_eq!(f.zones[1].kind.as_deref(), Some("restricted"));
+        let bad = [
+            (text.replace("plant_7-north", "plant/7"), "facility.site"),
+            (text.replace("plant_7-north", ""), "facility.site"),
+            (
+                text.replace("plant_7-north", &"s".repeat(65)),
+                "facility.site",
+            ),
+            (text.replace("\"mezzanine\"", "\"dock\""), "zones[1].id"),
+            (
+                text.replace("[9, 0], [9, 9]", "[9, 9], [9, 0], [5, 9]"),
+                "zones[1].polygon",
+            ),
+            (
+                text.replace("dwell_s = 30.0", "dwell_s = -1.0"),
+                "zones[0].dwell_s",
+            ),
+            (text.replace("#3366ff", "blue"), "zones[0].colour"),
+        ];
+        for (text, key) in bad {
+            match Facility::from_toml(&text) {
+                Err(ConfigError::Invalid { key: k, .. }) => assert_eq!(k, key),
+                other => panic!("{key}: {other:?}"),
+            }
+        }
+        let e = Facility::from_toml(&text.replace("dwell_s = 30.0", "dwel_s = 30.0")).unwrap_err();
+        assert!(e.to_string().contains("dwel_s"), "{e}");
+        let e = Facility::from_toml(&text.replace("[facility]", "[facility]\nsite_name = 'x'"))
+            .unwrap_err();
+        assert!(e.to_string().contains("site_name"), "{e}");
     }
 
     #[test]
