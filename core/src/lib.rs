@@ -11,6 +11,8 @@
 //! - [`geometry`]: error bound, sensitivity, GDOP and the Cramer-Rao bound of a layout.
 //! - [`filter`]: the EKF models, CSS scale correction, ETOA and the innovation gate.
 //! - [`tracker`]: the per-tag state machine from frames to estimates.
+//! - [`zones`]: estimates to zone events (enter, exit, dwell, lost, found), with hysteresis
+//!   from the estimates' uncertainty.
 //!
 //! The data this crate takes and gives (anchors, estimates, statuses, fates) are
 //! `belfry_proto::api` types, the one vocabulary of every Belfry crate; [`HasPosition`] gives
@@ -35,6 +37,7 @@ pub mod solve;
 #[cfg(any(test, feature = "testing"))]
 pub mod testing;
 pub mod tracker;
+pub mod zones;
 
 use belfry_proto::api::{Anchor, Estimate};
 pub use nalgebra::{Vector2, Vector3};
