@@ -5,13 +5,14 @@
 //! events go out into a caller's `Vec` (as `TrackerSet::push` does with estimates, so that a
 //! worker reuses one buffer and an observation that changes nothing allocates nothing).
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
+use std::hash::{BuildHasherDefault, Hasher};
 
 use belfry_proto::api::{Estimate, Event, EventKind, Zone};
 use belfry_proto::{TagId, ZoneId};
 use serde::{Deserialize, Serialize};
 
-use super::geometry::Polygon;
+use super::geometry::{Polygon, ZoneGrid};
 use crate::config::{ConfigError, TrackingConfig};
 
 /// One-sided 95 % quantile of the standard normal: an estimate `k * sigma` inside a boundary
@@ -167,6 +168,33 @@ pub struct EngineState {
     pub tags: BTreeMap<TagId, TagState>,
 }
 
+/// FNV-1a, for the tag map: a lookup per estimate is the engine's largest fixed cost, and
+/// FNV hashes a short id in a few nanoseconds where SipHash takes tens (a `BTreeMap` spent a
+/// quarter of `observe` comparing ids). Not flood-resistant, and need not be: tag ids come
+/// from authenticated gateways, one tracker each.
+#[derive(Debug, Clone, Copy)]
+struct Fnv(u64);
+
+impl Default for Fnv {
+    fn default() -> Self {
+        Fnv(0xcbf2_9ce4_8422_2325)
+    }
+}
+
+impl Hasher for Fnv {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+
+    fn write(&mut self, bytes: &[u8]) {
+        for b in bytes {
+            self.0 = (self.0 ^ u64::from(*b)).wrapping_mul(0x0100_0000_01b3);
+        }
+    }
+}
+
+type TagMap = HashMap<TagId, TagState, BuildHasherDefault<Fnv>>;
+
 /// A zone and its prepared polygon.
 #[derive(Debug, Clone)]
 struct Prepared {
@@ -189,37 +217,39 @@ impl Prepared {
     }
 }
 
-/// The position's uncertainty as the engine uses it.
+/// The position's uncertainty as the engine uses it; the square roots are taken when a
+/// decision needs them (most observations need none, or one).
 #[derive(Debug, Clone, Copy)]
 struct Spread {
     cxx: f64,
     cxy: f64,
     cyy: f64,
-    /// Standard deviation in the worst horizontal direction, metres.
-    sigma_max_m: f64,
-    sigma_z_m: f64,
+    czz: f64,
 }
 
 impl Spread {
     fn new(cov: [f64; 6]) -> Self {
         let [cxx, cxy, _, cyy, _, czz] = cov;
-        let half_sum = 0.5 * (cxx + cyy);
-        let half_diff = 0.5 * (cxx - cyy);
-        let lambda_max = half_sum + (half_diff * half_diff + cxy * cxy).sqrt();
-        Spread {
-            cxx,
-            cxy,
-            cyy,
-            sigma_max_m: lambda_max.max(0.0).sqrt(),
-            sigma_z_m: czz.max(0.0).sqrt(),
-        }
+        Spread { cxx, cxy, cyy, czz }
     }
 
-    /// Standard deviation along the unit vector `n`, metres.
-    fn along(&self, n: [f64; 2]) -> f64 {
-        (n[0] * n[0] * self.cxx + 2.0 * n[0] * n[1] * self.cxy + n[1] * n[1] * self.cyy)
-            .max(0.0)
-            .sqrt()
+    /// Standard deviation in the worst horizontal direction (the larger eigenvalue of the
+    /// 2x2 covariance), metres.
+    fn sigma_max_m(&self) -> f64 {
+        let half_sum = 0.5 * (self.cxx + self.cyy);
+        let half_diff = 0.5 * (self.cxx - self.cyy);
+        let lambda_max = half_sum + (half_diff * half_diff + self.cxy * self.cxy).sqrt();
+        lambda_max.max(0.0).sqrt()
+    }
+
+    /// Standard deviation of the height, metres.
+    fn sigma_z_m(&self) -> f64 {
+        self.czz.max(0.0).sqrt()
+    }
+
+    /// Variance along the unit vector `n`, m^2.
+    fn variance_along(&self, n: [f64; 2]) -> f64 {
+        n[0] * n[0] * self.cxx + 2.0 * n[0] * n[1] * self.cxy + n[1] * n[1] * self.cyy
     }
 }
 
@@ -249,8 +279,12 @@ impl Spread {
 #[derive(Debug, Clone)]
 pub struct ZoneEngine {
     zones: Vec<Prepared>,
+    /// Which zones' bounding boxes may hold a point.
+    grid: ZoneGrid,
     options: EngineOptions,
-    state: EngineState,
+    /// Per tag; [`ZoneEngine::state`] gives it in tag order, and every method that emits
+    /// events for several tags sorts them by tag, so that nothing depends on hash order.
+    tags: TagMap,
 }
 
 impl ZoneEngine {
@@ -258,11 +292,14 @@ impl ZoneEngine {
     /// meaningless answers, never a panic) with no tag known yet.
     #[must_use]
     pub fn new(zones: Vec<Zone>, options: EngineOptions) -> Self {
-        ZoneEngine {
-            zones: zones.into_iter().map(Prepared::new).collect(),
+        let mut engine = ZoneEngine {
+            zones: Vec::new(),
+            grid: ZoneGrid::new(&[]),
             options,
-            state: EngineState::default(),
-        }
+            tags: TagMap::default(),
+        };
+        engine.install(zones, None, &mut Vec::new());
+        engine
     }
 
     /// An engine over `zones` continuing from a checkpointed `state`. A visit of a zone that
@@ -277,8 +314,9 @@ impl ZoneEngine {
     ) -> Self {
         let mut engine = ZoneEngine {
             zones: Vec::new(),
+            grid: ZoneGrid::new(&[]),
             options,
-            state,
+            tags: state.tags.into_iter().collect(),
         };
         engine.install(zones, None, out);
         engine
@@ -295,26 +333,39 @@ impl ZoneEngine {
         self.zones.iter().map(|p| &p.zone)
     }
 
-    /// The state to checkpoint.
+    /// The state to checkpoint (a copy, in tag order).
     #[must_use]
-    pub fn state(&self) -> &EngineState {
-        &self.state
+    pub fn state(&self) -> EngineState {
+        EngineState {
+            tags: self
+                .tags
+                .iter()
+                .map(|(k, v)| (k.clone(), v.clone()))
+                .collect(),
+        }
     }
 
     /// What the engine knows of `tag`.
     #[must_use]
     pub fn tag(&self, tag: &str) -> Option<&TagState> {
-        self.state.tags.get(tag)
+        self.tags.get(tag)
     }
 
     /// The tags inside `zone` and since when, in tag order.
-    pub fn occupants<'a>(&'a self, zone: &'a str) -> impl Iterator<Item = (&'a TagId, f64)> + 'a {
-        self.state.tags.iter().filter_map(move |(id, s)| {
-            s.inside
-                .iter()
-                .find(|v| v.zone.as_str() == zone)
-                .map(|v| (id, v.since_t))
-        })
+    #[must_use]
+    pub fn occupants(&self, zone: &str) -> Vec<(&TagId, f64)> {
+        let mut v: Vec<_> = self
+            .tags
+            .iter()
+            .filter_map(|(id, s)| {
+                s.inside
+                    .iter()
+                    .find(|v| v.zone.as_str() == zone)
+                    .map(|v| (id, v.since_t))
+            })
+            .collect();
+        v.sort_by(|a, b| a.0.cmp(b.0));
+        v
     }
 
     /// Replaces the zones (the zones API changed one, or the facility was reloaded), at
@@ -332,13 +383,16 @@ impl ZoneEngine {
     /// ends (`None`: at its tag's last sighting).
     fn install(&mut self, zones: Vec<Zone>, exit_t: Option<f64>, out: &mut Vec<Event>) {
         self.zones = zones.into_iter().map(Prepared::new).collect();
+        let boxes: Vec<_> = self.zones.iter().map(|p| p.polygon.bbox()).collect();
+        self.grid = ZoneGrid::new(&boxes);
         let index: BTreeMap<&str, usize> = self
             .zones
             .iter()
             .enumerate()
             .map(|(i, p)| (p.zone.id.as_str(), i))
             .collect();
-        for (tag, st) in &mut self.state.tags {
+        let first = out.len();
+        for (tag, st) in &mut self.tags {
             let (last_t, position) = (st.last_seen_t, st.position);
             st.inside.retain_mut(|v| match index.get(v.zone.as_str()) {
                 Some(&i) => {
@@ -356,12 +410,14 @@ impl ZoneEngine {
                 }
             });
         }
+        // Stable: a tag's exits keep the order it entered the zones.
+        out[first..].sort_by(|a, b| a.tag.cmp(&b.tag));
     }
 
     /// Forgets `tag` (deleted, or evicted by the server), without events: whoever removes a
     /// tag decides what its history says. Returns whether it was known.
     pub fn forget(&mut self, tag: &str) -> bool {
-        self.state.tags.remove(tag).is_some()
+        self.tags.remove(tag).is_some()
     }
 
     /// One estimate of `tag`: [`ZoneEngine::observe`] with its time, position and covariance.
@@ -385,9 +441,9 @@ impl ZoneEngine {
         cov: [f64; 6],
         out: &mut Vec<Event>,
     ) {
-        let st = match self.state.tags.get_mut(tag.as_str()) {
+        let st = match self.tags.get_mut(tag.as_str()) {
             Some(st) => st,
-            None => self.state.tags.entry(tag.clone()).or_insert(TagState {
+            None => self.tags.entry(tag.clone()).or_insert(TagState {
                 last_seen_t: t,
                 position,
                 lost: false,
@@ -429,7 +485,9 @@ impl ZoneEngine {
                 i += 1;
             }
         }
-        for (index, p) in self.zones.iter().enumerate() {
+        for &index in self.grid.candidates(xy) {
+            let index = index as usize;
+            let p = &self.zones[index];
             // The cheap rejections first (a tag must be hysteresis_m inside the bounding box
             // and within the height range), then the visit list, then the edges.
             if !p.polygon.bbox().contains_with_margin(xy, o.hysteresis_m)
@@ -475,7 +533,8 @@ impl ZoneEngine {
     /// and its next estimate decides with the usual margins.
     pub fn tick(&mut self, now_t: f64, out: &mut Vec<Event>) {
         let after = self.options.lost_after_s;
-        for (tag, st) in &mut self.state.tags {
+        let first = out.len();
+        for (tag, st) in &mut self.tags {
             if !st.lost && now_t - st.last_seen_t >= after {
                 st.lost = true;
                 out.push(Event {
@@ -489,14 +548,14 @@ impl ZoneEngine {
                 });
             }
         }
+        out[first..].sort_by(|a, b| a.tag.cmp(&b.tag));
     }
 
     /// When the next `lost` is due (the earliest last sighting plus `lost_after_s` of a tag
     /// not yet lost), so that a driver can sleep until then; `None` without such a tag.
     #[must_use]
     pub fn next_deadline(&self) -> Option<f64> {
-        self.state
-            .tags
+        self.tags
             .values()
             .filter(|s| !s.lost)
             .map(|s| s.last_seen_t + self.options.lost_after_s)
@@ -508,22 +567,31 @@ impl ZoneEngine {
 /// boundary along its normal (`max(hysteresis_m, k * sigma_n)`), and not so uncertain in
 /// any direction that the zone is small next to it. The height range was checked already.
 fn enters(p: &Prepared, o: &EngineOptions, xy: [f64; 2], s: &Spread) -> bool {
-    if o.confidence_sigmas * s.sigma_max_m > p.max_enter_spread_m {
+    if o.confidence_sigmas * s.sigma_max_m() > p.max_enter_spread_m {
         return false;
     }
     let b = p.polygon.boundary_distance(xy);
-    b.signed_m > o.hysteresis_m.max(o.confidence_sigmas * s.along(b.normal))
+    beyond(b.signed_m, b.normal, o, s)
+}
+
+/// Whether a distance `d` past a boundary (along `normal`) is beyond the margin
+/// `max(hysteresis_m, k * sigma_n)`, without the square root: `d > h` and `d^2 > k^2 n^T C n`.
+fn beyond(d: f64, normal: [f64; 2], o: &EngineOptions, s: &Spread) -> bool {
+    d > o.hysteresis_m
+        && d * d > o.confidence_sigmas * o.confidence_sigmas * s.variance_along(normal)
 }
 
 /// Whether an estimate inside zone `p` is confidently outside it: past its height range by
 /// the margin, or outside the polygon by `max(hysteresis_m, k * sigma_n)`.
 fn leaves(p: &Prepared, o: &EngineOptions, xy: [f64; 2], z: f64, s: &Spread) -> bool {
-    let z_margin = o.hysteresis_m.max(o.confidence_sigmas * s.sigma_z_m);
-    if p.zone.z_min_m.is_some_and(|m| z < m - z_margin)
-        || p.zone.z_max_m.is_some_and(|m| z > m + z_margin)
-    {
-        return true;
+    if p.zone.z_min_m.is_some() || p.zone.z_max_m.is_some() {
+        let z_margin = o.hysteresis_m.max(o.confidence_sigmas * s.sigma_z_m());
+        if p.zone.z_min_m.is_some_and(|m| z < m - z_margin)
+            || p.zone.z_max_m.is_some_and(|m| z > m + z_margin)
+        {
+            return true;
+        }
     }
     let b = p.polygon.boundary_distance(xy);
-    -b.signed_m > o.hysteresis_m.max(o.confidence_sigmas * s.along(b.normal))
+    beyond(-b.signed_m, b.normal, o, s)
 }

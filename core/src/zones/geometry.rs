@@ -23,6 +23,7 @@ pub struct Bbox {
 impl Bbox {
     /// Whether `p` is at least `margin_m` inside the box (0: inside or on it).
     #[must_use]
+    #[inline]
     pub fn contains_with_margin(&self, p: [f64; 2], margin_m: f64) -> bool {
         p[0] >= self.min_x + margin_m
             && p[0] <= self.max_x - margin_m
@@ -59,6 +60,9 @@ pub struct BoundaryDistance {
 pub struct Polygon {
     edges: Vec<Edge>,
     bbox: Bbox,
+    /// Whether the polygon is its bounding box (an axis-aligned rectangle, the most common
+    /// zone: a room, a bay, an aisle): its distances are then closed-form, no edge loop.
+    is_rect: bool,
 }
 
 impl Polygon {
@@ -99,7 +103,18 @@ impl Polygon {
                 max_y: b.max_y.max(p[1]),
             },
         );
-        Polygon { edges, bbox }
+        let is_rect = n == 4
+            && v.iter().all(|p| {
+                (p[0] == bbox.min_x || p[0] == bbox.max_x)
+                    && (p[1] == bbox.min_y || p[1] == bbox.max_y)
+            })
+            && bbox.min_x < bbox.max_x
+            && bbox.min_y < bbox.max_y;
+        Polygon {
+            edges,
+            bbox,
+            is_rect,
+        }
     }
 
     /// The bounding box.
@@ -121,10 +136,48 @@ impl Polygon {
         self.bbox.contains_with_margin(p, 0.0) && self.boundary_distance(p).signed_m >= 0.0
     }
 
-    /// The signed distance to the boundary and the outward normal there: one pass over the
-    /// edges for both the nearest point and the crossing number (even-odd rule).
+    /// The signed distance to the boundary and the outward normal there.
     #[must_use]
     pub fn boundary_distance(&self, p: [f64; 2]) -> BoundaryDistance {
+        if self.is_rect {
+            self.rect_distance(p)
+        } else {
+            self.edge_distance(p)
+        }
+    }
+
+    /// [`Polygon::boundary_distance`] of a rectangle: inside, the nearest of the four sides
+    /// (ties to the first of left, right, bottom, top); outside, the box's nearest point.
+    fn rect_distance(&self, p: [f64; 2]) -> BoundaryDistance {
+        let b = &self.bbox;
+        let [x, y] = p;
+        if b.contains_with_margin(p, 0.0) {
+            let mut best = (x - b.min_x, [-1.0, 0.0]);
+            for side in [
+                (b.max_x - x, [1.0, 0.0]),
+                (y - b.min_y, [0.0, -1.0]),
+                (b.max_y - y, [0.0, 1.0]),
+            ] {
+                if side.0 < best.0 {
+                    best = side;
+                }
+            }
+            return BoundaryDistance {
+                signed_m: best.0,
+                normal: best.1,
+            };
+        }
+        let (ox, oy) = (x - x.clamp(b.min_x, b.max_x), y - y.clamp(b.min_y, b.max_y));
+        let d = ox.hypot(oy);
+        BoundaryDistance {
+            signed_m: -d,
+            normal: [ox / d, oy / d],
+        }
+    }
+
+    /// [`Polygon::boundary_distance`] of any polygon: one pass over the edges for both the
+    /// nearest point and the crossing number (even-odd rule).
+    fn edge_distance(&self, p: [f64; 2]) -> BoundaryDistance {
         let mut best_d2 = f64::INFINITY;
         let mut best_c = p;
         let mut best_edge = 0;
@@ -169,5 +222,136 @@ impl Polygon {
                 normal: away,
             }
         }
+    }
+}
+
+/// A uniform grid over the zones' bounding boxes: for a point, the zones whose bounding box
+/// may hold it, so that a position looks at a handful of zones instead of all of them. Flat
+/// (one list of zone indices per cell, in one `Vec`), built when the zones are set.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ZoneGrid {
+    min: [f64; 2],
+    /// `1 / cell side`, 1/m.
+    inv_cell_m: f64,
+    cols: usize,
+    rows: usize,
+    /// Cell `c`'s zones are `items[starts[c]..starts[c + 1]]`, in ascending zone order.
+    starts: Vec<u32>,
+    items: Vec<u32>,
+}
+
+/// Most cells along either axis: 64 x 64 cells cost at most 16 KiB of starts, and cells of
+/// 1/64 of the floor leave a zone's candidates to its neighbours.
+const GRID_CELLS: usize = 64;
+
+impl ZoneGrid {
+    /// The grid over these bounding boxes (a box that is not finite is left out: such a zone
+    /// cannot hold a point).
+    #[must_use]
+    pub fn new(boxes: &[Bbox]) -> Self {
+        let finite = |b: &&Bbox| {
+            [b.min_x, b.min_y, b.max_x, b.max_y]
+                .iter()
+                .all(|v| v.is_finite())
+                && b.min_x <= b.max_x
+                && b.min_y <= b.max_y
+        };
+        let (mut min, mut max) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+        for b in boxes.iter().filter(finite) {
+            min = [min[0].min(b.min_x), min[1].min(b.min_y)];
+            max = [max[0].max(b.max_x), max[1].max(b.max_y)];
+        }
+        if !(min[0] <= max[0] && min[1] <= max[1]) {
+            return ZoneGrid {
+                min: [0.0; 2],
+                inv_cell_m: 0.0,
+                cols: 0,
+                rows: 0,
+                starts: vec![0],
+                items: Vec::new(),
+            };
+        }
+        #[allow(clippy::cast_precision_loss)]
+        let cells = GRID_CELLS as f64;
+        // A hair over 1/64 of the longer side, so that the far edge falls in cell 63, not 64.
+        let cell_m = ((max[0] - min[0]).max(max[1] - min[1]) / cells * (1.0 + 1e-9)).max(1e-3);
+        let inv_cell_m = 1.0 / cell_m;
+        let span = |lo: f64, hi: f64| {
+            // Truncation is the point: the index of the cell holding a coordinate.
+            #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+            let n = ((hi - lo) * inv_cell_m) as usize + 1;
+            n.min(GRID_CELLS)
+        };
+        let (cols, rows) = (span(min[0], max[0]), span(min[1], max[1]));
+        let mut grid = ZoneGrid {
+            min,
+            inv_cell_m,
+            cols,
+            rows,
+            starts: Vec::new(),
+            items: Vec::new(),
+        };
+        let mut cells_of: Vec<Vec<u32>> = vec![Vec::new(); cols * rows];
+        for (i, b) in boxes.iter().enumerate() {
+            if !finite(&b) {
+                continue;
+            }
+            let (Some((c0, r0)), Some((c1, r1))) =
+                (grid.cell([b.min_x, b.min_y]), grid.cell([b.max_x, b.max_y]))
+            else {
+                continue;
+            };
+            for r in r0..=r1 {
+                for c in c0..=c1 {
+                    cells_of[r * cols + c].push(u32::try_from(i).unwrap_or(u32::MAX));
+                }
+            }
+        }
+        grid.starts.push(0);
+        for cell in cells_of {
+            grid.items.extend_from_slice(&cell);
+            grid.starts
+                .push(u32::try_from(grid.items.len()).unwrap_or(u32::MAX));
+        }
+        grid
+    }
+
+    /// The cell of `p`, `(column, row)`; `None` outside the grid.
+    #[inline]
+    fn cell(&self, p: [f64; 2]) -> Option<(usize, usize)> {
+        let fx = (p[0] - self.min[0]) * self.inv_cell_m;
+        let fy = (p[1] - self.min[1]) * self.inv_cell_m;
+        if !(fx >= 0.0 && fy >= 0.0) {
+            return None;
+        }
+        #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+        let (c, r) = (fx as usize, fy as usize);
+        (c < self.cols && r < self.rows).then_some((c, r))
+    }
+
+    /// The zones whose bounding box may hold `p`, in ascending order (a superset: the
+    /// caller still checks the box).
+    #[must_use]
+    #[inline]
+    pub fn candidates(&self, p: [f64; 2]) -> &[u32] {
+        match self.cell(p) {
+            Some((c, r)) => {
+                let i = r * self.cols + c;
+                &self.items[self.starts[i] as usize..self.starts[i + 1] as usize]
+            }
+            None => &[],
+        }
+    }
+}
+
+#[cfg(test)]
+impl Polygon {
+    /// The general path, for the test that the rectangle's closed form agrees with it.
+    pub(super) fn edge_distance_for_test(&self, p: [f64; 2]) -> BoundaryDistance {
+        self.edge_distance(p)
+    }
+
+    pub(super) fn is_rect(&self) -> bool {
+        self.is_rect
     }
 }

@@ -33,14 +33,15 @@
 //! Every `enter` of a (tag, zone) is followed by its `exit` before the next `enter` (a
 //! property test pins it), so a consumer can count occupancy from the events alone.
 //!
-//! - `geometry`: a polygon prepared for point-in-polygon and signed distance queries;
+//! - `geometry`: a polygon prepared for point-in-polygon and signed distance queries, and
+//!   the grid that finds the few zones a point may be in;
 //! - `engine`: the state machine and its serialisable state.
 
 mod engine;
 mod geometry;
 
 pub use engine::{EngineOptions, EngineState, TagState, Visit, Z95_ONE_SIDED, ZoneEngine};
-pub use geometry::{Bbox, BoundaryDistance, Polygon};
+pub use geometry::{Bbox, BoundaryDistance, Polygon, ZoneGrid};
 
 #[cfg(test)]
 mod tests;

@@ -57,7 +57,12 @@ fn kinds(events: &[Event]) -> Vec<EventKind> {
 
 #[test]
 fn signed_distance_of_a_square_by_hand() {
+    // The square as a rectangle (closed form) and with a fifth, collinear vertex on its
+    // bottom edge (the general edge loop): the same answers.
     let p = Polygon::new(&SQUARE);
+    assert!(p.is_rect());
+    let five = Polygon::new(&[[0.0, 0.0], [2.0, 0.0], [4.0, 0.0], [4.0, 4.0], [0.0, 4.0]]);
+    assert!(!five.is_rect());
     let cases: [([f64; 2], f64, [f64; 2]); 6] = [
         // Inside, nearest the left edge: 1 m in, the normal points out through it.
         ([1.0, 2.0], 1.0, [-1.0, 0.0]),
@@ -68,14 +73,18 @@ fn signed_distance_of_a_square_by_hand() {
         // On an edge and on a vertex: zero, the edge's outward normal.
         ([4.0, 2.0], 0.0, [1.0, 0.0]),
         ([2.0, 0.0], 0.0, [0.0, -1.0]),
-        // The centre: 2 m from every edge.
-        ([2.0, 2.0], 2.0, [0.0, -1.0]),
+        // Below the centre: 1.5 m above the bottom edge, 2 m from the others.
+        ([2.0, 1.5], 1.5, [0.0, -1.0]),
     ];
-    for (pt, d, n) in cases {
-        let b = p.boundary_distance(pt);
-        assert_relative_eq!(b.signed_m, d, epsilon = 1e-12);
-        assert_relative_eq!(b.normal[0], n[0], epsilon = 1e-12);
-        assert_relative_eq!(b.normal[1], n[1], epsilon = 1e-12);
+    for poly in [&p, &five] {
+        for (pt, d, n) in cases {
+            let b = poly.boundary_distance(pt);
+            assert_relative_eq!(b.signed_m, d, epsilon = 1e-12);
+            assert_relative_eq!(b.normal[0], n[0], epsilon = 1e-12);
+            assert_relative_eq!(b.normal[1], n[1], epsilon = 1e-12);
+        }
+        // The centre: 2 m from every edge (which normal is a tie).
+        assert_eq!(poly.boundary_distance([2.0, 2.0]).signed_m, 2.0);
     }
     // Clockwise input is the same polygon.
     let mut cw = SQUARE;
@@ -291,7 +300,7 @@ fn lost_after_lost_after_s_of_silence_and_found_on_return() {
     assert_eq!((out[0].x, out[0].duration_s), (Some(5.0), Some(10.0)));
     assert!(e.tag("T1").unwrap().is_lost());
     // Still inside its zone while lost, and lost only once.
-    assert_eq!(e.occupants("a").count(), 1);
+    assert_eq!(e.occupants("a").len(), 1);
     out.clear();
     e.tick(13.0, &mut out);
     assert!(out.is_empty());
@@ -369,7 +378,7 @@ fn removed_zones_exit_their_visitors_and_changed_ones_keep_them() {
     assert_eq!(out[0].tag.as_ref(), Some(&t2));
     assert_eq!(out[0].zone.as_ref().unwrap().as_str(), "b");
     assert_eq!((out[0].t, out[0].duration_s), (50.0, Some(49.0)));
-    assert_eq!(e.occupants("a").collect::<Vec<_>>(), [(&t1, 0.0)]);
+    assert_eq!(e.occupants("a"), [(&t1, 0.0)]);
     out.clear();
     // T1's next estimate: it leaves the shrunk "a" and enters "c".
     e.observe(&t1, 51.0, [5.0, 5.0, 0.0], cov(0.1), &mut out);
@@ -393,9 +402,9 @@ fn the_state_survives_a_checkpoint() {
     e.observe(&t1, 0.0, [5.0, 5.0, 0.0], cov(0.1), &mut out);
     e.observe(&t2, 2.0, [25.0, 5.0, 0.0], cov(0.1), &mut out);
     out.clear();
-    let json = serde_json::to_string(e.state()).unwrap();
+    let json = serde_json::to_string(&e.state()).unwrap();
     let state: EngineState = serde_json::from_str(&json).unwrap();
-    assert_eq!(&state, e.state());
+    assert_eq!(state, e.state());
     // Restored with the same zones: nothing happens, and T1's dwell comes on time.
     let mut r = ZoneEngine::restore(
         zones.clone(),
@@ -628,4 +637,92 @@ fn a_noisy_track_across_a_boundary_gives_exactly_the_true_crossings() {
             }
         }
     }
+}
+
+proptest! {
+    /// The grid never loses a zone: every box that holds a point is among its candidates,
+    /// in ascending order, including points on the boxes' edges and corners.
+    #[test]
+    fn the_grid_finds_every_box_that_holds_a_point(
+        boxes in proptest::collection::vec((-50.0f64..50.0, -50.0f64..50.0, 0.0f64..30.0, 0.0f64..30.0), 1..40),
+        points in proptest::collection::vec((-60.0f64..90.0, -60.0f64..90.0), 1..50),
+    ) {
+        let boxes: Vec<Bbox> = boxes
+            .into_iter()
+            .map(|(x, y, w, h)| Bbox { min_x: x, min_y: y, max_x: x + w, max_y: y + h })
+            .collect();
+        let grid = ZoneGrid::new(&boxes);
+        let corners = boxes.iter().flat_map(|b| [(b.min_x, b.min_y), (b.max_x, b.max_y), (b.min_x, b.max_y)]);
+        for (x, y) in points.into_iter().chain(corners) {
+            let c = grid.candidates([x, y]);
+            prop_assert!(c.windows(2).all(|w| w[0] < w[1]));
+            for (i, b) in boxes.iter().enumerate() {
+                if b.contains_with_margin([x, y], 0.0) {
+                    prop_assert!(c.contains(&(i as u32)), "box {i} {b:?} holds ({x}, {y})");
+                }
+            }
+        }
+    }
+}
+
+proptest! {
+    /// The closed form of a rectangle agrees with the edge loop: the same signed distance,
+    /// and the same normal wherever the nearest side is unique.
+    #[test]
+    fn a_rectangle_s_closed_form_agrees_with_the_edge_loop(
+        x0 in -20.0f64..20.0, y0 in -20.0f64..20.0, w in 0.1f64..30.0, h in 0.1f64..30.0,
+        start in 0usize..4, clockwise: bool,
+        points in proptest::collection::vec((-40.0f64..60.0, -40.0f64..60.0), 1..40),
+    ) {
+        let mut v = vec![[x0, y0], [x0 + w, y0], [x0 + w, y0 + h], [x0, y0 + h]];
+        v.rotate_left(start);
+        if clockwise {
+            v.reverse();
+        }
+        let p = Polygon::new(&v);
+        prop_assert!(p.is_rect());
+        for (x, y) in points {
+            let fast = p.boundary_distance([x, y]);
+            let slow = p.edge_distance_for_test([x, y]);
+            prop_assert!((fast.signed_m - slow.signed_m).abs() < 1e-9, "{fast:?} {slow:?}");
+            let sides = [x - x0, x0 + w - x, y - y0, y0 + h - y];
+            let mut sorted = sides;
+            sorted.sort_by(f64::total_cmp);
+            let unique = fast.signed_m < 0.0 || sorted[1] - sorted[0] > 1e-9;
+            if unique {
+                prop_assert!((fast.normal[0] - slow.normal[0]).abs() < 1e-9, "{fast:?} {slow:?}");
+                prop_assert!((fast.normal[1] - slow.normal[1]).abs() < 1e-9, "{fast:?} {slow:?}");
+            }
+        }
+    }
+}
+
+#[test]
+fn events_for_many_tags_come_in_tag_order() {
+    let mut e = ZoneEngine::new(
+        vec![rect("a", 0.0, 0.0, 10.0, 10.0)],
+        EngineOptions::default(),
+    );
+    let ids: Vec<TagId> = (0..50).rev().map(|i| tag(&format!("T{i:02}"))).collect();
+    let mut out = Vec::new();
+    for id in &ids {
+        e.observe(id, 0.0, [5.0, 5.0, 0.0], cov(0.1), &mut out);
+    }
+    let sorted = |out: &[Event]| out.windows(2).all(|w| w[0].tag < w[1].tag);
+    out.clear();
+    e.tick(100.0, &mut out);
+    assert_eq!(out.len(), 50);
+    assert!(sorted(&out));
+    out.clear();
+    e.set_zones(Vec::new(), 101.0, &mut out);
+    assert_eq!(out.len(), 50);
+    assert!(sorted(&out));
+    let state = e.state();
+    assert!(
+        state
+            .tags
+            .keys()
+            .zip(state.tags.keys().skip(1))
+            .all(|(a, b)| a < b)
+    );
 }

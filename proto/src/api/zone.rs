@@ -512,7 +512,8 @@ mod tests {
     fn every_key_is_checked() {
         let ok = zone(square());
         assert_eq!(ok.validate(), Ok(()));
-        let cases: [(fn(&mut Zone), &str); 10] = [
+        type Change = fn(&mut Zone);
+        let cases: [(Change, &str); 10] = [
             (|z| z.name = "  ".into(), "name"),
             (|z| z.name = "x".repeat(129), "name"),
             (|z| z.name = "a\nb".into(), "name"),
