@@ -8,7 +8,7 @@
 use std::collections::{BTreeMap, HashMap};
 use std::hash::{BuildHasherDefault, Hasher};
 
-use belfry_proto::api::{Estimate, Event, EventKind, Zone};
+use belfry_proto::api::{Estimate, Event, EventKind, Status, Zone};
 use belfry_proto::{TagId, ZoneId};
 use serde::{Deserialize, Serialize};
 
@@ -163,8 +163,7 @@ impl TagState {
 /// [`ZoneEngine::restore`] joins the two again.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct EngineState {
-    /// Per tag, in id order (so a checkpoint and the order of `lost` events are
-    /// deterministic).
+    /// Per tag, in id order (so that a checkpoint's bytes are deterministic).
     pub tags: BTreeMap<TagId, TagState>,
 }
 
@@ -420,8 +419,14 @@ impl ZoneEngine {
         self.tags.remove(tag).is_some()
     }
 
-    /// One estimate of `tag`: [`ZoneEngine::observe`] with its time, position and covariance.
+    /// One estimate: [`ZoneEngine::observe`] with its tag, time, position and covariance.
+    /// An estimate whose status is `lost` is skipped: the tracker has had no usable range for
+    /// `tracking.lost_after_s`, so the position is a bare prediction and no sighting; the
+    /// engine's own `lost` then follows from the last estimate that was one.
     pub fn observe_estimate(&mut self, e: &Estimate, out: &mut Vec<Event>) {
+        if e.status == Status::Lost {
+            return;
+        }
         self.observe(&e.tag, e.t, [e.x, e.y, e.z], e.cov, out);
     }
 

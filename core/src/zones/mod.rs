@@ -26,7 +26,8 @@
 //!   `enter`; `duration_s` is the time inside so far.
 //! - **Lost and found.** [`ZoneEngine::tick`] marks a tag silent for `lost_after_s` lost
 //!   (stamped at its last sighting plus `lost_after_s`); its next estimate is `found`, with
-//!   `duration_s` the silence. A lost tag keeps its visits (no `exit` for silence).
+//!   `duration_s` the silence. A lost tag keeps its visits (no `exit` for silence). An
+//!   estimate the tracker itself calls lost is no sighting.
 //! - **Changing zones.** [`ZoneEngine::set_zones`]: a removed zone's visitors `exit` then;
 //!   a changed zone keeps its visitors, who re-decide at their next estimate.
 //!

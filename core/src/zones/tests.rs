@@ -323,6 +323,25 @@ fn lost_after_lost_after_s_of_silence_and_found_on_return() {
     e.observe(&t2, 50.0, [50.0, 5.0, 0.0], cov(0.1), &mut out);
     assert!(out.is_empty());
     assert_eq!(e.tag("T2").unwrap().last_seen_t(), 101.0);
+    // An estimate the tracker calls lost is no sighting: T2 is lost 10 s after 101.
+    let coasting = belfry_proto::api::Estimate {
+        tag: t2.clone(),
+        t: 105.0,
+        x: 50.0,
+        y: 5.0,
+        z: 0.0,
+        cov: cov(0.1),
+        velocity: None,
+        status: belfry_proto::api::Status::Lost,
+        scale_factor: None,
+        snapshot: false,
+        ranges: Vec::new(),
+    };
+    e.observe_estimate(&coasting, &mut out);
+    assert!(out.is_empty());
+    e.tick(111.0, &mut out);
+    assert_eq!(kinds(&out), [EventKind::Lost, EventKind::Lost]);
+    assert_eq!((out[1].tag.as_ref(), out[1].t), (Some(&t2), 111.0));
 }
 
 #[test]
