@@ -520,6 +520,6 @@ pub fn shutdown_signal() -> impl Future<Output = ()> + Send + 'static {
 }
 
 /// The facility's site id (MQTT topics, client id).
-fn site(_facility: &Facility) -> &str {
-    "default"
+fn site(facility: &Facility) -> &str {
+    &facility.facility.site
 }
