@@ -160,6 +160,12 @@ impl App {
                 .validate()
                 .context("anchors stored in the database")?;
         }
+        // Zones as the anchors: the file seeds the first start, the database wins after it.
+        if !store.seed_zones(&facility.zones, now_unix_s()).await? {
+            facility.zones = store.load_zones().await?;
+            belfry_core::config::validate_zones(&facility.zones)
+                .context("zones stored in the database")?;
+        }
         if facility.auth.is_none() && !http.local_addr()?.ip().is_loopback() {
             tracing::warn!("no [auth] table: the API is open to anyone who can reach it");
         }
@@ -301,6 +307,8 @@ impl App {
                 queue_batches: 4_096,
                 silence_timeout: opts.silence_timeout,
                 stream_capacity: opts.stream_capacity,
+                zone_options: belfry_core::zones::EngineOptions::for_tracking(&facility.tracking),
+                zones: facility.zones.clone(),
             },
             store_tx.clone(),
             &restore,
@@ -357,7 +365,7 @@ impl App {
         if let Some((config, options)) = mqtt {
             let sources = crate::mqtt::Sources {
                 positions: pipeline.stream.subscribe(),
-                events: None,
+                events: Some(pipeline.events.subscribe()),
             };
             let site = site(&facility).to_owned();
             tasks.spawn(crate::mqtt::run(

@@ -57,6 +57,8 @@ pub const HTTP_CONNECTIONS_REFUSED_TOTAL: &str = "belfry_http_connections_refuse
 /// `server.max_http_connections_per_client` open.
 pub const HTTP_PER_CLIENT_REFUSED: &str = "belfry_http_client_connections_refused_total";
 /// Messages handed to the MQTT client (`[mqtt]`).
+/// Events the zone engines derived (enter, exit, dwell, lost, found).
+pub const EVENTS_TOTAL: &str = "belfry_events_total";
 pub const MQTT_PUBLISHED_TOTAL: &str = "belfry_mqtt_published_total";
 /// Messages not published, by reason (`buffer_full`: the broker away past `mqtt.buffer`;
 /// `lagged`: the publisher fell behind the stream).
@@ -196,6 +198,10 @@ pub const ALL: &[Metric] = &[
     counter(
         HTTP_PER_CLIENT_REFUSED,
         "HTTP connections closed at once: their client address had server.max_http_connections_per_client open.",
+    ),
+    counter(
+        EVENTS_TOTAL,
+        "Events the zone engines derived (enter, exit, dwell, lost, found).",
     ),
     counter(
         MQTT_PUBLISHED_TOTAL,

@@ -18,24 +18,15 @@ use tokio::sync::broadcast;
 use tokio_util::sync::CancellationToken;
 
 use crate::metrics::{MQTT_CONNECTED, MQTT_DROPPED_TOTAL, MQTT_PUBLISHED_TOTAL, REASON};
-use crate::pipeline::StreamItem;
-
-/// One message for the broker: its topic below `{prefix}/{site}/` and its payload.
-#[derive(Debug, Clone)]
-pub struct Outgoing {
-    /// e.g. `events/enter`.
-    pub topic: String,
-    /// JSON.
-    pub payload: Bytes,
-}
+use crate::pipeline::{EventItem, StreamItem};
 
 /// What the publisher reads.
 #[derive(Debug)]
 pub struct Sources {
     /// The pipeline's estimates.
     pub positions: broadcast::Receiver<Arc<StreamItem>>,
-    /// Events, when the server computes them.
-    pub events: Option<broadcast::Receiver<Arc<Outgoing>>>,
+    /// The zone engines' events.
+    pub events: Option<broadcast::Receiver<Arc<EventItem>>>,
 }
 
 fn qos(q: u8) -> QoS {
@@ -181,7 +172,7 @@ pub async fn run(
                 Err(broadcast::error::RecvError::Closed) => break,
             },
             r = next_event(&mut events), if config.events => match r {
-                Ok(ev) => publish(format!("{prefix}/{}", ev.topic), ev_qos, &ev.payload),
+                Ok(ev) => publish(format!("{prefix}/events/{}", ev.kind()), ev_qos, &ev.json),
                 Err(broadcast::error::RecvError::Lagged(n)) => {
                     metrics::counter!(MQTT_DROPPED_TOTAL, REASON => "lagged").increment(n);
                 }
@@ -204,8 +195,8 @@ pub async fn run(
 
 /// The next event, or never when there is no event source.
 async fn next_event(
-    events: &mut Option<broadcast::Receiver<Arc<Outgoing>>>,
-) -> Result<Arc<Outgoing>, broadcast::error::RecvError> {
+    events: &mut Option<broadcast::Receiver<Arc<EventItem>>>,
+) -> Result<Arc<EventItem>, broadcast::error::RecvError> {
     match events {
         Some(rx) => rx.recv().await,
         None => std::future::pending().await,

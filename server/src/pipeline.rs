@@ -27,14 +27,16 @@ use std::sync::{Arc, RwLock};
 use std::time::{Duration, Instant};
 
 use belfry_core::tracker::{Layout, TrackerSet, TrackerSetSnapshot};
-use belfry_proto::api::Estimate;
+use belfry_core::zones::{EngineOptions, ZoneEngine};
+use belfry_proto::api::{Estimate, Event, EventKind, Zone};
+use belfry_proto::time::now_unix_s;
 use belfry_proto::{Frame, TagId};
 use bytes::Bytes;
 use tokio::sync::{broadcast, mpsc, watch};
 use tokio_util::sync::CancellationToken;
 
 use crate::metrics::{
-    EPOCHS_TOTAL, ESTIMATES_DIVERGED_TOTAL, ESTIMATES_TOTAL, FRAMES_DROPPED_TOTAL,
+    EPOCHS_TOTAL, ESTIMATES_DIVERGED_TOTAL, ESTIMATES_TOTAL, EVENTS_TOTAL, FRAMES_DROPPED_TOTAL,
     FRAMES_TRACKED_TOTAL, RANGES_GATED_TOTAL, RANGES_REPLACED_TOTAL, REACQUISITIONS_TOTAL, REASON,
 };
 use crate::store::{CheckpointPart, WriteItem};
@@ -55,6 +57,38 @@ pub struct StreamItem {
     pub tag: TagId,
     /// The estimate's JSON text.
     pub json: Bytes,
+}
+
+/// One event, serialised once as the stream's message (`{"type":"event", ...}`), for
+/// WebSocket subscribers and the MQTT publisher.
+#[derive(Debug)]
+pub struct EventItem {
+    /// The event.
+    pub event: Event,
+    /// `{"type":"event", ...the event's fields}`.
+    pub json: Bytes,
+}
+
+impl EventItem {
+    fn new(event: Event) -> Option<Self> {
+        let mut v = serde_json::to_value(&event).ok()?;
+        let obj = v.as_object_mut()?;
+        // `type` first, as in the stream's other notices.
+        let mut out = serde_json::Map::with_capacity(obj.len() + 1);
+        out.insert("type".into(), "event".into());
+        out.append(obj);
+        let json = serde_json::to_vec(&out).ok()?;
+        Some(Self {
+            event,
+            json: Bytes::from(json),
+        })
+    }
+
+    /// The event's kind.
+    #[must_use]
+    pub fn kind(&self) -> EventKind {
+        self.event.kind
+    }
 }
 
 /// The latest estimate of each tag, sharded by worker: each shard is written by its worker
@@ -121,6 +155,10 @@ pub struct Pipeline {
     pub stream: broadcast::Sender<Arc<StreamItem>>,
     /// The layout every worker follows; sending a new one applies it to running trackers.
     pub layout: watch::Sender<Arc<Layout>>,
+    /// Events (zone enters and exits, lost and found tags) for subscribers.
+    pub events: broadcast::Sender<Arc<EventItem>>,
+    /// The zones every worker's zone engine uses; sending new ones applies them.
+    pub zones: watch::Sender<Arc<Vec<Zone>>>,
 }
 
 /// Pipeline settings.
@@ -134,6 +172,10 @@ pub struct PipelineOptions {
     pub silence_timeout: Duration,
     /// Messages a WebSocket subscriber may fall behind before it loses the oldest.
     pub stream_capacity: usize,
+    /// The zone engines' settings.
+    pub zone_options: EngineOptions,
+    /// The zones at start.
+    pub zones: Vec<Zone>,
 }
 
 impl Pipeline {
@@ -151,6 +193,8 @@ impl Pipeline {
         let latest = Arc::new(LatestView::new(n));
         let (stream, _) = broadcast::channel(opts.stream_capacity.max(1));
         let (layout_tx, layout_rx) = watch::channel(Arc::clone(&layout));
+        let (events, _) = broadcast::channel(opts.stream_capacity.max(1));
+        let (zones_tx, zones_rx) = watch::channel(Arc::new(opts.zones.clone()));
         let mut senders = Vec::with_capacity(n);
         for shard in 0..n {
             let (tx, rx) = mpsc::channel(opts.queue_batches.max(1));
@@ -172,6 +216,10 @@ impl Pipeline {
                 stream: stream.clone(),
                 store: store.clone(),
                 silence_timeout: opts.silence_timeout,
+                engine: ZoneEngine::new(opts.zones.clone(), opts.zone_options.clone()),
+                zones: zones_rx.clone(),
+                events: events.clone(),
+                fired: Vec::new(),
             };
             tasks.spawn(worker.run(cancel.clone()));
         }
@@ -180,6 +228,8 @@ impl Pipeline {
             latest,
             stream,
             layout: layout_tx,
+            events,
+            zones: zones_tx,
         }
     }
 
@@ -248,6 +298,12 @@ struct Worker {
     stream: broadcast::Sender<Arc<StreamItem>>,
     store: mpsc::Sender<WriteItem>,
     silence_timeout: Duration,
+    /// Zone enters and exits, lost and found, of this worker's tags.
+    engine: ZoneEngine,
+    zones: watch::Receiver<Arc<Vec<Zone>>>,
+    events: broadcast::Sender<Arc<EventItem>>,
+    /// The engine's output, reused.
+    fired: Vec<Event>,
 }
 
 impl Worker {
@@ -282,7 +338,15 @@ impl Worker {
                         }
                     });
                     self.publish(&mut out).await;
+                    self.engine.tick(now_unix_s(), &mut self.fired);
+                    self.emit().await;
                     export_stats(&self.set, &mut stats_seen);
+                }
+                changed = self.zones.changed() => {
+                    if changed.is_err() { break; }
+                    let zones = Vec::clone(&self.zones.borrow_and_update());
+                    self.engine.set_zones(zones, now_unix_s(), &mut self.fired);
+                    self.emit().await;
                 }
                 changed = self.layout.changed() => {
                     if changed.is_err() { break; }
@@ -335,13 +399,14 @@ impl Worker {
         }
     }
 
-    async fn publish(&self, out: &mut Vec<Estimate>) {
+    async fn publish(&mut self, out: &mut Vec<Estimate>) {
         if out.is_empty() {
             return;
         }
         metrics::counter!(ESTIMATES_TOTAL).increment(out.len() as u64);
         for est in out.drain(..) {
             let est = Arc::new(est);
+            self.engine.observe_estimate(&est, &mut self.fired);
             if self.stream.receiver_count() > 0 {
                 match serde_json::to_vec(&*est) {
                     Ok(json) => {
@@ -357,6 +422,24 @@ impl Worker {
             // Waits while the store is behind: see the module docs. An error means the writer
             // is gone (shutdown after its grace), when there is nothing left to do.
             let _ = self.store.send(WriteItem::Position(est)).await;
+        }
+        self.emit().await;
+    }
+
+    /// Sends the engine's events to subscribers and the store (after the positions they
+    /// were derived from: the same batch or an earlier one).
+    async fn emit(&mut self) {
+        if self.fired.is_empty() {
+            return;
+        }
+        metrics::counter!(EVENTS_TOTAL).increment(self.fired.len() as u64);
+        for ev in self.fired.drain(..) {
+            if self.events.receiver_count() > 0
+                && let Some(item) = EventItem::new(ev.clone())
+            {
+                let _ = self.events.send(Arc::new(item));
+            }
+            let _ = self.store.send(WriteItem::Event(Arc::new(ev))).await;
         }
     }
 }

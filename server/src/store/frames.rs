@@ -46,7 +46,10 @@ impl Store {
     /// # Errors
     /// [`StoreError::Sql`] when the transaction fails; nothing of the batch is stored then.
     pub async fn insert_frames(&self, batch: &[Frame]) -> Result<u64, StoreError> {
-        Ok(self.write_batch::<Estimate>(&[], batch, None).await?.frames)
+        Ok(self
+            .write_batch::<Estimate>(&[], batch, &[], None)
+            .await?
+            .frames)
     }
 
     /// One page of stored frames with `from_t <= t <= to_t`, after `after` when given, in key

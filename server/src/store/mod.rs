@@ -71,6 +71,7 @@ mod tags;
 #[cfg(test)]
 mod tests;
 mod writer;
+mod zones;
 
 pub use checkpoint::Checkpoint;
 pub use frames::{FrameCursor, FramePage};
@@ -82,6 +83,7 @@ pub use writer::{
     CheckpointLink, CheckpointPart, WriteItem, WriterConfig, WriterStats, spawn_writer,
     spawn_writer_with,
 };
+pub use zones::{EventPage, EventQuery};
 
 use checkpoint::write_checkpoint_in;
 use frames::insert_frames_in;
@@ -313,6 +315,7 @@ impl Store {
         &self,
         positions: &[E],
         frames: &[Frame],
+        events: &[std::sync::Arc<belfry_proto::api::Event>],
         checkpoint: Option<&Checkpoint>,
     ) -> Result<Written, StoreError> {
         self.check_file()?;
@@ -330,6 +333,7 @@ impl Store {
             let mut tx = sqlx::Connection::begin_with(&mut *conn, "BEGIN IMMEDIATE").await?;
             let positions = insert_positions_in(&mut tx, positions).await?;
             let frames = insert_frames_in(&mut tx, frames).await?;
+            let events = zones::insert_events_in(&mut tx, events).await?;
             if let Some(c) = checkpoint {
                 write_checkpoint_in(&mut tx, c).await?;
             }
@@ -347,7 +351,11 @@ impl Store {
                     tracing::warn!(error = %e, "WAL checkpoint failed");
                 }
             }
-            Ok::<_, StoreError>(Written { positions, frames })
+            Ok::<_, StoreError>(Written {
+                positions,
+                frames,
+                events,
+            })
         }
         .await;
         if result.is_err() {
@@ -408,6 +416,7 @@ fn connect_options(path: &Path) -> SqliteConnectOptions {
 struct Written {
     positions: u64,
     frames: u64,
+    events: u64,
 }
 
 /// `INSERT OR REPLACE ... VALUES (..), (..), ..` for `rows` rows of `columns` placeholders.

@@ -82,7 +82,7 @@ impl Store {
         &self,
         batch: &[E],
     ) -> Result<u64, StoreError> {
-        Ok(self.write_batch(batch, &[], None).await?.positions)
+        Ok(self.write_batch(batch, &[], &[], None).await?.positions)
     }
 
     /// One page of a tag's track: rows with `from_t <= t <= to_t` and, when `after_t` is

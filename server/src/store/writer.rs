@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 
 use belfry_core::tracker::TrackerSetSnapshot;
 use belfry_proto::Frame;
-use belfry_proto::api::Estimate;
+use belfry_proto::api::{Estimate, Event};
 use serde::Serialize;
 use tokio::sync::{mpsc, watch};
 use tokio_util::sync::CancellationToken;
@@ -32,6 +32,8 @@ pub enum WriteItem {
     Position(Arc<Estimate>),
     /// A raw frame, for `frames` (only with `store_frames = true`).
     Frame(Frame),
+    /// An event of a zone engine, for `events`.
+    Event(Arc<Event>),
     /// A part of a checkpoint: committed once all parts of its number have arrived, in the
     /// transaction that also holds (or follows) every item queued before them.
     Checkpoint(CheckpointPart),
@@ -350,11 +352,13 @@ impl Writer {
         }
         let mut positions = Vec::new();
         let mut frames = Vec::new();
+        let mut events = Vec::new();
         let mut parts = Vec::new();
         for item in self.items.drain(..) {
             match item {
                 WriteItem::Position(e) => positions.push(e),
                 WriteItem::Frame(f) => frames.push(f),
+                WriteItem::Event(e) => events.push(e),
                 WriteItem::Checkpoint(p) => parts.push(p),
             }
         }
@@ -362,7 +366,7 @@ impl Writer {
             self.assemble(p);
         }
         self.serialise_complete().await;
-        if positions.is_empty() && frames.is_empty() && self.ready.is_none() {
+        if positions.is_empty() && frames.is_empty() && events.is_empty() && self.ready.is_none() {
             return;
         }
         // A checkpoint may not refer to journal records a crash could still lose.
@@ -373,7 +377,7 @@ impl Writer {
                 self.ready = None;
             }
         }
-        let rows = (positions.len() + frames.len()) as u64;
+        let rows = (positions.len() + frames.len() + events.len()) as u64;
         let health = &self.store.health;
         let attempts = if self.fail_fast {
             1
@@ -385,7 +389,7 @@ impl Writer {
             let started = Instant::now();
             match self
                 .store
-                .write_batch(&positions, &frames, self.ready.as_ref())
+                .write_batch(&positions, &frames, &events, self.ready.as_ref())
                 .await
             {
                 Ok(w) => {
@@ -401,6 +405,8 @@ impl Writer {
                         .increment(w.positions);
                     metrics::counter!(STORE_ROWS_WRITTEN_TOTAL, TABLE => "frames")
                         .increment(w.frames);
+                    metrics::counter!(STORE_ROWS_WRITTEN_TOTAL, TABLE => "events")
+                        .increment(w.events);
                     metrics::histogram!(STORE_BATCH_ROWS).record(rows as f64);
                     metrics::histogram!(STORE_BATCH_SECONDS)
                         .record(started.elapsed().as_secs_f64());
