@@ -20,13 +20,15 @@
 //! exception is [`Anchor`], the facility file's keys, where a typo must be an error.
 //!
 //! One concept per file: [`estimate`] (an estimate, its status and ranges, a track row),
-//! [`tags`] (the tag list and tracks), [`anchors`], [`geometry`], [`floorplan`], [`stream`]
+//! [`tags`] (the tag list and tracks), [`registry`] (what a facility says about a tag: name,
+//! kind, group, colour, metadata), [`anchors`], [`geometry`], [`floorplan`], [`stream`]
 //! (the WebSocket), [`system`] (health, gateways, the error body).
 
 pub mod anchors;
 pub mod estimate;
 pub mod floorplan;
 pub mod geometry;
+pub mod registry;
 #[cfg(feature = "openapi")]
 mod schema;
 pub mod stream;
@@ -38,6 +40,11 @@ pub use estimate::{Estimate, Fate, RangeReport, Status, TrackRow, UnknownStatus}
 pub use floorplan::{BOUNDS_HEADER, FLOORPLAN_SOURCE_HEADER, FloorplanGetQuery, FloorplanQuery};
 pub use geometry::{
     BOUNDS_PATTERN, GeometryGrid, GeometryPoint, GeometryQuery, GridQuery, POINT_PATTERN,
+};
+pub use registry::{
+    ImportSummary, MAX_IMPORT_ROWS, MAX_TAG_METADATA_BYTES, MAX_TAG_NAME_CHARS, MAX_TAG_WORD_CHARS,
+    RegistryEntry, RegistryImport, RegistryRow, TAG_COLOUR_PATTERN, TAG_NAME_PATTERN,
+    TAG_WORD_PATTERN, TagInfo, TagInfoError,
 };
 #[cfg(feature = "openapi")]
 pub use schema::ID_PATTERN;

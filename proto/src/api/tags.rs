@@ -6,7 +6,9 @@ use serde::{Deserialize, Serialize};
 use super::{Estimate, Status, TrackRow};
 use crate::TagId;
 
-/// One row of the tag list (`GET /api/v1/tags`): a tag's latest position.
+/// One row of the tag list (`GET /api/v1/tags`): a tag's latest position, and what the tag
+/// registry says about it (`name`, `kind`, `group`, `colour`: each left out when absent, so a
+/// row of a tag without an entry is what it was before the registry existed).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct TagSummary {
@@ -22,6 +24,18 @@ pub struct TagSummary {
     pub z: f64,
     /// Last status.
     pub status: Status,
+    /// The registry's name of the tag (`/api/v1/tags/{id}/info`); left out when it has none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub name: Option<String>,
+    /// The registry's kind of the tag; left out when it has none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kind: Option<String>,
+    /// The registry's group of the tag; left out when it has none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub group: Option<String>,
+    /// The registry's colour of the tag (`#rrggbb`); left out when it has none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub colour: Option<String>,
 }
 
 /// The answer of `GET /api/v1/tags/{id}/position`: the latest estimate when this server

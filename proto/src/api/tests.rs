@@ -284,3 +284,142 @@ proptest::proptest! {
         crate::testing::check_api_input(q.as_bytes());
     }
 }
+
+#[test]
+fn tag_summaries_without_registry_fields_keep_their_old_form() {
+    let old = r#"{"id":"R1","t":1767225899.5,"x":2.1,"y":6.9,"z":0.0,"status":"ok"}"#;
+    let s: TagSummary = roundtrip(old);
+    assert_eq!(
+        (s.name, s.kind, s.group, s.colour),
+        (None, None, None, None)
+    );
+    let named: TagSummary = roundtrip(
+        r##"{"id":"R1","t":1767225899.5,"x":2.1,"y":6.9,"z":0.0,"status":"ok","name":"Forklift 3","kind":"robot","group":"hall-a","colour":"#ff8800"}"##,
+    );
+    assert_eq!(named.name.as_deref(), Some("Forklift 3"));
+    // The fields keep their order: the old ones first, as old clients read them.
+    let text = serde_json::to_string(&named).unwrap();
+    assert!(
+        text.starts_with(
+            r#"{"id":"R1","t":1767225899.5,"x":2.1,"y":6.9,"z":0.0,"status":"ok","name""#
+        ),
+        "{text}"
+    );
+}
+
+#[test]
+fn registry_bodies_round_trip_and_requests_refuse_unknown_keys() {
+    let info: TagInfo = roundtrip(
+        r##"{"name":"Forklift 3","kind":"robot","group":"hall-a","colour":"#FF8800","metadata":{"serial":"FL-0003","axles":2,"nested":{"a":[1,null]}}}"##,
+    );
+    assert_eq!(info.kind.as_deref(), Some("robot"));
+    assert_eq!(info.metadata["axles"], json!(2));
+    assert!(info.validate().is_ok());
+    // Everything is optional; `metadata` is always written.
+    let empty: TagInfo = serde_json::from_str("{}").unwrap();
+    assert!(empty.is_empty());
+    assert_eq!(
+        serde_json::to_value(&empty).unwrap(),
+        json!({"metadata": {}})
+    );
+    let nulls: TagInfo = serde_json::from_str(r#"{"name":null,"colour":null}"#).unwrap();
+    assert!(nulls.is_empty());
+    // A typo is an error naming it, and metadata is an object only.
+    let err = serde_json::from_str::<TagInfo>(r##"{"color":"#ff0000"}"##).unwrap_err();
+    assert!(err.to_string().contains("color"), "{err}");
+    assert!(serde_json::from_str::<TagInfo>(r#"{"metadata":[1]}"#).is_err());
+    assert!(serde_json::from_str::<TagInfo>(r#"{"metadata":"x"}"#).is_err());
+    assert!(serde_json::from_str::<TagInfo>(r#"{"name":3}"#).is_err());
+
+    let entry: RegistryEntry = roundtrip(
+        r##"{"id":"F3","name":"Forklift 3","colour":"#ff8800","metadata":{"serial":"FL-0003"},"updated_t":1797155190.5}"##,
+    );
+    assert_eq!(entry.info().name.as_deref(), Some("Forklift 3"));
+    assert_eq!(
+        RegistryEntry::new(entry.id.clone(), entry.info(), entry.updated_t),
+        entry
+    );
+    // An answer with a field of a later server still reads.
+    let later: RegistryEntry =
+        serde_json::from_str(r#"{"id":"F3","metadata":{},"updated_t":1.0,"profile":"robots"}"#)
+            .unwrap();
+    assert_eq!(later.id.as_str(), "F3");
+
+    let row: RegistryRow = roundtrip(r#"{"id":"F3","kind":"cart","metadata":{}}"#);
+    let (id, info) = row.clone().into_parts();
+    assert_eq!(RegistryRow::new(id, info), row);
+    assert!(serde_json::from_str::<RegistryRow>(r#"{"id":"bad id"}"#).is_err());
+    assert!(serde_json::from_str::<RegistryRow>(r#"{"id":"F3","updated_t":1}"#).is_err());
+    let s: ImportSummary = roundtrip(r#"{"created":3,"replaced":1}"#);
+    assert_eq!(s.created, 3);
+}
+
+#[test]
+fn tag_info_validation_names_the_field_and_the_rule() {
+    let with = |f: &dyn Fn(&mut TagInfo)| {
+        let mut i = TagInfo::default();
+        f(&mut i);
+        i.validate().map_err(|e| e.to_string())
+    };
+    assert_eq!(with(&|_| {}), Ok(()));
+    assert_eq!(with(&|i| i.name = Some("é".repeat(128))), Ok(()));
+    assert_eq!(
+        with(&|i| i.name = Some("é".repeat(129))),
+        Err("name: 129 characters, at most 128".into())
+    );
+    assert_eq!(
+        with(&|i| i.name = Some(String::new())),
+        Err("name: empty (leave it out instead)".into())
+    );
+    assert_eq!(
+        with(&|i| i.name = Some("a\nb".into())),
+        Err("name: contains the control character '\\n'".into())
+    );
+    assert!(
+        with(&|i| i.name = Some("x\u{85}".into())).is_err(),
+        "C1 control"
+    );
+    assert_eq!(with(&|i| i.kind = Some("robot".into())), Ok(()));
+    assert_eq!(with(&|i| i.group = Some("Hall_A.2:east-1".into())), Ok(()));
+    assert_eq!(
+        with(&|i| i.kind = Some("fork lift".into())),
+        Err("kind: \"fork lift\" contains ' ', allowed are A-Z a-z 0-9 . _ : -".into())
+    );
+    assert_eq!(
+        with(&|i| i.group = Some("g".repeat(65))),
+        Err("group: 65 characters, at most 64".into())
+    );
+    assert!(with(&|i| i.kind = Some(String::new())).is_err());
+    for ok in ["#ff8800", "#FF8800", "#000000", "#aBcDeF"] {
+        assert_eq!(with(&|i| i.colour = Some(ok.into())), Ok(()), "{ok}");
+    }
+    for bad in [
+        "red", "#ff880", "#ff88000", "ff8800", "#gg0000", "#ff 800", "", "#ff880é",
+    ] {
+        assert_eq!(
+            with(&|i| i.colour = Some(bad.into())),
+            Err(format!(
+                "colour: {bad:?} is not #rrggbb (a # and six hex digits)"
+            )),
+            "{bad}"
+        );
+    }
+    // The metadata's limit counts its compact JSON: `{"k":"xxx..."}` is 8 bytes plus the text.
+    let sized = |n: usize| {
+        let mut i = TagInfo::default();
+        i.metadata.insert("k".into(), json!("x".repeat(n)));
+        i
+    };
+    assert_eq!(
+        sized(MAX_TAG_METADATA_BYTES - 8).metadata_json().len(),
+        MAX_TAG_METADATA_BYTES
+    );
+    assert!(sized(MAX_TAG_METADATA_BYTES - 8).validate().is_ok());
+    assert_eq!(
+        sized(MAX_TAG_METADATA_BYTES - 7)
+            .validate()
+            .unwrap_err()
+            .to_string(),
+        "metadata: 16385 bytes as JSON, at most 16384"
+    );
+}

@@ -6,7 +6,8 @@
 //! The schema and the meaning of every column are in `migrations/0001_initial.sql` and the
 //! later migrations beside it (`0002_floorplan.sql`: the uploaded floor plan;
 //! `0003_checkpoint.sql`: the checkpoint of the live state; `0004_compact_positions.sql`:
-//! the compact track rows, keyed on a tag number, whose old rows `Store::open` converts).
+//! the compact track rows, keyed on a tag number, whose old rows `Store::open` converts;
+//! `0005_tag_registry.sql`: the tag registry, what the facility says about each tag).
 //!
 //! **Writing.** The pipeline never waits for the disk: it hands estimates and frames to the
 //! writer task ([`spawn_writer`]) over a bounded `tokio::sync::mpsc` channel. The channel's
@@ -36,8 +37,9 @@
 //!
 //! **Layout.** One file per concept: this file opens and migrates the database and holds the
 //! helpers every table shares (multi-row statements, the write transaction, the connection
-//! settings); `positions`, `tags`, `frames`, `anchors`, `gateways`, `floorplan` and
-//! `checkpoint` each own one table family and its SQL; `extra` is the binary format of a
+//! settings); `positions`, `tags`, `frames`, `anchors`, `gateways`, `floorplan`,
+//! `checkpoint` and `registry` (the tag registry, `tag_info`) each own one table family and
+//! its SQL; `extra` is the binary format of a
 //! position's ranges and rare fields; `retention` deletes old rows and gives the space back;
 //! `health` is what `/healthz` reads; `writer` is the batching writer task. The modules are
 //! private: everything public is re-exported here.
@@ -66,6 +68,7 @@ mod frames;
 mod gateways;
 mod health;
 mod positions;
+mod registry;
 mod retention;
 mod tags;
 #[cfg(test)]
@@ -191,7 +194,7 @@ pub enum StoreError {
 #[derive(Debug, Clone)]
 pub struct Store {
     /// Connections to the one file for reads and the occasional small write (anchors,
-    /// gateways, the floor plan); SQLite serialises the writers.
+    /// gateways, the floor plan, the tag registry); SQLite serialises the writers.
     pool: SqlitePool,
     /// The one connection of the bulk writes (the writer task's batches, retention, the
     /// conversion of old rows), with its own settings (`writer_options`). Only one

@@ -25,6 +25,7 @@ use crate::floorplan::Floorplan;
 mod bench;
 mod layout;
 mod legacy;
+mod registry;
 
 /// A fresh directory under the system temp dir, removed (with the database, its WAL and
 /// shared-memory files) when dropped.
@@ -212,6 +213,7 @@ async fn migrations_create_the_tables_and_a_restart_reopens_the_file() {
             "gateways",
             "meta",
             "positions",
+            "tag_info",
             "tags"
         ]
     );
