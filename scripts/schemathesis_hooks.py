@@ -14,10 +14,14 @@ The rules (docs/api.md has them for people):
   40,000 grid points.
 - PUT /api/v1/floorplan: `bounds` with `xmin < xmax` and `ymin < ymax`; the body is an
   image of its declared type (by its content, which a schema cannot say).
+- PUT /api/v1/tags/{id}/info and POST /api/v1/registry: `metadata` at most 16 KiB as compact
+  JSON (a size in bytes, which JSON Schema cannot say); in an import each tag at most once.
 
 Where a case cannot be made to obey a rule (an image's content, the layout of the moment),
 `filter_failure` drops exactly that documented refusal (STATE_DEPENDENT) and nothing else.
 """
+
+import json
 
 import schemathesis
 
@@ -29,6 +33,21 @@ SVG = '<svg xmlns="http://www.w3.org/2000/svg" width="9" height="9"/>'
 
 # The server's grid limit (server/src/http/geometry.rs, MAX_API_GRID_POINTS).
 MAX_GRID_POINTS = 40_000
+
+# The registry's metadata limit, bytes of compact JSON (belfry_proto::api::registry,
+# MAX_TAG_METADATA_BYTES).
+MAX_METADATA_BYTES = 16 * 1024
+
+
+def _small_metadata(entry):
+    """A registry entry (or import row) whose `metadata` fits the server's size limit: an
+    oversized one (measured as the server does, compact UTF-8 JSON) is emptied."""
+    if not isinstance(entry, dict) or not isinstance(entry.get("metadata"), dict):
+        return entry
+    text = json.dumps(entry["metadata"], separators=(",", ":"), ensure_ascii=False)
+    if len(text.encode("utf-8", "surrogatepass")) > MAX_METADATA_BYTES:
+        return {**entry, "metadata": {}}
+    return entry
 
 
 def _positive(case):
@@ -114,6 +133,19 @@ def before_call(context, case, kwargs):
                     side = max(xmax - xmin, ymax - ymin)
                     q["step"] = side / (MAX_GRID_POINTS**0.5 - 2) * 1.01
         case.query = q
+    elif label == "PUT /api/v1/tags/{id}/info":
+        case.body = _small_metadata(case.body)
+    elif label == "POST /api/v1/registry":
+        if isinstance(case.body, list):
+            seen, rows = set(), []
+            for row in case.body:
+                key = row.get("id") if isinstance(row, dict) else None
+                if isinstance(key, str):
+                    if key in seen:
+                        continue
+                    seen.add(key)
+                rows.append(_small_metadata(row))
+            case.body = rows
     elif label == "PUT /api/v1/floorplan":
         if (case.media_type or "").split(";")[0].strip() == "image/svg+xml":
             case.body = SVG

@@ -1,6 +1,6 @@
 //! The HTTP and WebSocket API (axum).
 //!
-//! One router per resource file (`tags`, `anchors`, `geometry`, `floorplan`, `stream`,
+//! One router per resource file (`tags`, `registry`, `anchors`, `geometry`, `floorplan`, `stream`,
 //! `system`, `openapi`, and `dashboard`, the web page at `/`), merged here with the
 //! authentication layer; the state is one [`ApiContext`]. Each handler is
 //! documented with `#[utoipa::path]` and added to its file's `utoipa-axum` [`OpenApiRouter`]
@@ -36,6 +36,7 @@ pub mod dashboard;
 pub mod floorplan;
 pub mod geometry;
 pub mod openapi;
+pub mod registry;
 pub mod serve;
 pub mod stream;
 pub mod system;
@@ -165,6 +166,7 @@ pub fn routes() -> (OpenApiRouter<ApiContext>, OpenApiRouter<ApiContext>) {
         .merge(openapi::router())
         .merge(dashboard::router());
     let api = tags::router()
+        .merge(registry::router())
         .merge(anchors::router())
         .merge(geometry::router())
         .merge(floorplan::router())

@@ -24,8 +24,9 @@ use axum::http::header;
 use axum::response::{IntoResponse, Response};
 use belfry_proto::api::{
     Anchor, ErrorBody, Estimate, Fate, GatewayStatus, GeometryGrid, GeometryPoint, HealthBody,
-    HealthStatus, PositionResponse, RangeReport, Ranging, Status, StoreHealthBody, StreamMessage,
-    StreamNotice, TagSummary, TrackFormat, TrackPage, TrackRow, TwrFormula,
+    HealthStatus, ImportSummary, PositionResponse, RangeReport, Ranging, RegistryEntry,
+    RegistryImport, RegistryRow, Status, StoreHealthBody, StreamMessage, StreamNotice, TagInfo,
+    TagSummary, TrackFormat, TrackPage, TrackRow, TwrFormula,
 };
 use bytes::Bytes;
 use utoipa::OpenApi;
@@ -62,6 +63,11 @@ pub const QUERY_TOKEN: &str = "token";
         TrackPage,
         TrackRow,
         TrackFormat,
+        TagInfo,
+        RegistryEntry,
+        RegistryRow,
+        RegistryImport,
+        ImportSummary,
         StreamMessage,
         StreamNotice,
         Anchor,
@@ -78,6 +84,8 @@ pub const QUERY_TOKEN: &str = "token";
     modifiers(&SecuritySchemes),
     tags(
         (name = "tags", description = "Tags: latest positions and stored tracks"),
+        (name = "registry", description = "The tag registry: what the facility says about a \
+            tag (name, kind, group, colour, metadata)"),
         (name = "anchors", description = "The anchor layout, changed without a restart"),
         (name = "geometry", description = "Geometry quality of the anchor layout"),
         (name = "stream", description = "Live estimates over a WebSocket"),

@@ -27,7 +27,10 @@ pub fn router() -> OpenApiRouter<ApiContext> {
 /// List the tags.
 ///
 /// Every tag with its latest position: those tracked by this process and those known only
-/// from the database (e.g. after a restart), sorted by id.
+/// from the database (e.g. after a restart), sorted by id. A tag with a registry entry
+/// (`/api/v1/tags/{id}/info`) also has its `name`, `kind`, `group` and `colour` (each left
+/// out when not set); a registered tag never seen is not listed (it has no position:
+/// `GET /api/v1/registry` lists every entry).
 #[utoipa::path(
     get,
     path = "/api/v1/tags",
@@ -38,6 +41,8 @@ pub fn router() -> OpenApiRouter<ApiContext> {
         (status = 200, description = "Every known tag, sorted by id", body = Vec<TagSummary>),
         (status = 401, description = "Missing or invalid token", body = ErrorBody),
         (status = 500, description = "The database failed", body = ErrorBody),
+        (status = 503, description = "Not answered within `server.request_timeout_s`",
+            body = ErrorBody),
     )
 )]
 async fn list(State(ctx): State<ApiContext>) -> Result<Json<Vec<TagSummary>>, ApiError> {
@@ -53,6 +58,10 @@ async fn list(State(ctx): State<ApiContext>) -> Result<Json<Vec<TagSummary>>, Ap
             y: e.y,
             z: e.z,
             status: e.status,
+            name: None,
+            kind: None,
+            group: None,
+            colour: None,
         })
         .collect();
     // Tags known from before a restart, not yet seen by this process.
@@ -75,6 +84,22 @@ async fn list(State(ctx): State<ApiContext>) -> Result<Json<Vec<TagSummary>>, Ap
             s.status = api::Status::Lost;
         }
     }
+    // What the registry says about each (few tags have an entry; none is listed for it).
+    let mut registry: std::collections::HashMap<String, belfry_proto::api::RegistryEntry> = ctx
+        .store
+        .registry()
+        .await?
+        .into_iter()
+        .map(|e| (e.id.to_string(), e))
+        .collect();
+    for s in &mut out {
+        if let Some(e) = registry.remove(s.id.as_str()) {
+            s.name = e.name;
+            s.kind = e.kind;
+            s.group = e.group;
+            s.colour = e.colour;
+        }
+    }
     out.sort_by(|a, b| a.id.cmp(&b.id));
     Ok(Json(out))
 }
@@ -89,6 +114,10 @@ fn stored_summary(row: TagRow) -> anyhow::Result<TagSummary> {
         y: row.y,
         z: row.z,
         status: row.status.parse()?,
+        name: None,
+        kind: None,
+        group: None,
+        colour: None,
     })
 }
 
