@@ -75,6 +75,7 @@
 //! ```
 
 mod error;
+pub mod registry_csv;
 mod stream;
 mod tls;
 
@@ -84,7 +85,8 @@ use std::time::Duration;
 use belfry_proto::TagId;
 use belfry_proto::api::{
     Anchor, ErrorBody, GatewayStatus, GeometryGrid, GeometryPoint, GeometryQuery, GridQuery,
-    HealthBody, NEXT_HEADER, PositionResponse, TagSummary, TrackPage, TrackQuery, TrackRow,
+    HealthBody, ImportSummary, NEXT_HEADER, PositionResponse, RegistryEntry, RegistryRow, TagInfo,
+    TagSummary, TrackPage, TrackQuery, TrackRow,
 };
 use futures_util::Stream;
 use reqwest::{Method, RequestBuilder, Response, StatusCode};
@@ -113,7 +115,7 @@ pub struct ClientBuilder {
 }
 
 impl ClientBuilder {
-    /// The bearer token (a read token, or an admin token to change anchors).
+    /// The bearer token (a read token, or an admin token to change anchors or the tag registry).
     #[must_use]
     pub fn token(mut self, token: impl Into<String>) -> Self {
         self.token = Some(token.into());
@@ -450,6 +452,152 @@ impl Client {
                 Err(e) => futures_util::stream::iter(vec![Err(e)]),
             })
             .flatten()
+    }
+
+    /// A tag's registry entry (`GET /api/v1/tags/{id}/info`): its name, kind, group, colour
+    /// and metadata.
+    ///
+    /// # Errors
+    ///
+    /// [`Error::NotFound`] when the tag has no entry, [`Error::BadRequest`] for an invalid
+    /// id, or any other [`Error`].
+    ///
+    /// # Examples
+    ///
+    /// ```no_run
+    /// # async fn run(client: belfry_client::Client) -> Result<(), belfry_client::Error> {
+    /// let e = client.tag_info("F3").await?;
+    /// println!("{} is {:?} ({:?})", e.id, e.name, e.kind);
+    /// # Ok(())
+    /// # }
+    /// ```
+    pub async fn tag_info(&self, tag: &str) -> Result<RegistryEntry, Error> {
+        self.get_json(&format!("/api/v1/tags/{}/info", path_segment(tag)))
+            .await
+    }
+
+    /// Creates or replaces a tag's registry entry with `info`, all of it: a field left unset
+    /// is removed (`PUT /api/v1/tags/{id}/info`; admin token). Returns the entry as stored
+    /// and whether it was created (`true`) or replaced.
+    ///
+    /// # Errors
+    ///
+    /// [`Error::Server`] with status 422 and the reason when a field breaks its rule (e.g. a
+    /// colour that is not `#rrggbb`; [`TagInfo::validate`] checks the same before sending),
+    /// [`Error::Forbidden`] with a read token, [`Error::BadRequest`] for an invalid id, or
+    /// any other [`Error`].
+    ///
+    /// # Examples
+    ///
+    /// ```no_run
+    /// # async fn run(client: belfry_client::Client) -> Result<(), belfry_client::Error> {
+    /// use belfry_proto::api::TagInfo;
+    /// let info = TagInfo {
+    ///     name: Some("Forklift 3".into()),
+    ///     kind: Some("robot".into()),
+    ///     colour: Some("#ff8800".into()),
+    ///     ..TagInfo::default()
+    /// };
+    /// let (entry, created) = client.put_tag_info("F3", &info).await?;
+    /// println!("{} {}", entry.id, if created { "created" } else { "replaced" });
+    /// # Ok(())
+    /// # }
+    /// ```
+    pub async fn put_tag_info(
+        &self,
+        tag: &str,
+        info: &TagInfo,
+    ) -> Result<(RegistryEntry, bool), Error> {
+        let req = self
+            .request(
+                Method::PUT,
+                &format!("/api/v1/tags/{}/info", path_segment(tag)),
+            )
+            .json(info);
+        let resp = self.send(req).await?;
+        let created = resp.status() == StatusCode::CREATED;
+        let entry = resp
+            .json()
+            .await
+            .map_err(|e| Error::Decode(e.to_string()))?;
+        Ok((entry, created))
+    }
+
+    /// Deletes a tag's registry entry (`DELETE /api/v1/tags/{id}/info`; admin token). The
+    /// tag's track and position stay.
+    ///
+    /// # Errors
+    ///
+    /// [`Error::NotFound`] when the tag has no entry, [`Error::Forbidden`] with a read
+    /// token, or any other [`Error`].
+    ///
+    /// # Examples
+    ///
+    /// ```no_run
+    /// # async fn run(client: belfry_client::Client) -> Result<(), belfry_client::Error> {
+    /// client.delete_tag_info("F3").await?;
+    /// # Ok(())
+    /// # }
+    /// ```
+    pub async fn delete_tag_info(&self, tag: &str) -> Result<(), Error> {
+        let req = self.request(
+            Method::DELETE,
+            &format!("/api/v1/tags/{}/info", path_segment(tag)),
+        );
+        self.send(req).await.map(drop)
+    }
+
+    /// Every registry entry, sorted by tag id, also of tags never seen (`GET
+    /// /api/v1/registry`).
+    ///
+    /// # Errors
+    ///
+    /// Any [`Error`].
+    ///
+    /// # Examples
+    ///
+    /// ```no_run
+    /// # async fn run(client: belfry_client::Client) -> Result<(), belfry_client::Error> {
+    /// for e in client.registry().await? {
+    ///     println!("{} {:?}", e.id, e.name);
+    /// }
+    /// # Ok(())
+    /// # }
+    /// ```
+    pub async fn registry(&self) -> Result<Vec<RegistryEntry>, Error> {
+        self.get_json("/api/v1/registry").await
+    }
+
+    /// Creates or replaces the registry entry of every row, all or nothing (`POST
+    /// /api/v1/registry`; admin token): at most
+    /// [`MAX_IMPORT_ROWS`](belfry_proto::api::MAX_IMPORT_ROWS) rows, each tag once.
+    /// Entries of other tags stay.
+    ///
+    /// # Errors
+    ///
+    /// [`Error::Server`] with status 422 naming every refused row (by index from 0, and
+    /// tag) when any row breaks a rule; nothing is stored then. [`Error::Forbidden`] with a
+    /// read token, or any other [`Error`].
+    ///
+    /// # Examples
+    ///
+    /// ```no_run
+    /// # async fn run(client: belfry_client::Client) -> Result<(), belfry_client::Error> {
+    /// use belfry_proto::TagId;
+    /// use belfry_proto::api::{RegistryRow, TagInfo};
+    /// let rows = vec![RegistryRow::new(
+    ///     TagId::new("F3").unwrap(),
+    ///     TagInfo { name: Some("Forklift 3".into()), ..TagInfo::default() },
+    /// )];
+    /// let s = client.import_registry(&rows).await?;
+    /// println!("{} created, {} replaced", s.created, s.replaced);
+    /// # Ok(())
+    /// # }
+    /// ```
+    pub async fn import_registry(&self, rows: &[RegistryRow]) -> Result<ImportSummary, Error> {
+        let req = self.request(Method::POST, "/api/v1/registry").json(rows);
+        let resp = self.send(req).await?;
+        resp.json().await.map_err(|e| Error::Decode(e.to_string()))
     }
 
     /// The anchor layout (`GET /api/v1/anchors`).

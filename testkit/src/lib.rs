@@ -32,13 +32,34 @@ pub fn repo_root() -> PathBuf {
         .to_path_buf()
 }
 
+/// The packages whose binaries the tests run, and the sources each is built from: a binary
+/// is rebuilt when one of them is newer.
+const BUILDS: [(&[&str], &[&str]); 2] = [
+    (
+        &["belfry-server", "belfry-gateway", "belfry-loadgen"],
+        &[
+            "server/src",
+            "core/src",
+            "proto/src",
+            "migrations",
+            "beacon-gateway/src",
+            "uplink/src",
+            "bench/src",
+        ],
+    ),
+    // `belfry`, the CLI.
+    (&["belfry-client"], &["client/src", "proto/src"]),
+];
+
 /// Path of a workspace binary in the same profile as the running test, built if absent or
 /// older than its sources: `cargo test --workspace` builds it first (server/tests exists),
 /// `cargo test -p <one package>` does not and would run a stale one after an edit. (A build
 /// from here may resolve features differently and recompile dependencies, so only then.)
+/// `belfry` (the CLI) is built from `belfry-client`, every other binary from the server's,
+/// the gateway's and the load generator's packages.
 #[must_use]
 pub fn bin(name: &str) -> PathBuf {
-    static BUILT: OnceLock<()> = OnceLock::new();
+    static BUILT: [OnceLock<()>; 2] = [OnceLock::new(), OnceLock::new()];
     let exe = std::env::current_exe().expect("test executable path");
     // target/<profile>/deps/<test>-xxxx -> target/<profile>/<name>
     let dir = exe
@@ -47,20 +68,16 @@ pub fn bin(name: &str) -> PathBuf {
         .expect("target dir")
         .to_path_buf();
     let path = dir.join(name);
-    if !path.exists() || is_stale(&path) {
-        BUILT.get_or_init(|| {
+    let which = usize::from(name == "belfry");
+    let (packages, sources) = BUILDS[which];
+    if !path.exists() || is_stale(&path, sources) {
+        BUILT[which].get_or_init(|| {
             let mut cmd = Command::new(env!("CARGO"));
-            cmd.args([
-                "build",
-                "-p",
-                "belfry-server",
-                "-p",
-                "belfry-gateway",
-                "-p",
-                "belfry-loadgen",
-                "--bins",
-            ])
-            .current_dir(repo_root());
+            cmd.arg("build");
+            for p in packages {
+                cmd.args(["-p", p]);
+            }
+            cmd.arg("--bins").current_dir(repo_root());
             if dir.ends_with("release") {
                 cmd.arg("--release");
             }
@@ -72,8 +89,8 @@ pub fn bin(name: &str) -> PathBuf {
     path
 }
 
-/// Whether any source of the binaries is newer than `bin`.
-fn is_stale(bin: &Path) -> bool {
+/// Whether any file under `sources` (directories of the repository) is newer than `bin`.
+fn is_stale(bin: &Path, sources: &[&str]) -> bool {
     fn newest(dir: &Path) -> Option<SystemTime> {
         let mut best = None;
         for entry in std::fs::read_dir(dir).ok()?.flatten() {
@@ -90,18 +107,10 @@ fn is_stale(bin: &Path) -> bool {
     let Ok(built) = std::fs::metadata(bin).and_then(|m| m.modified()) else {
         return true;
     };
-    [
-        "server/src",
-        "core/src",
-        "proto/src",
-        "migrations",
-        "beacon-gateway/src",
-        "uplink/src",
-        "bench/src",
-    ]
-    .iter()
-    .filter_map(|d| newest(&repo_root().join(d)))
-    .any(|t| t > built)
+    sources
+        .iter()
+        .filter_map(|d| newest(&repo_root().join(d)))
+        .any(|t| t > built)
 }
 
 /// A fresh temporary directory, unique per call.

@@ -7,6 +7,7 @@ mod demo;
 mod durability;
 mod gateway;
 mod overload;
+mod registry;
 mod replay;
 mod server;
 mod simulate;
