@@ -195,7 +195,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
             "Belfry demo: {tags} simulated tags in a warehouse, stored in {}\n\
              dashboard: http://{http}/?token={read}\n\
              api: http://{http}/api/v1/tags  (Authorization: Bearer {read})\n\
-             admin token (anchor and floor plan changes; keep it out of URLs): {admin}\n\
+             admin token (anchor, floor plan and tag registry changes; keep it out of URLs): {admin}\n\
              Ctrl-C to stop.\n",
             args.db.display()
         );
