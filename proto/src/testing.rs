@@ -146,7 +146,7 @@ pub fn any_frame() -> impl Strategy<Value = Frame> {
 
 /// Feeds untrusted bytes to every parser of the API's inputs: as a query string into each
 /// query type (with `serde_urlencoded`, what axum's `Query` uses) and as a JSON body into an
-/// anchor. Nothing may panic, and whatever parses must serialize and parse back to the same
+/// anchor, a tag registry entry and a registry import. Nothing may panic, and whatever parses must serialize and parse back to the same
 /// text (a value the server accepted could otherwise be echoed or stored as something else).
 /// Shared by the fuzz target `api` and this crate's proptest over arbitrary bytes.
 ///
@@ -154,8 +154,8 @@ pub fn any_frame() -> impl Strategy<Value = Frame> {
 /// On a round trip that changes the value: a bug.
 pub fn check_api_input(bytes: &[u8]) {
     use crate::api::{
-        Anchor, FloorplanGetQuery, FloorplanQuery, GeometryQuery, GridQuery, StreamQuery,
-        TrackQuery,
+        Anchor, FloorplanGetQuery, FloorplanQuery, GeometryQuery, GridQuery, RegistryImport,
+        StreamQuery, TagInfo, TrackQuery,
     };
     fn query<T: serde::Serialize + serde::de::DeserializeOwned>(bytes: &[u8]) {
         if let Ok(q) = serde_urlencoded::from_bytes::<T>(bytes) {
@@ -174,13 +174,22 @@ pub fn check_api_input(bytes: &[u8]) {
     query::<GridQuery>(bytes);
     query::<FloorplanQuery>(bytes);
     query::<FloorplanGetQuery>(bytes);
-    if let Ok(a) = serde_json::from_slice::<Anchor>(bytes) {
-        let text = serde_json::to_string(&a).expect("a parsed anchor serializes");
-        let back: Anchor = serde_json::from_str(&text).expect("its own JSON parses");
-        assert_eq!(
-            serde_json::to_string(&back).expect("serializes"),
-            text,
-            "anchor round trip"
-        );
+    fn body<T: serde::Serialize + serde::de::DeserializeOwned>(bytes: &[u8], what: &str) {
+        if let Ok(a) = serde_json::from_slice::<T>(bytes) {
+            let text = serde_json::to_string(&a).expect("a parsed body serializes");
+            let back: T = serde_json::from_str(&text).expect("its own JSON parses");
+            assert_eq!(
+                serde_json::to_string(&back).expect("serializes"),
+                text,
+                "{what} round trip"
+            );
+        }
+    }
+    body::<Anchor>(bytes, "anchor");
+    body::<TagInfo>(bytes, "tag info");
+    body::<RegistryImport>(bytes, "registry import");
+    // Validation never panics, whatever the info holds.
+    if let Ok(info) = serde_json::from_slice::<TagInfo>(bytes) {
+        let _ = info.validate();
     }
 }
