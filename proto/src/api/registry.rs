@@ -53,8 +53,8 @@ pub struct TagInfo {
     )]
     pub name: Option<String>,
     /// What the tag is on: `robot`, `cart`, `person`, `asset` or a word of the facility's own;
-    /// 1-64 characters from `[A-Za-z0-9._:-]`, compared exactly (case matters). Tracking
-    /// profiles select tags by it (`[[tracking.profiles]] kinds = [...]`).
+    /// 1-64 characters from `[A-Za-z0-9._:-]`, compared exactly (case matters). It is what
+    /// a tracking profile's `kinds = [...]` names.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     #[cfg_attr(
         feature = "openapi",
@@ -223,26 +223,26 @@ fn validate_colour(colour: &str) -> Result<(), TagInfoError> {
 }
 
 /// One stored registry entry, as the server answers it (`GET /api/v1/tags/{id}/info`, an
-/// element of `GET /api/v1/registry`): the tag, its [`TagInfo`] fields and when it last
+/// element of `GET /api/v1/registry`): the tag, its `TagInfo` fields and when it last
 /// changed.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct RegistryEntry {
     /// The tag.
     pub id: TagId,
-    /// See [`TagInfo::name`].
+    /// A name for people, 1-128 characters (see `TagInfo`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub name: Option<String>,
-    /// See [`TagInfo::kind`].
+    /// What the tag is on, 1-64 characters from `[A-Za-z0-9._:-]` (see `TagInfo`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub kind: Option<String>,
-    /// See [`TagInfo::group`].
+    /// A group, 1-64 characters from `[A-Za-z0-9._:-]` (see `TagInfo`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub group: Option<String>,
-    /// See [`TagInfo::colour`].
+    /// The colour, `#rrggbb` (see `TagInfo`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub colour: Option<String>,
-    /// See [`TagInfo::metadata`]; always present, `{}` when empty.
+    /// Free metadata, a JSON object; always present, `{}` when empty.
     #[serde(default)]
     #[cfg_attr(feature = "openapi", schema(value_type = Object))]
     pub metadata: serde_json::Map<String, serde_json::Value>,
@@ -279,14 +279,14 @@ impl RegistryEntry {
 }
 
 /// One row of a bulk import (an element of the body of `POST /api/v1/registry`): a tag and
-/// its [`TagInfo`] fields. Unknown keys are refused.
+/// its `TagInfo` fields. Unknown keys are refused.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct RegistryRow {
     /// The tag.
     pub id: TagId,
-    /// See [`TagInfo::name`].
+    /// A name for people, 1-128 characters (see `TagInfo`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     #[cfg_attr(
         feature = "openapi",
@@ -297,25 +297,25 @@ pub struct RegistryRow {
         )
     )]
     pub name: Option<String>,
-    /// See [`TagInfo::kind`].
+    /// What the tag is on, 1-64 characters from `[A-Za-z0-9._:-]` (see `TagInfo`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     #[cfg_attr(
         feature = "openapi",
         schema(min_length = 1, max_length = 64, pattern = "^[A-Za-z0-9._:-]{1,64}$")
     )]
     pub kind: Option<String>,
-    /// See [`TagInfo::group`].
+    /// A group, 1-64 characters from `[A-Za-z0-9._:-]` (see `TagInfo`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     #[cfg_attr(
         feature = "openapi",
         schema(min_length = 1, max_length = 64, pattern = "^[A-Za-z0-9._:-]{1,64}$")
     )]
     pub group: Option<String>,
-    /// See [`TagInfo::colour`].
+    /// The colour, `#rrggbb` (see `TagInfo`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     #[cfg_attr(feature = "openapi", schema(pattern = "^#[0-9A-Fa-f]{6}$"))]
     pub colour: Option<String>,
-    /// See [`TagInfo::metadata`] (at most 16 KiB as compact JSON).
+    /// Free metadata, a JSON object of at most 16 KiB (16384 bytes) as compact JSON.
     #[serde(default)]
     #[cfg_attr(feature = "openapi", schema(value_type = Object))]
     pub metadata: serde_json::Map<String, serde_json::Value>,
@@ -362,8 +362,9 @@ pub struct ImportSummary {
     pub replaced: u64,
 }
 
-/// The body of a bulk import (`POST /api/v1/registry`): at most [`MAX_IMPORT_ROWS`] rows,
-/// each tag at most once. Stored all together or, when any row is refused, not at all.
+/// The body of a bulk import (`POST /api/v1/registry`): at most 10,000 rows
+/// (`MAX_IMPORT_ROWS`), each tag at most once. Stored all together or, when any row is
+/// refused, not at all.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[cfg_attr(feature = "openapi", schema(max_items = 10000))]
