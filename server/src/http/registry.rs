@@ -249,10 +249,10 @@ async fn import(
 /// A body's JSON as `T` if it is an object: serde's derived structs also take an array of
 /// their fields in order (`[]` would be an empty entry), which the document does not allow.
 fn from_object<T: serde::de::DeserializeOwned>(v: serde_json::Value) -> Result<T, String> {
-    let serde_json::Value::Object(map) = v else {
+    let Some(map) = v.as_object() else {
         return Err(format!("expected a JSON object, got {}", json_kind(&v)));
     };
-    match serde_json::from_value(serde_json::Value::Object(map.clone())) {
+    match T::deserialize(&v) {
         Ok(t) => Ok(t),
         Err(e) if e.to_string().starts_with("missing field") => Err(e.to_string()),
         // serde_json's message does not say which key failed: find it by trying each key
@@ -265,7 +265,7 @@ fn from_object<T: serde::de::DeserializeOwned>(v: serde_json::Value) -> Result<T
                     probe.insert("id".to_owned(), id.clone());
                 }
                 probe.insert(k.clone(), v.clone());
-                serde_json::from_value::<T>(serde_json::Value::Object(probe))
+                T::deserialize(&serde_json::Value::Object(probe))
                     .err()
                     .map(|e| format!("{k}: {e}"))
             })
