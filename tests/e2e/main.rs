@@ -8,6 +8,7 @@ mod durability;
 mod gateway;
 mod mqtt;
 mod overload;
+mod registry;
 mod replay;
 mod server;
 mod simulate;
