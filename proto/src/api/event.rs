@@ -154,3 +154,52 @@ impl Event {
         }
     }
 }
+
+/// Events per page of `GET /api/v1/events` at most.
+pub const MAX_EVENT_LIMIT: u32 = 10_000;
+/// Events per page by default.
+pub const DEFAULT_EVENT_LIMIT: u32 = 1_000;
+
+/// The query string of `GET /api/v1/events`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::IntoParams))]
+#[cfg_attr(feature = "openapi", into_params(parameter_in = Query))]
+pub struct EventQuery {
+    /// Start, Unix seconds, inclusive, a finite number not above `to`; default 0.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub from: Option<f64>,
+    /// End, Unix seconds, inclusive, a finite number not below `from`; default: no end.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub to: Option<f64>,
+    /// One tag's events only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", param(value_type = Option<TagId>))]
+    pub tag: Option<String>,
+    /// One zone's events only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", param(value_type = Option<ZoneId>))]
+    pub zone: Option<String>,
+    /// One kind of event only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kind: Option<EventKind>,
+    /// Events per page, 1..=10000; default 1000.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", param(minimum = 1, maximum = 10000))]
+    pub limit: Option<u32>,
+    /// Cursor: the `next` of the previous page; the page holds the events stored after it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", param(minimum = 0))]
+    pub after: Option<i64>,
+}
+
+/// One page of `GET /api/v1/events`: events in the order they happened (per tag in time
+/// order), and the cursor of the next page when more follow.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct EventPage {
+    /// The events.
+    pub events: Vec<Event>,
+    /// Pass as `after=` (with the same filters) for the next page; absent on the last.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub next: Option<i64>,
+}

@@ -41,7 +41,9 @@ pub mod zone;
 
 pub use anchors::{Anchor, MAX_ANCHOR_COORDINATE_M, Ranging, TwrFormula};
 pub use estimate::{Estimate, Fate, RangeReport, Status, TrackRow, UnknownStatus};
-pub use event::{Event, EventKind, UnknownEventKind};
+pub use event::{
+    DEFAULT_EVENT_LIMIT, Event, EventKind, EventPage, EventQuery, MAX_EVENT_LIMIT, UnknownEventKind,
+};
 pub use floorplan::{BOUNDS_HEADER, FLOORPLAN_SOURCE_HEADER, FloorplanGetQuery, FloorplanQuery};
 pub use geometry::{
     BOUNDS_PATTERN, GeometryGrid, GeometryPoint, GeometryQuery, GridQuery, POINT_PATTERN,

@@ -12,6 +12,17 @@ pub struct StreamQuery {
     /// Comma-separated tag ids to receive (e.g. `R1,R2`); absent or empty: every tag.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub tags: Option<String>,
+    /// Events to receive as well, as `{"type":"event", ...}` messages: `all`, or
+    /// comma-separated kinds (`enter,exit`); absent: none (positions only, as before events
+    /// existed). The `tags` filter applies to them too.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(
+        feature = "openapi",
+        param(
+            pattern = "^(all|(enter|exit|dwell|lost|found|anchor_down|anchor_up|gateway_down|gateway_up)(,(enter|exit|dwell|lost|found|anchor_down|anchor_up|gateway_down|gateway_up))*)$"
+        )
+    )]
+    pub events: Option<String>,
     /// A read or admin token, for clients that cannot set the `Authorization` header
     /// (browsers opening a WebSocket).
     #[serde(default, skip_serializing_if = "Option::is_none")]

@@ -37,7 +37,16 @@ pub const MIN_ZONE_AREA_M2: f64 = 0.01;
 pub struct Zone {
     /// The zone's id, as events and `/api/v1/zones/{id}` name it.
     pub id: ZoneId,
-    /// What people call it (1-128 characters), for the dashboard and reports.
+    /// What people call it (1-128 characters, no control characters), for the dashboard and
+    /// reports.
+    #[cfg_attr(
+        feature = "openapi",
+        schema(
+            min_length = 1,
+            max_length = 128,
+            pattern = r"^[^\u0000-\u001F\u007F-\u009F]{1,128}$"
+        )
+    )]
     pub name: String,
     /// The outline `[[x, y], ...]`, metres, facility frame: at least 3 vertices, a simple
     /// polygon (no edge crosses another) of at least 0.01 m^2.
@@ -49,8 +58,17 @@ pub struct Zone {
     /// Highest height a tag may have to be inside, metres (absent: no ceiling).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub z_max_m: Option<f64>,
-    /// A free label (1-64 characters) grouping zones, e.g. `dock`, `restricted`.
+    /// A free label (1-64 characters, no control characters) grouping zones, e.g. `dock`,
+    /// `restricted`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(
+        feature = "openapi",
+        schema(
+            min_length = 1,
+            max_length = 64,
+            pattern = r"^[^\u0000-\u001F\u007F-\u009F]{1,64}$"
+        )
+    )]
     pub kind: Option<String>,
     /// The dashboard's fill colour, CSS hex: `#rgb`, `#rgba`, `#rrggbb` or `#rrggbbaa`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -77,6 +95,14 @@ pub struct ZoneBody {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub id: Option<ZoneId>,
     /// See [`Zone::name`].
+    #[cfg_attr(
+        feature = "openapi",
+        schema(
+            min_length = 1,
+            max_length = 128,
+            pattern = r"^[^\u0000-\u001F\u007F-\u009F]{1,128}$"
+        )
+    )]
     pub name: String,
     /// See [`Zone::polygon`].
     #[cfg_attr(feature = "openapi", schema(min_items = 3, max_items = 1024))]
@@ -89,12 +115,25 @@ pub struct ZoneBody {
     pub z_max_m: Option<f64>,
     /// See [`Zone::kind`].
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(
+        feature = "openapi",
+        schema(
+            min_length = 1,
+            max_length = 64,
+            pattern = r"^[^\u0000-\u001F\u007F-\u009F]{1,64}$"
+        )
+    )]
     pub kind: Option<String>,
     /// See [`Zone::colour`].
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(
+        feature = "openapi",
+        schema(pattern = "^#([0-9a-fA-F]{3,4}|[0-9a-fA-F]{6}|[0-9a-fA-F]{8})$")
+    )]
     pub colour: Option<String>,
     /// See [`Zone::dwell_s`].
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(exclusive_minimum = 0))]
     pub dwell_s: Option<f64>,
 }
 
@@ -240,7 +279,9 @@ impl Zone {
     /// # Errors
     /// The first [`ZoneError`] found, in that order.
     pub fn validate(&self) -> Result<(), ZoneError> {
-        if self.name.trim().is_empty() {
+        // The same rule as the OpenAPI document's pattern (which cannot say "not blank"):
+        // 1-128 characters, none of them a control character.
+        if self.name.is_empty() {
             return Err(ZoneError::EmptyName);
         }
         let n = self.name.chars().count();
@@ -273,7 +314,7 @@ impl Zone {
         }
         if let Some(k) = &self.kind {
             let n = k.chars().count();
-            if k.trim().is_empty() || n > MAX_ZONE_KIND_LEN {
+            if k.is_empty() || n > MAX_ZONE_KIND_LEN {
                 return Err(ZoneError::BadKind(n));
             }
             if k.chars().any(char::is_control) {
@@ -514,7 +555,7 @@ mod tests {
         assert_eq!(ok.validate(), Ok(()));
         type Change = fn(&mut Zone);
         let cases: [(Change, &str); 10] = [
-            (|z| z.name = "  ".into(), "name"),
+            (|z| z.name = String::new(), "name"),
             (|z| z.name = "x".repeat(129), "name"),
             (|z| z.name = "a\nb".into(), "name"),
             (|z| z.kind = Some(String::new()), "kind"),

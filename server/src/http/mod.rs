@@ -41,6 +41,7 @@ pub mod serve;
 pub mod stream;
 pub mod system;
 pub mod tags;
+pub mod zones;
 
 /// Everything a handler may need.
 #[derive(Clone)]
@@ -168,6 +169,7 @@ pub fn routes() -> (OpenApiRouter<ApiContext>, OpenApiRouter<ApiContext>) {
     let api = tags::router()
         .merge(registry::router())
         .merge(anchors::router())
+        .merge(zones::router())
         .merge(geometry::router())
         .merge(floorplan::router())
         .merge(stream::router())

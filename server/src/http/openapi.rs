@@ -23,10 +23,11 @@ use axum::Extension;
 use axum::http::header;
 use axum::response::{IntoResponse, Response};
 use belfry_proto::api::{
-    Anchor, ErrorBody, Estimate, Fate, GatewayStatus, GeometryGrid, GeometryPoint, HealthBody,
-    HealthStatus, ImportSummary, PositionResponse, RangeReport, Ranging, RegistryEntry,
-    RegistryImport, RegistryRow, Status, StoreHealthBody, StreamMessage, StreamNotice, TagInfo,
-    TagSummary, TrackFormat, TrackPage, TrackRow, TwrFormula,
+    Anchor, ErrorBody, Estimate, Event, EventKind, EventPage, Fate, GatewayStatus, GeometryGrid,
+    GeometryPoint, HealthBody, HealthStatus, ImportSummary, PositionResponse, RangeReport, Ranging,
+    RegistryEntry, RegistryImport, RegistryRow, Status, StoreHealthBody, StreamMessage,
+    StreamNotice, TagInfo, TagSummary, TrackFormat, TrackPage, TrackRow, TwrFormula, Zone,
+    ZoneBody,
 };
 use bytes::Bytes;
 use utoipa::OpenApi;
@@ -64,6 +65,11 @@ pub const QUERY_TOKEN: &str = "token";
         TrackRow,
         TrackFormat,
         TagInfo,
+        Zone,
+        ZoneBody,
+        Event,
+        EventKind,
+        EventPage,
         RegistryEntry,
         RegistryRow,
         RegistryImport,
@@ -87,6 +93,8 @@ pub const QUERY_TOKEN: &str = "token";
         (name = "registry", description = "The tag registry: what the facility says about a \
             tag (name, kind, group, colour, metadata)"),
         (name = "anchors", description = "The anchor layout, changed without a restart"),
+        (name = "zones", description = "Zones of the floor and the events of tags in them \
+            (enter, exit, dwell, lost, found)"),
         (name = "geometry", description = "Geometry quality of the anchor layout"),
         (name = "stream", description = "Live estimates over a WebSocket"),
         (name = "floorplan", description = "The floor plan image under the dashboard's map"),

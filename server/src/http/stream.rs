@@ -16,14 +16,14 @@ use std::time::Duration;
 use axum::extract::State;
 use axum::extract::ws::{CloseFrame, Message, Utf8Bytes, WebSocket, WebSocketUpgrade};
 use axum::response::Response;
-use belfry_proto::api::{ErrorBody, StreamMessage, StreamNotice, StreamQuery};
+use belfry_proto::api::{ErrorBody, EventKind, StreamMessage, StreamNotice, StreamQuery};
 use std::sync::Arc;
 
 use tokio::sync::broadcast;
 use tokio::sync::broadcast::error::{RecvError, TryRecvError};
 use tokio_util::sync::CancellationToken;
 
-use crate::pipeline::StreamItem;
+use crate::pipeline::{EventItem, StreamItem};
 
 /// Most messages fed before one flush.
 const MAX_BATCH_MESSAGES: usize = 256;
@@ -228,9 +228,20 @@ async fn upgrade(
             Some(set)
         }
     };
+    let kinds: Option<HashSet<EventKind>> = match q.events.as_deref() {
+        None => None,
+        Some("all") => Some(EventKind::ALL.into_iter().collect()),
+        Some(list) => Some(
+            list.split(',')
+                .map(|k| k.trim().parse::<EventKind>())
+                .collect::<Result<_, _>>()
+                .map_err(|e| ApiError::BadRequest(format!("events: {e}")))?,
+        ),
+    };
     // Subscribe before the 101 goes out: a client that starts sending frames as soon as its
     // handshake completes must not miss the first estimates.
     let rx = ctx.pipeline.stream.subscribe();
+    let events = kinds.map(|k| (k, ctx.pipeline.events.subscribe()));
     // The stream only sends: a client's messages are read and ignored, so they are kept
     // small (the library's defaults, 64 MiB a message and 16 MiB a frame, let a few
     // connections take hundreds of megabytes).
@@ -250,7 +261,7 @@ async fn upgrade(
                         .await;
                 }
                 Ok(slot) => {
-                    serve(socket, ctx, filter, rx).await;
+                    serve(socket, ctx, filter, rx, events).await;
                     drop(slot);
                 }
             }
@@ -263,6 +274,7 @@ async fn serve(
     ctx: ApiContext,
     filter: Option<HashSet<String>>,
     mut rx: broadcast::Receiver<Arc<StreamItem>>,
+    mut events: Option<(HashSet<EventKind>, broadcast::Receiver<Arc<EventItem>>)>,
 ) {
     use futures_util::{SinkExt, StreamExt};
     let (ping_every, pong_timeout, write_timeout) = (
@@ -360,6 +372,36 @@ async fn serve(
                     break;
                 }
             },
+            ev = next_event(&mut events) => {
+                let msg = match ev {
+                    Ok(ev) => {
+                        let tag_ok = match (&filter, &ev.event.tag) {
+                            (Some(f), Some(t)) => f.contains(t.as_str()),
+                            _ => true,
+                        };
+                        let kind_ok = events.as_ref().is_some_and(|(k, _)| k.contains(&ev.kind()));
+                        (tag_ok && kind_ok)
+                            .then(|| Utf8Bytes::try_from(ev.json.clone()).ok().map(Message::Text))
+                            .flatten()
+                    }
+                    Err(RecvError::Lagged(k)) => {
+                        metrics::counter!(crate::metrics::WS_DROPPED_TOTAL).increment(k);
+                        serde_json::to_string(&StreamNotice::Lagged { dropped: k })
+                            .ok()
+                            .map(|n| Message::Text(n.into()))
+                    }
+                    Err(RecvError::Closed) => {
+                        events = None;
+                        None
+                    }
+                };
+                if let Some(m) = msg
+                    && !matches!(tokio::time::timeout(write_timeout, sink.send(m)).await, Ok(Ok(())))
+                {
+                    metrics::counter!(crate::metrics::WS_TIMEOUTS_TOTAL, "kind" => "write").increment(1);
+                    break;
+                }
+            }
             () = closed.cancelled() => {
                 if let Ok(frame) = why_rx.try_recv() {
                     let _ = sink.send(Message::Close(Some(frame))).await;
@@ -392,6 +434,16 @@ async fn serve(
         }
     }
     reader.abort();
+}
+
+/// The next event of a subscriber that asked for events; never for one that did not.
+async fn next_event(
+    events: &mut Option<(HashSet<EventKind>, broadcast::Receiver<Arc<EventItem>>)>,
+) -> Result<Arc<EventItem>, RecvError> {
+    match events {
+        Some((_, rx)) => rx.recv().await,
+        None => std::future::pending().await,
+    }
 }
 
 #[cfg(test)]

@@ -86,7 +86,7 @@ pub use writer::{
     CheckpointLink, CheckpointPart, WriteItem, WriterConfig, WriterStats, spawn_writer,
     spawn_writer_with,
 };
-pub use zones::{EventPage, EventQuery};
+pub use zones::{EventFilter, StoredEvents};
 
 use checkpoint::write_checkpoint_in;
 use frames::insert_frames_in;

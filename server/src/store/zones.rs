@@ -14,7 +14,7 @@ const META_ZONES_SEEDED: &str = "zones_seeded";
 
 /// Which events a query wants.
 #[derive(Debug, Clone, Default)]
-pub struct EventQuery {
+pub struct EventFilter {
     /// From this time (inclusive), Unix seconds.
     pub from: f64,
     /// To this time (inclusive).
@@ -33,7 +33,7 @@ pub struct EventQuery {
 
 /// One page of events, in time order (then in the order they were derived).
 #[derive(Debug, Clone)]
-pub struct EventPage {
+pub struct StoredEvents {
     /// The events.
     pub events: Vec<Event>,
     /// The cursor of the next page, when more rows follow.
@@ -118,7 +118,7 @@ impl Store {
     ///
     /// # Errors
     /// [`StoreError::Sql`], or [`StoreError::Decode`] for a row this server did not write.
-    pub async fn events(&self, q: &EventQuery) -> Result<EventPage, StoreError> {
+    pub async fn events(&self, q: &EventFilter) -> Result<StoredEvents, StoreError> {
         let mut sql = String::from("SELECT id, body FROM events WHERE t >= ? AND t <= ?");
         if q.tag.is_some() {
             sql.push_str(" AND tag = ?");
@@ -164,7 +164,7 @@ impl Store {
             })?);
             last = Some(id);
         }
-        Ok(EventPage {
+        Ok(StoredEvents {
             events,
             next: if more { last } else { None },
         })
