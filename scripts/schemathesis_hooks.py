@@ -16,6 +16,9 @@ The rules (docs/api.md has them for people):
   image of its declared type (by its content, which a schema cannot say).
 - PUT /api/v1/tags/{id}/info and POST /api/v1/registry: `metadata` at most 16 KiB as compact
   JSON (a size in bytes, which JSON Schema cannot say); in an import each tag at most once.
+- PUT /api/v1/zones/{id}: the body's `id`, when present, is the path's; the polygon is simple
+  (no edge crossing another) with an area of at least 0.01 m^2; `z_min_m <= z_max_m`.
+- GET /api/v1/events: `from <= to` (`from` defaults to 0).
 
 Where a case cannot be made to obey a rule (an image's content, the layout of the moment),
 `filter_failure` drops exactly that documented refusal (STATE_DEPENDENT) and nothing else.
@@ -94,6 +97,23 @@ def _ordered(text, strict):
     return ",".join(parts)
 
 
+# A simple polygon (a 4 m x 3 m rectangle), for a generated one that is not: a random list
+# of points is almost never a simple polygon, which only geometry can say.
+SQUARE = [[0.0, 0.0], [4.0, 0.0], [4.0, 3.0], [0.0, 3.0]]
+
+
+def _ordered_from_to(q):
+    """A query with `from <= to` (`from` defaulting to 0), by swapping."""
+    lo, hi = _number(q.get("from")), _number(q.get("to"))
+    if hi is not None:
+        if lo is not None:
+            if lo > hi:
+                return {**q, "from": q["to"], "to": q["from"]}
+        elif "from" not in q and hi < 0:
+            return {**q, "from": q["to"]}
+    return q
+
+
 @schemathesis.hook
 def before_call(context, case, kwargs):
     """Makes a valid case obey the rules that relate two values, right before it is sent:
@@ -106,16 +126,18 @@ def before_call(context, case, kwargs):
         body, path = case.body, case.path_parameters or {}
         if isinstance(body, dict) and isinstance(path.get("id"), str):
             case.body = {**body, "id": path["id"]}
-    elif label == "GET /api/v1/tags/{id}/track":
-        q = case.query or {}
-        lo, hi = _number(q.get("from")), _number(q.get("to"))
-        if hi is not None:
-            if lo is not None:
-                if lo > hi:
-                    case.query = {**q, "from": q["to"], "to": q["from"]}
-            elif "from" not in q and hi < 0:
-                # `from` defaults to 0.
-                case.query = {**q, "from": q["to"]}
+    elif label in ("GET /api/v1/tags/{id}/track", "GET /api/v1/events"):
+        case.query = _ordered_from_to(case.query or {})
+    elif label == "PUT /api/v1/zones/{id}":
+        body, path = case.body, case.path_parameters or {}
+        if isinstance(body, dict):
+            body = {**body, "polygon": SQUARE}
+            if "id" in body and isinstance(path.get("id"), str):
+                body["id"] = path["id"]
+            lo, hi = body.get("z_min_m"), body.get("z_max_m")
+            if _number(lo) is not None and _number(hi) is not None and lo > hi:
+                body["z_min_m"], body["z_max_m"] = hi, lo
+            case.body = body
     elif label == "GET /api/v1/geometry/grid":
         q = dict(case.query or {})
         bounds = q.get("bounds")

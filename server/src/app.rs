@@ -299,6 +299,20 @@ impl App {
                 }
             })
             .collect();
+        let restore_zones: Vec<belfry_core::zones::EngineState> = checkpoint
+            .as_ref()
+            .map(|c| c.zones.as_slice())
+            .unwrap_or_default()
+            .iter()
+            .flatten()
+            .filter_map(|json| match serde_json::from_str(json) {
+                Ok(s) => Some(s),
+                Err(e) => {
+                    tracing::error!(error = %e, "checkpoint zone visits do not decode: those tags' visits start afresh");
+                    None
+                }
+            })
+            .collect();
         let layout = Arc::new(Layout::new(&facility));
         let pipeline = Pipeline::start(
             layout,
@@ -312,6 +326,7 @@ impl App {
             },
             store_tx.clone(),
             &restore,
+            &restore_zones,
             drain.clone(),
             &writer_tasks,
         );

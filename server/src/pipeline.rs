@@ -27,7 +27,7 @@ use std::sync::{Arc, RwLock};
 use std::time::{Duration, Instant};
 
 use belfry_core::tracker::{Layout, TrackerSet, TrackerSetSnapshot};
-use belfry_core::zones::{EngineOptions, ZoneEngine};
+use belfry_core::zones::{EngineOptions, EngineState, ZoneEngine};
 use belfry_proto::api::{Estimate, Event, EventKind, Zone};
 use belfry_proto::time::now_unix_s;
 use belfry_proto::{Frame, TagId};
@@ -179,13 +179,14 @@ pub struct PipelineOptions {
 }
 
 impl Pipeline {
-    /// Starts the workers, their trackers restored from `restore` (a checkpoint's parts;
-    /// each worker takes the tags that hash to it).
+    /// Starts the workers, their trackers restored from `restore` and their zone engines from
+    /// `restore_zones` (a checkpoint's parts; each worker takes the tags that hash to it).
     pub fn start(
         layout: Arc<Layout>,
         opts: &PipelineOptions,
         store: mpsc::Sender<WriteItem>,
         restore: &[TrackerSetSnapshot],
+        restore_zones: &[EngineState],
         cancel: CancellationToken,
         tasks: &tokio_util::task::TaskTracker,
     ) -> Self {
@@ -207,6 +208,23 @@ impl Pipeline {
                         "checkpoint part not restored: these tags start afresh"),
                 }
             }
+            let mut visits = EngineState::default();
+            for part in restore_zones {
+                visits.tags.extend(
+                    part.tags
+                        .iter()
+                        .filter(|(tag, _)| latest.shard_of(tag.as_str()) == shard)
+                        .map(|(tag, state)| (tag.clone(), state.clone())),
+                );
+            }
+            // A zone removed since the checkpoint ends its visits here (emitted at start).
+            let mut fired = Vec::new();
+            let engine = ZoneEngine::restore(
+                opts.zones.clone(),
+                opts.zone_options,
+                visits,
+                &mut fired,
+            );
             let worker = Worker {
                 shard,
                 rx,
@@ -216,10 +234,10 @@ impl Pipeline {
                 stream: stream.clone(),
                 store: store.clone(),
                 silence_timeout: opts.silence_timeout,
-                engine: ZoneEngine::new(opts.zones.clone(), opts.zone_options.clone()),
+                engine,
                 zones: zones_rx.clone(),
                 events: events.clone(),
-                fired: Vec::new(),
+                fired,
             };
             tasks.spawn(worker.run(cancel.clone()));
         }
@@ -319,6 +337,7 @@ impl Worker {
         tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         // Restored counters were exported by the previous run.
         let mut stats_seen = self.set.stats();
+        self.emit().await;
         loop {
             tokio::select! {
                 work = self.rx.recv() => {
@@ -393,6 +412,7 @@ impl Worker {
                     number,
                     shard: self.shard,
                     state: Box::new(self.set.snapshot()),
+                    zones: Box::new(self.engine.state()),
                 };
                 let _ = self.store.send(WriteItem::Checkpoint(part)).await;
             }

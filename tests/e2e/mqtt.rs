@@ -17,7 +17,7 @@ use crate::common::temp_dir;
 use crate::server::metric;
 
 /// A Mosquitto broker on 127.0.0.1:`port`, killed when dropped.
-struct Broker {
+pub(crate) struct Broker {
     child: Child,
     port: u16,
 }
@@ -32,7 +32,7 @@ fn mosquitto_bin() -> PathBuf {
     }
 }
 
-fn free_tcp_port() -> u16 {
+pub(crate) fn free_tcp_port() -> u16 {
     TcpListener::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()
@@ -42,7 +42,7 @@ fn free_tcp_port() -> u16 {
 
 impl Broker {
     /// Starts a broker; with `user`, password authentication only (no anonymous clients).
-    fn start(dir: &Path, port: u16, user: Option<(&str, &str)>) -> Broker {
+    pub(crate) fn start(dir: &Path, port: u16, user: Option<(&str, &str)>) -> Broker {
         let mut conf = format!("listener {port} 127.0.0.1\npersistence false\nlog_dest stderr\n");
         match user {
             Some((u, p)) => {
@@ -88,13 +88,13 @@ impl Drop for Broker {
 }
 
 /// `mosquitto_sub -v` on `topic`: each message as (topic, payload), once it has subscribed.
-struct Subscriber {
+pub(crate) struct Subscriber {
     child: Child,
     lines: mpsc::Receiver<(String, String)>,
 }
 
 impl Subscriber {
-    fn start(broker: &Broker, topic: &str, user: Option<(&str, &str)>) -> Subscriber {
+    pub(crate) fn start(broker: &Broker, topic: &str, user: Option<(&str, &str)>) -> Subscriber {
         // Line-buffered: its protocol log (the SUBACK this waits for) is otherwise held in
         // the pipe's buffer.
         let mut cmd = Command::new("stdbuf");
@@ -133,7 +133,7 @@ impl Subscriber {
     }
 
     /// Messages until `n` have come or `quiet` passes without one.
-    fn collect(&self, n: usize, quiet: Duration) -> Vec<(String, String)> {
+    pub(crate) fn collect(&self, n: usize, quiet: Duration) -> Vec<(String, String)> {
         let mut got = Vec::new();
         while got.len() < n {
             match self.lines.recv_timeout(quiet) {

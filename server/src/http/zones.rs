@@ -6,8 +6,8 @@
 use std::sync::Arc;
 
 use axum::Json;
+use axum::extract::State;
 use axum::extract::rejection::JsonRejection;
-use axum::extract::{Query, State};
 use axum::http::StatusCode;
 use axum::response::IntoResponse;
 use belfry_core::config::validate_zones;
@@ -20,7 +20,7 @@ use belfry_proto::{TagId, ZoneId};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
-use super::{ApiContext, ApiError, Path};
+use super::{ApiContext, ApiError, Path, Query};
 use crate::store::EventFilter;
 
 /// The router of this resource.

@@ -23,6 +23,9 @@ pub struct Checkpoint {
     pub ingest: String,
     /// Each worker's tracker state (JSON), by shard.
     pub trackers: Vec<String>,
+    /// Each worker's zone engine state (JSON, `belfry_core::zones::EngineState`), by shard;
+    /// `None` in a checkpoint stored before there were zones (or a worker without one).
+    pub zones: Vec<Option<String>>,
 }
 
 /// Converts a u64 into SQLite's i64 (the values here are counts far below 2^63).
@@ -53,9 +56,10 @@ pub(super) async fn write_checkpoint_in(
         .execute(&mut *conn)
         .await?;
     for (shard, state) in c.trackers.iter().enumerate() {
-        sqlx::query("INSERT INTO checkpoint_trackers (shard, state) VALUES (?1, ?2)")
+        sqlx::query("INSERT INTO checkpoint_trackers (shard, state, zones) VALUES (?1, ?2, ?3)")
             .bind(to_sql(shard as u64))
             .bind(state)
+            .bind(c.zones.get(shard).cloned().flatten())
             .execute(&mut *conn)
             .await?;
     }
@@ -75,11 +79,16 @@ impl Store {
         else {
             return Ok(None);
         };
-        let trackers = sqlx::query("SELECT state FROM checkpoint_trackers ORDER BY shard")
+        let rows = sqlx::query("SELECT state, zones FROM checkpoint_trackers ORDER BY shard")
             .fetch_all(&self.pool)
-            .await?
+            .await?;
+        let trackers = rows
             .iter()
             .map(|r| r.try_get::<String, _>(0))
+            .collect::<Result<Vec<_>, _>>()?;
+        let zones = rows
+            .iter()
+            .map(|r| r.try_get::<Option<String>, _>(1))
             .collect::<Result<Vec<_>, _>>()?;
         Ok(Some(Checkpoint {
             number: from_sql(row.try_get(0)?),
@@ -87,6 +96,7 @@ impl Store {
             t: row.try_get(2)?,
             ingest: row.try_get(3)?,
             trackers,
+            zones,
         }))
     }
 }

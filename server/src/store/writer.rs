@@ -8,6 +8,7 @@ use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use belfry_core::tracker::TrackerSetSnapshot;
+use belfry_core::zones::EngineState;
 use belfry_proto::Frame;
 use belfry_proto::api::{Estimate, Event};
 use serde::Serialize;
@@ -64,6 +65,8 @@ pub enum CheckpointPart {
         /// Its trackers' state: serialised by the writer, off the worker (a worker that
         /// wrote a few MB of JSON held back every estimate queued behind the barrier).
         state: Box<TrackerSetSnapshot>,
+        /// Its zone engine's state (visits), serialised with the trackers'.
+        zones: Box<EngineState>,
     },
 }
 
@@ -199,7 +202,7 @@ struct Writer {
 #[derive(Debug, Default)]
 struct Assembly {
     ingest: Option<(u64, f64, String)>,
-    trackers: BTreeMap<usize, Box<TrackerSetSnapshot>>,
+    trackers: BTreeMap<usize, (Box<TrackerSetSnapshot>, Box<EngineState>)>,
 }
 
 impl Writer {
@@ -240,12 +243,13 @@ impl Writer {
                 number,
                 shard,
                 state,
+                zones,
             } => {
                 self.assembling
                     .entry(number)
                     .or_default()
                     .trackers
-                    .insert(shard, state);
+                    .insert(shard, (state, zones));
                 number
             }
         };
@@ -274,22 +278,29 @@ impl Writer {
         let Some((journal_seq, t, ingest)) = a.ingest else {
             return;
         };
-        let snapshots: Vec<Box<TrackerSetSnapshot>> = a.trackers.into_values().collect();
+        let parts: Vec<_> = a.trackers.into_values().collect();
         let json = tokio::task::spawn_blocking(move || {
-            snapshots
+            parts
                 .iter()
-                .map(serde_json::to_string)
-                .collect::<Result<Vec<String>, _>>()
+                .map(|(trackers, zones)| {
+                    Ok((
+                        serde_json::to_string(trackers)?,
+                        serde_json::to_string(zones)?,
+                    ))
+                })
+                .collect::<Result<Vec<(String, String)>, serde_json::Error>>()
         })
         .await;
         match json {
-            Ok(Ok(trackers)) => {
+            Ok(Ok(parts)) => {
+                let (trackers, zones) = parts.into_iter().map(|(t, z)| (t, Some(z))).unzip();
                 self.ready = Some(Checkpoint {
                     number,
                     journal_seq,
                     t,
                     ingest,
                     trackers,
+                    zones,
                 });
             }
             Ok(Err(e)) => tracing::error!(error = %e, number, "tracker state did not serialise"),

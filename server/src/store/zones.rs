@@ -185,25 +185,31 @@ async fn put_zone_in(conn: &mut SqliteConnection, z: &Zone, t: f64) -> Result<()
     Ok(())
 }
 
-/// Inserts events (the writer's batch); returns how many.
+/// Inserts events (the writer's batch); returns how many were new. An event already stored
+/// (same `t`, kind, tag and zone: derived again from the journal after a crash, see
+/// `migrations/0008_zone_checkpoint.sql`) is kept as it was.
 pub(super) async fn insert_events_in<E: std::borrow::Borrow<Event>>(
     conn: &mut SqliteConnection,
     events: &[E],
 ) -> Result<u64, StoreError> {
+    let mut new = 0;
     for e in events {
         let e = e.borrow();
         let body = serde_json::to_string(e).map_err(|source| StoreError::Encode {
             what: "event",
             source,
         })?;
-        sqlx::query("INSERT INTO events (t, kind, tag, zone, body) VALUES (?, ?, ?, ?, ?)")
-            .bind(e.t)
-            .bind(e.kind.as_str())
-            .bind(e.tag.as_ref().map(|t| t.as_str().to_owned()))
-            .bind(e.zone.as_ref().map(|z| z.as_str().to_owned()))
-            .bind(body)
-            .execute(&mut *conn)
-            .await?;
+        new += sqlx::query(
+            "INSERT OR IGNORE INTO events (t, kind, tag, zone, body) VALUES (?, ?, ?, ?, ?)",
+        )
+        .bind(e.t)
+        .bind(e.kind.as_str())
+        .bind(e.tag.as_ref().map(|t| t.as_str().to_owned()))
+        .bind(e.zone.as_ref().map(|z| z.as_str().to_owned()))
+        .bind(body)
+        .execute(&mut *conn)
+        .await?
+        .rows_affected();
     }
-    Ok(events.len() as u64)
+    Ok(new)
 }
