@@ -219,12 +219,8 @@ impl Pipeline {
             }
             // A zone removed since the checkpoint ends its visits here (emitted at start).
             let mut fired = Vec::new();
-            let engine = ZoneEngine::restore(
-                opts.zones.clone(),
-                opts.zone_options,
-                visits,
-                &mut fired,
-            );
+            let engine =
+                ZoneEngine::restore(opts.zones.clone(), opts.zone_options, visits, &mut fired);
             let worker = Worker {
                 shard,
                 rx,

@@ -208,13 +208,17 @@ async fn migrations_create_the_tables_and_a_restart_reopens_the_file() {
             "anchors",
             "checkpoint",
             "checkpoint_trackers",
+            "events",
             "floorplan",
             "frames",
             "gateways",
             "meta",
             "positions",
+            // AUTOINCREMENT's counter (events' ids are never reused: they are the cursor).
+            "sqlite_sequence",
             "tag_info",
-            "tags"
+            "tags",
+            "zones"
         ]
     );
     let mode: String = sqlx::query_scalar("PRAGMA journal_mode")
@@ -800,4 +804,90 @@ async fn writer_gives_up_after_bounded_attempts_and_counts_the_rows() {
         "one transaction per batch"
     );
     store.close().await;
+}
+
+/// Events are stored once per (t, kind, tag, zone): a batch derived again (the journal
+/// re-processed after a crash) adds nothing; the filters and the id cursor select exactly
+/// the rows an independent filter of the inserted list gives; a checkpoint's zone states
+/// come back by shard (and a shard without one as None).
+#[tokio::test]
+async fn events_are_stored_once_and_checkpoint_zone_states_round_trip() {
+    use belfry_proto::ZoneId;
+    use belfry_proto::api::{Event, EventKind};
+    let dir = TempDir::new("events");
+    let store = Store::open(&dir.db()).await.unwrap();
+    let kinds = [EventKind::Enter, EventKind::Dwell, EventKind::Exit];
+    let mut all = Vec::new();
+    for i in 0..30u32 {
+        let tag = TagId::new(&format!("T{}", i % 3)).unwrap();
+        let kind = kinds[(i / 3) as usize % 3];
+        let mut e = Event::tag(100.0 + f64::from(i), kind, tag, [1.0, 2.0, 0.0]);
+        e.zone = Some(ZoneId::new(if i % 2 == 0 { "a" } else { "b" }).unwrap());
+        all.push(Arc::new(e));
+    }
+    let none: &[Estimate] = &[];
+    let w = store.write_batch(none, &[], &all, None).await.unwrap();
+    assert_eq!(w.events, 30);
+    let again = store
+        .write_batch(none, &[], &all[10..], None)
+        .await
+        .unwrap();
+    assert_eq!(again.events, 0, "a re-derived batch adds nothing");
+    assert_eq!(count(&store, "events").await, 30);
+
+    let page_all = |tag: Option<&str>, zone: Option<&str>, kinds: Vec<EventKind>| {
+        let store = store.clone();
+        let (tag, zone) = (tag.map(str::to_owned), zone.map(str::to_owned));
+        async move {
+            let mut got = Vec::new();
+            let mut after = None;
+            loop {
+                let page = store
+                    .events(&EventFilter {
+                        from: 105.0,
+                        to: 124.0,
+                        tag: tag.clone(),
+                        zone: zone.clone(),
+                        kinds: kinds.clone(),
+                        after,
+                        limit: 4,
+                    })
+                    .await
+                    .unwrap();
+                assert!(page.events.len() <= 4);
+                got.extend(page.events);
+                match page.next {
+                    Some(n) => after = Some(n),
+                    None => return got,
+                }
+            }
+        }
+    };
+    let want = |f: &dyn Fn(&Event) -> bool| -> Vec<Event> {
+        all.iter()
+            .map(|e| (**e).clone())
+            .filter(|e| e.t >= 105.0 && e.t <= 124.0 && f(e))
+            .collect()
+    };
+    assert_eq!(page_all(None, None, vec![]).await, want(&|_| true));
+    assert_eq!(
+        page_all(Some("T1"), Some("b"), vec![]).await,
+        want(&|e| e.tag.as_ref().unwrap().as_str() == "T1"
+            && e.zone.as_ref().unwrap().as_str() == "b")
+    );
+    assert_eq!(
+        page_all(None, None, vec![EventKind::Exit, EventKind::Enter]).await,
+        want(&|e| e.kind != EventKind::Dwell)
+    );
+
+    let c = Checkpoint {
+        number: 3,
+        journal_seq: 17,
+        t: 123.5,
+        ingest: "{}".into(),
+        trackers: vec!["{\"a\":1}".into(), "{\"b\":2}".into()],
+        zones: vec![Some("{\"tags\":{}}".into()), None],
+    };
+    store.write_batch(none, &[], &[], Some(&c)).await.unwrap();
+    assert_eq!(store.load_checkpoint().await.unwrap(), Some(c));
 }
