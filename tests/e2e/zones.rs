@@ -294,6 +294,87 @@ fn true_crossings_give_exactly_their_events_stored_streamed_and_published() {
         assert!(body["error"].is_string(), "{bad}: {body}");
     }
 
+    // Time in zone, from the same events: each visit's exit minus its enter, the dock's
+    // clipped by a period that starts halfway through it.
+    let t_of = |i: usize| stored[i]["t"].as_f64().unwrap();
+    let (dock_s, bay_s) = (t_of(2) - t_of(0), t_of(4) - t_of(3));
+    let now = belfry_proto::time::now_unix_s();
+    let report = |q: &str| {
+        get(
+            &server.url(&format!("/api/v1/reports/zone-time?{q}")),
+            Some(READ),
+        )
+        .unwrap()
+    };
+    let r = report(&format!("from={t0}&to={now}"));
+    let rows: Vec<(String, String, u64, f64)> = r["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|row| {
+            (
+                row["tag"].as_str().unwrap().to_owned(),
+                row["zone"].as_str().unwrap().to_owned(),
+                row["visits"].as_u64().unwrap(),
+                row["seconds"].as_f64().unwrap(),
+            )
+        })
+        .collect();
+    let (first, second) = if dock_s >= bay_s {
+        (("dock", dock_s), ("bay", bay_s))
+    } else {
+        (("bay", bay_s), ("dock", dock_s))
+    };
+    assert_eq!(rows.len(), 2, "{r}");
+    for (row, (zone, secs)) in rows.iter().zip([first, second]) {
+        assert_eq!(
+            (row.0.as_str(), row.1.as_str(), row.2),
+            ("R1", zone, 1),
+            "{r}"
+        );
+        assert!(
+            (row.3 - secs).abs() < 1e-6,
+            "{zone}: {} against {secs}",
+            row.3
+        );
+    }
+    let half = t_of(0) + dock_s / 2.0;
+    let r = report(&format!("from={half}&to={now}&zone=dock&by=zone"));
+    let row = &r["rows"][0];
+    assert!(
+        (row["seconds"].as_f64().unwrap() - dock_s / 2.0).abs() < 1e-6,
+        "{r}"
+    );
+    assert_eq!(row["tags"], 1);
+    assert!(row.get("tag").is_none());
+    let csv = crate::common::agent()
+        .get(&server.url(&format!(
+            "/api/v1/reports/zone-time?from={t0}&to={now}&by=tag&format=csv"
+        )))
+        .set("Authorization", &format!("Bearer {READ}"))
+        .call()
+        .unwrap();
+    assert!(csv.header("content-type").unwrap().starts_with("text/csv"));
+    let csv = csv.into_string().unwrap();
+    let lines: Vec<&str> = csv.lines().collect();
+    assert_eq!(lines[0], belfry_proto::api::ZONE_TIME_CSV_HEADER);
+    let cols: Vec<&str> = lines[1].split(',').collect();
+    assert_eq!(
+        (cols[0], cols[1], cols[2], cols[6]),
+        ("R1", "", "2", "2"),
+        "{csv}"
+    );
+    assert!(
+        (cols[3].parse::<f64>().unwrap() - dock_s - bay_s).abs() < 1e-6,
+        "{csv}"
+    );
+    let (code, _) = get(
+        &server.url("/api/v1/reports/zone-time?from=5&to=4"),
+        Some(READ),
+    )
+    .unwrap_err();
+    assert_eq!(code, 400);
+
     // The WebSocket: the four enters and exits, not the dwell, each as stored.
     let ws_values: Vec<Value> = ws_events
         .iter()

@@ -36,13 +36,16 @@
 //!
 //! - `geometry`: a polygon prepared for point-in-polygon and signed distance queries, and
 //!   the grid that finds the few zones a point may be in;
-//! - `engine`: the state machine and its serialisable state.
+//! - `engine`: the state machine and its serialisable state;
+//! - `report`: time in zone, from the visits the events describe.
 
 mod engine;
 mod geometry;
+mod report;
 
 pub use engine::{EngineOptions, EngineState, TagState, Visit, Z95_ONE_SIDED, ZoneEngine};
 pub use geometry::{Bbox, BoundaryDistance, Polygon, ZoneGrid};
+pub use report::{VisitSpan, zone_time, zone_time_csv_line};
 
 #[cfg(test)]
 mod tests;

@@ -24,7 +24,7 @@
 //! kind, group, colour, metadata), [`anchors`], [`geometry`], [`floorplan`], [`stream`]
 //! (the WebSocket), [`system`] (health, gateways, the error body), [`zone`] (a zone, the
 //! body that changes one, their validation), [`event`] (zone, presence and equipment
-//! events).
+//! events), [`report`] (time in zone).
 
 pub mod anchors;
 pub mod estimate;
@@ -32,6 +32,7 @@ pub mod event;
 pub mod floorplan;
 pub mod geometry;
 pub mod registry;
+pub mod report;
 #[cfg(feature = "openapi")]
 mod schema;
 pub mod stream;
@@ -52,6 +53,9 @@ pub use registry::{
     ImportSummary, MAX_IMPORT_ROWS, MAX_TAG_METADATA_BYTES, MAX_TAG_NAME_CHARS, MAX_TAG_WORD_CHARS,
     RegistryEntry, RegistryImport, RegistryRow, TAG_COLOUR_PATTERN, TAG_NAME_PATTERN,
     TAG_WORD_PATTERN, TagInfo, TagInfoError,
+};
+pub use report::{
+    ReportFormat, ZONE_TIME_CSV_HEADER, ZoneTimeBy, ZoneTimeQuery, ZoneTimeReport, ZoneTimeRow,
 };
 #[cfg(feature = "openapi")]
 pub use schema::ID_PATTERN;

@@ -37,6 +37,7 @@ pub mod floorplan;
 pub mod geometry;
 pub mod openapi;
 pub mod registry;
+pub mod reports;
 pub mod serve;
 pub mod stream;
 pub mod system;
@@ -170,6 +171,7 @@ pub fn routes() -> (OpenApiRouter<ApiContext>, OpenApiRouter<ApiContext>) {
         .merge(registry::router())
         .merge(anchors::router())
         .merge(zones::router())
+        .merge(reports::router())
         .merge(geometry::router())
         .merge(floorplan::router())
         .merge(stream::router())

@@ -25,9 +25,9 @@ use axum::response::{IntoResponse, Response};
 use belfry_proto::api::{
     Anchor, ErrorBody, Estimate, Event, EventKind, EventPage, Fate, GatewayStatus, GeometryGrid,
     GeometryPoint, HealthBody, HealthStatus, ImportSummary, PositionResponse, RangeReport, Ranging,
-    RegistryEntry, RegistryImport, RegistryRow, Status, StoreHealthBody, StreamMessage,
-    StreamNotice, TagInfo, TagSummary, TrackFormat, TrackPage, TrackRow, TwrFormula, Zone,
-    ZoneBody,
+    RegistryEntry, RegistryImport, RegistryRow, ReportFormat, Status, StoreHealthBody,
+    StreamMessage, StreamNotice, TagInfo, TagSummary, TrackFormat, TrackPage, TrackRow, TwrFormula,
+    Zone, ZoneBody, ZoneTimeBy, ZoneTimeReport, ZoneTimeRow,
 };
 use bytes::Bytes;
 use utoipa::OpenApi;
@@ -67,6 +67,10 @@ pub const QUERY_TOKEN: &str = "token";
         TagInfo,
         Zone,
         ZoneBody,
+        ZoneTimeBy,
+        ZoneTimeReport,
+        ZoneTimeRow,
+        ReportFormat,
         Event,
         EventKind,
         EventPage,

@@ -69,6 +69,7 @@ mod gateways;
 mod health;
 mod positions;
 mod registry;
+mod reports;
 mod retention;
 mod tags;
 #[cfg(test)]
