@@ -377,6 +377,13 @@ impl App {
             cancel.clone(),
         ));
 
+        tasks.spawn(crate::equipment::run(
+            Arc::new(counters.clone()),
+            facility.server.gateway_down_after_s,
+            store_tx.clone(),
+            pipeline.events.clone(),
+            cancel.clone(),
+        ));
         if let Some((config, options)) = mqtt {
             let sources = crate::mqtt::Sources {
                 positions: pipeline.stream.subscribe(),

@@ -11,6 +11,7 @@
 //! - [`tools`]: the offline tools (`solve`, `plan`, `replay`, `simulate`, `accuracy`).
 
 pub mod app;
+pub mod equipment;
 pub mod floorplan;
 pub mod http;
 pub mod ingest;

@@ -70,7 +70,7 @@ pub struct EventItem {
 }
 
 impl EventItem {
-    fn new(event: Event) -> Option<Self> {
+    pub(crate) fn new(event: Event) -> Option<Self> {
         let mut v = serde_json::to_value(&event).ok()?;
         let obj = v.as_object_mut()?;
         // `type` first, as in the stream's other notices.

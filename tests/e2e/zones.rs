@@ -699,3 +699,84 @@ fn a_crash_mid_visit_neither_enters_again_nor_stores_an_event_twice() {
     }
     server.stop();
 }
+
+/// A gateway that stops sending is reported down `server.gateway_down_after_s` after its
+/// last datagram (the time `GET /api/v1/gateways` shows), once, and up at its next datagram
+/// with the silence as `duration_s`; both are stored and streamed.
+#[test]
+fn a_silent_gateway_is_reported_down_once_and_up_when_it_sends_again() {
+    let dir = temp_dir("zones-gateway");
+    let cfg = css_floor_config(&dir);
+    let text = std::fs::read_to_string(&cfg).unwrap().replacen(
+        "udp_listen = \"127.0.0.1:0\"",
+        "udp_listen = \"127.0.0.1:0\"\ngateway_down_after_s = 1.0",
+        1,
+    );
+    std::fs::write(&cfg, text).unwrap();
+    let server = Server::start(&cfg);
+    let ws_url = format!(
+        "ws://{}/api/v1/stream?token={READ}&events=gateway_down,gateway_up",
+        server.http
+    );
+    let (mut ws, _) = tungstenite::connect(ws_url.as_str()).unwrap();
+    if let tungstenite::stream::MaybeTlsStream::Plain(s) = ws.get_mut() {
+        s.set_read_timeout(Some(Duration::from_secs(4))).unwrap();
+    }
+    let frames = css_floor_frames(6.0);
+    let half = frames[0].t + 3.0;
+    let (first, second): (Vec<_>, Vec<_>) = frames.into_iter().partition(|f| f.t < half);
+    let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
+    send_paced(&sock, &server.udp, &datagrams(&first, 1, KEY_HEX), KEY_HEX);
+    let last_seen = |server: &Server| -> f64 {
+        let gws = get(&server.url("/api/v1/gateways"), Some(READ)).unwrap();
+        gws.as_array().unwrap()[0]["last_seen_t"].as_f64().unwrap()
+    };
+    let seen1 = last_seen(&server);
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let down = loop {
+        let got = all_events(&server, "kind=gateway_down", 10);
+        if !got.is_empty() {
+            break got;
+        }
+        assert!(Instant::now() < deadline, "no gateway_down");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    std::thread::sleep(Duration::from_millis(1500));
+    assert_eq!(all_events(&server, "kind=gateway_down", 10).len(), 1, "down once");
+    assert_eq!(down[0]["gateway"], "G1");
+    let t_down = down[0]["t"].as_f64().unwrap();
+    assert!((t_down - (seen1 + 1.0)).abs() < 1e-3, "{t_down} against {seen1} + 1");
+    assert!(down[0].get("tag").is_none());
+
+    send_paced(&sock, &server.udp, &datagrams(&second, 2, KEY_HEX), KEY_HEX);
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let up = loop {
+        let got = all_events(&server, "kind=gateway_up", 10);
+        if !got.is_empty() {
+            break got;
+        }
+        assert!(Instant::now() < deadline, "no gateway_up");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    let silence = up[0]["duration_s"].as_f64().unwrap();
+    let t_up = up[0]["t"].as_f64().unwrap();
+    assert!(t_up > t_down, "{t_up} after {t_down}");
+    // The up is at a datagram after the silence (the first of the second part, or a later
+    // one of it when the watch looked only after several had come).
+    assert!(t_up <= last_seen(&server) + 1e-3);
+    assert!((silence - (t_up - seen1)).abs() < 1e-3, "{silence}");
+    assert!(silence >= 1.0, "{silence}");
+
+    let mut streamed = Vec::new();
+    while let Ok(tungstenite::Message::Text(t)) = ws.read() {
+        let v: Value = serde_json::from_str(&t).unwrap();
+        if v["type"] == "event" {
+            streamed.push(v["kind"].as_str().unwrap().to_owned());
+        }
+        if streamed.len() == 2 {
+            break;
+        }
+    }
+    assert_eq!(streamed, ["gateway_down", "gateway_up"]);
+    server.stop();
+}

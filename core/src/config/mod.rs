@@ -56,6 +56,9 @@ pub struct ServerConfig {
     /// one host cannot take every slot. Behind a reverse proxy every connection comes from
     /// the proxy: raise it to `max_http_connections` there.
     pub max_http_connections_per_client: usize,
+    /// Seconds without an authentic datagram after which a gateway that was sending is
+    /// reported down (a `gateway_down` event; `gateway_up` when it sends again).
+    pub gateway_down_after_s: f64,
     /// Seconds a client has to send a request's headers once it started (slowloris).
     pub header_read_timeout_s: f64,
     /// WebSocket stream connections at once per token (with `[auth]`; an open API has only
@@ -89,6 +92,7 @@ impl Default for ServerConfig {
             max_ws_connections_per_token: 100,
             max_http_connections: 1_000,
             max_http_connections_per_client: 100,
+            gateway_down_after_s: 30.0,
             header_read_timeout_s: 10.0,
             tls_cert: None,
             tls_key: None,
@@ -399,6 +403,10 @@ impl Facility {
                 "must be at least 1",
             ));
         }
+        positive(
+            "server.gateway_down_after_s",
+            self.server.gateway_down_after_s,
+        )?;
         positive(
             "server.header_read_timeout_s",
             self.server.header_read_timeout_s,

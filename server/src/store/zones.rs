@@ -186,7 +186,7 @@ async fn put_zone_in(conn: &mut SqliteConnection, z: &Zone, t: f64) -> Result<()
 }
 
 /// Inserts events (the writer's batch); returns how many were new. An event already stored
-/// (same `t`, kind, tag and zone: derived again from the journal after a crash, see
+/// (same `t`, kind, tag, zone, gateway and anchor: derived again from the journal after a crash, see
 /// `migrations/0008_zone_checkpoint.sql`) is kept as it was.
 pub(super) async fn insert_events_in<E: std::borrow::Borrow<Event>>(
     conn: &mut SqliteConnection,
