@@ -29,6 +29,8 @@ use belfry_proto::{Bounds, Point3, TagId};
 use clap::{Parser, Subcommand, ValueEnum};
 use futures_util::StreamExt;
 
+mod zones_cmd;
+
 /// Command-line client of a Belfry server.
 #[derive(Debug, Parser)]
 #[command(name = "belfry", version, after_help = EXIT_CODES)]
@@ -41,7 +43,8 @@ struct Cli {
         global = true
     )]
     url: String,
-    /// A read token (or an admin token for `anchors add|rm|import`, `tags set|rm|import`).
+    /// A read token (or an admin token for `anchors add|rm|import`, `tags set|rm|import`,
+    /// `zones set|rm|import`).
     #[arg(long, env = "BELFRY_TOKEN", hide_env_values = true, global = true)]
     token: Option<String>,
     /// A PEM file with the CA certificate(s) to trust for an https:// server, besides the
@@ -78,11 +81,12 @@ enum Command {
     Track {
         /// The tag id.
         tag: String,
-        /// Start, Unix seconds.
-        #[arg(long)]
+        /// Start: Unix seconds, RFC 3339 (2026-12-15T20:00:00Z), a date, `now` or a span
+        /// before now (-15m, -2h, -1d).
+        #[arg(long, value_parser = belfry_client::when::parse_when_now, allow_hyphen_values = true)]
         from: Option<f64>,
-        /// End, Unix seconds.
-        #[arg(long)]
+        /// End, in the same forms.
+        #[arg(long, value_parser = belfry_client::when::parse_when_now, allow_hyphen_values = true)]
         to: Option<f64>,
         /// Output format (`--json` means jsonl).
         #[arg(long, value_enum)]
@@ -134,6 +138,19 @@ enum Command {
         /// plus 1 m).
         #[arg(long, conflicts_with_all = ["at", "dims"], allow_hyphen_values = true)]
         bounds: Option<Bounds>,
+    },
+    /// The zones (`belfry zones` alone lists them); the subcommands change them.
+    Zones {
+        #[command(subcommand)]
+        command: Option<zones_cmd::ZoneCommand>,
+    },
+    /// Stored events (enter, exit, dwell, lost, found, gateway down and up), oldest first,
+    /// every page.
+    Events(zones_cmd::EventsArgs),
+    /// Reports over the stored events.
+    Report {
+        #[command(subcommand)]
+        command: zones_cmd::ReportCommand,
     },
     /// Gateways and their counters.
     Gateways,
@@ -248,7 +265,7 @@ impl From<RangingArg> for Ranging {
 
 /// A failure of a command: a client error (mapped to its exit code) or another one.
 #[derive(Debug)]
-enum Failure {
+pub(crate) enum Failure {
     Client(Error),
     Usage(String),
     Other(anyhow::Error),
@@ -575,6 +592,19 @@ async fn run(cli: Cli) -> Result<(), Failure> {
                 writeln!(out, "range error         {:.3} m", g.range_error_m)?;
             }
         }
+        Command::Zones { command } => {
+            zones_cmd::zones(
+                &client,
+                command.unwrap_or(zones_cmd::ZoneCommand::List),
+                json,
+                &mut out,
+            )
+            .await?;
+        }
+        Command::Events(args) => zones_cmd::events(&client, args, json, &mut out).await?,
+        Command::Report { command } => {
+            zones_cmd::report(&client, command, json, &mut out).await?;
+        }
         Command::Gateways => {
             let gws = client.gateways().await?;
             if json {
@@ -636,7 +666,7 @@ async fn run(cli: Cli) -> Result<(), Failure> {
 const MAX_NAME_COLUMN: usize = 24;
 
 /// `text` padded (or cut with `…`) to `width` characters.
-fn cell(text: &str, width: usize) -> String {
+pub(crate) fn cell(text: &str, width: usize) -> String {
     let n = text.chars().count();
     if n <= width {
         format!("{text}{}", " ".repeat(width - n))

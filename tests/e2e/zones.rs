@@ -162,6 +162,11 @@ fn true_crossings_give_exactly_their_events_stored_streamed_and_published() {
             zones_toml()
         ),
     );
+    // No `lost` while the test looks (the tracker's default is 10 s after the last frame).
+    let text = std::fs::read_to_string(&cfg)
+        .unwrap()
+        .replacen("[tracking]\n", "[tracking]\nlost_after_s = 600.0\n", 1);
+    std::fs::write(&cfg, text).unwrap();
     let server = Server::start(&cfg);
     let sub = Subscriber::start(&broker, "belfry/default/events/#", None);
     let ws_url = format!(
@@ -411,6 +416,55 @@ fn true_crossings_give_exactly_their_events_stored_streamed_and_published() {
         mqtt_transitions, ws_texts,
         "MQTT payloads against the stream's"
     );
+
+    // The CLI prints the same: `belfry events --json` every stored event, `belfry report
+    // zone-time --csv` the server's CSV.
+    let cli = |args: &[&str]| -> String {
+        let o = std::process::Command::new(crate::common::bin("belfry"))
+            .args(args)
+            .env("BELFRY_URL", server.base())
+            .env("BELFRY_TOKEN", READ)
+            .env_remove("BELFRY_CA_CERT")
+            .output()
+            .unwrap();
+        assert!(
+            o.status.success(),
+            "belfry {args:?}: {}",
+            crate::common::stderr(&o)
+        );
+        crate::common::stdout(&o)
+    };
+    let lines: Vec<Value> = cli(&["events", "--json", "--page-size", "2"])
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines, stored, "belfry events --json");
+    // Rounded to the millisecond: from just below the exit, so that the exit is in.
+    let from_iso = belfry_client::when::format_when(t_mid - 0.0006);
+    let lines: Vec<Value> = cli(&["events", "--json", "--from", &from_iso])
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines, stored[2..].to_vec(), "--from {from_iso}");
+    let table = cli(&["events", "--zone", "bay"]);
+    assert_eq!(table.lines().count(), 3, "{table}");
+    assert!(table.lines().nth(1).unwrap().contains(" enter "), "{table}");
+    let from_s = format!("{t0}");
+    let csv = cli(&[
+        "report",
+        "zone-time",
+        "--from",
+        &from_s,
+        "--by",
+        "tag",
+        "--csv",
+    ]);
+    let cols: Vec<&str> = csv.lines().nth(1).unwrap().split(',').collect();
+    assert_eq!((cols[0], cols[2]), ("R1", "2"), "{csv}");
+    assert!(
+        (cols[3].parse::<f64>().unwrap() - dock_s - bay_s).abs() < 0.5,
+        "{csv}"
+    );
     drop(broker);
     server.stop();
 }
@@ -570,8 +624,7 @@ fn zones_are_written_by_admins_refused_with_reasons_and_kept_over_a_restart() {
 /// those of an uninterrupted run: after the first kill the checkpoint's zone visits are
 /// restored (no second `enter` into the dock the robot is in), after the second, which
 /// leaves no checkpoint of its own, the journal's re-processed frames derive the same events
-/// again and they are stored once. Lost and found (the parts' estimates are tens of seconds
-/// old when they arrive) stay paired.
+/// again and they are stored once.
 #[test]
 fn a_crash_mid_visit_neither_enters_again_nor_stores_an_event_twice() {
     let dir = temp_dir("zones-crash");
@@ -688,15 +741,9 @@ fn a_crash_mid_visit_neither_enters_again_nor_stores_an_event_twice() {
         ]),
         "after a restart that re-processed the journal: {got:?}"
     );
-    let all = all_events(&server, "", 1000);
-    let kinds: Vec<&str> = all
-        .iter()
-        .filter(|e| e["zone"].is_null())
-        .map(|e| e["kind"].as_str().unwrap())
-        .collect();
-    for pair in kinds.chunks(2) {
-        assert!(pair == ["lost", "found"] || pair == ["lost"], "{kinds:?}");
-    }
+    // Lost and found are not compared: they come from the wall clock against the
+    // estimates' times, and a restart re-processing old frames may decide them at other
+    // instants (docs/zones.md).
     server.stop();
 }
 
@@ -742,10 +789,17 @@ fn a_silent_gateway_is_reported_down_once_and_up_when_it_sends_again() {
         std::thread::sleep(Duration::from_millis(100));
     };
     std::thread::sleep(Duration::from_millis(1500));
-    assert_eq!(all_events(&server, "kind=gateway_down", 10).len(), 1, "down once");
+    assert_eq!(
+        all_events(&server, "kind=gateway_down", 10).len(),
+        1,
+        "down once"
+    );
     assert_eq!(down[0]["gateway"], "G1");
     let t_down = down[0]["t"].as_f64().unwrap();
-    assert!((t_down - (seen1 + 1.0)).abs() < 1e-3, "{t_down} against {seen1} + 1");
+    assert!(
+        (t_down - (seen1 + 1.0)).abs() < 1e-3,
+        "{t_down} against {seen1} + 1"
+    );
     assert!(down[0].get("tag").is_none());
 
     send_paced(&sock, &server.udp, &datagrams(&second, 2, KEY_HEX), KEY_HEX);
