@@ -351,6 +351,7 @@ impl App {
                 "re-processed the journal after the last checkpoint"
             );
         }
+        pipeline.recovered().await;
         let (journal_tx, journal_rx) = tokio::sync::mpsc::channel(8_192);
         let (acks_tx, acks_rx) = tokio::sync::mpsc::unbounded_channel();
         let next_seq = journal.next_seq();

@@ -48,6 +48,9 @@ pub enum Work {
     Frames(Vec<Frame>),
     /// Checkpoint `number`: send the trackers' state to the store writer.
     Barrier(u64),
+    /// The frame journal's records after the last checkpoint were all routed before this:
+    /// the zone engine's clock-driven `lost` may start (see [`Pipeline::recovered`]).
+    Recovered,
 }
 
 /// One estimate, serialised once, for every WebSocket subscriber.
@@ -234,6 +237,7 @@ impl Pipeline {
                 zones: zones_rx.clone(),
                 events: events.clone(),
                 fired,
+                live: false,
             };
             tasks.spawn(worker.run(cancel.clone()));
         }
@@ -272,6 +276,17 @@ impl Pipeline {
     pub async fn barrier(&self, number: u64) {
         for i in 0..self.senders.len() {
             self.send(i, Work::Barrier(number)).await;
+        }
+    }
+
+    /// Tells every worker that the journal's re-processed frames are all in its queue before
+    /// this; until then a worker's zone engine decides `lost` from the estimates only, not
+    /// from the clock, which is far ahead of those old frames (a tick in the middle of them
+    /// would call their tags lost at other instants than the first run did). Call once,
+    /// after `ingest::recover` (or at once when there was nothing to recover).
+    pub async fn recovered(&self) {
+        for i in 0..self.senders.len() {
+            self.send(i, Work::Recovered).await;
         }
     }
 
@@ -318,6 +333,9 @@ struct Worker {
     events: broadcast::Sender<Arc<EventItem>>,
     /// The engine's output, reused.
     fired: Vec<Event>,
+    /// Past the journal's re-processed frames ([`Work::Recovered`]): the clock may decide
+    /// `lost`.
+    live: bool,
 }
 
 impl Worker {
@@ -353,7 +371,9 @@ impl Worker {
                         }
                     });
                     self.publish(&mut out).await;
-                    self.engine.tick(now_unix_s(), &mut self.fired);
+                    if self.live {
+                        self.engine.tick(now_unix_s(), &mut self.fired);
+                    }
                     self.emit().await;
                     export_stats(&self.set, &mut stats_seen);
                 }
@@ -402,6 +422,7 @@ impl Worker {
                 }
                 self.publish(out).await;
             }
+            Work::Recovered => self.live = true,
             Work::Barrier(number) => {
                 // A copy only: the writer serialises it (off this worker's queue).
                 let part = CheckpointPart::Trackers {

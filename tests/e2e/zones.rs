@@ -163,9 +163,11 @@ fn true_crossings_give_exactly_their_events_stored_streamed_and_published() {
         ),
     );
     // No `lost` while the test looks (the tracker's default is 10 s after the last frame).
-    let text = std::fs::read_to_string(&cfg)
-        .unwrap()
-        .replacen("[tracking]\n", "[tracking]\nlost_after_s = 600.0\n", 1);
+    let text = std::fs::read_to_string(&cfg).unwrap().replacen(
+        "[tracking]\n",
+        "[tracking]\nlost_after_s = 600.0\n",
+        1,
+    );
     std::fs::write(&cfg, text).unwrap();
     let server = Server::start(&cfg);
     let sub = Subscriber::start(&broker, "belfry/default/events/#", None);
@@ -624,7 +626,7 @@ fn zones_are_written_by_admins_refused_with_reasons_and_kept_over_a_restart() {
 /// those of an uninterrupted run: after the first kill the checkpoint's zone visits are
 /// restored (no second `enter` into the dock the robot is in), after the second, which
 /// leaves no checkpoint of its own, the journal's re-processed frames derive the same events
-/// again and they are stored once.
+/// again and they are stored once; lost and found stay paired.
 #[test]
 fn a_crash_mid_visit_neither_enters_again_nor_stores_an_event_twice() {
     let dir = temp_dir("zones-crash");
@@ -741,9 +743,18 @@ fn a_crash_mid_visit_neither_enters_again_nor_stores_an_event_twice() {
         ]),
         "after a restart that re-processed the journal: {got:?}"
     );
-    // Lost and found are not compared: they come from the wall clock against the
-    // estimates' times, and a restart re-processing old frames may decide them at other
-    // instants (docs/zones.md).
+    // Lost and found (the parts' estimates are tens of seconds old when they arrive) stay
+    // paired: the re-processed frames decide them from the estimates, not from the clock.
+    let all = all_events(&server, "", 1000);
+    let kinds: Vec<&str> = all
+        .iter()
+        .filter(|e| e["kind"] == "lost" || e["kind"] == "found")
+        .map(|e| e["kind"].as_str().unwrap())
+        .collect();
+    assert!(!kinds.is_empty());
+    for pair in kinds.chunks(2) {
+        assert!(pair == ["lost", "found"] || pair == ["lost"], "{kinds:?}");
+    }
     server.stop();
 }
 

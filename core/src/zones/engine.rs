@@ -458,6 +458,22 @@ impl ZoneEngine {
         if t < st.last_seen_t || t.is_nan() {
             return;
         }
+        // A gap in the estimates themselves as long as `lost_after_s` is a silence whether
+        // or not a tick saw it: the same events follow from the same estimates (frames
+        // re-processed after a restart, `belfryd replay`), not from when the clock looked.
+        let after = self.options.lost_after_s;
+        if !st.lost && t - st.last_seen_t >= after {
+            out.push(Event {
+                duration_s: Some(after),
+                ..Event::tag(
+                    st.last_seen_t + after,
+                    EventKind::Lost,
+                    tag.clone(),
+                    st.position,
+                )
+            });
+            st.lost = true;
+        }
         if st.lost {
             st.lost = false;
             out.push(Event {

@@ -203,7 +203,7 @@ fn a_huge_covariance_never_enters_but_a_confident_exit_still_happens() {
         rect("hall", 0.0, 0.0, 60.0, 40.0),
         rect("bay", 10.0, 10.0, 14.0, 14.0),
     ];
-    let mut e = ZoneEngine::new(zones, EngineOptions::default());
+    let mut e = ZoneEngine::new(zones, patient());
     let t = tag("T");
     let mut out = Vec::new();
     // sigma 5 m, bigger than the bay (4 m): the bay is never entered, the hall is.
@@ -241,7 +241,7 @@ fn moving_between_neighbours_exits_before_it_enters() {
 fn dwell_fires_once_per_visit_after_dwell_s_and_not_before() {
     let mut z = rect("dock", 0.0, 0.0, 10.0, 10.0);
     z.dwell_s = Some(30.0);
-    let mut e = ZoneEngine::new(vec![z], EngineOptions::default());
+    let mut e = ZoneEngine::new(vec![z], patient());
     let t = tag("T");
     let mut out = Vec::new();
     e.observe(&t, 100.0, [5.0, 5.0, 0.0], cov(0.1), &mut out);
@@ -377,7 +377,7 @@ fn removed_zones_exit_their_visitors_and_changed_ones_keep_them() {
             rect("a", 0.0, 0.0, 10.0, 10.0),
             rect("b", 20.0, 0.0, 30.0, 10.0),
         ],
-        EngineOptions::default(),
+        patient(),
     );
     let (t1, t2) = (tag("T1"), tag("T2"));
     let mut out = Vec::new();
@@ -444,6 +444,48 @@ fn the_state_survives_a_checkpoint() {
     );
     assert_eq!(kinds(&out), [EventKind::Exit]);
     assert_eq!((out[0].t, out[0].tag.as_ref()), (2.0, Some(&t2)));
+}
+
+/// A gap of `lost_after_s` between two estimates is a `lost` (at the last sighting plus
+/// `lost_after_s`) and a `found`, with or without a tick in the gap, and with the tick at any
+/// instant in it: the events follow from the estimates, so frames re-processed after a
+/// restart (when the clock is far ahead of them) give the same events as the first run.
+#[test]
+fn a_gap_in_the_estimates_is_lost_and_found_whenever_the_ticks_come() {
+    let opts = EngineOptions {
+        lost_after_s: 10.0,
+        ..EngineOptions::default()
+    };
+    let zones = vec![rect("a", 0.0, 0.0, 10.0, 10.0)];
+    let t1 = tag("T1");
+    let run = |tick_at: Option<f64>| {
+        let mut e = ZoneEngine::new(zones.clone(), opts);
+        let mut out = Vec::new();
+        e.observe(&t1, 0.0, [5.0, 5.0, 0.0], cov(0.1), &mut out);
+        e.observe(&t1, 3.0, [5.0, 5.0, 0.0], cov(0.1), &mut out);
+        if let Some(t) = tick_at {
+            e.tick(t, &mut out);
+        }
+        e.observe(&t1, 25.0, [6.0, 5.0, 0.0], cov(0.1), &mut out);
+        e.observe(&t1, 26.0, [6.0, 5.0, 0.0], cov(0.1), &mut out);
+        out
+    };
+    let without = run(None);
+    assert_eq!(
+        kinds(&without),
+        [EventKind::Enter, EventKind::Lost, EventKind::Found]
+    );
+    assert_eq!((without[1].t, without[1].x), (13.0, Some(5.0)));
+    assert_eq!((without[2].t, without[2].duration_s), (25.0, Some(22.0)));
+    for tick in [13.0, 20.0, 24.9] {
+        assert_eq!(run(Some(tick)), without, "tick at {tick}");
+    }
+    // A gap just short of it is neither.
+    let mut e = ZoneEngine::new(zones.clone(), opts);
+    let mut out = Vec::new();
+    e.observe(&t1, 0.0, [5.0, 5.0, 0.0], cov(0.1), &mut out);
+    e.observe(&t1, 9.99, [5.0, 5.0, 0.0], cov(0.1), &mut out);
+    assert_eq!(kinds(&out), [EventKind::Enter]);
 }
 
 #[test]
@@ -744,4 +786,13 @@ fn events_for_many_tags_come_in_tag_order() {
             .zip(state.tags.keys().skip(1))
             .all(|(a, b)| a < b)
     );
+}
+
+/// Options that never call a tag lost in these tests' gaps between estimates (a gap of
+/// `lost_after_s` in the estimates themselves is a `lost`).
+fn patient() -> EngineOptions {
+    EngineOptions {
+        lost_after_s: 1e6,
+        ..EngineOptions::default()
+    }
 }
