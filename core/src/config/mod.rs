@@ -20,12 +20,17 @@ use serde::{Deserialize, Serialize};
 
 mod mqtt;
 mod tracking;
+mod webhooks;
 
 pub use mqtt::{BrokerAddr, MqttConfig};
 use tracking::validate_tracking;
 pub use tracking::{
     BodyShadowingConfig, EtoaWindow, ExcessConfig, GateConfig, Init, Model, NlosConfig, NlosMethod,
     OdometryConfig, ProfileConfig, TrackingConfig,
+};
+pub use webhooks::{
+    MAX_WEBHOOK_BACKOFF_S, MAX_WEBHOOK_FILTER_IDS, MAX_WEBHOOK_TIMEOUT_S, WebhookConfig,
+    validate_webhooks,
 };
 
 /// Whether CSS scale correction applies to anchors of this technology by default (CSS
@@ -271,6 +276,9 @@ pub struct Facility {
     /// The zones (`[[zones]]`) the zone engine (`crate::zones`) tells enters and exits of.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub zones: Vec<Zone>,
+    /// HTTP receivers of the events (`[[webhooks]]`), fed from the stored events.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub webhooks: Vec<WebhookConfig>,
 }
 
 /// What is wrong with a facility file.
@@ -457,6 +465,7 @@ impl Facility {
         if let Some(m) = &self.mqtt {
             m.validate()?;
         }
+        validate_webhooks(&self.webhooks)?;
         let mut gw = HashSet::new();
         for (i, g) in self.gateways.iter().enumerate() {
             // The codec's own rule (16 to 64 bytes), so that a key the file accepts is one the
