@@ -7,7 +7,8 @@
 //! later migrations beside it (`0002_floorplan.sql`: the uploaded floor plan;
 //! `0003_checkpoint.sql`: the checkpoint of the live state; `0004_compact_positions.sql`:
 //! the compact track rows, keyed on a tag number, whose old rows `Store::open` converts;
-//! `0005_tag_registry.sql`: the tag registry, what the facility says about each tag).
+//! `0005_tag_registry.sql`: the tag registry, what the facility says about each tag;
+//! `0007_webhooks.sql`: each webhook's delivery cursor into `events`).
 //!
 //! **Writing.** The pipeline never waits for the disk: it hands estimates and frames to the
 //! writer task ([`spawn_writer`]) over a bounded `tokio::sync::mpsc` channel. The channel's
@@ -38,7 +39,8 @@
 //! **Layout.** One file per concept: this file opens and migrates the database and holds the
 //! helpers every table shares (multi-row statements, the write transaction, the connection
 //! settings); `positions`, `tags`, `frames`, `anchors`, `gateways`, `floorplan`,
-//! `checkpoint` and `registry` (the tag registry, `tag_info`) each own one table family and
+//! `checkpoint`, `registry` (the tag registry, `tag_info`) and `webhooks` (the delivery
+//! cursors, `webhook_cursors`) each own one table family and
 //! its SQL; `extra` is the binary format of a
 //! position's ranges and rare fields; `retention` deletes old rows and gives the space back;
 //! `health` is what `/healthz` reads; `writer` is the batching writer task. The modules are
@@ -73,6 +75,7 @@ mod retention;
 mod tags;
 #[cfg(test)]
 mod tests;
+mod webhooks;
 mod writer;
 mod zones;
 
@@ -82,6 +85,7 @@ pub use gateways::GatewayRow;
 pub use health::StoreHealth;
 pub use positions::{PositionRow, TrackPage};
 pub use tags::TagRow;
+pub use webhooks::{PendingEvent, PendingEvents, WebhookCursor, WebhookFilter};
 pub use writer::{
     CheckpointLink, CheckpointPart, WriteItem, WriterConfig, WriterStats, spawn_writer,
     spawn_writer_with,

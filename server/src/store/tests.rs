@@ -26,6 +26,7 @@ mod bench;
 mod layout;
 mod legacy;
 mod registry;
+mod webhooks;
 
 /// A fresh directory under the system temp dir, removed (with the database, its WAL and
 /// shared-memory files) when dropped.
