@@ -104,6 +104,9 @@ pub struct App {
     checkpoint: Option<store::Checkpoint>,
     /// `[mqtt]`, its client options built (and its CA file read) before the listening line.
     mqtt: Option<(belfry_core::config::MqttConfig, rumqttc::MqttOptions)>,
+    /// `[[webhooks]]`, their URLs parsed and their cursors created before the listening
+    /// line (so that a new webhook gets every event from the first one the server stores).
+    webhooks: crate::webhooks::Webhooks,
 }
 
 impl App {
@@ -177,6 +180,7 @@ impl App {
             Some(m) => Some((m.clone(), crate::mqtt::options(m, site(&facility))?)),
             None => None,
         };
+        let webhooks = crate::webhooks::Webhooks::prepare(&facility.webhooks, &store).await?;
         Ok(Self {
             facility,
             opts,
@@ -187,6 +191,7 @@ impl App {
             tls,
             checkpoint,
             mqtt,
+            webhooks,
         })
     }
 
@@ -231,6 +236,7 @@ impl App {
             tls,
             checkpoint,
             mqtt,
+            webhooks,
         } = self;
         let metrics = metrics_handle();
         let cancel = CancellationToken::new();
@@ -376,6 +382,7 @@ impl App {
                 cancel.clone(),
             ));
         }
+        webhooks.spawn(&store, &pipeline.events, &tasks, &cancel);
         let ctx_store = store.clone();
         let server_config = facility.server.clone();
         let ctx = ApiContext {

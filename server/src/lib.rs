@@ -5,6 +5,7 @@
 //! - [`metrics`]: the name, kind and help text of every metric the server emits.
 //! - [`pipeline`]: per-tag trackers on N workers; latest view, stream, store queue.
 //! - [`mqtt`]: publishing positions and events to an MQTT broker.
+//! - [`webhooks`]: POSTing stored events to HTTP receivers, signed, retried, in order.
 //! - [`floorplan`]: the dashboard's floor plan image: accepted types, limits, bounds.
 //! - [`store`]: SQLite through sqlx: migrations, batched writer, queries.
 //! - [`http`]: the REST and WebSocket API.
@@ -20,3 +21,4 @@ pub mod mqtt;
 pub mod pipeline;
 pub mod store;
 pub mod tools;
+pub mod webhooks;

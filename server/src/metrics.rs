@@ -10,6 +10,10 @@
 pub const REASON: &str = "reason";
 /// The label that names the table written (`belfry_store_rows_written_total{table}`).
 pub const TABLE: &str = "table";
+/// The label that names a webhook (`[[webhooks]] id`).
+pub const WEBHOOK: &str = "webhook";
+/// The label that says how an attempt ended (`belfry_webhook_deliveries_total{result}`).
+pub const RESULT: &str = "result";
 
 /// UDP datagrams read from the ingest socket.
 pub const DATAGRAMS_RECEIVED_TOTAL: &str = "belfry_datagrams_received_total";
@@ -56,15 +60,23 @@ pub const HTTP_CONNECTIONS_REFUSED_TOTAL: &str = "belfry_http_connections_refuse
 /// HTTP connections closed at once because their client address had
 /// `server.max_http_connections_per_client` open.
 pub const HTTP_PER_CLIENT_REFUSED: &str = "belfry_http_client_connections_refused_total";
-/// Messages handed to the MQTT client (`[mqtt]`).
 /// Events the zone engines derived (enter, exit, dwell, lost, found).
 pub const EVENTS_TOTAL: &str = "belfry_events_total";
+/// Messages handed to the MQTT client (`[mqtt]`).
 pub const MQTT_PUBLISHED_TOTAL: &str = "belfry_mqtt_published_total";
 /// Messages not published, by reason (`buffer_full`: the broker away past `mqtt.buffer`;
 /// `lagged`: the publisher fell behind the stream).
 pub const MQTT_DROPPED_TOTAL: &str = "belfry_mqtt_dropped_total";
 /// 1 while the MQTT broker is connected.
 pub const MQTT_CONNECTED: &str = "belfry_mqtt_connected";
+/// Webhook deliveries, by `webhook` and `result` (`ok`: a POST answered 2xx, the event
+/// delivered; `error`: a POST without an answer or with another status, the event retried;
+/// `skipped`: a stored row that does not decode, never sent).
+pub const WEBHOOK_DELIVERIES_TOTAL: &str = "belfry_webhook_deliveries_total";
+/// Stored events a webhook has still to send, by `webhook`.
+pub const WEBHOOK_BACKLOG: &str = "belfry_webhook_backlog";
+/// Seconds from an event's time to its delivery (the 2xx), by `webhook`.
+pub const WEBHOOK_LAG_SECONDS: &str = "belfry_webhook_lag_seconds";
 /// WebSocket stream subscribers now.
 pub const WS_SUBSCRIBERS: &str = "belfry_ws_subscribers";
 /// Stream messages a slow subscriber missed.
@@ -212,6 +224,18 @@ pub const ALL: &[Metric] = &[
         "MQTT messages not published, by reason: buffer_full (the broker away past mqtt.buffer), lagged (the publisher behind the stream).",
     ),
     gauge(MQTT_CONNECTED, "1 while the MQTT broker is connected."),
+    counter(
+        WEBHOOK_DELIVERIES_TOTAL,
+        "Webhook attempts, by webhook and result: ok (a POST answered 2xx), error (a failed POST, retried), skipped (a stored row that does not decode, never sent).",
+    ),
+    gauge(
+        WEBHOOK_BACKLOG,
+        "Stored events a webhook has still to send, by webhook.",
+    ),
+    histogram(
+        WEBHOOK_LAG_SECONDS,
+        "Seconds from an event's time to its delivery to a webhook, by webhook.",
+    ),
     counter(
         WS_DROPPED_TOTAL,
         "Stream messages slow WebSocket subscribers missed.",

@@ -64,8 +64,9 @@ pub fn options(config: &MqttConfig, site: &str) -> anyhow::Result<MqttOptions> {
     Ok(o)
 }
 
-/// rustls on ring (as the HTTPS side) trusting `ca_cert`, or the system's roots.
-fn tls_config(ca_cert: Option<&str>) -> anyhow::Result<rustls::ClientConfig> {
+/// rustls on ring (as the HTTPS side) trusting `ca_cert`, or the system's roots (also the
+/// webhooks' client).
+pub(crate) fn tls_config(ca_cert: Option<&str>) -> anyhow::Result<rustls::ClientConfig> {
     use rustls_pki_types::CertificateDer;
     use rustls_pki_types::pem::PemObject;
     let mut roots = rustls::RootCertStore::empty();

@@ -70,7 +70,11 @@ pub struct EventItem {
 }
 
 impl EventItem {
-    fn new(event: Event) -> Option<Self> {
+    /// The event and its stream message; `None` if it does not serialise (never for an
+    /// event the engine made). Webhooks build their bodies with it from the stored events,
+    /// so that a POST carries the very bytes a WebSocket subscriber got.
+    #[must_use]
+    pub fn new(event: Event) -> Option<Self> {
         let mut v = serde_json::to_value(&event).ok()?;
         let obj = v.as_object_mut()?;
         // `type` first, as in the stream's other notices.
