@@ -14,3 +14,4 @@ mod server;
 mod simulate;
 mod solve_plan;
 mod spool;
+mod webhooks;
