@@ -508,7 +508,10 @@ async fn webhooks_pass_over_a_row_that_does_not_decode() {
     let other = sqlx::SqlitePool::connect(&format!("sqlite://{}", path.display()))
         .await
         .unwrap();
-    sqlx::query("INSERT INTO events (t, kind, tag, body) VALUES (?, 'enter', 'R1', '{\"t\":')")
+    // JSON (an index may look into the body) but no event: a kind this server does not know.
+    sqlx::query(
+        "INSERT INTO events (t, kind, tag, body) VALUES (?, 'teleport', 'R1', '{\"kind\":\"teleport\"}')",
+    )
         .bind(t0)
         .execute(&other)
         .await

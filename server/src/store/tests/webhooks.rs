@@ -172,7 +172,8 @@ async fn webhooks_a_row_that_does_not_decode_is_returned_as_such() {
     let dir = TempDir::new("webhook-decode");
     let store = Store::open(&dir.db()).await.unwrap();
     put(&store, &[event(0)]).await;
-    sqlx::query("INSERT INTO events (t, kind, tag, zone, body) VALUES (1.0, 'enter', 'R1', NULL, '{not json')")
+    // JSON (an index may look into the body) but no event: a kind this server does not know.
+    sqlx::query("INSERT INTO events (t, kind, tag, zone, body) VALUES (1.0, 'teleport', 'R1', NULL, '{\"t\":1.0,\"kind\":\"teleport\"}')")
         .execute(&store.pool)
         .await
         .unwrap();
