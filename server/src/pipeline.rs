@@ -73,10 +73,14 @@ pub struct EventItem {
 }
 
 impl EventItem {
-    pub(crate) fn new(event: Event) -> Option<Self> {
+    /// The event and its stream message; `None` if it does not serialise (never for an
+    /// event the engine made). Webhooks build their bodies with it from the stored events,
+    /// so that a POST carries the very bytes a WebSocket subscriber got.
+    #[must_use]
+    pub fn new(event: Event) -> Option<Self> {
         let mut v = serde_json::to_value(&event).ok()?;
         let obj = v.as_object_mut()?;
-        // `type` first, as in the stream's other notices.
+        // `type` beside the fields (serde_json sorts the keys: it lands where `t` sorts).
         let mut out = serde_json::Map::with_capacity(obj.len() + 1);
         out.insert("type".into(), "event".into());
         out.append(obj);

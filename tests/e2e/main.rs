@@ -14,4 +14,5 @@ mod server;
 mod simulate;
 mod solve_plan;
 mod spool;
+mod webhooks;
 mod zones;

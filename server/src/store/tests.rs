@@ -26,6 +26,7 @@ mod bench;
 mod layout;
 mod legacy;
 mod registry;
+mod webhooks;
 
 /// A fresh directory under the system temp dir, removed (with the database, its WAL and
 /// shared-memory files) when dropped.
@@ -218,6 +219,7 @@ async fn migrations_create_the_tables_and_a_restart_reopens_the_file() {
             "sqlite_sequence",
             "tag_info",
             "tags",
+            "webhook_cursors",
             "zones"
         ]
     );
