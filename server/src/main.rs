@@ -66,10 +66,15 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
     if let Some(fp) = &mut facility.floorplan {
         fp.image = base.join(&fp.image).to_string_lossy().into_owned();
     }
-    // So are the TLS certificate and key.
-    for p in [&mut facility.server.tls_cert, &mut facility.server.tls_key]
-        .into_iter()
-        .flatten()
+    // So are the TLS certificate and key, and the MQTT broker's CA.
+    let mqtt_ca = facility.mqtt.as_mut().and_then(|m| m.ca_cert.as_mut());
+    for p in [
+        facility.server.tls_cert.as_mut(),
+        facility.server.tls_key.as_mut(),
+        mqtt_ca,
+    ]
+    .into_iter()
+    .flatten()
     {
         *p = base.join(&*p).to_string_lossy().into_owned();
     }
