@@ -43,7 +43,19 @@ struct Browser {
 
 impl Browser {
     fn start(width: u32, height: u32) -> Browser {
-        let mut driver = Command::new("chromedriver")
+        Browser::start_in(width, height, None)
+    }
+
+    /// A browser whose clock is in time zone `tz` (an IANA name: `TZ` of the browser
+    /// process) and whose language is US English, when given.
+    fn start_in(width: u32, height: u32, tz: Option<&str>) -> Browser {
+        let mut cmd = Command::new("chromedriver");
+        let mut extra = Vec::new();
+        if let Some(tz) = tz {
+            cmd.env("TZ", tz);
+            extra.push("--lang=en-US".to_owned());
+        }
+        let mut driver = cmd
             .arg("--port=0")
             .stdout(Stdio::piped())
             .stderr(Stdio::null())
@@ -69,19 +81,28 @@ impl Browser {
             .recv_timeout(Duration::from_secs(20))
             .expect("chromedriver reported its port");
         let profile = temp_dir("chromium-profile");
+        let mut args: Vec<String> = [
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-quic",
+            "--no-first-run",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            "--disable-dev-shm-usage",
+        ]
+        .map(str::to_owned)
+        .into();
+        args.push(format!("--window-size={width},{height}"));
+        args.push(format!("--user-data-dir={}", profile.display()));
+        args.extend(extra);
         let caps = json!({"capabilities": {"alwaysMatch": {
             "browserName": "chrome",
             "goog:loggingPrefs": {"browser": "ALL"},
             "goog:chromeOptions": {
                 "binary": "/usr/bin/chromium",
-                "args": [
-                    "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
-                    "--no-first-run", "--disable-background-networking",
-                    "--disable-component-update", "--disable-sync",
-                    "--disable-dev-shm-usage",
-                    format!("--window-size={width},{height}"),
-                    format!("--user-data-dir={}", profile.display()),
-                ],
+                "args": args,
             },
         }}});
         let base = format!("http://127.0.0.1:{port}");
@@ -159,6 +180,46 @@ impl Browser {
             &format!("/element/{id}/value"),
             Some(json!({ "text": text })),
         );
+    }
+
+    /// Clears a text field.
+    fn clear(&self, css: &str) {
+        let id = self.element(css);
+        self.cmd("POST", &format!("/element/{id}/clear"), Some(json!({})));
+    }
+
+    /// Mouse clicks (`clicks` in a row, 2 for a double-click) at a point of the viewport,
+    /// CSS pixels, as a user's mouse makes them (pointer, mouse and click events).
+    fn click_at(&self, x: i64, y: i64, clicks: usize) {
+        let mut actions = vec![
+            json!({"type": "pointerMove", "x": x, "y": y, "origin": "viewport", "duration": 0}),
+        ];
+        for _ in 0..clicks {
+            actions.push(json!({"type": "pointerDown", "button": 0}));
+            actions.push(json!({"type": "pointerUp", "button": 0}));
+        }
+        self.cmd(
+            "POST",
+            "/actions",
+            Some(json!({"actions": [{
+                "type": "pointer", "id": "mouse", "parameters": {"pointerType": "mouse"},
+                "actions": actions,
+            }]})),
+        );
+        self.cmd("DELETE", "/actions", None);
+    }
+
+    /// Presses and releases one key (a WebDriver key code such as `\u{E00C}`, Escape).
+    fn press_key(&self, key: &str) {
+        self.cmd(
+            "POST",
+            "/actions",
+            Some(json!({"actions": [{
+                "type": "key", "id": "keyboard",
+                "actions": [{"type": "keyDown", "value": key}, {"type": "keyUp", "value": key}],
+            }]})),
+        );
+        self.cmd("DELETE", "/actions", None);
     }
 
     fn screenshot(&self, path: &Path) {
@@ -398,10 +459,12 @@ const SNAPSHOT_JS: &str = r#"
 const centre = (el) => { const r = el.getBoundingClientRect(); return [r.left + r.width / 2, r.top + r.height / 2]; };
 const out = { anchors: {}, tags: {}, links: [], ellipses: {} };
 for (const a of document.querySelectorAll('.anchor-marker')) {
-  // The marker is a triangle around the anchor: its vertices' mean is the anchor.
+  // The marker is a triangle around the anchor (apex r above it, base 0.8 r below, 2 r wide):
+  // the anchor is at its vertices' mean x and half its width below its apex.
   const p = a.points; const r = a.ownerSVGElement.getBoundingClientRect();
-  let x = 0, y = 0; for (let i = 0; i < p.numberOfItems; i++) { x += p.getItem(i).x; y += p.getItem(i).y; }
-  out.anchors[a.dataset.anchor] = { c: [r.left + x / p.numberOfItems, r.top + y / p.numberOfItems], health: a.dataset.health };
+  const xs = [], ys = []; for (let i = 0; i < p.numberOfItems; i++) { xs.push(p.getItem(i).x); ys.push(p.getItem(i).y); }
+  const half = (Math.max(...xs) - Math.min(...xs)) / 2;
+  out.anchors[a.dataset.anchor] = { c: [r.left + xs.reduce((s, v) => s + v, 0) / xs.length, r.top + Math.min(...ys) + half], health: a.dataset.health };
 }
 for (const m of document.querySelectorAll('.tag-marker')) {
   const g = m.closest('g');
@@ -424,12 +487,17 @@ return out;
 /// The map's transform as rendered: pixels per metre and the pixel of the origin, from the
 /// rendered anchors A1 (0, 0) and A3 (10, 8). Screen y grows downwards.
 fn transform(snap: &Value) -> (f64, f64, f64, f64) {
-    let a1 = &snap["anchors"]["A1"]["c"];
-    let a3 = &snap["anchors"]["A3"]["c"];
-    let (x1, y1) = (a1[0].as_f64().unwrap(), a1[1].as_f64().unwrap());
-    let (x3, y3) = (a3[0].as_f64().unwrap(), a3[1].as_f64().unwrap());
-    let kx = (x3 - x1) / 10.0;
-    let ky = (y1 - y3) / 8.0;
+    transform_via(snap, (10.0, 8.0))
+}
+
+/// The same, with A1 at (0, 0) and A3 at `a3` metres.
+fn transform_via(snap: &Value, a3: (f64, f64)) -> (f64, f64, f64, f64) {
+    let c1 = &snap["anchors"]["A1"]["c"];
+    let c3 = &snap["anchors"]["A3"]["c"];
+    let (x1, y1) = (c1[0].as_f64().unwrap(), c1[1].as_f64().unwrap());
+    let (x3, y3) = (c3[0].as_f64().unwrap(), c3[1].as_f64().unwrap());
+    let kx = (x3 - x1) / a3.0;
+    let ky = (y1 - y3) / a3.1;
     (kx, ky, x1, y1)
 }
 
@@ -1025,5 +1093,578 @@ fn a_configured_floor_plan_is_served_relative_to_the_facility_file() {
             .is_some_and(|c| c.contains("default-src 'none'"))
     );
     assert_eq!(resp.into_string().unwrap(), floorplan_svg());
+    server.stop();
+}
+
+// -------------------------------------------------------------------------------------------
+// Zones and events
+
+/// The zones as drawn (their vertices in CSS pixels of the viewport, fill, count, label),
+/// the zone list, the events panel's rows and whether the editing controls can be seen.
+const ZONES_JS: &str = r#"
+const svg = document.getElementById('map').getBoundingClientRect();
+const seen = (el) => Boolean(el) && el.getClientRects().length > 0;
+const out = { zones: {}, list: {}, events: [], editable: false, access: belfry.state.access,
+  ready: belfry.zones.state.ready, fetches: belfry.zones.state.fetches, draft: [] };
+for (const g of document.querySelectorAll('#layer-zones g.zone')) {
+  const p = g.querySelector('polygon').points;
+  const pts = [];
+  for (let i = 0; i < p.numberOfItems; i++) pts.push([svg.left + p.getItem(i).x, svg.top + p.getItem(i).y]);
+  out.zones[g.dataset.zone] = { pts, count: +g.dataset.count, fill: g.querySelector('polygon').getAttribute('fill'),
+    label: g.querySelector('.zone-label').textContent, countText: g.querySelector('.zone-count').textContent,
+    selected: g.classList.contains('selected') };
+}
+for (const li of document.querySelectorAll('#zone-list li')) {
+  out.list[li.dataset.zone] = { name: li.querySelector('.name').textContent, count: +li.querySelector('.info').dataset.count };
+}
+for (const li of document.querySelectorAll('#event-list li')) {
+  out.events.push({ t: +li.dataset.t, kind: li.dataset.kind, tag: li.dataset.tag || null, zone: li.dataset.zone || null,
+    via: li.dataset.via, time: li.querySelector('.ev-time').textContent, who: li.querySelector('.ev-tag').textContent,
+    where: li.querySelector('.ev-zone').textContent });
+}
+out.editable = [...document.querySelectorAll('#zone-new, #zone-editor, #zone-editor button, #zone-editor input')].some(seen);
+out.newZoneButton = seen(document.getElementById('zone-new'));
+out.editor = seen(document.getElementById('zone-editor'));
+out.error = seen(document.getElementById('zone-error')) ? document.getElementById('zone-error').textContent : null;
+for (const c of document.querySelectorAll('#layer-draft .zone-vertex')) out.draft.push([+c.dataset.xM, +c.dataset.yM]);
+out.zonesUnderTags = Boolean(document.getElementById('layer-zones').compareDocumentPosition(
+  document.getElementById('layer-tags')) & Node.DOCUMENT_POSITION_FOLLOWING);
+return out;
+"#;
+
+/// A request with a JSON body (or none) and a token: the status, the JSON answer (null when
+/// there is none) and the `X-Belfry-Access` header.
+fn http(method: &str, url: &str, token: &str, body: Option<Value>) -> (u16, Value, Option<String>) {
+    let req = crate::common::agent()
+        .request(method, url)
+        .set("Authorization", &format!("Bearer {token}"))
+        .timeout(Duration::from_secs(10));
+    let resp = match body {
+        Some(b) => req.send_json(b),
+        None => req.call(),
+    };
+    match resp {
+        Ok(r) | Err(ureq::Error::Status(_, r)) => {
+            let access = r.header("x-belfry-access").map(str::to_owned);
+            (r.status(), r.into_json().unwrap_or(Value::Null), access)
+        }
+        Err(e) => panic!("{method} {url}: {e}"),
+    }
+}
+
+/// Every stored event (all pages, oldest first).
+fn stored_events(s: &Server) -> Vec<Value> {
+    let mut out = Vec::new();
+    let mut after: Option<i64> = None;
+    loop {
+        let mut url = s.url("/api/v1/events?limit=1000");
+        if let Some(a) = after {
+            url.push_str(&format!("&after={a}"));
+        }
+        let page = http_get(&url).expect("events");
+        out.extend(page["events"].as_array().expect("events").iter().cloned());
+        match page.get("next").and_then(Value::as_i64) {
+            Some(n) => after = Some(n),
+            None => return out,
+        }
+    }
+}
+
+/// An event as the panel lists it: time, kind, tag, zone.
+type Row = (f64, String, Option<String>, Option<String>);
+
+fn row_of(e: &Value) -> Row {
+    let s = |k: &str| e[k].as_str().filter(|v| !v.is_empty()).map(str::to_owned);
+    (
+        e["t"].as_f64().unwrap(),
+        s("kind").unwrap(),
+        s("tag"),
+        s("zone"),
+    )
+}
+
+/// The stored events of `kinds` (all when empty) as the panel should list them: newest
+/// first (ties in stored order, reversed, as the panel cannot tell them apart: both sides are
+/// sorted by kind and zone within a time).
+fn expected_rows(stored: &[Value], kinds: &[&str]) -> Vec<Row> {
+    let mut rows: Vec<Row> = stored
+        .iter()
+        .filter(|e| kinds.is_empty() || kinds.contains(&e["kind"].as_str().unwrap()))
+        .map(row_of)
+        .collect();
+    sort_rows(&mut rows);
+    rows
+}
+
+fn sort_rows(rows: &mut [Row]) {
+    rows.sort_by(|a, b| {
+        b.0.total_cmp(&a.0)
+            .then_with(|| a.1.cmp(&b.1))
+            .then_with(|| a.3.cmp(&b.3))
+    });
+}
+
+fn panel_rows(snap: &Value) -> Vec<Row> {
+    let mut rows: Vec<Row> = snap["events"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(row_of)
+        .collect();
+    let times: Vec<f64> = rows.iter().map(|r| r.0).collect();
+    assert!(
+        times.windows(2).all(|w| w[0] >= w[1]),
+        "the panel is newest first: {times:?}"
+    );
+    sort_rows(&mut rows);
+    rows
+}
+
+/// Tags inside each zone by the stored events: per (tag, zone) the latest of `enter`,
+/// `dwell` (inside) and `exit` (outside); enters and exits alternate per pair
+/// (docs/zones.md), so the events alone say who is inside.
+fn occupancy(stored: &[Value]) -> std::collections::BTreeMap<String, usize> {
+    let mut inside = std::collections::BTreeMap::<(String, String), bool>::new();
+    for e in stored {
+        let (Some(tag), Some(zone)) = (e["tag"].as_str(), e["zone"].as_str()) else {
+            continue;
+        };
+        match e["kind"].as_str().unwrap() {
+            "enter" | "dwell" => inside.insert((zone.to_owned(), tag.to_owned()), true),
+            "exit" => inside.insert((zone.to_owned(), tag.to_owned()), false),
+            _ => None,
+        };
+    }
+    let mut out = std::collections::BTreeMap::new();
+    for ((zone, _), v) in inside {
+        *out.entry(zone).or_insert(0) += usize::from(v);
+    }
+    out
+}
+
+/// `HH:MM:SS` of Unix time `t` in a zone `offset_s` east of UTC.
+fn clock(t: f64, offset_s: i64) -> String {
+    let s = (t.floor() as i64 + offset_s).rem_euclid(86_400);
+    format!("{:02}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
+}
+
+/// Every authenticated API answer says what its token may do (`X-Belfry-Access`, which the
+/// page reads to show its editing controls or not), refusals of a read token's writes too;
+/// without `[auth]` it says `open`; a refused token gets no such header.
+#[test]
+fn api_answers_say_what_the_token_may_do() {
+    let dir = temp_dir("access-header");
+    let cfg = room_config(&dir);
+    let server = Server::start(&cfg);
+    let zones = server.url("/api/v1/zones");
+    let dock = server.url("/api/v1/zones/dock");
+    let body = json!({"name": "Dock", "polygon": [[0, 0], [1, 0], [1, 1]]});
+    for (method, url, token, body, want) in [
+        ("GET", &zones, READ, None, (200, Some("read"))),
+        ("GET", &zones, ADMIN, None, (200, Some("admin"))),
+        ("PUT", &dock, READ, Some(body.clone()), (403, Some("read"))),
+        (
+            "PUT",
+            &dock,
+            ADMIN,
+            Some(body.clone()),
+            (201, Some("admin")),
+        ),
+        ("GET", &zones, "not-a-token", None, (401, None)),
+    ] {
+        let (code, answer, access) = http(method, url, token, body);
+        assert_eq!((code, access.as_deref()), want, "{method} {url}: {answer}");
+    }
+    server.stop();
+
+    // No [auth]: anyone may change anything.
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    let open = &text[..text.find("\n[auth]").expect("an [auth] table")];
+    std::fs::write(&cfg, open).unwrap();
+    let server = Server::start(&cfg);
+    let (code, _, access) = http("GET", &server.url("/api/v1/zones"), "", None);
+    assert_eq!((code, access.as_deref()), (200, Some("open")));
+    server.stop();
+}
+
+/// The dock of tests/e2e/zones.rs, which the css-floor robot crosses (with a dwell).
+const DOCK_TOML: &str = "\n[[zones]]\nid = \"dock\"\nname = \"Loading dock\"\npolygon = [[3.5, 0.5], [5.5, 0.5], [5.5, 3.5], [3.5, 3.5]]\ndwell_s = 3.0\n";
+
+/// The css-floor anchors: A1 (0, 0) ... A3 (9, 9).
+const FLOOR_A3: (f64, f64) = (9.0, 9.0);
+
+/// Zones in a real browser: drawn where the API says (in their colour, or the palette's),
+/// under the tags, with the number of tags inside by the server's events; the events panel
+/// lists exactly the stored events, live from the stream and after a reload from the API,
+/// with the registry's tag names, the zones' names and local times with the time zone; an
+/// admin draws a zone by clicking the map (stored with the clicked points in metres),
+/// sees the server's 422 for a bow tie word for word, renames and deletes a zone; a read
+/// token sees no editing control.
+#[test]
+fn zones_are_drawn_edited_and_their_events_listed_live_in_a_real_browser() {
+    if skip() {
+        return;
+    }
+    let dir = temp_dir("dashboard-zones");
+    let cfg = belfry_testkit::css_floor_config(&dir);
+    let mut text = std::fs::read_to_string(&cfg).unwrap();
+    text.push_str(DOCK_TOML);
+    std::fs::write(&cfg, text).unwrap();
+    let server = Server::start(&cfg);
+
+    // A second zone by the API, with its own colour, over the whole floor (the robot is in it
+    // from its first estimate on); and the robot's name in the registry.
+    let floor = json!({"name": "Floor", "polygon": [[0.5, 0.5], [8.5, 0.5], [8.5, 8.5], [0.5, 8.5]],
+        "colour": "#3366cc"});
+    let (code, body, _) = http(
+        "PUT",
+        &server.url("/api/v1/zones/floor"),
+        ADMIN,
+        Some(floor),
+    );
+    assert_eq!(code, 201, "{body}");
+    let (code, body, _) = http(
+        "PUT",
+        &server.url("/api/v1/tags/R1/info"),
+        ADMIN,
+        Some(json!({"name": "Forklift 3"})),
+    );
+    assert_eq!(code, 201, "{body}");
+    let api_zones = http_get(&server.url("/api/v1/zones")).unwrap();
+    let zone_name = |id: &str| -> String {
+        api_zones
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|z| z["id"] == id)
+            .map(|z| z["name"].as_str().unwrap().to_owned())
+            .unwrap_or_else(|| panic!("zone {id}"))
+    };
+
+    // India: +05:30 all year, no daylight saving time, far from UTC.
+    let b = Browser::start_in(1280, 800, Some("Asia/Kolkata"));
+    b.goto(&format!("{}/?token={READ}", server.base()));
+    let snap = b.wait(
+        "both zones drawn, the events loaded and caught up",
+        20,
+        |b| {
+            let z = b.js(ZONES_JS, json!([]));
+            let a = b.js(SNAPSHOT_JS, json!([]));
+            (z["zones"].as_object()?.len() == 2
+                && z["ready"] == true
+                && z["fetches"].as_u64()? >= 2
+                && a["anchors"]["A3"].is_object())
+            .then_some((z, a))
+        },
+    );
+    let (zsnap, asnap) = snap;
+
+    // 1. Drawn where the API says, under the tags, filled with the zone's colour or the
+    // palette's.
+    assert!(zsnap["zonesUnderTags"].as_bool().unwrap());
+    let (kx, ky, ox, oy) = transform_via(&asnap, FLOOR_A3);
+    for z in api_zones.as_array().unwrap() {
+        let id = z["id"].as_str().unwrap();
+        let drawn = &zsnap["zones"][id];
+        let pts = drawn["pts"].as_array().unwrap();
+        let want = z["polygon"].as_array().unwrap();
+        assert_eq!(pts.len(), want.len(), "{id}");
+        for (p, w) in pts.iter().zip(want) {
+            let m = (
+                (p[0].as_f64().unwrap() - ox) / kx,
+                (oy - p[1].as_f64().unwrap()) / ky,
+            );
+            let w = (w[0].as_f64().unwrap(), w[1].as_f64().unwrap());
+            assert!(
+                close(m, w, 1e-3),
+                "{id}: vertex drawn at {m:?}, stored {w:?}"
+            );
+        }
+        assert_eq!(drawn["label"], z["name"], "{id}");
+        assert_eq!(zsnap["list"][id]["name"], z["name"], "{id}");
+    }
+    assert_eq!(zsnap["zones"]["floor"]["fill"], "#3366cc");
+    let dock_fill = zsnap["zones"]["dock"]["fill"].as_str().unwrap();
+    assert!(
+        dock_fill.starts_with('#') && dock_fill != "#3366cc",
+        "the dock has no colour of its own: a palette colour, {dock_fill}"
+    );
+
+    // 2. A read token sees no editing control, also with a zone selected.
+    assert_eq!(zsnap["access"], "read");
+    assert_eq!(zsnap["editable"], false, "{zsnap}");
+    b.click("#zone-list li[data-zone='dock']");
+    let z = b.wait("the dock selected", 10, |b| {
+        let z = b.js(ZONES_JS, json!([]));
+        (z["zones"]["dock"]["selected"] == true).then_some(z)
+    });
+    assert_eq!(z["editable"], false, "a selected zone, read token: {z}");
+    b.click("#zone-list li[data-zone='dock']");
+
+    // 3. Live: the robot crosses the dock (enter, dwell, exit) inside the floor zone, then
+    // falls silent (lost). The panel lists what is stored, as it came over the stream.
+    let frames = belfry_testkit::css_floor_frames(40.0);
+    let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
+    send_paced(&sock, &server.udp, &datagrams(&frames, 1, KEY_HEX), KEY_HEX);
+    let stored = b.wait("the robot lost, its events stored", 40, |_| {
+        let stored = stored_events(&server);
+        stored.iter().any(|e| e["kind"] == "lost").then_some(stored)
+    });
+    let kinds: Vec<(&str, &str)> = stored
+        .iter()
+        .map(|e| {
+            (
+                e["kind"].as_str().unwrap(),
+                e["zone"].as_str().unwrap_or("-"),
+            )
+        })
+        .collect();
+    for want in [("enter", "floor"), ("enter", "dock"), ("exit", "dock")] {
+        assert!(kinds.contains(&want), "{want:?} not among {kinds:?}");
+    }
+    let tags = http_get(&server.url("/api/v1/tags")).unwrap();
+    let r1_name = tags
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|t| t["id"] == "R1")
+        .and_then(|t| t["name"].as_str())
+        .expect("R1's name in the tag list")
+        .to_owned();
+    let want_rows = expected_rows(&stored, &[]);
+    // (The name comes with the tag list, which the page reads again within a second of
+    // hearing of a new tag.)
+    let z = b.wait(
+        "the panel listing every stored event, with names",
+        20,
+        |b| {
+            let z = b.js(ZONES_JS, json!([]));
+            let named = z["events"]
+                .as_array()?
+                .iter()
+                .all(|r| r["who"] == r1_name.as_str());
+            (panel_rows(&z) == want_rows && named).then_some(z)
+        },
+    );
+    for r in z["events"].as_array().unwrap() {
+        assert_eq!(r["via"], "stream", "{r}");
+    }
+    for r in z["events"].as_array().unwrap() {
+        let t = r["t"].as_f64().unwrap();
+        if let Some(zone) = r["zone"].as_str() {
+            assert_eq!(r["where"], zone_name(zone).as_str(), "{r}");
+        }
+        let time = r["time"].as_str().unwrap();
+        assert!(
+            time.contains(&clock(t, 19_800)) && time.contains("GMT+5:30"),
+            "{time:?}: not {} GMT+5:30",
+            clock(t, 19_800)
+        );
+    }
+    // Filtered by kind: exactly the stored enters, then the stored exits.
+    for kind in ["enter", "exit"] {
+        b.js(
+            "const s = document.getElementById('event-kind'); s.value = arguments[0]; s.dispatchEvent(new Event('change'));",
+            json!([kind]),
+        );
+        let want = expected_rows(&stored, &[kind]);
+        b.wait(&format!("the panel's {kind} events"), 10, |b| {
+            (panel_rows(&b.js(ZONES_JS, json!([]))) == want).then_some(())
+        });
+    }
+    b.js(
+        "const s = document.getElementById('event-kind'); s.value = ''; s.dispatchEvent(new Event('change'));",
+        json!([]),
+    );
+    // The number of tags inside each zone, by the stored events.
+    let inside = occupancy(&stored);
+    assert_eq!(
+        inside.values().sum::<usize>(),
+        1,
+        "R1 ends inside one zone: {inside:?}"
+    );
+    let counted = |z: &Value| -> bool {
+        ["dock", "floor"].iter().all(|id| {
+            let n = inside.get(*id).copied().unwrap_or(0);
+            z["zones"][id]["count"] == n
+                && z["list"][id]["count"] == n
+                && z["zones"][id]["countText"] == format!("{n} inside").as_str()
+        })
+    };
+    b.wait("the counts of the stored events", 10, |b| {
+        counted(&b.js(ZONES_JS, json!([]))).then_some(())
+    });
+    // The layer toggles.
+    b.click("#toggle-zones");
+    b.wait("the zones hidden", 5, |b| {
+        (b.js(ZONES_JS, json!([]))["zones"] == json!({})).then_some(())
+    });
+    b.click("#toggle-zones");
+    no_page_errors(&b);
+
+    // 4. A reload, as an admin: the panel filled from the API alone is the same, and so are
+    // the counts.
+    b.goto(&format!("{}/?token={ADMIN}", server.base()));
+    let z = b.wait("the events from the API after a reload", 20, |b| {
+        let z = b.js(ZONES_JS, json!([]));
+        (z["ready"] == true
+            && z["newZoneButton"] == true
+            && panel_rows(&z) == want_rows
+            && counted(&z))
+        .then_some(z)
+    });
+    assert_eq!(z["access"], "admin");
+    for r in z["events"].as_array().unwrap() {
+        assert_eq!(r["via"], "api", "{r}");
+    }
+    b.screenshot(&repo_root().join("target/test-artifacts/dashboard-zones.png"));
+
+    // 5. Drawing a zone: four clicks on the map, the last a double-click, a name, save.
+    let asnap = b.js(SNAPSHOT_JS, json!([]));
+    let (kx, ky, ox, oy) = transform_via(&asnap, FLOOR_A3);
+    // Where a point of the floor is on the screen, to the pixel (a mouse clicks pixels), and
+    // the point of the floor that pixel is.
+    let pixel = |x: f64, y: f64| -> ((i64, i64), (f64, f64)) {
+        let (px, py) = ((ox + x * kx).round(), (oy - y * ky).round());
+        ((px as i64, py as i64), ((px - ox) / kx, (oy - py) / ky))
+    };
+    // Half a pixel (the pointer's position is whole pixels) plus the page's rounding to the
+    // millimetre.
+    let tol = 0.5 / kx.min(ky) + 0.0005;
+    let draw = |corners: &[(f64, f64)]| -> Vec<(f64, f64)> {
+        b.click("#zone-new");
+        b.wait("the drawing mode", 5, |b| {
+            (b.js(ZONES_JS, json!([]))["editor"] == true).then_some(())
+        });
+        let mut want = Vec::new();
+        for (i, (x, y)) in corners.iter().enumerate() {
+            let ((px, py), m) = pixel(*x, *y);
+            let on_map = b.js(
+                "const e = document.elementFromPoint(arguments[0], arguments[1]); return Boolean(e && e.closest('#map'));",
+                json!([px, py]),
+            );
+            assert_eq!(
+                on_map, true,
+                "({x}, {y}) m is not on the map at ({px}, {py}) px"
+            );
+            b.click_at(px, py, if i + 1 == corners.len() { 2 } else { 1 });
+            want.push(m);
+        }
+        want
+    };
+    let want = draw(&[(6.0, 5.5), (8.0, 5.5), (8.0, 7.5), (6.2, 7.8)]);
+    let z = b.js(ZONES_JS, json!([]));
+    assert_eq!(
+        z["draft"].as_array().unwrap().len(),
+        4,
+        "double-click adds one corner: {z}"
+    );
+    b.type_into("#zone-name", "Charging");
+    b.click("#zone-save");
+    let stored_zone = b.wait("the drawn zone stored", 10, |_| {
+        http_get(&server.url("/api/v1/zones"))
+            .ok()?
+            .as_array()?
+            .iter()
+            .find(|z| z["name"] == "Charging")
+            .cloned()
+    });
+    let id = stored_zone["id"].as_str().unwrap().to_owned();
+    let got: Vec<(f64, f64)> = stored_zone["polygon"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| (p[0].as_f64().unwrap(), p[1].as_f64().unwrap()))
+        .collect();
+    assert_eq!(got.len(), want.len(), "{stored_zone}");
+    for (g, w) in got.iter().zip(&want) {
+        assert!(
+            close(*g, *w, tol),
+            "stored {g:?}, clicked {w:?} (tolerance {tol} m)"
+        );
+    }
+    b.wait("the drawn zone on the map, the editor closed", 10, |b| {
+        let z = b.js(ZONES_JS, json!([]));
+        (z["zones"][id.as_str()].is_object() && z["editor"] == false).then_some(())
+    });
+
+    // 6. A bow tie: the server's 422, word for word; Escape leaves it unsaved.
+    let _ = b.console();
+    draw(&[(6.0, 1.0), (7.5, 2.5), (7.5, 1.0), (6.0, 2.5)]);
+    b.type_into("#zone-name", "Tie");
+    b.click("#zone-save");
+    let shown = b.wait("the refusal shown", 10, |b| {
+        b.js(ZONES_JS, json!([]))["error"]
+            .as_str()
+            .map(str::to_owned)
+    });
+    let sent = b.js("return belfry.zones.state.draft.vertices;", json!([]));
+    let (code, body, _) = http(
+        "PUT",
+        &server.url("/api/v1/zones/tie-check"),
+        ADMIN,
+        Some(json!({"name": "Tie", "polygon": sent})),
+    );
+    assert_eq!(code, 422, "{body}");
+    assert_eq!(shown, body["error"].as_str().unwrap(), "the page's words");
+    b.screenshot(&repo_root().join("target/test-artifacts/dashboard-zone-refused.png"));
+    // (The browser logged the refused PUT: expected here, not checked.)
+    let _ = b.console();
+    b.press_key("\u{E00C}");
+    b.wait("the drawing cancelled", 5, |b| {
+        let z = b.js(ZONES_JS, json!([]));
+        (z["editor"] == false && z["draft"] == json!([])).then_some(())
+    });
+    let names: Vec<String> = http_get(&server.url("/api/v1/zones"))
+        .unwrap()
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|z| z["name"].as_str().unwrap().to_owned())
+        .collect();
+    assert!(!names.contains(&"Tie".to_owned()), "{names:?}");
+
+    // 7. Rename, then delete, the drawn zone.
+    b.click(&format!("#zone-list li[data-zone='{id}']"));
+    b.wait("the zone's editor", 5, |b| {
+        (b.js(ZONES_JS, json!([]))["editor"] == true).then_some(())
+    });
+    b.clear("#zone-name");
+    b.type_into("#zone-name", "Charging bay");
+    b.click("#zone-save");
+    let renamed = b.wait("the zone renamed", 10, |_| {
+        let (code, z, _) = http(
+            "GET",
+            &server.url(&format!("/api/v1/zones/{id}")),
+            READ,
+            None,
+        );
+        (code == 200 && z["name"] == "Charging bay").then_some(z)
+    });
+    assert_eq!(
+        renamed["polygon"], stored_zone["polygon"],
+        "a rename keeps the outline"
+    );
+    b.wait("the new name on the map", 10, |b| {
+        (b.js(ZONES_JS, json!([]))["zones"][id.as_str()]["label"] == "Charging bay").then_some(())
+    });
+    b.click(&format!("#zone-list li[data-zone='{id}']"));
+    b.click("#zone-delete");
+    b.click("#zone-confirm-yes");
+    b.wait("the zone deleted", 10, |_| {
+        let (code, _, _) = http(
+            "GET",
+            &server.url(&format!("/api/v1/zones/{id}")),
+            READ,
+            None,
+        );
+        (code == 404).then_some(())
+    });
+    b.wait("the zone gone from the map", 10, |b| {
+        let z = b.js(ZONES_JS, json!([]));
+        (z["zones"].get(id.as_str()).is_none() && z["list"].get(id.as_str()).is_none())
+            .then_some(())
+    });
+    no_page_errors(&b);
     server.stop();
 }

@@ -1,9 +1,9 @@
 //! `GET /`: the web dashboard, a page of hand-written HTML, CSS and JavaScript embedded in the
 //! binary (no build step, no third-party code, nothing fetched from other hosts).
 //!
-//! This module owns serving the three files in `dashboard/`; what the page shows and how it
-//! computes anchor health, link fates and uncertainty ellipses is written in
-//! `docs/dashboard.md` and in `dashboard/app.js`. The page and its assets need no token: they
+//! This module owns serving the four files in `dashboard/`; what the page shows and how it
+//! computes anchor health, link fates, uncertainty ellipses and zone counts is written in
+//! `docs/dashboard.md`, in `dashboard/app.js` and in `dashboard/zones.js`. The page and its assets need no token: they
 //! hold no data, and the page's own API calls carry the token (from `?token=` or a prompt).
 //! A strict Content-Security-Policy keeps the page to its own origin, so it works on a
 //! closed network and an injected script from elsewhere cannot run.
@@ -20,6 +20,8 @@ use utoipa_axum::routes;
 const INDEX_HTML: &str = include_str!("dashboard/index.html");
 /// Its script.
 const APP_JS: &str = include_str!("dashboard/app.js");
+/// Its zones layer, zone editing and events panel (a second script, created by the first).
+const ZONES_JS: &str = include_str!("dashboard/zones.js");
 /// Its style sheet.
 const APP_CSS: &str = include_str!("dashboard/app.css");
 
@@ -34,6 +36,7 @@ pub fn router() -> OpenApiRouter<ApiContext> {
     OpenApiRouter::default()
         .routes(routes!(index))
         .routes(routes!(script))
+        .routes(routes!(zones_script))
         .routes(routes!(style))
 }
 
@@ -88,6 +91,21 @@ pub(super) async fn script() -> Response {
     asset("text/javascript; charset=utf-8", APP_JS)
 }
 
+/// The dashboard's zones and events script.
+#[utoipa::path(
+    get,
+    path = "/dashboard/zones.js",
+    operation_id = "dashboard_zones_script",
+    tag = "dashboard",
+    responses(
+        (status = 200, description = "The script", body = String,
+            content_type = "text/javascript; charset=utf-8"),
+    )
+)]
+pub(super) async fn zones_script() -> Response {
+    asset("text/javascript; charset=utf-8", ZONES_JS)
+}
+
 /// The dashboard's style sheet.
 #[utoipa::path(
     get,
@@ -107,13 +125,14 @@ pub(super) async fn style() -> Response {
 mod tests {
     use super::*;
 
-    /// The page loads only its own two assets, from the paths served here, and nothing from
+    /// The page loads only its own three assets, from the paths served here, and nothing from
     /// another host (the dashboard must work on a closed network).
     #[test]
     fn the_page_refers_only_to_its_own_assets() {
         assert!(INDEX_HTML.contains("src=\"/dashboard/app.js\""));
+        assert!(INDEX_HTML.contains("src=\"/dashboard/zones.js\""));
         assert!(INDEX_HTML.contains("href=\"/dashboard/app.css\""));
-        for text in [INDEX_HTML, APP_JS, APP_CSS] {
+        for text in [INDEX_HTML, APP_JS, ZONES_JS, APP_CSS] {
             for remote in ["http://", "https://", "//cdn", "@import"] {
                 let hits: Vec<_> = text
                     .match_indices(remote)

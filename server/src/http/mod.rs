@@ -346,12 +346,32 @@ pub enum Access {
     Admin,
 }
 
+/// The response header of every authenticated `/api` answer that says what the request's
+/// token may do: `read`, `admin`, or `open` (no `[auth]`: anyone may change anything). The
+/// dashboard shows its editing controls (zones) only when it may use them, without a probing
+/// write that a read token would see refused.
+pub const ACCESS_HEADER: &str = "x-belfry-access";
+
+impl Access {
+    /// The value of [`ACCESS_HEADER`].
+    fn header_value(self) -> axum::http::HeaderValue {
+        axum::http::HeaderValue::from_static(match self {
+            Access::Read => "read",
+            Access::Admin => "admin",
+        })
+    }
+}
+
 /// Bearer-token authentication for `/api`: read-only tokens may `GET`, admin tokens may do
 /// anything. The WebSocket may pass the token as `?token=` (browsers cannot set headers on a
-/// WebSocket). Tokens are compared in constant time.
+/// WebSocket). Tokens are compared in constant time. The answer says what the token may do
+/// ([`ACCESS_HEADER`]).
 async fn authenticate(State(ctx): State<ApiContext>, req: Request, next: Next) -> Response {
     let Some(auth) = &ctx.auth else {
-        return next.run(req).await;
+        let mut resp = next.run(req).await;
+        resp.headers_mut()
+            .insert(ACCESS_HEADER, axum::http::HeaderValue::from_static("open"));
+        return resp;
     };
     let Some(token) = request_token(req.headers(), req.uri()) else {
         return refuse(
@@ -378,9 +398,15 @@ async fn authenticate(State(ctx): State<ApiContext>, req: Request, next: Next) -
     };
     let writes = !matches!(*req.method(), Method::GET | Method::HEAD | Method::OPTIONS);
     if writes && access != Access::Admin {
-        return refuse(req, ApiError::Forbidden("this token may only read")).await;
+        let mut resp = refuse(req, ApiError::Forbidden("this token may only read")).await;
+        resp.headers_mut()
+            .insert(ACCESS_HEADER, access.header_value());
+        return resp;
     }
-    next.run(req).await
+    let mut resp = next.run(req).await;
+    resp.headers_mut()
+        .insert(ACCESS_HEADER, access.header_value());
+    resp
 }
 
 /// The most of a refused request's body read before answering, bytes.

@@ -2,6 +2,8 @@
 //
 // This script owns the page: the token, the REST calls and the live WebSocket, the floor map
 // (an SVG drawn in screen pixels from facility metres), the side panel and history playback.
+// The zones layer, zone editing and the events panel are `zones.js` (`belfryZones`), which
+// this script creates and drives.
 // How anchor health, link fates and the uncertainty ellipse are derived is explained in
 // docs/dashboard.md; the short version is next to each function below.
 //
@@ -60,7 +62,12 @@ function main() {
     conn: "connecting",
     lagged: 0,
     mode: "live",
+    // What the token may do, from the API's `X-Belfry-Access` header: "read", "admin",
+    // "open" (no tokens configured), or null before the first answer.
+    access: null,
   };
+  // The zones layer and the events panel (zones.js), created before the first render.
+  let zones = null;
   const view = { cx: 0, cy: 0, k: 40, w: 0, h: 0, userMoved: false };
   const history = {
     tag: null, rows: [], t0: 0, t1: 0, cur: 0, playing: false, speed: 5, from: 0, to: 0,
@@ -101,6 +108,11 @@ function main() {
     const t = token();
     if (t) headers.Authorization = `Bearer ${t}`;
     const resp = await fetch(path, { method: opts.method || "GET", headers, body: opts.body });
+    const access = resp.headers.get("x-belfry-access");
+    if (access && access !== state.access) {
+      state.access = access;
+      if (zones) zones.setAccess(access);
+    }
     if (resp.status === 401) {
       askForToken(Boolean(t));
       throw new AuthError("token needed");
@@ -199,6 +211,8 @@ function main() {
     }
     for (const s of list) {
       const rec = tagRecord(s.id);
+      // The registry's entry (name, kind, group, colour), when the tag has one.
+      rec.info = { name: s.name, kind: s.kind, group: s.group, colour: s.colour };
       // A summary never overrides a newer streamed estimate; it does carry the server's
       // verdict "lost" for a tag that fell silent (judged by the server's clock).
       const newer = !rec.est || s.t > rec.est.t;
@@ -217,6 +231,7 @@ function main() {
       if (p.cov) onEstimate(p, false);
     }));
     renderTagList();
+    if (zones) zones.tagsChanged();
   }
 
   async function loadGateways() {
@@ -299,7 +314,8 @@ function main() {
     stopStream();
     const proto = location.protocol === "https:" ? "wss:" : "ws:";
     const t = token();
-    const url = `${proto}//${location.host}/api/v1/stream${t ? `?token=${encodeURIComponent(t)}` : ""}`;
+    // Every event too (`{"type":"event"}`), for the events panel and the zone counts.
+    const url = `${proto}//${location.host}/api/v1/stream?events=all${t ? `&token=${encodeURIComponent(t)}` : ""}`;
     const sock = new WebSocket(url);
     ws = sock;
     let opened = false;
@@ -307,14 +323,17 @@ function main() {
       opened = true;
       backoffMs = 500;
       setConn("live");
-      // Whatever happened while we were away: the list has the latest of every tag.
+      // Whatever happened while we were away: the list has the latest of every tag, the
+      // events API the events.
       run("tags", loadTags());
+      zones.streamOpened();
     };
     sock.onmessage = (m) => {
       let msg;
       try { msg = JSON.parse(m.data); } catch (_) { return; }
       if (msg.type) {
-        if (msg.type === "lagged") state.lagged += msg.dropped || 0;
+        if (msg.type === "event") zones.onEvent(msg);
+        if (msg.type === "lagged") { state.lagged += msg.dropped || 0; zones.lagged(); }
         return; // notices of other types: ignored, as the API asks
       }
       onEstimate(msg, true);
@@ -353,7 +372,16 @@ function main() {
     return rec;
   }
 
+  // A tag first heard on the stream: the tag list (with its registry name) soon, not at the
+  // next 10 s refresh.
+  let tagsSoon = null;
+  function loadTagsSoon() {
+    if (tagsSoon) return;
+    tagsSoon = setTimeout(() => { tagsSoon = null; if (!asking) run("tags", loadTags()); }, 1000);
+  }
+
   function onEstimate(msg, live) {
+    if (live && !state.tags.has(msg.tag)) loadTagsSoon();
     const rec = tagRecord(msg.tag);
     if (rec.est && rec.est.cov && msg.t < rec.est.t) return; // older than what we show
     const now = performance.now();
@@ -510,6 +538,7 @@ function main() {
       }, geoLayer);
     }
     renderGrid();
+    if (zones) zones.render();
     renderAnchors();
     renderScaleBar();
   }
@@ -1079,11 +1108,14 @@ function main() {
       return undefined;
     }));
     run("floor plan", loadFloorplan());
-    run("tags", loadTags());
+    const tagsLoaded = run("tags", loadTags());
+    run("zones", zones.start(tagsLoaded));
     run("gateways", loadGateways());
     connectStream();
     timers.push(setInterval(() => { if (!asking) run("gateways", loadGateways()); }, 5000));
     timers.push(setInterval(() => { if (!asking) run("floor plan", loadFloorplan()); }, 15000));
+    // Zones changed elsewhere (another dashboard, the CLI, curl) show up within 15 s.
+    timers.push(setInterval(() => { if (!asking) run("zones", zones.loadZones()); }, 15000));
     // The server's view of who is lost (by its clock) and tags the stream has not named.
     timers.push(setInterval(() => { if (!asking) run("tags", loadTags()); }, 10000));
     timers.push(setInterval(() => { renderAnchors(); renderTagList(); }, 2000));
@@ -1101,9 +1133,14 @@ function main() {
     start();
   }
 
+  zones = window.belfryZones({
+    $, svgEl, api, apiJson, errorText, run, showStatus, state, sx, sy, toWorld, nowS, AuthError,
+    tagName: (id) => { const rec = state.tags.get(id); return (rec && rec.info && rec.info.name) || id; },
+  });
+
   window.belfry = {
     state, view, history, world: () => world, toScreen: (x, y) => [sx(x), sy(y)], toWorld,
-    ellipse95, anchorHealth, loadHistory, seek, exportCsv, toLocalInput, select,
+    ellipse95, anchorHealth, loadHistory, seek, exportCsv, toLocalInput, select, zones,
   };
 
   init();
