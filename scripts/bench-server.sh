@@ -8,7 +8,9 @@
 # GATEWAYS (default 4), SUBSCRIBERS (default 10), PERF=0 to skip the profile,
 # OUT (directory for the JSON reports and the profile, default target/bench-server),
 # BELFRYD (the server binary, default target/release/belfryd: to compare builds),
-# NLOS (the facility's tracking.nlos.method: etoa (default), none or hypotheses).
+# NLOS (the facility's tracking.nlos.method: etoa (default), none or hypotheses),
+# ZONES (a grid of about this many zones in the facility, default 0: the zone engines' cost),
+# EVENTS=1 (the subscribers also take every event and time it: `event_latency_ms`).
 #
 # Runs, each against a freshly started server with a fresh database (RUNS selects them,
 # default "full half memory profile"):
@@ -51,7 +53,9 @@ cargo build --release -q -p belfry-server -p belfry-loadgen
 bin=${BELFRYD:-target/release/belfryd}
 loadgen=target/release/belfry-loadgen
 "$loadgen" --write-facility "$dir/facility.toml" --anchors 4 --gateways "$gateways" \
-  --nlos-method "${NLOS:-etoa}" --db "$dir/unused.db" > /dev/null
+  --nlos-method "${NLOS:-etoa}" --zones "${ZONES:-0}" --db "$dir/unused.db" > /dev/null
+events=()
+[ "${EVENTS:-0}" = 0 ] || events=(--events)
 
 # Starts a server with a fresh database; sets pid, http and udp.
 start_server() {
@@ -75,7 +79,7 @@ run() {
   start_server
   "$loadgen" --server "$udp" --http "$http" --server-pid "$pid" --tags "$tags" \
     --rate-hz "$rate" --anchors 4 --duration "$duration" --gateways "$gateways" \
-    --subscribers "$subscribers" "$@" > "$out/$name.json" 2> "$dir/loadgen.err" || {
+    --subscribers "$subscribers" "${events[@]}" "$@" > "$out/$name.json" 2> "$dir/loadgen.err" || {
       cat "$dir/loadgen.err" >&2; stop_server; return 1; }
   echo "$name: $(tail -n 1 "$dir/loadgen.err"); server rss now $(ps -o rss= -p "$pid" | tr -d ' ') kB" >&2
   stop_server
@@ -130,6 +134,10 @@ summary() {
   echo "   store dropped            $(median $(field "$n" .server.store_dropped))"
   echo "   ws dropped (all subs)    $(median $(field "$n" .server.ws_dropped))"
   echo "   latency p50/p99/max ms   $(median $(field "$n" .latency_ms.p50)) / $(median $(field "$n" .latency_ms.p99)) / $(median $(field "$n" .latency_ms.max))"
+  if [ "${EVENTS:-0}" != 0 ]; then
+    echo "   events (sub 1)           $(median $(field "$n" '.subscribers[0].events'))"
+    echo "   event latency p50/p99 ms $(median $(field "$n" .event_latency_ms.p50)) / $(median $(field "$n" .event_latency_ms.p99))"
+  fi
   echo "   ack p50/p99/max ms       $(median $(field "$n" .sender.ack_latency_ms.p50)) / $(median $(field "$n" .sender.ack_latency_ms.p99)) / $(median $(field "$n" .sender.ack_latency_ms.max))"
   echo "   backpressure s           $(median $(field "$n" '.server.backpressure_s // 0'))"
   echo "   server cores (load)      $(median $(field "$n" .server_process.load_cores))"

@@ -65,6 +65,7 @@ pub(crate) async fn drive(
             subs.push(tokio::spawn(subscriber(
                 http,
                 args.token.clone(),
+                args.events,
                 Arc::clone(&shared),
                 stop_rx.clone(),
                 ready_tx.clone(),
@@ -177,11 +178,13 @@ pub(crate) async fn drive(
     let mut subscribers = Vec::new();
     let mut latency = Latency::new();
     let mut epoch_latency = Latency::new();
+    let mut event_latency = Latency::new();
     for h in subs {
         match h.await {
             Ok(r) => {
                 latency.merge(&r.latency);
                 epoch_latency.merge(&r.epoch_latency);
+                event_latency.merge(&r.event_latency);
                 subscribers.push(r.report);
             }
             Err(e) => subscribers.push(SubscriberReport {
@@ -238,6 +241,7 @@ pub(crate) async fn drive(
         subscribers,
         latency_ms: latency.report(),
         epoch_latency_ms: epoch_latency.report(),
+        event_latency_ms: args.events.then(|| event_latency.report()),
         server_ack_latency_ms,
         server,
         server_process,

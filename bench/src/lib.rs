@@ -113,6 +113,15 @@ pub struct LoadgenArgs {
     /// written facility uses this value.
     #[arg(long, default_value_t = 0.0)]
     pub reorder_window_s: f64,
+    /// Zones in the written facility: a grid of about this many equal rectangles over the
+    /// square (a square number gives exactly that many), so tags circling in it cross their
+    /// edges and the zone engines have work (`scripts/bench-server.sh` `ZONES=`).
+    #[arg(long, default_value_t = 0)]
+    pub zones: usize,
+    /// The subscribers also ask for every event (`?events=all`) and time them as estimates
+    /// (an event carries its estimate's `t`).
+    #[arg(long)]
+    pub events: bool,
     /// The written facility's `tracking.nlos.method` (`etoa`, `none` or `hypotheses`).
     #[arg(long, default_value = "etoa", value_parser = ["etoa", "none", "hypotheses"])]
     pub nlos_method: String,
@@ -194,6 +203,7 @@ pub fn validate(args: &LoadgenArgs) -> anyhow::Result<()> {
         args.size_m.is_finite() && args.size_m >= 1.0 && args.size_m <= 1_000.0,
         "--size-m must be 1 to 1000"
     );
+    ensure!(args.zones <= 10_000, "--zones must be at most 10000");
     ensure!(
         args.duration.is_finite() && args.duration > 0.0 && args.duration <= MAX_DURATION_S,
         "--duration must be in (0, {MAX_DURATION_S}] seconds"

@@ -33,6 +33,10 @@ pub struct RunReport {
     pub latency_ms: LatencyReport,
     /// The epoch's last frame sent -> its estimate received: adds the wait for the next epoch.
     pub epoch_latency_ms: LatencyReport,
+    /// With --events: datagram that closes an epoch sent -> an event derived from its
+    /// estimate received, over every subscriber (as `latency_ms`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub event_latency_ms: Option<LatencyReport>,
     /// The server's `belfry_ack_latency_seconds` quantiles, scraped when the load ended,
     /// milliseconds (absent without --http). Its summary covers only the last seconds; the
     /// whole run's figure is `sender.ack_latency_ms`.
@@ -126,6 +130,9 @@ pub struct SubscriberReport {
     pub estimates: u64,
     /// Notices (messages with a `type`, such as `lagged`).
     pub notices: u64,
+    /// Events (`{"type":"event"}`; only with --events), of which the timed ones are in
+    /// `event_latency_ms`.
+    pub events: u64,
     /// Messages the server reported dropped for this subscriber (`lagged`).
     pub lagged_dropped: u64,
     /// Estimates closed by the server's silence timer rather than a later epoch (each tag's

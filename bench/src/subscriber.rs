@@ -43,6 +43,19 @@ pub(crate) struct SubscriberResult {
     pub(crate) report: SubscriberReport,
     pub(crate) latency: Latency,
     pub(crate) epoch_latency: Latency,
+    pub(crate) event_latency: Latency,
+}
+
+/// The `tag` and `t` of an event message (rare next to estimates: parsed with serde_json;
+/// its keys come sorted, `t` before `tag`, so `tag_and_t` does not apply).
+pub(crate) fn event_tag_and_t(msg: &[u8]) -> Option<(String, f64)> {
+    #[derive(serde::Deserialize)]
+    struct Ev {
+        t: f64,
+        tag: Option<String>,
+    }
+    let e: Ev = serde_json::from_slice(msg).ok()?;
+    Some((e.tag?, e.t))
 }
 
 /// Finds `needle` in `hay`.
@@ -80,7 +93,19 @@ impl SubscriberResult {
         let r = &mut self.report;
         r.messages += 1;
         r.bytes += msg.len() as u64;
-        // Notices have a `type`; estimates do not (`belfry_proto::api::StreamMessage`).
+        // Estimates start with their tag; events and notices have a `type`
+        // (`belfry_proto::api::StreamMessage`).
+        if !msg.starts_with(b"{\"tag\":") && find(msg, b"\"type\":\"event\"").is_some() {
+            r.events += 1;
+            let closed = event_tag_and_t(msg)
+                .and_then(|(tag, t)| shared.tag_index(tag.as_bytes()).map(|i| (i, t)))
+                .and_then(|(i, t)| shared.epoch_of(i, t).map(|k| (i, k)))
+                .and_then(|(i, k)| shared.sent_us(i, k + shared.closing_offset));
+            if let Some(closed_at) = closed.filter(|&c| c <= recv_us) {
+                self.event_latency.add(recv_us - closed_at);
+            }
+            return;
+        }
         if msg.starts_with(b"{\"type\":") {
             r.lagged_dropped += lagged(msg).unwrap_or(0);
             r.notices += 1;
@@ -110,8 +135,9 @@ impl SubscriberResult {
 }
 
 /// Connects and upgrades, with the read token as a bearer token.
-async fn ws_connect(http: SocketAddr, token: &str) -> anyhow::Result<Ws> {
-    let mut req = format!("ws://{http}/api/v1/stream").into_client_request()?;
+async fn ws_connect(http: SocketAddr, token: &str, events: bool) -> anyhow::Result<Ws> {
+    let query = if events { "?events=all" } else { "" };
+    let mut req = format!("ws://{http}/api/v1/stream{query}").into_client_request()?;
     req.headers_mut().insert(
         AUTHORIZATION,
         HeaderValue::from_str(&format!("Bearer {token}")).context("--token in a header")?,
@@ -135,6 +161,7 @@ async fn ws_connect(http: SocketAddr, token: &str) -> anyhow::Result<Ws> {
 pub(crate) async fn subscriber(
     http: SocketAddr,
     token: String,
+    events: bool,
     shared: Arc<Shared>,
     mut stop: watch::Receiver<bool>,
     ready: mpsc::Sender<anyhow::Result<()>>,
@@ -143,8 +170,9 @@ pub(crate) async fn subscriber(
         report: SubscriberReport::default(),
         latency: Latency::new(),
         epoch_latency: Latency::new(),
+        event_latency: Latency::new(),
     };
-    let mut ws = match ws_connect(http, &token).await {
+    let mut ws = match ws_connect(http, &token, events).await {
         Ok(ws) => {
             let _ = ready.send(Ok(())).await;
             ws

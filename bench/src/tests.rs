@@ -56,6 +56,27 @@ fn the_written_facility_validates_and_matches_the_ranges() {
     }
 }
 
+/// `--zones 100` writes a 10 x 10 grid that tiles the square exactly (the server's own
+/// parser accepts it); 0 writes none.
+#[test]
+fn the_zone_grid_tiles_the_square() {
+    let a = args(&["--tags", "3", "--zones", "100", "--size-m", "30"]);
+    let world = World::new(&a).unwrap();
+    let ids = gateway_ids(&a).unwrap();
+    let f = Facility::from_toml(&world.facility_toml(&a, &ids).unwrap()).unwrap();
+    assert_eq!(f.zones.len(), 100);
+    let area: f64 = f
+        .zones
+        .iter()
+        .map(|z| belfry_proto::api::polygon_signed_area_m2(&z.polygon).abs())
+        .sum();
+    assert!((area - 900.0).abs() < 1e-9, "{area}");
+    assert_eq!(f.zones[11].polygon[0], [3.0, 3.0]);
+    let none = args(&["--tags", "3"]);
+    let f = Facility::from_toml(&world.facility_toml(&none, &ids).unwrap()).unwrap();
+    assert!(f.zones.is_empty());
+}
+
 #[test]
 fn epochs_never_straddle_two_datagrams() {
     let a = args(&["--tags", "10"]);
@@ -157,6 +178,16 @@ fn estimates_are_read_without_a_json_parser() {
     assert_eq!(lagged(br#"{"type":"lagged","dropped":17}"#), Some(17));
     assert_eq!(lagged(br#"{"type":"lagged","dropped": 5 }"#), Some(5));
     assert_eq!(lagged(msg), None);
+    // An event's keys come sorted (`t` before `tag`): read with a parser.
+    let ev = br#"{"kind":"enter","t":1700000000.5,"tag":"T00042","type":"event","zone":"Z1-2"}"#;
+    assert_eq!(
+        crate::subscriber::event_tag_and_t(ev),
+        Some(("T00042".to_owned(), 1_700_000_000.5))
+    );
+    assert_eq!(
+        crate::subscriber::event_tag_and_t(br#"{"kind":"gateway_down","t":1.0,"type":"event"}"#),
+        None
+    );
 }
 
 #[test]

@@ -82,6 +82,33 @@ impl World {
         ((x - p[0]).powi(2) + (y - p[1]).powi(2) + (TAG_Z_M - p[2]).powi(2)).sqrt()
     }
 
+    /// A `side x side` grid of rectangles over the square, `side = round(sqrt(n))` (none
+    /// for 0).
+    fn zones(&self, n: usize) -> Vec<ZoneTable> {
+        if n == 0 {
+            return Vec::new();
+        }
+        let side = ((n as f64).sqrt().round() as usize).max(1);
+        let cell = self.size_m / side as f64;
+        let mut out = Vec::with_capacity(side * side);
+        for i in 0..side {
+            for j in 0..side {
+                let (x0, y0) = (i as f64 * cell, j as f64 * cell);
+                out.push(ZoneTable {
+                    id: format!("Z{i}-{j}"),
+                    name: format!("Cell {i},{j}"),
+                    polygon: vec![
+                        [x0, y0],
+                        [x0 + cell, y0],
+                        [x0 + cell, y0 + cell],
+                        [x0, y0 + cell],
+                    ],
+                });
+            }
+        }
+        out
+    }
+
     /// The facility file the server must run with for this load.
     ///
     /// # Errors
@@ -139,6 +166,7 @@ impl World {
                 read_tokens: vec![&args.token],
                 admin_tokens: Vec::new(),
             },
+            zones: self.zones(args.zones),
         };
         let body = toml::to_string(&file).context("the facility file")?;
         Ok(format!(
@@ -164,6 +192,15 @@ struct FacilityFile<'a> {
     storage: StorageTable<'a>,
     gateways: Vec<GatewayTable<'a>>,
     auth: AuthTable<'a>,
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    zones: Vec<ZoneTable>,
+}
+
+#[derive(Serialize)]
+struct ZoneTable {
+    id: String,
+    name: String,
+    polygon: Vec<[f64; 2]>,
 }
 
 #[derive(Serialize)]

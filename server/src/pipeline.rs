@@ -224,6 +224,13 @@ impl Pipeline {
                         .map(|(tag, state)| (tag.clone(), state.clone())),
                 );
             }
+            let clock = MeasurementClock::starting_at(
+                visits
+                    .tags
+                    .values()
+                    .map(belfry_core::zones::TagState::last_seen_t)
+                    .max_by(f64::total_cmp),
+            );
             // A zone removed since the checkpoint ends its visits here (emitted at start).
             let mut fired = Vec::new();
             let engine =
@@ -242,6 +249,7 @@ impl Pipeline {
                 events: events.clone(),
                 fired,
                 live: false,
+                clock,
             };
             tasks.spawn(worker.run(cancel.clone()));
         }
@@ -340,6 +348,44 @@ struct Worker {
     /// Past the journal's re-processed frames ([`Work::Recovered`]): the clock may decide
     /// `lost`.
     live: bool,
+    /// The time `lost` is decided against.
+    clock: MeasurementClock,
+}
+
+/// The zone engine's "now" for `lost`: the newest estimate's time (never ahead of the wall
+/// clock) plus the wall time since it came. Not the wall clock itself: frames that arrive late
+/// but without a gap in their own times (a gateway's spool drained after an outage, a replay
+/// that keeps its timing from the past, the journal after a restart) are no silence, and a
+/// `lost` decided by the wall clock between two of their bursts would be stamped after the
+/// `found` the next burst brings. A real silence still comes: with no new estimate the clock
+/// runs on with the wall time.
+#[derive(Debug, Clone, Copy, Default)]
+struct MeasurementClock {
+    /// The newest estimate's time (capped at the wall clock) and when it came.
+    newest: Option<(f64, Instant)>,
+}
+
+impl MeasurementClock {
+    /// A clock at `t` (the restored engine's newest sighting) from now on.
+    fn starting_at(t: Option<f64>) -> Self {
+        Self {
+            newest: t.map(|t| (t.min(now_unix_s()), Instant::now())),
+        }
+    }
+
+    /// Takes estimates' times.
+    fn advance(&mut self, newest_t: f64) {
+        let t = newest_t.min(now_unix_s());
+        if self.newest.is_none_or(|(c, _)| t > c) {
+            self.newest = Some((t, Instant::now()));
+        }
+    }
+
+    /// Now on this clock; `None` before any estimate.
+    fn now(&self) -> Option<f64> {
+        self.newest
+            .map(|(t, at)| (t + at.elapsed().as_secs_f64()).min(now_unix_s()))
+    }
 }
 
 impl Worker {
@@ -375,8 +421,8 @@ impl Worker {
                         }
                     });
                     self.publish(&mut out).await;
-                    if self.live {
-                        self.engine.tick(now_unix_s(), &mut self.fired);
+                    if self.live && let Some(now_t) = self.clock.now() {
+                        self.engine.tick(now_t, &mut self.fired);
                     }
                     self.emit().await;
                     export_stats(&self.set, &mut stats_seen);
@@ -445,6 +491,9 @@ impl Worker {
             return;
         }
         metrics::counter!(ESTIMATES_TOTAL).increment(out.len() as u64);
+        if let Some(t) = out.iter().map(|e| e.t).max_by(f64::total_cmp) {
+            self.clock.advance(t);
+        }
         for est in out.drain(..) {
             let est = Arc::new(est);
             self.engine.observe_estimate(&est, &mut self.fired);
@@ -501,4 +550,34 @@ fn export_stats(set: &TrackerSet, seen: &mut belfry_core::tracker::TrackerStats)
     metrics::counter!(REACQUISITIONS_TOTAL).increment(d(now.reacquired, seen.reacquired));
     metrics::counter!(ESTIMATES_DIVERGED_TOTAL).increment(d(now.diverged, seen.diverged));
     *seen = now;
+}
+
+#[cfg(test)]
+mod clock_tests {
+    use super::*;
+
+    /// The clock runs from the newest estimate's time, not from the wall clock: an hour-old
+    /// estimate puts it an hour back (so old frames arriving now are no silence), an older
+    /// one does not move it back, a future one is capped at the wall clock, and it runs on
+    /// with the wall time.
+    #[test]
+    fn the_clock_follows_the_estimates_and_runs_on_with_the_wall_time() {
+        assert_eq!(MeasurementClock::default().now(), None);
+        let wall = now_unix_s();
+        let mut c = MeasurementClock::starting_at(Some(wall - 3_600.0));
+        let now = c.now().unwrap();
+        assert!((now - (wall - 3_600.0)).abs() < 1.0, "{now} against {wall}");
+        c.advance(wall - 7_200.0);
+        assert!(
+            (c.now().unwrap() - (wall - 3_600.0)).abs() < 1.0,
+            "not moved back"
+        );
+        c.advance(wall - 1_800.0);
+        assert!((c.now().unwrap() - (wall - 1_800.0)).abs() < 1.0);
+        std::thread::sleep(Duration::from_millis(200));
+        let ran = c.now().unwrap() - (wall - 1_800.0);
+        assert!((0.2..1.0).contains(&ran), "ran {ran} s in 0.2 s");
+        c.advance(wall + 600.0);
+        assert!(c.now().unwrap() <= now_unix_s(), "capped at the wall clock");
+    }
 }

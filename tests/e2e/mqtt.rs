@@ -282,7 +282,32 @@ fn the_publisher_reconnects_after_a_broker_restart_and_survives_a_refusal() {
     let broker = Broker::start(&dir, port, None);
     wait_connected(&server, 1.0);
     let sub = Subscriber::start(&broker, "belfry/#", None);
-    send_paced(&sock, &server.udp, &datagrams(&second, 2, KEY_HEX), KEY_HEX);
+    // At the pace of the frames' own epochs (half a second of frames every 150 ms), not in
+    // one burst: a burst of ten estimates overflows a buffer of 3 on a loaded machine before
+    // the event loop has sent the first, and the test is about the reconnect, not the drops.
+    let t_first = second[0].t;
+    let mut slice = Vec::new();
+    let mut seq: u32 = 0;
+    for f in &second {
+        if f.t >= t_first + 0.5 * f64::from(seq + 1) && !slice.is_empty() {
+            send_paced(
+                &sock,
+                &server.udp,
+                &datagrams(&slice, 2 + u64::from(seq), KEY_HEX),
+                KEY_HEX,
+            );
+            slice.clear();
+            seq += 1;
+            std::thread::sleep(Duration::from_millis(150));
+        }
+        slice.push(f.clone());
+    }
+    send_paced(
+        &sock,
+        &server.udp,
+        &datagrams(&slice, 2 + u64::from(seq), KEY_HEX),
+        KEY_HEX,
+    );
     let got = sub.collect(usize::MAX, Duration::from_secs(3));
     assert!(
         got.len() >= 5,

@@ -743,15 +743,15 @@ fn a_crash_mid_visit_neither_enters_again_nor_stores_an_event_twice() {
         ]),
         "after a restart that re-processed the journal: {got:?}"
     );
-    // Lost and found (the parts' estimates are tens of seconds old when they arrive) stay
-    // paired: the re-processed frames decide them from the estimates, not from the clock.
+    // Lost and found stay paired (there need be none: the parts' estimates are tens of
+    // seconds old when they arrive, but without a gap in their own times; see
+    // `old_frames_in_bursts_are_no_silence_and_the_end_is_one_lost`).
     let all = all_events(&server, "", 1000);
     let kinds: Vec<&str> = all
         .iter()
         .filter(|e| e["kind"] == "lost" || e["kind"] == "found")
         .map(|e| e["kind"].as_str().unwrap())
         .collect();
-    assert!(!kinds.is_empty());
     for pair in kinds.chunks(2) {
         assert!(pair == ["lost", "found"] || pair == ["lost"], "{kinds:?}");
     }
@@ -843,5 +843,64 @@ fn a_silent_gateway_is_reported_down_once_and_up_when_it_sends_again() {
         }
     }
     assert_eq!(streamed, ["gateway_down", "gateway_up"]);
+    server.stop();
+}
+
+/// Frames half an hour old that arrive in bursts 3 s apart (a gateway's spool drained after
+/// an outage) have no gap in their own times: no `lost` and `found` between the bursts (a
+/// wall-clock `lost` would come at each pause, stamped after the next burst's `found`); once
+/// they stop, the tag is lost `lost_after_s` after its last estimate, once.
+#[test]
+fn old_frames_in_bursts_are_no_silence_and_the_end_is_one_lost() {
+    let dir = temp_dir("zones-bursts");
+    let cfg = css_floor_config(&dir);
+    let server = Server::start(&cfg);
+    let mut frames = css_floor_frames(24.0);
+    for f in &mut frames {
+        f.t -= 1_800.0;
+    }
+    let t0 = frames[0].t;
+    let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
+    for (i, k) in (0..4).enumerate() {
+        let part: Vec<_> = frames
+            .iter()
+            .filter(|f| f.t >= t0 + 6.0 * f64::from(k) && f.t < t0 + 6.0 * f64::from(k + 1))
+            .cloned()
+            .collect();
+        send_paced(
+            &sock,
+            &server.udp,
+            &datagrams(&part, i as u64 + 1, KEY_HEX),
+            KEY_HEX,
+        );
+        std::thread::sleep(Duration::from_secs(3));
+    }
+    let tag_events = |server: &Server| -> Vec<Value> {
+        all_events(server, "tag=R1", 100)
+            .into_iter()
+            .filter(|e| e["kind"] == "lost" || e["kind"] == "found")
+            .collect()
+    };
+    assert!(tag_events(&server).is_empty(), "{:?}", tag_events(&server));
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let lost = loop {
+        let got = tag_events(&server);
+        if !got.is_empty() {
+            break got;
+        }
+        assert!(Instant::now() < deadline, "never lost");
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    std::thread::sleep(Duration::from_millis(1000));
+    assert_eq!(tag_events(&server).len(), 1, "{lost:?}");
+    assert_eq!(lost[0]["kind"], "lost");
+    let t = lost[0]["t"].as_f64().unwrap();
+    // The track's newest row is the last estimate (lost_after_s is css-floor's default 10).
+    let rows = crate::server::wait_track(&server, "R1", 1);
+    let newest = rows.last().unwrap()["t"].as_f64().unwrap();
+    assert!(
+        (t - (newest + 10.0)).abs() < 1e-6,
+        "lost at {t}, last estimate {newest}"
+    );
     server.stop();
 }

@@ -196,7 +196,8 @@ pub enum ZoneError {
         /// The body's id.
         body: String,
     },
-    /// `name` is empty or blank.
+    /// `name` is empty (a name of spaces is not refused: the rule is the OpenAPI document's
+    /// pattern, 1-128 characters without control characters).
     #[error("name must not be empty")]
     EmptyName,
     /// `name` is longer than [`MAX_ZONE_NAME_LEN`].
@@ -279,7 +280,7 @@ impl Zone {
     /// # Errors
     /// The first [`ZoneError`] found, in that order.
     pub fn validate(&self) -> Result<(), ZoneError> {
-        // The same rule as the OpenAPI document's pattern (which cannot say "not blank"):
+        // The same rule as the OpenAPI document's pattern:
         // 1-128 characters, none of them a control character.
         if self.name.is_empty() {
             return Err(ZoneError::EmptyName);
