@@ -1449,6 +1449,18 @@ fn zones_are_drawn_edited_and_their_events_listed_live_in_a_real_browser() {
     for r in z["events"].as_array().unwrap() {
         assert_eq!(r["via"], "stream", "{r}");
     }
+    // The map's label and the tag list carry the registry's name, as the tag list of the
+    // API gives it.
+    let shown = b.wait("R1 labelled with its registry name", 20, |b| {
+        let v = b.js(
+            "const g = document.querySelector('g.tag[data-tag=\"R1\"]');\
+             const li = document.querySelector('#tag-list li[data-tag=\"R1\"] .name');\
+             return g && li ? { label: g.querySelector('.tag-label').textContent, item: li.textContent } : null;",
+            json!([]),
+        );
+        (v["label"] == r1_name.as_str()).then_some(v)
+    });
+    assert_eq!(shown["item"], format!("{r1_name} (R1)"), "{shown}");
     for r in z["events"].as_array().unwrap() {
         let t = r["t"].as_f64().unwrap();
         if let Some(zone) = r["zone"].as_str() {

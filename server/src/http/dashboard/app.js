@@ -656,7 +656,12 @@ function main() {
     el.marker.dataset.targetYM = est ? est.y : shown.y;
     el.marker.dataset.t = est ? est.t : "";
     el.marker.dataset.status = status;
-    el.title.textContent = `${rec.id}: ${status}, ${fmt(shown.x)}, ${fmt(shown.y)} m`;
+    // The registry's name and colour when the tag has them (GET /api/v1/tags), else the id.
+    const info = rec.info || {};
+    const label = info.name || rec.id;
+    if (el.label.textContent !== label) el.label.textContent = label;
+    el.marker.style.fill = info.colour || "";
+    el.title.textContent = `${info.name ? `${info.name} (${rec.id})` : rec.id}${info.kind ? `, ${info.kind}` : ""}: ${status}, ${fmt(shown.x)}, ${fmt(shown.y)} m`;
     el.label.setAttribute("x", x + 10);
     el.label.setAttribute("y", y + 4);
     const e = ellipse95(est && est.cov);
@@ -721,14 +726,16 @@ function main() {
     const ids = [...state.tags.keys()].sort();
     let shown = 0;
     for (const id of ids) {
-      if (q && !id.toLowerCase().includes(q)) continue;
       const rec = state.tags.get(id);
+      const nm = (rec.info && rec.info.name) || "";
+      if (q && !id.toLowerCase().includes(q) && !nm.toLowerCase().includes(q)) continue;
       const li = document.createElement("li");
       li.dataset.tag = id;
       if (state.selected === id) li.classList.add("selected");
       const name = document.createElement("span");
       name.className = "name";
-      name.textContent = id;
+      name.textContent = nm ? `${nm} (${id})` : id;
+      if (rec.info && rec.info.colour) name.style.borderLeft = `4px solid ${rec.info.colour}`;
       const badge = document.createElement("span");
       badge.className = `badge status-${rec.status}`;
       badge.dataset.status = rec.status;
@@ -771,7 +778,7 @@ function main() {
     const rec = state.selected && state.tags.get(state.selected);
     if (!rec || !rec.est) return;
     const est = rec.est;
-    $("detail-id").textContent = rec.id;
+    $("detail-id").textContent = rec.info && rec.info.name ? `${rec.info.name} (${rec.id})` : rec.id;
     const e = ellipse95(est.cov);
     const fields = [
       ["status", est.status],
