@@ -19,6 +19,7 @@ The rules (docs/api.md has them for people):
 - PUT /api/v1/zones/{id}: the body's `id`, when present, is the path's; the polygon is simple
   (no edge crossing another) with an area of at least 0.01 m^2; `z_min_m <= z_max_m`.
 - GET /api/v1/events: `from <= to` (`from` defaults to 0).
+- GET /api/v1/reports/zone-time: `from <= to` (`to` defaults to now, `from` to `to` - 24 h).
 
 Where a case cannot be made to obey a rule (an image's content, the layout of the moment),
 `filter_failure` drops exactly that documented refusal (STATE_DEPENDENT) and nothing else.
@@ -128,6 +129,15 @@ def before_call(context, case, kwargs):
             case.body = {**body, "id": path["id"]}
     elif label in ("GET /api/v1/tags/{id}/track", "GET /api/v1/events"):
         case.query = _ordered_from_to(case.query or {})
+    elif label == "GET /api/v1/reports/zone-time":
+        q = dict(case.query or {})
+        lo, hi = _number(q.get("from")), _number(q.get("to"))
+        if lo is not None and hi is not None and lo > hi:
+            q["from"], q["to"] = q["to"], q["from"]
+        elif lo is not None and hi is None:
+            # `to` defaults to now: a `from` in the future needs its own `to`.
+            q["to"] = q["from"]
+        case.query = q
     elif label == "PUT /api/v1/zones/{id}":
         body, path = case.body, case.path_parameters or {}
         if isinstance(body, dict):
@@ -192,6 +202,10 @@ STATE_DEPENDENT = [
     # anchors but one or two.
     ("GET /api/v1/geometry", 422, b""),
     ("GET /api/v1/geometry/grid", 422, b""),
+    # A body over the documented 8 MiB is a 413 whatever else it breaks (a negative case of
+    # more than 10,000 rows with large metadata is both): a size in bytes, which no schema
+    # says, and 413 is not among the refusals Schemathesis expects.
+    ("POST /api/v1/registry", 413, b"the body is over 8 MiB"),
 ]
 
 

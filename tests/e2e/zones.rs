@@ -502,34 +502,43 @@ fn zones_are_written_by_admins_refused_with_reasons_and_kept_over_a_restart() {
         Some(floor.clone()),
     );
     assert_eq!(code, 403, "{body}");
+    // The refusals, each with its status and a word of its reason.
     let bow_tie = json!({"name": "Bow tie", "polygon": [[0, 0], [4, 4], [4, 0], [0, 4]]});
-    let (code, body) = call(&server, "PUT", "/api/v1/zones/tie", ADMIN, Some(bow_tie));
-    assert_eq!(code, 422, "{body}");
-    assert!(body["error"].as_str().unwrap().contains("simple"), "{body}");
-    let (code, body) = call(
-        &server,
-        "PUT",
-        "/api/v1/zones/floor",
-        ADMIN,
-        Some(json!({"id": "other", "name": "x", "polygon": [[0, 0], [1, 0], [1, 1]]})),
-    );
-    assert_eq!(code, 400, "{body}");
-    let (code, body) = call(
-        &server,
-        "PUT",
-        "/api/v1/zones/floor",
-        ADMIN,
-        Some(json!({"name": "x", "polygon": [[0, 0], [1, 0], [1, 1]], "height": 3})),
-    );
-    assert_eq!(code, 400, "an unknown key: {body}");
-    let (code, body) = call(
-        &server,
-        "PUT",
-        "/api/v1/zones/floor",
-        ADMIN,
-        Some(json!({"name": "x", "polygon": [[0, 0], [1, 0], [1, 1]], "z_min_m": 2, "z_max_m": 1})),
-    );
-    assert_eq!(code, 422, "{body}");
+    let tri = json!([[0, 0], [1, 0], [1, 1]]);
+    for (id, body, status, why) in [
+        ("tie", bow_tie, 422, "simple"),
+        (
+            "floor",
+            json!({"id": "other", "name": "x", "polygon": tri}),
+            400,
+            "other",
+        ),
+        (
+            "floor",
+            json!({"name": "x", "polygon": tri, "height": 3}),
+            400,
+            "height",
+        ),
+        (
+            "floor",
+            json!({"name": "x", "polygon": tri, "z_min_m": 2, "z_max_m": 1}),
+            422,
+            "z_min_m",
+        ),
+    ] {
+        let (code, answer) = call(
+            &server,
+            "PUT",
+            &format!("/api/v1/zones/{id}"),
+            ADMIN,
+            Some(body),
+        );
+        assert_eq!(code, status, "{answer}");
+        assert!(
+            answer["error"].as_str().unwrap().contains(why),
+            "{why}: {answer}"
+        );
+    }
 
     let (code, body) = call(
         &server,

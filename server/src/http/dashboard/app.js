@@ -660,7 +660,9 @@ function main() {
     const info = rec.info || {};
     const label = info.name || rec.id;
     if (el.label.textContent !== label) el.label.textContent = label;
-    el.marker.style.fill = info.colour || "";
+    // The fill stays the status's (a lost tag must look lost); a registry colour rings it.
+    el.marker.style.stroke = info.colour || "";
+    el.marker.style.strokeWidth = info.colour ? "3" : "";
     el.title.textContent = `${info.name ? `${info.name} (${rec.id})` : rec.id}${info.kind ? `, ${info.kind}` : ""}: ${status}, ${fmt(shown.x)}, ${fmt(shown.y)} m`;
     el.label.setAttribute("x", x + 10);
     el.label.setAttribute("y", y + 4);
