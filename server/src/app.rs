@@ -385,10 +385,16 @@ impl App {
         ));
 
         tasks.spawn(crate::equipment::run(
-            Arc::new(counters.clone()),
-            facility.server.gateway_down_after_s,
+            crate::equipment::Sources {
+                gateways: Arc::new(counters.clone()),
+                gateway_down_after_s: facility.server.gateway_down_after_s,
+                latest: Arc::clone(&pipeline.latest),
+                layout: pipeline.layout.subscribe(),
+                anchor_down_after_s: facility.server.anchor_down_after_s,
+                anchor_reach_m: facility.server.anchor_reach_m,
+                events: pipeline.events.clone(),
+            },
             store_tx.clone(),
-            pipeline.events.clone(),
             cancel.clone(),
         ));
         if let Some((config, options)) = mqtt {

@@ -913,3 +913,99 @@ fn old_frames_in_bursts_are_no_silence_and_the_end_is_one_lost() {
     );
     server.stop();
 }
+
+/// An anchor the robot is always near but never ranges to (A5, added to the facility, not to
+/// the simulation) is reported down once `server.anchor_down_after_s` after the robot was
+/// first near it without its range; the four anchors it ranges to never are; when ranges to
+/// A5 come (A1's frames sent again under its name), it is up.
+#[test]
+fn an_anchor_near_the_tag_that_never_answers_is_down_and_up_when_it_ranges() {
+    let dir = temp_dir("zones-anchor");
+    let cfg = css_floor_config(&dir);
+    let mut text = std::fs::read_to_string(&cfg).unwrap().replacen(
+        "udp_listen = \"127.0.0.1:0\"",
+        "udp_listen = \"127.0.0.1:0\"\nanchor_down_after_s = 2.0\nanchor_reach_m = 20.0",
+        1,
+    );
+    text.push_str("\n[[anchors]]\nid = \"A5\"\nposition = [4.5, 4.5, 0.0]\nranging = \"css\"\n");
+    std::fs::write(&cfg, text).unwrap();
+    let server = Server::start(&cfg);
+    let frames = css_floor_frames(16.0);
+    let t0 = frames[0].t;
+    let (first, second): (Vec<_>, Vec<_>) = frames.into_iter().partition(|f| f.t < t0 + 10.0);
+    let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
+    // Paced by half seconds of frames, so that the once-a-second look sees the estimates go by.
+    let send_slices = |frames: &[belfry_proto::Frame], session0: u64| {
+        let start = frames[0].t;
+        let mut slice = Vec::new();
+        let mut k = 0u64;
+        for f in frames {
+            if f.t >= start + 0.5 * (k + 1) as f64 && !slice.is_empty() {
+                send_paced(
+                    &sock,
+                    &server.udp,
+                    &datagrams(&slice, session0 + k, KEY_HEX),
+                    KEY_HEX,
+                );
+                slice.clear();
+                k += 1;
+                std::thread::sleep(Duration::from_millis(120));
+            }
+            slice.push(f.clone());
+        }
+        send_paced(
+            &sock,
+            &server.udp,
+            &datagrams(&slice, session0 + k, KEY_HEX),
+            KEY_HEX,
+        );
+        session0 + k + 1
+    };
+    let next = send_slices(&first, 1);
+    let down = all_events(&server, "kind=anchor_down", 10);
+    assert_eq!(down.len(), 1, "{down:?}");
+    assert_eq!(down[0]["anchor"], "A5");
+    assert_eq!(
+        (down[0]["x"].as_f64(), down[0]["y"].as_f64()),
+        (Some(4.5), Some(4.5))
+    );
+    let t = down[0]["t"].as_f64().unwrap();
+    assert!(t > t0 + 2.0 && t < t0 + 10.0, "{} s in", t - t0);
+
+    // A5 answers: A1's ranges of the next seconds also under A5's name (A1 keeps answering).
+    let renamed: Vec<_> = second
+        .iter()
+        .flat_map(|f| {
+            use belfry_proto::Body;
+            let mut copy = f.clone();
+            let again = match &mut copy.body {
+                Body::Range { anchor, .. }
+                | Body::Twr { anchor, .. }
+                | Body::Toa { anchor, .. }
+                    if anchor.as_str() == "A1" =>
+                {
+                    *anchor = belfry_proto::AnchorId::new("A5").unwrap();
+                    true
+                }
+                _ => false,
+            };
+            std::iter::once(f.clone()).chain(again.then_some(copy))
+        })
+        .collect();
+    send_slices(&renamed, next);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let up = loop {
+        let got = all_events(&server, "kind=anchor_up", 10);
+        if !got.is_empty() || Instant::now() > deadline {
+            break got;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert_eq!(up.len(), 1, "{up:?}");
+    assert_eq!(up[0]["anchor"], "A5");
+    let t_up = up[0]["t"].as_f64().unwrap();
+    assert!(t_up >= t0 + 10.0 && t_up > t, "{} s in", t_up - t0);
+    let downs = all_events(&server, "kind=anchor_down", 10);
+    assert_eq!(downs.len(), 1, "no other anchor down: {downs:?}");
+    server.stop();
+}

@@ -64,6 +64,13 @@ pub struct ServerConfig {
     /// Seconds without an authentic datagram after which a gateway that was sending is
     /// reported down (a `gateway_down` event; `gateway_up` when it sends again).
     pub gateway_down_after_s: f64,
+    /// Seconds during which tags were estimated within `anchor_reach_m` of an anchor but
+    /// none ranged to it, after which it is reported down (`anchor_down`; `anchor_up` at its
+    /// next range).
+    pub anchor_down_after_s: f64,
+    /// How near a tag must be estimated (3-D distance, metres) for an anchor to be expected
+    /// to range to it.
+    pub anchor_reach_m: f64,
     /// Seconds a client has to send a request's headers once it started (slowloris).
     pub header_read_timeout_s: f64,
     /// WebSocket stream connections at once per token (with `[auth]`; an open API has only
@@ -98,6 +105,8 @@ impl Default for ServerConfig {
             max_http_connections: 1_000,
             max_http_connections_per_client: 100,
             gateway_down_after_s: 30.0,
+            anchor_down_after_s: 60.0,
+            anchor_reach_m: 10.0,
             header_read_timeout_s: 10.0,
             tls_cert: None,
             tls_key: None,
@@ -415,6 +424,11 @@ impl Facility {
             "server.gateway_down_after_s",
             self.server.gateway_down_after_s,
         )?;
+        positive(
+            "server.anchor_down_after_s",
+            self.server.anchor_down_after_s,
+        )?;
+        positive("server.anchor_reach_m", self.server.anchor_reach_m)?;
         positive(
             "server.header_read_timeout_s",
             self.server.header_read_timeout_s,
