@@ -139,3 +139,47 @@ fn ceiling_room_tracks_in_3d_to_the_wavelength() {
         );
     }
 }
+
+#[test]
+fn hard_warehouse_obstacle_map_beats_the_same_tracker_blind() {
+    // The hard warehouse's racks declared as `[[obstacles]]` (what an installer reads off the
+    // floor plan) against the same file without them: the map's NLOS prior on the links that
+    // cross a rack is what keeps a cart in the edge aisle from being pushed towards the anchor
+    // row by the rack's excess. 120 s of each of two seeds (56 tags; `docs/accuracy.md` has
+    // the hour: 0.324 against 0.39 m mean).
+    let mut sc = scenario(include_str!("../../scenarios/warehouse-hard.toml"));
+    if let Some(s) = sc.simulation.as_mut() {
+        s.duration_s = 120.0;
+    }
+    let with_map = sc.facility.clone();
+    assert_eq!(with_map.obstacles.len(), 6, "the six rack rows");
+    let mut blind = with_map.clone();
+    blind.obstacles.clear();
+    for seed in 1..=2 {
+        let (frames, truth) = sim::run_all(&sc, Some(seed)).expect("simulate");
+        let (b, _, bc) = track(&blind, &frames, &truth);
+        let (m, _, mc) = track(&with_map, &frames, &truth);
+        // Measured (`belfryd accuracy --duration 120`, the first minute's acquisitions
+        // included): seed 1 0.394 against 0.491 m mean, p95 1.41 against 2.01 m; seed 2 0.383
+        // against 0.450 m, 1.42 against 1.66 m; coverage 90.1 / 90.5 % against 81 / 80 %.
+        assert!(
+            m.mean_m < 0.9 * b.mean_m,
+            "seed {seed}: mean {:.3} m with the map, {:.3} m blind",
+            m.mean_m,
+            b.mean_m
+        );
+        assert!(
+            m.p95_m < 0.9 * b.p95_m,
+            "seed {seed}: p95 {:.3} m with the map, {:.3} m blind",
+            m.p95_m,
+            b.p95_m
+        );
+        assert!(m.mean_m < 0.45, "seed {seed}: mean {:.3} m", m.mean_m);
+        assert!(
+            mc.coverage_95_pct >= 88.0 && mc.coverage_95_pct > bc.coverage_95_pct + 4.0,
+            "seed {seed}: {:.1} % in the 95 % ellipse with the map, {:.1} % blind",
+            mc.coverage_95_pct,
+            bc.coverage_95_pct
+        );
+    }
+}

@@ -19,10 +19,12 @@ use belfry_proto::api::Zone;
 use serde::{Deserialize, Serialize};
 
 mod mqtt;
+mod obstacles;
 mod tracking;
 mod webhooks;
 
 pub use mqtt::{BrokerAddr, MqttConfig};
+pub use obstacles::{MAX_OBSTACLES, Obstacle, validate_obstacles};
 use tracking::validate_tracking;
 pub use tracking::{
     BodyShadowingConfig, EtoaWindow, ExcessConfig, GateConfig, Init, Model, NlosConfig, NlosMethod,
@@ -292,6 +294,10 @@ pub struct Facility {
     /// HTTP receivers of the events (`[[webhooks]]`), fed from the stored events.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub webhooks: Vec<WebhookConfig>,
+    /// What blocks the line of sight (`[[obstacles]]`: racks, walls), for the tracker's
+    /// obstacle map.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub obstacles: Vec<Obstacle>,
 }
 
 /// What is wrong with a facility file.
@@ -354,6 +360,7 @@ impl Facility {
     pub fn validate(&self) -> Result<(), ConfigError> {
         validate_site(&self.facility.site)?;
         validate_zones(&self.zones)?;
+        validate_obstacles(&self.obstacles)?;
         let mut ids = HashSet::new();
         for (i, a) in self.anchors.iter().enumerate() {
             validate_anchor(a, &format!("anchors[{i}]"))?;

@@ -126,6 +126,11 @@ pub struct NlosConfig {
     /// stand in one row, a track whose mirror image across the row explains the epoch's
     /// ranges clearly better is moved there.
     pub mirror_watch: bool,
+    /// With `method = "hypotheses"` and `[[obstacles]]` declared: the prior NLOS probability
+    /// of a link whose line of sight from the estimate to the anchor crosses an obstacle
+    /// (blended with the link's own chain by the share of the estimate's uncertainty for
+    /// which it crosses).
+    pub map_nlos_probability: f64,
 }
 
 /// `[tracking.nlos.excess_m]`: the NLOS excess interval per technology, metres.
@@ -183,6 +188,7 @@ impl Default for NlosConfig {
             reacquire_nis: 6.0,
             reacquire_after_s: 2.0,
             mirror_watch: true,
+            map_nlos_probability: 0.9,
         }
     }
 }
@@ -533,6 +539,7 @@ pub(super) fn validate_tracking(t: &TrackingConfig, key: &str) -> Result<(), Con
     for (name, v) in [
         ("p_stay_nlos", t.nlos.p_stay_nlos),
         ("p_become_nlos", t.nlos.p_become_nlos),
+        ("map_nlos_probability", t.nlos.map_nlos_probability),
     ] {
         if !(v > 0.0 && v < 1.0) {
             return Err(invalid(

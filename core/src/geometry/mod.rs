@@ -18,6 +18,7 @@ use serde::Serialize;
 use crate::Dims;
 
 pub mod plan;
+pub mod sight;
 
 pub use plan::{Grid, PlanError, Planner};
 

@@ -71,7 +71,7 @@ use std::sync::Mutex;
 use belfry_proto::{Frame, TagId};
 use rand::Rng;
 
-pub use motion::segment_crosses_box;
+pub use crate::geometry::sight::segment_crosses_box;
 pub use scenario::Scenario;
 pub use spec::{
     AnchorSimSpec, BodyShadowingSpec, CssNoise, DEFAULT_ANCHOR_STAGGER_S,

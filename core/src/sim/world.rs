@@ -13,11 +13,12 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
 use super::excess::{ExcessDist, Field, max_moments};
-use super::motion::{Motion, segment_crosses_box, wrap_rad};
+use super::motion::{Motion, wrap_rad};
 use super::spec::{NoiseSpec, OdometrySpec, RfFrames, TagSpec, TwrSpec, ranged_anchors};
 use super::streams::{Purpose, fnv1a, normal, stream};
 use super::validate::Effect;
 use crate::Vector3;
+use crate::geometry::sight::segment_crosses_box;
 use belfry_proto::api::Ranging;
 
 use crate::config::Facility;

@@ -7,6 +7,7 @@ use std::collections::HashMap;
 use belfry_proto::api::Anchor;
 use belfry_proto::{AnchorId, Bounds};
 
+use super::sight::MapObstacle;
 use crate::config::{Facility, TrackingConfig};
 use crate::filter::FilterParams;
 use crate::{HasPosition, Vector3};
@@ -24,6 +25,8 @@ pub struct Layout {
     by_id: HashMap<AnchorId, usize>,
     /// `[[tracking.profiles]]` in order, then `[tracking]` itself (the default).
     pub(super) profiles: Vec<Profile>,
+    /// `[[obstacles]]`, for the obstacle map.
+    pub(super) obstacles: Vec<MapObstacle>,
 }
 
 #[derive(Debug, Clone)]
@@ -154,6 +157,7 @@ impl Layout {
             anchors,
             by_id,
             profiles,
+            obstacles: facility.obstacles.iter().map(MapObstacle::from).collect(),
         }
     }
 

@@ -30,6 +30,7 @@ use crate::ranging;
 use crate::{Dims, Vector3};
 
 mod layout;
+mod sight;
 mod snapshot;
 
 pub use layout::Layout;
@@ -526,6 +527,15 @@ impl Tracker {
             let [lo, hi] = b.excess_m;
             Some((b, h, p, (lo + hi) / 2.0, (hi - lo).powi(2) / 12.0))
         });
+        // The obstacle map, at the unscented points of the estimate before the prediction.
+        let map = (profile.tracking.nlos.method == NlosMethod::Hypotheses
+            && !layout.obstacles.is_empty())
+        .then(|| {
+            let f = self.filter.as_ref()?;
+            let (p, c) = with_ekf!(f, ekf => (ekf.position(), ekf.position_covariance()));
+            Some(sight::sigma_points(p, c[(0, 0)], c[(0, 1)], c[(1, 1)]))
+        })
+        .flatten();
         for &(i, r) in &open.ranges {
             let link = &profile.links[i];
             let a = layout.anchors[i].position;
@@ -546,13 +556,24 @@ impl Tracker {
                 }
                 _ => profile.stationary_nlos,
             };
+            let (prior_nlos, excess) = match &map {
+                Some((pts, n)) => {
+                    let s = sight::sight(&layout.obstacles, pts, *n, a);
+                    let p_map = profile.tracking.nlos.map_nlos_probability;
+                    (
+                        s.blocked * p_map.max(prior_nlos) + (1.0 - s.blocked) * prior_nlos,
+                        s.excess.filter(|_| s.blocked >= 0.5).unwrap_or(link.excess),
+                    )
+                }
+                None => (prior_nlos, link.excess),
+            };
             ranges.push(EpochRange {
                 anchor: a,
                 range_m,
                 variance_m2,
                 scale_corrected: link.scale_corrected,
                 previous: self.previous[i],
-                excess: link.excess,
+                excess,
                 prior_nlos,
             });
         }
@@ -640,7 +661,7 @@ impl Tracker {
             }
             None => (Vector3::zeros(), nalgebra::Matrix3::zeros(), None),
         };
-        if let Some(floor) = self.bias_floor(&p, &ranges) {
+        if let Some(floor) = self.bias_floor(&p, &c, &ranges) {
             c += floor;
         }
         Estimate {
@@ -666,14 +687,26 @@ impl Tracker {
     }
 }
 
+/// How far the bias floor may exceed the filter's own covariance where the epoch's links
+/// leave a direction unbounded ([`Tracker::bias_floor`]).
+const FLOOR_BOUND_FACTOR: f64 = 25.0;
+
 impl Tracker {
     /// What range biases the filter cannot average away (`tracking.range_bias_m`) leave of
-    /// the geometry of this epoch's used ranges at `p`: `(sum_j H_j^T H_j / s_j^2)^-1` over
-    /// the position coordinates, `s_j^2 = b^2 + gamma_j sigma_ej^2` (an NLOS link's excess is
-    /// such a bias as well); `None` when off or when the ranges do not fix a position.
+    /// the geometry of this epoch's used ranges at `p`: `(sum_j H_j^T H_j / s_j^2 + C^-1)^-1`
+    /// over the position coordinates, `s_j^2 = b^2 + gamma_j sigma_ej^2` (an NLOS link's
+    /// excess is such a bias as well), `C` the filter's own position covariance; `None` when
+    /// off or when the ranges do not fix a position.
+    ///
+    /// The filter's own information `C^-1` bounds it: where this epoch's links say nothing
+    /// about a direction (a robot under a row of anchors, all of them straight ahead or
+    /// behind), their biases cannot move the estimate along it either, which the motion model
+    /// holds; the floor is then at most `C` there, not the unbounded inverse of a singular
+    /// geometry (it once reported 10^9 m^2 across an anchor row).
     fn bias_floor(
         &self,
         p: &Vector3<f64>,
+        c: &nalgebra::Matrix3<f64>,
         ranges: &[RangeReport],
     ) -> Option<nalgebra::Matrix3<f64>> {
         let t = self.settings();
@@ -703,7 +736,12 @@ impl Tracker {
             j += h * h.transpose() / (b2 + g * var_e);
         }
         if d == 2 {
-            let j2 = j.fixed_view::<2, 2>(0, 0).into_owned();
+            let mut j2 = j.fixed_view::<2, 2>(0, 0).into_owned();
+            if let Some(ci) = c.fixed_view::<2, 2>(0, 0).into_owned().try_inverse()
+                && ci.iter().all(|v| v.is_finite())
+            {
+                j2 += ci / FLOOR_BOUND_FACTOR;
+            }
             let inv = j2
                 .try_inverse()
                 .filter(|m| m.iter().all(|v| v.is_finite()))?;
@@ -711,6 +749,11 @@ impl Tracker {
             out.fixed_view_mut::<2, 2>(0, 0).copy_from(&inv);
             Some(out)
         } else {
+            if let Some(ci) = c.try_inverse()
+                && ci.iter().all(|v| v.is_finite())
+            {
+                j += ci / FLOOR_BOUND_FACTOR;
+            }
             j.try_inverse().filter(|m| m.iter().all(|v| v.is_finite()))
         }
     }

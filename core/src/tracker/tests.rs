@@ -623,8 +623,10 @@ fn a_kidnapped_tag_is_reacquired_within_the_watchs_averaging_time() {
 }
 
 /// `tracking.range_bias_m` by hand: at the centre of the square the four unit rows are at
-/// 45 degrees, `sum_j h_j h_j^T = 2 I`, so the reported x-y covariance grows by exactly
-/// `b^2 / 2` on the diagonal and nothing off it; the estimate itself does not change.
+/// 45 degrees, `sum_j h_j h_j^T = 2 I`, so the reported x-y covariance grows by
+/// `(2 I / b^2 + C^-1 / 25)^-1`, `C` the filter's own x-y covariance (the bound where the
+/// links leave a direction open; about `b^2 / 2` here, where they do not); the estimate
+/// itself does not change.
 #[test]
 fn range_bias_adds_its_geometric_floor_to_the_reported_covariance() {
     let truth = Vector3::new(4.5, 4.5, 0.0);
@@ -640,9 +642,14 @@ fn range_bias_adds_its_geometric_floor_to_the_reported_covariance() {
     assert_eq!(a.len(), b.len());
     let (ea, eb) = (a.last().unwrap(), b.last().unwrap());
     assert_eq!((ea.x, ea.y), (eb.x, eb.y));
-    assert_relative_eq!(eb.cov[0] - ea.cov[0], 0.005, epsilon = 1e-9);
-    assert_relative_eq!(eb.cov[3] - ea.cov[3], 0.005, epsilon = 1e-9);
-    assert_relative_eq!(eb.cov[1] - ea.cov[1], 0.0, epsilon = 1e-9);
+    let c = nalgebra::Matrix2::new(ea.cov[0], ea.cov[1], ea.cov[1], ea.cov[3]);
+    let j = nalgebra::Matrix2::identity() * (2.0 / 0.01) + c.try_inverse().unwrap() / 25.0;
+    let floor = j.try_inverse().unwrap();
+    assert_relative_eq!(eb.cov[0] - ea.cov[0], floor[(0, 0)], epsilon = 1e-9);
+    assert_relative_eq!(eb.cov[3] - ea.cov[3], floor[(1, 1)], epsilon = 1e-9);
+    assert_relative_eq!(eb.cov[1] - ea.cov[1], floor[(0, 1)], epsilon = 1e-9);
+    // Close to b^2 / 2 = 0.005 m^2: the filter's own information is small beside the bound's.
+    assert!((0.004..0.005).contains(&floor[(0, 0)]), "{floor}");
 }
 
 /// Body shadowing: a person walks along +x at 1 m/s through the square; the anchors within
@@ -857,4 +864,53 @@ fn a_diverged_filter_is_withheld_and_starts_afresh() {
         out.last().is_some_and(|e| e.t > T0 + 35.0),
         "not published again"
     );
+}
+
+/// The obstacle map: a box declared between the tag at the square's centre and A3 (9, 9)
+/// raises that link's NLOS prior, so its reported posterior, over what the same tracker
+/// reports without the box; the ranges are the true (LOS) ones, so the data outvote the map
+/// and the estimate stays within centimetres.
+#[test]
+fn a_declared_obstacle_raises_the_nlos_probability_of_the_links_it_blocks() {
+    let truth = Vector3::new(4.5, 4.5, 0.0);
+    let frames: Vec<Frame> = (0..10)
+        .flat_map(|k| epoch_frames(T0 + 0.1 * f64::from(k), &true_ranges(truth)))
+        .collect();
+    let base = "[tracking]\ninitial_position = [4.5, 4.5]\ninitial_variance = 0.01\n\
+                scale_correction = false\n[tracking.nlos]\nmethod = \"hypotheses\"\n";
+    let blind = facility(base);
+    let mapped = facility(&format!(
+        "{base}[[obstacles]]\nmin = [6.5, 6.5, -1.0]\nmax = [7.5, 7.5, 1.0]\n"
+    ));
+    let a = run(&mut tracker(&blind), frames.clone());
+    let b = run(&mut tracker(&mapped), frames);
+    assert_eq!(a.len(), 10);
+    assert_eq!(b.len(), 10);
+    let gamma = |e: &Estimate, anchor: &str| {
+        e.ranges
+            .iter()
+            .find(|r| r.anchor.as_str() == anchor)
+            .and_then(|r| r.nlos_probability)
+            .unwrap()
+    };
+    for (ea, eb) in a.iter().zip(&b) {
+        assert!(
+            gamma(eb, "A3") > gamma(ea, "A3") + 0.05,
+            "A3: {} with the box, {} without",
+            gamma(eb, "A3"),
+            gamma(ea, "A3")
+        );
+        assert!((ea.position() - truth).norm() < 1e-6);
+        // The box is wrong here (the ranges are LOS): under the NLOS label A3's range is
+        // taken shorter, so the estimate leans towards A3, by centimetres, as the LOS
+        // ranges outvote the prior.
+        let d = eb.position() - truth;
+        assert!(d.norm() < 0.1, "{d}");
+        assert!(d.x > 0.0 && d.y > 0.0, "{d}");
+    }
+    // With the box, A3 is the least LOS-looking link.
+    let last = b.last().unwrap();
+    for other in ["A1", "A2", "A4"] {
+        assert!(gamma(last, "A3") > gamma(last, other));
+    }
 }

@@ -166,6 +166,12 @@ fn variants(base: &Facility) -> Vec<(&'static str, Facility)> {
     hyp.tracking.nlos.method = NlosMethod::Hypotheses;
     hyp.tracking.gate.enabled = false;
     out.push(("EKF + NLOS hypotheses", hyp));
+    if !base.obstacles.is_empty() {
+        // What the obstacle map (`[[obstacles]]`) adds to the file as shipped.
+        let mut blind = base.clone();
+        blind.obstacles.clear();
+        out.push(("EKF, as configured, without the obstacle map", blind));
+    }
     out.push((AS_CONFIGURED, base.clone()));
     out
 }
