@@ -180,6 +180,48 @@ fn tracker_frames(c: &mut Criterion) {
             black_box(out.len())
         });
     });
+    // The obstacle map's cost: the same frames with the NLOS hypotheses, without and with
+    // six rack-sized boxes of which two stand across links (docs/performance.md).
+    let frames: Vec<Frame> = lines
+        .iter()
+        .map(|l| Frame::from_json(l).expect("frame"))
+        .collect();
+    let hyp =
+        "[tracking]\ninitial_position = [4.5, 4.5]\n[tracking.nlos]\nmethod = \"hypotheses\"\n";
+    let mut racks = String::from(hyp);
+    for k in 0..6 {
+        let y = 1.0 + 1.5 * f64::from(k);
+        racks.push_str(&format!(
+            "[[obstacles]]\nmin = [6.0, {y}, -1.0]\nmax = [8.0, {}, 1.0]\n",
+            y + 0.5
+        ));
+    }
+    for (name, text) in [
+        ("track_1000_epochs_hypotheses", hyp.to_owned()),
+        ("track_1000_epochs_hypotheses_6_obstacles", racks),
+    ] {
+        let f = FourAnchors {
+            width_m: 9.0,
+            depth_m: 9.0,
+            z_m: 0.0,
+            ranging: Ranging::Css,
+            corners: Corners::Around,
+        }
+        .facility(&text);
+        let layout = Arc::new(Layout::new(&f));
+        g.bench_function(name, |b| {
+            b.iter(|| {
+                let mut set = TrackerSet::new(Arc::clone(&layout));
+                let mut out = Vec::new();
+                for fr in &frames {
+                    set.push(fr.clone(), &mut out);
+                    out.clear();
+                }
+                set.flush(&mut out);
+                black_box(out.len())
+            });
+        });
+    }
     g.bench_function("parse_only_4000_frames", |b| {
         b.iter(|| {
             for l in &lines {

@@ -77,6 +77,10 @@ fn weight(i: usize, n: usize) -> f64 {
 }
 
 /// What the map says of the link from the points `pts[..n]` to `anchor`.
+///
+/// One pass over the obstacles: one whose x-y extent misses the bounding box of every
+/// point's segment is skipped after four comparisons, so the cost grows with the obstacles
+/// near the link, not with the points times the obstacles.
 pub(super) fn sight(
     obstacles: &[MapObstacle],
     pts: &[[f64; 3]],
@@ -84,26 +88,38 @@ pub(super) fn sight(
     anchor: Vector3<f64>,
 ) -> Sight {
     let a = [anchor.x, anchor.y, anchor.z];
-    let mut blocked = 0.0;
+    let pts = &pts[..n.min(pts.len())];
+    let (mut x0, mut x1, mut y0, mut y1) = (a[0], a[0], a[1], a[1]);
+    for p in pts {
+        x0 = x0.min(p[0]);
+        x1 = x1.max(p[0]);
+        y0 = y0.min(p[1]);
+        y1 = y1.max(p[1]);
+    }
+    // Bit i: point i's line of sight is blocked.
+    let mut hits = 0u32;
     let mut excess = None;
-    for (i, p) in pts[..n].iter().enumerate() {
-        // The segment's x-y bounding box, to skip the obstacles it cannot reach.
-        let (x0, x1) = (p[0].min(a[0]), p[0].max(a[0]));
-        let (y0, y1) = (p[1].min(a[1]), p[1].max(a[1]));
-        let hit = obstacles.iter().find(|o| {
-            o.max[0] > x0
-                && o.min[0] < x1
-                && o.max[1] > y0
-                && o.min[1] < y1
-                && segment_crosses_box(*p, a, o.min, o.max)
-        });
-        if let Some(o) = hit {
-            blocked += weight(i, n);
-            if i == 0 {
-                excess = o.excess;
+    let all = (1u32 << pts.len()) - 1;
+    for o in obstacles {
+        if !(o.max[0] > x0 && o.min[0] < x1 && o.max[1] > y0 && o.min[1] < y1) {
+            continue;
+        }
+        for (i, p) in pts.iter().enumerate() {
+            if hits & (1 << i) == 0 && segment_crosses_box(*p, a, o.min, o.max) {
+                hits |= 1 << i;
+                if i == 0 {
+                    excess = o.excess;
+                }
             }
         }
+        if hits == all {
+            break;
+        }
     }
+    let blocked: f64 = (0..pts.len())
+        .filter(|i| hits & (1 << i) != 0)
+        .map(|i| weight(i, pts.len()))
+        .sum();
     Sight {
         blocked: blocked.clamp(0.0, 1.0),
         excess,
