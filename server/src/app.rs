@@ -320,6 +320,15 @@ impl App {
             })
             .collect();
         let layout = Arc::new(Layout::new(&facility));
+        // The registry's kinds select tracking profiles (`kinds = [...]`): known before the
+        // checkpoint's trackers are restored.
+        let kinds = match store.registry().await {
+            Ok(entries) => crate::pipeline::kinds_of(&entries),
+            Err(e) => {
+                tracing::error!(error = %e, "tag registry not read: profiles by kind wait for its next change");
+                HashMap::new()
+            }
+        };
         let pipeline = Pipeline::start(
             layout,
             &PipelineOptions {
@@ -329,6 +338,7 @@ impl App {
                 stream_capacity: opts.stream_capacity,
                 zone_options: belfry_core::zones::EngineOptions::for_tracking(&facility.tracking),
                 zones: facility.zones.clone(),
+                kinds,
             },
             store_tx.clone(),
             &restore,

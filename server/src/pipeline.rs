@@ -53,6 +53,15 @@ pub enum Work {
     Recovered,
 }
 
+/// The kinds of the registry's entries that have one.
+#[must_use]
+pub fn kinds_of(entries: &[belfry_proto::api::RegistryEntry]) -> TagKinds {
+    entries
+        .iter()
+        .filter_map(|e| Some((e.id.clone(), e.kind.clone()?)))
+        .collect()
+}
+
 /// One estimate, serialised once, for every WebSocket subscriber.
 #[derive(Debug)]
 pub struct StreamItem {
@@ -166,7 +175,13 @@ pub struct Pipeline {
     pub events: broadcast::Sender<Arc<EventItem>>,
     /// The zones every worker's zone engine uses; sending new ones applies them.
     pub zones: watch::Sender<Arc<Vec<Zone>>>,
+    /// The tags' registry kinds (which a profile's `kinds` names); sending new ones
+    /// re-matches the running trackers' profiles ([`Pipeline::publish_kinds`]).
+    pub kinds: watch::Sender<Arc<TagKinds>>,
 }
+
+/// Every tag's registry kind (tags without an entry or without a kind are not in it).
+pub type TagKinds = HashMap<TagId, String>;
 
 /// Pipeline settings.
 #[derive(Debug, Clone)]
@@ -183,6 +198,9 @@ pub struct PipelineOptions {
     pub zone_options: EngineOptions,
     /// The zones at start.
     pub zones: Vec<Zone>,
+    /// The tags' registry kinds at start (before the checkpoint's trackers are restored, so
+    /// they come back under the profile their kind selects).
+    pub kinds: TagKinds,
 }
 
 impl Pipeline {
@@ -203,11 +221,14 @@ impl Pipeline {
         let (layout_tx, layout_rx) = watch::channel(Arc::clone(&layout));
         let (events, _) = broadcast::channel(opts.stream_capacity.max(1));
         let (zones_tx, zones_rx) = watch::channel(Arc::new(opts.zones.clone()));
+        let kinds = Arc::new(opts.kinds.clone());
+        let (kinds_tx, kinds_rx) = watch::channel(Arc::clone(&kinds));
         let mut senders = Vec::with_capacity(n);
         for shard in 0..n {
             let (tx, rx) = mpsc::channel(opts.queue_batches.max(1));
             senders.push(tx);
             let mut set = TrackerSet::new(Arc::clone(&layout));
+            set.set_kinds(Arc::clone(&kinds));
             for part in restore {
                 match set.restore(part.clone(), |tag| latest.shard_of(tag.as_str()) == shard) {
                     Ok(_) => {}
@@ -246,6 +267,7 @@ impl Pipeline {
                 silence_timeout: opts.silence_timeout,
                 engine,
                 zones: zones_rx.clone(),
+                kinds: kinds_rx.clone(),
                 events: events.clone(),
                 fired,
                 live: false,
@@ -260,7 +282,14 @@ impl Pipeline {
             layout: layout_tx,
             events,
             zones: zones_tx,
+            kinds: kinds_tx,
         }
+    }
+
+    /// Sends the registry's kinds to every worker: the trackers of tags whose kind changed
+    /// re-match their profile.
+    pub fn publish_kinds(&self, entries: &[belfry_proto::api::RegistryEntry]) {
+        let _ = self.kinds.send(Arc::new(kinds_of(entries)));
     }
 
     /// Routes frames to their workers, waiting while a worker's queue is full (that wait is
@@ -342,6 +371,7 @@ struct Worker {
     /// Zone enters and exits, lost and found, of this worker's tags.
     engine: ZoneEngine,
     zones: watch::Receiver<Arc<Vec<Zone>>>,
+    kinds: watch::Receiver<Arc<TagKinds>>,
     events: broadcast::Sender<Arc<EventItem>>,
     /// The engine's output, reused.
     fired: Vec<Event>,
@@ -432,6 +462,11 @@ impl Worker {
                     let zones = Vec::clone(&self.zones.borrow_and_update());
                     self.engine.set_zones(zones, now_unix_s(), &mut self.fired);
                     self.emit().await;
+                }
+                changed = self.kinds.changed() => {
+                    if changed.is_err() { break; }
+                    let kinds = Arc::clone(&self.kinds.borrow_and_update());
+                    self.set.set_kinds(kinds);
                 }
                 changed = self.layout.changed() => {
                     if changed.is_err() { break; }

@@ -236,3 +236,81 @@ fn imported_names_show_in_the_tag_list_refusals_say_why_and_a_restart_keeps_them
     assert_eq!(listed[0]["kind"], "robot");
     server.stop();
 }
+
+/// The latest position of `id` once one newer than `after` is there.
+fn position_after(server: &Server, id: &str, after: f64) -> Value {
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        if let Ok(p) = get(
+            &server.url(&format!("/api/v1/tags/{id}/position")),
+            Some(READ),
+        ) && p["t"].as_f64().is_some_and(|t| t > after)
+        {
+            return p;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "no position of {id} after {after}"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+#[test]
+fn a_registry_kind_selects_the_tracking_profile_live_and_after_a_restart() {
+    // A profile for people on the constant-velocity model, selected by kind only: R1 of the
+    // css-floor frames takes the file's position model (no velocity in its estimates) until
+    // the registry says it is a person, then it carries a velocity; a restart restores it
+    // under the same profile.
+    let dir = temp_dir("registry-kind");
+    let cfg = css_floor_config(&dir);
+    let mut text = std::fs::read_to_string(&cfg).unwrap();
+    text.push_str(
+        "\n[[tracking.profiles]]\nname = \"people\"\nkinds = [\"person\"]\n\
+         model = \"constant_velocity\"\nprocess_noise = 0.05\n",
+    );
+    std::fs::write(&cfg, &text).unwrap();
+    let server = Server::start(&cfg);
+    let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let frames = css_floor_frames(24.0);
+    let third = frames.len() / 3;
+    send_paced(
+        &sock,
+        &server.udp,
+        &datagrams(&frames[..third], 78, KEY_HEX),
+        KEY_HEX,
+    );
+    let before = position_after(&server, "R1", 0.0);
+    assert!(before.get("velocity").is_none(), "position model: {before}");
+
+    let (status, _) = put_info(&server, ADMIN, "R1", &json!({"kind": "person"}));
+    assert_eq!(status, 201);
+    // The kind reaches the workers through a watch channel: the next frames are tracked
+    // under the people profile (a new filter, which the constant-velocity model needs).
+    std::thread::sleep(Duration::from_millis(300));
+    let t_put = frames[third - 1].t;
+    send_paced(
+        &sock,
+        &server.udp,
+        &datagrams(&frames[third..2 * third], 79, KEY_HEX),
+        KEY_HEX,
+    );
+    let after = position_after(&server, "R1", t_put + 1.0);
+    let v = after["velocity"]
+        .as_array()
+        .unwrap_or_else(|| panic!("{after}"));
+    assert_eq!(v.len(), 3);
+    server.stop();
+
+    let server = Server::start(&cfg);
+    let t_stop = frames[2 * third - 1].t;
+    send_paced(
+        &sock,
+        &server.udp,
+        &datagrams(&frames[2 * third..], 80, KEY_HEX),
+        KEY_HEX,
+    );
+    let restarted = position_after(&server, "R1", t_stop);
+    assert!(restarted["velocity"].is_array(), "{restarted}");
+    server.stop();
+}

@@ -272,7 +272,7 @@ impl Default for BodyShadowingConfig {
 /// `[[tracking.profiles]]`: settings for the tags it matches, laid over `[tracking]`.
 ///
 /// A tag takes the first profile one of whose `match` glob patterns matches its id (or, once
-/// the tag registry exists, whose `kinds` names its kind); a tag no profile matches takes
+/// the tag registry gives the tag a kind, whose `kinds` names it); a tag no profile matches takes
 /// `[tracking]` itself. Every other key of a profile is a `[tracking]` key (nested tables such
 /// as `nlos` merge key by key) and is validated as such.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -112,6 +112,20 @@ macro_rules! with_ekf {
 mod acquire;
 
 impl AnyEkf {
+    /// Whether this filter is of the model and dimension `t` asks for (a restored or running
+    /// filter under a profile that changed is not).
+    fn fits(&self, t: &TrackingConfig) -> bool {
+        matches!(
+            (self, t.model, t.dims()),
+            (Self::P2(_), Model::Position, Dims::Two { .. })
+                | (Self::P3(_), Model::Position, Dims::Three)
+                | (Self::Cv2(_), Model::ConstantVelocity, Dims::Two { .. })
+                | (Self::Cv3(_), Model::ConstantVelocity, Dims::Three)
+                | (Self::Od2(_), Model::Odometry, Dims::Two { .. })
+                | (Self::Od3(_), Model::Odometry, Dims::Three)
+        )
+    }
+
     fn new(t: &TrackingConfig, position: Vector3<f64>, variance: f64) -> Self {
         let h = t.tag_height_m;
         match (t.model, t.dims()) {
@@ -174,6 +188,8 @@ pub struct Tracker {
     layout: Arc<Layout>,
     /// The profile this tag takes (index into the layout's profiles).
     profile: usize,
+    /// The tag's kind from the tag registry, which a profile's `kinds` can name.
+    kind: Option<String>,
     filter: Option<AnyEkf>,
     buffer: VecDeque<Frame>,
     max_t_seen: f64,
@@ -210,9 +226,17 @@ impl Tracker {
     /// A tracker for `tag` against `layout`.
     #[must_use]
     pub fn new(tag: TagId, layout: Arc<Layout>) -> Self {
+        Self::with_kind(tag, layout, None)
+    }
+
+    /// A tracker for `tag` of registry kind `kind` against `layout`: the profile is the
+    /// first that matches the id or names the kind.
+    #[must_use]
+    pub fn with_kind(tag: TagId, layout: Arc<Layout>, kind: Option<&str>) -> Self {
         let n = layout.anchor_count();
         Self {
-            profile: layout.profile_index(tag.as_str(), None),
+            profile: layout.profile_index(tag.as_str(), kind),
+            kind: kind.map(str::to_owned),
             tag,
             layout,
             filter: None,
@@ -275,8 +299,40 @@ impl Tracker {
     /// an open epoch is re-mapped, dropping ranges of removed anchors.
     pub fn set_layout(&mut self, layout: Arc<Layout>) {
         let old = std::mem::replace(&mut self.layout, layout);
-        self.profile = self.layout.profile_index(self.tag.as_str(), None);
+        self.rematch_profile();
         self.remap_anchors(|i| (old.anchor(i).id.as_str(), old.anchors[i].position));
+    }
+
+    /// Sets the tag's registry kind (`None`: no entry, or an entry without a kind) and
+    /// re-matches its profile. A tag whose profile changes keeps its position, but a filter of
+    /// another model (a cart that turns out to be a robot) starts again from the next epoch's
+    /// fix: its state means something else under the new model.
+    pub fn set_kind(&mut self, kind: Option<&str>) {
+        if self.kind.as_deref() != kind {
+            self.kind = kind.map(str::to_owned);
+            self.rematch_profile();
+        }
+    }
+
+    /// The tag's registry kind, as last set.
+    #[must_use]
+    pub fn kind(&self) -> Option<&str> {
+        self.kind.as_deref()
+    }
+
+    /// Re-matches the profile (id and kind) and drops a filter the new profile's model does
+    /// not fit.
+    fn rematch_profile(&mut self) {
+        self.profile = self
+            .layout
+            .profile_index(self.tag.as_str(), self.kind.as_deref());
+        let t = &self.layout.profiles[self.profile].tracking;
+        if self.filter.as_ref().is_some_and(|f| !f.fits(t)) {
+            self.filter = None;
+            self.scale_factor = None;
+            self.nis_avg = 0.0;
+            self.mirror_evidence = 0.0;
+        }
     }
 
     /// Re-indexes the per-anchor memories from an old anchor list (`old(i)`: the id and
@@ -765,6 +821,8 @@ impl Tracker {
 pub struct TrackerSet {
     layout: Arc<Layout>,
     trackers: HashMap<TagId, Tracker>,
+    /// The tags' registry kinds, for profiles matched by kind.
+    kinds: Arc<HashMap<TagId, String>>,
 }
 
 impl TrackerSet {
@@ -774,7 +832,18 @@ impl TrackerSet {
         Self {
             layout,
             trackers: HashMap::new(),
+            kinds: Arc::new(HashMap::new()),
         }
+    }
+
+    /// Sets the tags' registry kinds (every entry with a kind; a tag not in `kinds` has
+    /// none): new trackers take their profile from them, running ones re-match theirs
+    /// ([`Tracker::set_kind`]).
+    pub fn set_kinds(&mut self, kinds: Arc<HashMap<TagId, String>>) {
+        for (tag, tr) in &mut self.trackers {
+            tr.set_kind(kinds.get(tag).map(String::as_str));
+        }
+        self.kinds = kinds;
     }
 
     /// Routes a frame to its tag's tracker (creating it on first sight).
@@ -783,7 +852,8 @@ impl TrackerSet {
             tr.push(frame, out);
         } else {
             let tag = frame.tag.clone();
-            let mut tr = Tracker::new(tag.clone(), Arc::clone(&self.layout));
+            let kind = self.kinds.get(&tag).map(String::as_str);
+            let mut tr = Tracker::with_kind(tag.clone(), Arc::clone(&self.layout), kind);
             tr.push(frame, out);
             self.trackers.insert(tag, tr);
         }

@@ -6,7 +6,8 @@
 //! always gives the same bytes) together with the anchors its per-anchor memories are indexed
 //! by; [`TrackerSet::restore`] puts it back under the current layout, following each anchor
 //! by id as a layout change does. What is not state is left out: the layout itself (the
-//! restoring side has its own), the profile index (re-matched) and scratch buffers.
+//! restoring side has its own), the profile index (re-matched, from the id and the registry kind the restoring set knows;
+//! a filter the re-matched profile's model does not fit starts again) and scratch buffers.
 //! Restoring a snapshot and feeding the frames that followed gives exactly the estimates of
 //! an uninterrupted run (tested bit for bit below), which is what lets the server re-derive
 //! positions from its frame journal after a crash.
@@ -129,6 +130,7 @@ impl Tracker {
         state: TrackerState,
         layout: Arc<Layout>,
         anchors: &[(AnchorId, [f64; 3])],
+        kind: Option<&str>,
     ) -> Result<Self, SnapshotError> {
         let count = anchors.len();
         let bad_index = |index: usize| SnapshotError::AnchorIndex {
@@ -160,7 +162,7 @@ impl Tracker {
                 })
             })
             .collect::<Result<VecDeque<Frame>, _>>()?;
-        let mut tr = Tracker::new(state.tag, layout);
+        let mut tr = Tracker::with_kind(state.tag, layout, kind);
         tr.filter = state.filter;
         tr.buffer = buffer;
         tr.max_t_seen = state.max_t_seen;
@@ -186,6 +188,9 @@ impl Tracker {
             let (id, p) = &anchors[i];
             (id.as_str(), Vector3::new(p[0], p[1], p[2]))
         });
+        // The profile may have changed while the server was down (a kind set, a file
+        // edited): a filter of another model starts again.
+        tr.rematch_profile();
         Ok(tr)
     }
 }
@@ -221,7 +226,10 @@ impl TrackerSet {
             .trackers
             .into_iter()
             .filter(|s| keep(&s.tag))
-            .map(|s| Tracker::from_state(s, Arc::clone(&self.layout), &snapshot.anchors))
+            .map(|s| {
+                let kind = self.kinds.get(&s.tag).map(String::as_str);
+                Tracker::from_state(s, Arc::clone(&self.layout), &snapshot.anchors, kind)
+            })
             .collect::<Result<Vec<_>, _>>()?;
         let n = restored.len();
         for tr in restored {

@@ -914,3 +914,62 @@ fn a_declared_obstacle_raises_the_nlos_probability_of_the_links_it_blocks() {
         assert!(gamma(last, "A3") > gamma(last, other));
     }
 }
+
+/// A profile chosen by the tag registry's kind: "T1" matches no id pattern, so it takes the
+/// default (position model) until the registry says it is a robot; then its profile is the
+/// odometry one (`kinds = ["robot"]`), and the position filter, which that model does not fit,
+/// starts again at the next epoch (an odometry filter, with its heading offset). A snapshot
+/// restored into a set that knows the kind keeps the odometry filter; into one that does
+/// not, the filter is dropped rather than run under the wrong model.
+#[test]
+fn the_registry_kind_selects_the_profile() {
+    let f = facility(
+        "[tracking]\ninitial_position = [4.5, 4.5]\nscale_correction = false\n\
+         [[tracking.profiles]]\nname = \"robots\"\nkinds = [\"robot\"]\nmodel = \"odometry\"\n",
+    );
+    let layout = Arc::new(Layout::new(&f));
+    let truth = Vector3::new(4.5, 4.5, 0.0);
+    let epochs = |from: u32, to: u32| -> Vec<Frame> {
+        (from..to)
+            .flat_map(|k| epoch_frames(T0 + 0.1 * f64::from(k), &true_ranges(truth)))
+            .collect()
+    };
+    let mut set = TrackerSet::new(Arc::clone(&layout));
+    let mut out = Vec::new();
+    for fr in epochs(0, 5) {
+        set.push(fr, &mut out);
+    }
+    let profile = |set: &TrackerSet| set.trackers().next().unwrap().profile_name().to_owned();
+    let heading = |set: &TrackerSet| set.trackers().next().unwrap().heading_offset();
+    assert_eq!(profile(&set), "default");
+    assert_eq!(heading(&set), None, "a position filter");
+
+    let robot: Arc<HashMap<TagId, String>> = Arc::new(
+        [(TagId::new("T1").unwrap(), "robot".to_owned())]
+            .into_iter()
+            .collect(),
+    );
+    set.set_kinds(Arc::clone(&robot));
+    assert_eq!(profile(&set), "robots");
+    assert_eq!(set.trackers().next().unwrap().kind(), Some("robot"));
+    assert_eq!(heading(&set), None, "the position filter is dropped");
+    for fr in epochs(5, 10) {
+        set.push(fr, &mut out);
+    }
+    assert!(heading(&set).is_some(), "an odometry filter now");
+    // The estimates go on after the switch, on the truth (the LOS ranges fix it again).
+    let last = out.last().unwrap();
+    assert!((last.position() - truth).norm() < 0.05);
+
+    // Restored with and without the kind.
+    let snap = set.snapshot();
+    let mut knows = TrackerSet::new(Arc::clone(&layout));
+    knows.set_kinds(robot);
+    assert_eq!(knows.restore(snap.clone(), |_| true).unwrap(), 1);
+    assert_eq!(profile(&knows), "robots");
+    assert_eq!(heading(&knows), heading(&set));
+    let mut blind = TrackerSet::new(layout);
+    assert_eq!(blind.restore(snap, |_| true).unwrap(), 1);
+    assert_eq!(profile(&blind), "default");
+    assert_eq!(heading(&blind), None);
+}

@@ -127,6 +127,7 @@ async fn put_info(
         .map_err(|e| ApiError::Invalid(e.to_string()))?;
     let t = now_unix_s();
     let created = ctx.store.put_tag_info(&id, &info, t).await?;
+    republish_kinds(&ctx).await;
     let status = if created {
         StatusCode::CREATED
     } else {
@@ -162,6 +163,7 @@ async fn delete_info(
 ) -> Result<StatusCode, ApiError> {
     let id = tag_id(&id)?;
     if ctx.store.delete_tag_info(id.as_str()).await? {
+        republish_kinds(&ctx).await;
         Ok(StatusCode::NO_CONTENT)
     } else {
         Err(ApiError::NotFound(format!(
@@ -243,7 +245,20 @@ async fn import(
         .collect::<Result<Vec<_>, _>>()?;
     let rows = checked_rows(rows)?;
     let (created, replaced) = ctx.store.import_tag_info(&rows, now_unix_s()).await?;
+    republish_kinds(&ctx).await;
     Ok(Json(ImportSummary { created, replaced }))
+}
+
+/// Sends the registry's kinds to the pipeline after a change, so the trackers of tags whose
+/// kind changed re-match their tracking profile. The change is stored already: a failed
+/// read is logged, and the kinds follow at the next change.
+async fn republish_kinds(ctx: &ApiContext) {
+    match ctx.store.registry().await {
+        Ok(entries) => ctx.pipeline.publish_kinds(&entries),
+        Err(e) => {
+            tracing::warn!(error = %e, "tag registry not re-read: tracking profiles by kind not updated")
+        }
+    }
 }
 
 /// A body's JSON as `T` if it is an object: serde's derived structs also take an array of
