@@ -34,7 +34,7 @@ use crate::common::temp_dir;
 // A minimal WebDriver client
 
 /// A chromedriver process and one browser session, both ended when dropped.
-struct Browser {
+pub(crate) struct Browser {
     driver: Child,
     /// `http://127.0.0.1:PORT/session/ID`.
     session: String,
@@ -42,13 +42,13 @@ struct Browser {
 }
 
 impl Browser {
-    fn start(width: u32, height: u32) -> Browser {
+    pub(crate) fn start(width: u32, height: u32) -> Browser {
         Browser::start_in(width, height, None)
     }
 
     /// A browser whose clock is in time zone `tz` (an IANA name: `TZ` of the browser
     /// process) and whose language is US English, when given.
-    fn start_in(width: u32, height: u32, tz: Option<&str>) -> Browser {
+    pub(crate) fn start_in(width: u32, height: u32, tz: Option<&str>) -> Browser {
         let mut cmd = Command::new("chromedriver");
         let mut extra = Vec::new();
         if let Some(tz) = tz {
@@ -123,12 +123,12 @@ impl Browser {
         call(method, &format!("{}{path}", self.session), body).unwrap_or_else(|e| panic!("{e}"))
     }
 
-    fn goto(&self, url: &str) {
+    pub(crate) fn goto(&self, url: &str) {
         self.cmd("POST", "/url", Some(json!({ "url": url })));
     }
 
     /// Runs `script` (a function body; `arguments[i]` are `args`) and returns its value.
-    fn js(&self, script: &str, args: Value) -> Value {
+    pub(crate) fn js(&self, script: &str, args: Value) -> Value {
         self.cmd(
             "POST",
             "/execute/sync",
@@ -137,7 +137,7 @@ impl Browser {
     }
 
     /// Runs `script` whose last argument is the callback to call with the result.
-    fn js_async(&self, script: &str, args: Value) -> Value {
+    pub(crate) fn js_async(&self, script: &str, args: Value) -> Value {
         self.cmd(
             "POST",
             "/execute/async",
@@ -145,7 +145,7 @@ impl Browser {
         )
     }
 
-    fn element(&self, css: &str) -> String {
+    pub(crate) fn element(&self, css: &str) -> String {
         let v = self.cmd(
             "POST",
             "/element",
@@ -160,7 +160,7 @@ impl Browser {
 
     /// Clicks the element; found again if the page re-rendered it in between (the tag list
     /// is redrawn as estimates arrive).
-    fn click(&self, css: &str) {
+    pub(crate) fn click(&self, css: &str) {
         for _ in 0..5 {
             let id = self.element(css);
             let url = format!("{}/element/{id}/click", self.session);
@@ -173,7 +173,7 @@ impl Browser {
         panic!("{css} kept going stale");
     }
 
-    fn type_into(&self, css: &str, text: &str) {
+    pub(crate) fn type_into(&self, css: &str, text: &str) {
         let id = self.element(css);
         self.cmd(
             "POST",
@@ -190,7 +190,7 @@ impl Browser {
 
     /// Mouse clicks (`clicks` in a row, 2 for a double-click) at a point of the viewport,
     /// CSS pixels, as a user's mouse makes them (pointer, mouse and click events).
-    fn click_at(&self, x: i64, y: i64, clicks: usize) {
+    pub(crate) fn click_at(&self, x: i64, y: i64, clicks: usize) {
         let mut actions = vec![
             json!({"type": "pointerMove", "x": x, "y": y, "origin": "viewport", "duration": 0}),
         ];
@@ -222,7 +222,7 @@ impl Browser {
         self.cmd("DELETE", "/actions", None);
     }
 
-    fn screenshot(&self, path: &Path) {
+    pub(crate) fn screenshot(&self, path: &Path) {
         let b64 = self.cmd("GET", "/screenshot", None);
         let png = base64::engine::general_purpose::STANDARD
             .decode(b64.as_str().expect("base64 screenshot"))
@@ -233,7 +233,7 @@ impl Browser {
 
     /// The browser's console since the last call (chromedriver's log: also network errors,
     /// CSP violations and script errors the page's own hooks cannot see).
-    fn console(&self) -> Vec<Value> {
+    pub(crate) fn console(&self) -> Vec<Value> {
         self.cmd("POST", "/se/log", Some(json!({"type": "browser"})))
             .as_array()
             .cloned()
@@ -241,7 +241,7 @@ impl Browser {
     }
 
     /// Polls `f` until it returns `Some`, or panics after `secs` naming `what`.
-    fn wait<T>(&self, what: &str, secs: u64, mut f: impl FnMut(&Browser) -> Option<T>) -> T {
+    pub(crate) fn wait<T>(&self, what: &str, secs: u64, mut f: impl FnMut(&Browser) -> Option<T>) -> T {
         let deadline = Instant::now() + Duration::from_secs(secs);
         loop {
             if let Some(v) = f(self) {
@@ -376,6 +376,29 @@ fn frames(t0: f64, t_from: f64, t_to: f64, nlos_from: f64) -> Vec<Frame> {
     out
 }
 
+/// `n` tags `C000`.. standing on a 4 cm grid of 20 columns from (8.6, 1.2): two epochs at
+/// `t` and `t + 0.5` of exact ranges (a crowd in a corner of the room).
+fn crowd_frames(t: f64, n: usize) -> Vec<Frame> {
+    let anchors = ROOM.anchors();
+    let mut out = Vec::new();
+    for dt in [0.0, 0.5] {
+        for k in 0..n {
+            let (x, y) = (8.6 + (k % 20) as f64 * 0.04, 1.2 + (k / 20) as f64 * 0.04);
+            for a in &anchors {
+                let [ax, ay, _] = a.position;
+                let d = ((x - ax).powi(2) + (y - ay).powi(2)).sqrt();
+                let line = format!(
+                    r#"{{"type":"range","t":{},"tag":"C{k:03}","anchor":"{}","distance_m":{d}}}"#,
+                    t + dt,
+                    a.id
+                );
+                out.push(Frame::from_json(&line).expect("frame"));
+            }
+        }
+    }
+    out
+}
+
 /// A floor plan: the room's outline, two inner walls and a door.
 fn floorplan_svg() -> String {
     r##"<?xml version="1.0" encoding="UTF-8"?>
@@ -453,11 +476,28 @@ fn send(s: &Server, frames: &[Frame], session: u64) {
 // -------------------------------------------------------------------------------------------
 // What the page shows, read back from the rendered SVG
 
+/// The layout on a tablet: the map's share of the height, the visible controls smaller
+/// than a 32 px tap target, the elements that scroll on their own.
+const TABLET_JS: &str = r#"
+const small = [];
+for (const el of document.querySelectorAll('#topbar button, #topbar .toggle, #topbar select, #panel button, #panel select, #panel input:not([type=checkbox]), #panel .toggle, #tag-list li')) {
+  const r = el.getBoundingClientRect();
+  if (r.width === 0 || r.height === 0 || el.closest('[hidden]')) continue;
+  if (r.height < 32 || r.width < 32) small.push(`${el.id || el.className || el.tagName} ${Math.round(r.width)}x${Math.round(r.height)}`);
+}
+const scrollers = [];
+for (const el of document.querySelectorAll('body *')) {
+  const s = getComputedStyle(el);
+  if ((s.overflowY === 'auto' || s.overflowY === 'scroll') && el.scrollHeight > el.clientHeight + 1) scrollers.push(el.id || el.className || el.tagName);
+}
+const m = document.getElementById('map-wrap').getBoundingClientRect();
+return { map_share: m.height / window.innerHeight, small, scrollers };
+"#;
+
 /// Rendered centres (CSS pixels) of the anchors and of the tag markers, with the markers'
 /// data, the links and the ellipses.
 const SNAPSHOT_JS: &str = r#"
-const centre = (el) => { const r = el.getBoundingClientRect(); return [r.left + r.width / 2, r.top + r.height / 2]; };
-const out = { anchors: {}, tags: {}, links: [], ellipses: {} };
+const out = { anchors: {}, tags: {}, links: [], ellipses: {}, labels: {}, clusters: [] };
 for (const a of document.querySelectorAll('.anchor-marker')) {
   // The marker is a triangle around the anchor (apex r above it, base 0.8 r below, 2 r wide):
   // the anchor is at its vertices' mean x and half its width below its apex.
@@ -466,21 +506,18 @@ for (const a of document.querySelectorAll('.anchor-marker')) {
   const half = (Math.max(...xs) - Math.min(...xs)) / 2;
   out.anchors[a.dataset.anchor] = { c: [r.left + xs.reduce((s, v) => s + v, 0) / xs.length, r.top + Math.min(...ys) + half], health: a.dataset.health };
 }
-for (const m of document.querySelectorAll('.tag-marker')) {
-  const g = m.closest('g');
-  if (g.getAttribute('display') === 'none') continue;
-  out.tags[m.dataset.tag + (g.dataset.history ? '@history' : '')] = {
-    c: centre(m), x: +m.dataset.xM, y: +m.dataset.yM, tx: +m.dataset.targetXM, ty: +m.dataset.targetYM,
-    t: +m.dataset.t, rowT: m.dataset.rowT ? +m.dataset.rowT : null, status: m.dataset.status };
+// The tags are drawn on the canvas: what the last frame drew (page pixels, metres), the
+// canvas's colour at each marker's centre, its links and ellipses.
+const d = belfry.drawn();
+for (const [k, m] of Object.entries(d.markers)) {
+  out.tags[k] = { c: m.c, x: m.x, y: m.y, tx: m.tx, ty: m.ty, t: m.t, rowT: m.rowT, status: m.status,
+    fill: m.fill, painted: m.painted, shape: m.shape, trail: m.trail };
+  if (m.ellipse && !k.endsWith('@history')) out.ellipses[k] = m.ellipse;
 }
-for (const l of document.querySelectorAll('line.link[data-tag]')) {
-  out.links.push({ tag: l.dataset.tag, anchor: l.dataset.anchor, fate: l.dataset.fate, nlos: l.dataset.nlosProbability,
-    dash: getComputedStyle(l).strokeDasharray, stroke: getComputedStyle(l).stroke });
-}
-for (const e of document.querySelectorAll('ellipse.tag-ellipse[data-tag]')) {
-  if (e.getAttribute('display') === 'none') continue;
-  out.ellipses[e.dataset.tag] = { a: +e.dataset.aM, b: +e.dataset.bM, angle: +e.dataset.angleRad, rx: +e.getAttribute('rx') };
-}
+out.links = d.links.filter((l) => !l.history);
+out.labels = d.labels;
+out.clusters = d.clusters;
+out.k = d.k;
 return out;
 "#;
 
@@ -653,6 +690,124 @@ fn the_dashboard_shows_live_tags_link_fates_and_history_in_a_real_browser() {
         "R1 drawn at {p1:?}, server says {want1:?}"
     );
 
+    // Drawn on the canvas: its centre is painted in the fill of its status (ok: #1f6feb).
+    assert_eq!(snap1["tags"]["R1"]["status"], rest1["status"]);
+    if rest1["status"] == "ok" {
+        assert_eq!(
+            snap1["tags"]["R1"]["painted"],
+            json!([31, 111, 235, 255]),
+            "R1's centre"
+        );
+    }
+
+    // Never an older position over a newer one: messages older than the one shown (with a
+    // covariance and without) are counted and change nothing.
+    let older_before = b.js("return belfry.perf.raw.older;", json!([]));
+    for cov in [rest1["cov"].clone(), Value::Null] {
+        let mut old = rest1.clone();
+        old["t"] = json!(rest1["t"].as_f64().unwrap() - 5.0);
+        old["x"] = json!(rest1["x"].as_f64().unwrap() + 3.0);
+        old["y"] = json!(rest1["y"].as_f64().unwrap() + 2.0);
+        old["cov"] = cov;
+        b.js(
+            "belfry.onMessage(arguments[0]); belfry.redraw();",
+            json!([old.to_string()]),
+        );
+    }
+    let frame0 = b.js("return belfry.drawn().frame;", json!([]));
+    let snap = b.wait("a frame after the older messages", 10, |b| {
+        b.js("belfry.redraw();", json!([]));
+        let snap = b.js(SNAPSHOT_JS, json!([]));
+        let f = b.js("return belfry.drawn().frame;", json!([]));
+        (f.as_u64()? > frame0.as_u64()? + 1).then_some(snap)
+    });
+    let m = &snap["tags"]["R1"];
+    assert_eq!(
+        m["t"], rest1["t"],
+        "an older message replaced R1's estimate"
+    );
+    assert!(
+        close(marker_metres(&snap, "R1"), want1, 0.05),
+        "an older message moved R1: {m}"
+    );
+    assert_eq!(
+        b.js("return belfry.perf.raw.older;", json!([])).as_u64(),
+        older_before.as_u64().map(|n| n + 2)
+    );
+
+    // Labels: at this zoom the three tags are metres apart and every label is drawn; zoomed
+    // out to ~2 px/m every label overlaps the others, so only the first in order (by id,
+    // none selected: H1) is drawn, and no two drawn labels overlap.
+    for id in ["R1", "N1", "H1"] {
+        assert_eq!(
+            snap["labels"][id]["shown"], true,
+            "{id}'s label: {}",
+            snap["labels"]
+        );
+    }
+    assert_eq!(
+        snap["tags"]["R1"]["trail"],
+        json!(7),
+        "short trails: 6 estimates and the marker"
+    );
+    let k = b.js("return belfry.view.k;", json!([])).as_f64().unwrap();
+    b.js(
+        "const m = document.getElementById('map'); const r = m.getBoundingClientRect();
+         m.dispatchEvent(new WheelEvent('wheel', { deltaY: arguments[0], clientX: r.left + r.width / 2,
+           clientY: r.top + r.height / 2, bubbles: true, cancelable: true }));",
+        json!([(k / 2.0).ln() / 0.0015]),
+    );
+    let labels = b.wait("the zoomed-out labels", 10, |b| {
+        let snap = b.js(SNAPSHOT_JS, json!([]));
+        let k = snap["k"].as_f64()?;
+        ((k - 2.0).abs() < 1e-6 && snap["tags"].as_object()?.len() == 3)
+            .then_some(snap["labels"].clone())
+    });
+    let shown: Vec<&str> = ["H1", "N1", "R1"]
+        .into_iter()
+        .filter(|id| labels[*id]["shown"] == true)
+        .collect();
+    assert_eq!(shown, ["H1"], "zoomed out: {labels}");
+    let rect = |id: &str| -> [f64; 4] {
+        let r = labels[id]["rect"].as_array().unwrap();
+        [0, 1, 2, 3].map(|i| r[i].as_f64().unwrap())
+    };
+    let overlap = |a: [f64; 4], b: [f64; 4]| {
+        a[0] < b[0] + b[2] && b[0] < a[0] + a[2] && a[1] < b[1] + b[3] && b[1] < a[1] + a[3]
+    };
+    for id in ["N1", "R1"] {
+        assert!(
+            overlap(rect(id), rect("H1")),
+            "{id}'s label would not overlap H1's: {labels}"
+        );
+    }
+    // Long trails: every estimate kept (R1 has had more than 6).
+    b.click("#toggle-trails");
+    b.click("#fit-view");
+    b.wait("long trails", 10, |b| {
+        let snap = b.js(SNAPSHOT_JS, json!([]));
+        (snap["tags"]["R1"]["trail"].as_u64()? > 7).then_some(())
+    });
+    b.click("#toggle-trails");
+
+    // The header's summary counts what GET /api/v1/tags says.
+    b.wait("the status summary", 15, |b| {
+        let tags = http_get(&server.url("/api/v1/tags")).ok()?;
+        let tags = tags.as_array()?;
+        let sum = b.js(
+            "const s = document.getElementById('summary'); const out = { total: +s.dataset.total };
+             for (const b of s.querySelectorAll('[data-status]')) out[b.dataset.status] = +b.dataset.count;
+             return out;",
+            json!([]),
+        );
+        let mut want = json!({"total": tags.len(), "ok": 0, "dead_reckoning": 0, "degraded": 0, "lost": 0});
+        for t in tags {
+            let s = t["status"].as_str()?;
+            want[s] = json!(want[s].as_u64()? + 1);
+        }
+        (sum == want).then_some(())
+    });
+
     // N1's last 3 s: A3's range 3 m long.
     let t2 = now();
     let phase2 = frames(t0, t1 - 8.0, t2, t2 - 3.0);
@@ -780,6 +935,69 @@ fn the_dashboard_shows_live_tags_link_fates_and_history_in_a_real_browser() {
         (v == json!("ok")).then_some(())
     });
 
+    // A click on a marker of the canvas selects its tag (the detail shows it).
+    let snap = b.js(SNAPSHOT_JS, json!([]));
+    let c = &snap["tags"]["N1"]["c"];
+    let clicks_before = b.js("return belfry.perf.raw.clicks.length;", json!([]));
+    b.click_at(
+        c[0].as_f64().unwrap().round() as i64,
+        c[1].as_f64().unwrap().round() as i64,
+        1,
+    );
+    b.wait("N1 selected by a click on the map", 10, |b| {
+        let v = b.js(
+            "return belfry.state.selected === 'N1' && !document.getElementById('tag-detail').hidden
+               && document.getElementById('detail-id').textContent;",
+            json!([]),
+        );
+        (v == json!("N1")).then_some(())
+    });
+    b.wait("the click timed", 10, |b| {
+        let n = b.js("return belfry.perf.raw.clicks.length;", json!([]));
+        (n.as_u64()? > clicks_before.as_u64()?).then_some(())
+    });
+    // The status filter: the map and the list show exactly the tags of that status.
+    let tags = http_get(&server.url("/api/v1/tags")).unwrap();
+    let status = tags[0]["status"].as_str().unwrap().to_owned();
+    let mut want: Vec<String> = tags
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|t| t["status"] == status.as_str())
+        .map(|t| t["id"].as_str().unwrap().to_owned())
+        .collect();
+    want.sort();
+    b.js(
+        "const s = document.getElementById('filter-status'); s.value = arguments[0]; s.dispatchEvent(new Event('change'));",
+        json!([status]),
+    );
+    b.wait("the filtered map and list", 10, |b| {
+        let v = b.js(
+            "const d = belfry.drawn(); return { map: Object.keys(d.markers).sort(),
+               list: [...document.querySelectorAll('#tag-list li')].map(l => l.dataset.tag) };",
+            json!([]),
+        );
+        (v["map"] == json!(want) && v["list"] == json!(want)).then_some(())
+    });
+    b.js(
+        "const s = document.getElementById('filter-status'); s.value = 'lost'; s.dispatchEvent(new Event('change'));",
+        json!([]),
+    );
+    if status != "lost" {
+        b.wait("no lost tag shown", 10, |b| {
+            let v = b.js(
+                "return Object.keys(belfry.drawn().markers).length;",
+                json!([]),
+            );
+            (v == json!(0)).then_some(())
+        });
+    }
+    b.js(
+        "const s = document.getElementById('filter-status'); s.value = ''; s.dispatchEvent(new Event('change'));",
+        json!([]),
+    );
+    b.click("#tag-list li[data-tag='R1']");
+
     // 6. The geometry overlay, then the screenshot.
     b.click("#fit-view");
     b.click("#toggle-geometry");
@@ -836,6 +1054,52 @@ fn the_dashboard_shows_live_tags_link_fates_and_history_in_a_real_browser() {
         close(shown, stored, 0.05),
         "played back at {shown:?}, stored {stored:?}"
     );
+    // The badge, the detail, the list, the summary and the clock say what is shown: the
+    // playback (R1 is selected), the stored row's values, not the live ones.
+    let sync = b.js(
+        "const d = document.getElementById('tag-detail'); const f = (k) => d.querySelector(`dd[data-field='${k}']`);
+         const c = document.getElementById('clock');
+         return { badge: document.getElementById('conn-status').dataset.state,
+           text: document.getElementById('conn-status').textContent, source: d.dataset.source, t: +d.dataset.t,
+           position: f('position') && f('position').textContent, status: f('status') && f('status').textContent,
+           list: [...document.querySelectorAll('#tag-list li')].map(l => l.dataset.tag),
+           total: +document.getElementById('summary').dataset.total, clockMode: c.dataset.mode, clockT: +c.dataset.t };",
+        json!([]),
+    );
+    assert_eq!(sync["badge"], "playback", "{sync}");
+    assert_eq!(sync["text"], "playback", "{sync}");
+    assert_eq!(sync["source"], "playback", "{sync}");
+    assert!(
+        (sync["t"].as_f64().unwrap() - row["t"].as_f64().unwrap()).abs() < 1e-6,
+        "{sync}"
+    );
+    assert_eq!(
+        sync["position"],
+        format!(
+            "{:.2}, {:.2}, {:.2} m",
+            row["x"].as_f64().unwrap(),
+            row["y"].as_f64().unwrap(),
+            row["z"].as_f64().unwrap()
+        ),
+        "{sync}"
+    );
+    assert_eq!(sync["status"], row["status"], "{sync}");
+    // (The list is virtualised: its rows are in the page when the panel shows them.)
+    b.js("document.getElementById('panel').scrollTop = 0;", json!([]));
+    b.wait("the list of the playback", 10, |b| {
+        let v = b.js(
+            "return [...document.querySelectorAll('#tag-list li')].map(l => l.dataset.tag);",
+            json!([]),
+        );
+        (v == json!(["R1"])).then_some(())
+    });
+    assert_eq!(sync["total"], 1, "{sync}");
+    assert_eq!(sync["clockMode"], "history", "{sync}");
+    assert_eq!(
+        sync["clockT"].as_f64().unwrap(),
+        row["t"].as_f64().unwrap().floor(),
+        "{sync}"
+    );
     b.js(
         "const s = document.getElementById('history-speed'); s.value = '60'; s.dispatchEvent(new Event('change'));",
         json!([]),
@@ -856,6 +1120,72 @@ fn the_dashboard_shows_live_tags_link_fates_and_history_in_a_real_browser() {
     assert_eq!(lines.len(), rows.len() + 1, "one CSV line per stored row");
     let t_csv: f64 = lines[1].split(',').next().unwrap().parse().unwrap();
     assert!((t_csv - first_t).abs() < 1e-6);
+    b.click("#history-live");
+    b.wait("the live badge back", 10, |b| {
+        let v = b.js(
+            "return document.getElementById('conn-status').dataset.state;",
+            json!([]),
+        );
+        (v == json!("live")).then_some(())
+    });
+
+    // All tags played back together, exported in one file.
+    let n1_rows = stored_track(&server, "N1");
+    let h1_rows = stored_track(&server, "H1");
+    b.js(
+        "document.getElementById('history-tag').value = '*';",
+        json!([]),
+    );
+    b.click("#history-load");
+    b.wait("every tag played back", 15, |b| {
+        let v = b.js(
+            "belfry.redraw(); return belfry.history.recs.map(r => r.id + ':' + r.rows.length).sort();",
+            json!([]),
+        );
+        let want = json!([
+            format!("H1:{}", h1_rows.len()),
+            format!("N1:{}", n1_rows.len()),
+            format!("R1:{}", rows.len())
+        ]);
+        (v == want).then_some(())
+    });
+    b.js(
+        "const s = document.getElementById('history-scrubber');
+         s.value = s.max; s.dispatchEvent(new Event('input'));",
+        json!([]),
+    );
+    let snap = b.wait("the played-back markers", 10, |b| {
+        let snap = b.js(SNAPSHOT_JS, json!([]));
+        let all = ["R1", "N1", "H1"]
+            .iter()
+            .all(|id| snap["tags"][format!("{id}@history")].is_object());
+        all.then_some(snap)
+    });
+    let n1_last = n1_rows.last().unwrap();
+    assert!(close(
+        marker_metres(&snap, "N1@history"),
+        (
+            n1_last["x"].as_f64().unwrap(),
+            n1_last["y"].as_f64().unwrap()
+        ),
+        0.05
+    ));
+    let csv = b.js_async(
+        "const done = arguments[arguments.length - 1]; belfry.exportCsv(false).then(done, e => done('error: ' + e));",
+        json!([]),
+    );
+    let csv = csv.as_str().expect("CSV text");
+    let lines: Vec<&str> = csv.lines().collect();
+    assert!(lines[0].starts_with("tag,t,x,y,z,status"), "{}", lines[0]);
+    assert_eq!(
+        lines.len(),
+        rows.len() + n1_rows.len() + h1_rows.len() + 1,
+        "one line per stored row of each"
+    );
+    assert_eq!(
+        lines.iter().filter(|l| l.starts_with("N1,")).count(),
+        n1_rows.len()
+    );
     b.click("#history-live");
 
     no_page_errors(&b);
@@ -892,6 +1222,76 @@ fn the_dashboard_shows_live_tags_link_fates_and_history_in_a_real_browser() {
     let errors = b.js("return window.__belfryErrors;", json!([]));
     assert_eq!(errors, json!([]), "the page reported errors");
 
+    // 8b. A crowd of 200 more tags: clustered when zoomed out, a cluster tapped zooms in; the
+    // tag list is virtualised (only the rows near the panel's visible part are in the page).
+    let crowd = 200;
+    send(&server, &crowd_frames(now() - 1.0, crowd), 4);
+    let total = crowd + 3;
+    let snap = b.wait("the crowd clustered", 30, |b| {
+        b.js("belfry.redraw();", json!([]));
+        let snap = b.js(SNAPSHOT_JS, json!([]));
+        let n = b.js("return belfry.state.tags.size;", json!([]));
+        let clusters = snap["clusters"].as_array()?;
+        let in_clusters: u64 = clusters.iter().map(|c| c["n"].as_u64().unwrap()).sum();
+        let singles = snap["tags"].as_object()?.len() as u64;
+        (n == json!(total) && !clusters.is_empty() && in_clusters + singles == total as u64)
+            .then_some(snap)
+    });
+    for c in snap["clusters"].as_array().unwrap() {
+        assert!(
+            c["n"].as_u64().unwrap() >= 6,
+            "a cluster of fewer than 6: {c}"
+        );
+        for id in c["ids"].as_array().unwrap() {
+            assert!(id.as_str().unwrap().starts_with('C'), "{id} clustered: {c}");
+        }
+    }
+    let c = snap["clusters"][0]["c"].clone();
+    let k0 = b.js("return belfry.view.k;", json!([])).as_f64().unwrap();
+    b.click_at(
+        c[0].as_f64().unwrap().round() as i64,
+        c[1].as_f64().unwrap().round() as i64,
+        1,
+    );
+    b.wait("a tapped cluster zooms in", 10, |b| {
+        let k = b.js("return belfry.view.k;", json!([])).as_f64()?;
+        ((k / k0 - 2.0).abs() < 1e-9).then_some(())
+    });
+    b.click("#fit-view");
+    b.js("document.getElementById('panel').scrollTop = 0;", json!([]));
+    let list = b.wait("the virtualised list", 10, |b| {
+        let v = b.js(
+            "const ul = document.getElementById('tag-list');
+             return { rows: ul.querySelectorAll('li').length, height: ul.getBoundingClientRect().height,
+               count: document.getElementById('tag-count').textContent,
+               first: ul.querySelector('li') && ul.querySelector('li').dataset.tag };",
+            json!([]),
+        );
+        (v["count"] == json!(total.to_string()) && v["first"] == "C000").then_some(v)
+    });
+    assert!(list["rows"].as_u64().unwrap() < total as u64 / 2, "{list}");
+    assert!(
+        (list["height"].as_f64().unwrap() - (total * 34) as f64).abs() < 1.0,
+        "{list}"
+    );
+    assert_eq!(list["first"], "C000", "{list}");
+    // Scrolled to the list's end, the last tags by id are in the page, the first not.
+    b.js(
+        "const p = document.getElementById('panel'); const ul = document.getElementById('tag-list');
+         p.scrollTop += ul.getBoundingClientRect().bottom - p.getBoundingClientRect().bottom;",
+        json!([]),
+    );
+    b.wait("the list's end after scrolling", 10, |b| {
+        let v = b.js(
+            "return [...document.querySelectorAll('#tag-list li')].map(l => l.dataset.tag);",
+            json!([]),
+        );
+        let ids = v.as_array()?;
+        (ids.iter().any(|i| i == "R1") && !ids.iter().any(|i| i == "C000")).then_some(())
+    });
+    let errors = b.js("return window.__belfryErrors;", json!([]));
+    assert_eq!(errors, json!([]), "the page reported errors");
+
     // 9. A tablet in portrait: the panel starts collapsed and opens on demand.
     drop(b);
     let tablet = Browser::start(800, 1100);
@@ -911,6 +1311,12 @@ fn the_dashboard_shows_live_tags_link_fates_and_history_in_a_real_browser() {
         );
         v.as_bool().filter(|v| *v)
     });
+    // The map takes at least 70 % of the height; every control is a 32 px tap target; the
+    // panel is the one scroll area.
+    let layout = tablet.js(TABLET_JS, json!([]));
+    assert!(layout["map_share"].as_f64().unwrap() >= 0.7, "{layout}");
+    assert_eq!(layout["small"], json!([]), "controls under 32 px: {layout}");
+    assert_eq!(layout["scrollers"], json!(["panel"]), "{layout}");
     tablet.screenshot(&repo_root().join("target/test-artifacts/dashboard-tablet.png"));
     no_page_errors(&tablet);
     server.stop();
@@ -1127,8 +1533,11 @@ out.newZoneButton = seen(document.getElementById('zone-new'));
 out.editor = seen(document.getElementById('zone-editor'));
 out.error = seen(document.getElementById('zone-error')) ? document.getElementById('zone-error').textContent : null;
 for (const c of document.querySelectorAll('#layer-draft .zone-vertex')) out.draft.push([+c.dataset.xM, +c.dataset.yM]);
-out.zonesUnderTags = Boolean(document.getElementById('layer-zones').compareDocumentPosition(
-  document.getElementById('layer-tags')) & Node.DOCUMENT_POSITION_FOLLOWING);
+// The zones are a layer of the SVG; the tags are on the canvas that follows it (over it).
+out.zonesUnderTags = document.getElementById('layer-zones').closest('svg').id === 'map'
+  && Boolean(document.getElementById('map').compareDocumentPosition(
+    document.getElementById('map-canvas')) & Node.DOCUMENT_POSITION_FOLLOWING)
+  && getComputedStyle(document.getElementById('map-canvas')).position === 'absolute';
 return out;
 "#;
 
@@ -1453,9 +1862,9 @@ fn zones_are_drawn_edited_and_their_events_listed_live_in_a_real_browser() {
     // API gives it.
     let shown = b.wait("R1 labelled with its registry name", 20, |b| {
         let v = b.js(
-            "const g = document.querySelector('g.tag[data-tag=\"R1\"]');\
+            "const l = belfry.drawn().labels.R1;\
              const li = document.querySelector('#tag-list li[data-tag=\"R1\"] .name');\
-             return g && li ? { label: g.querySelector('.tag-label').textContent, item: li.textContent } : null;",
+             return l && l.shown && li ? { label: l.text, item: li.textContent } : null;",
             json!([]),
         );
         (v["label"] == r1_name.as_str()).then_some(v)
@@ -1473,6 +1882,25 @@ fn zones_are_drawn_edited_and_their_events_listed_live_in_a_real_browser() {
             clock(t, 19_800)
         );
     }
+    // The header's clock: now, on India's clock, its zone named.
+    let c = b.js(
+        "const c = document.getElementById('clock'); return { text: c.textContent, t: +c.dataset.t, tz: c.dataset.tz, mode: c.dataset.mode };",
+        json!([]),
+    );
+    // (ICU's canonical name of the zone is still the old one.)
+    assert!(
+        c["tz"] == "Asia/Kolkata" || c["tz"] == "Asia/Calcutta",
+        "{c}"
+    );
+    assert_eq!(c["mode"], "live", "{c}");
+    let ct = c["t"].as_f64().unwrap();
+    assert!((ct - now()).abs() < 5.0, "{c}");
+    let text = c["text"].as_str().unwrap();
+    assert!(
+        text.contains(&clock(ct, 19_800)) && text.contains("GMT+5:30"),
+        "{c}: not {} GMT+5:30",
+        clock(ct, 19_800)
+    );
     // Filtered by kind: exactly the stored enters, then the stored exits.
     for kind in ["enter", "exit"] {
         b.js(

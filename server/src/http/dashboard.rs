@@ -22,6 +22,8 @@ const INDEX_HTML: &str = include_str!("dashboard/index.html");
 const APP_JS: &str = include_str!("dashboard/app.js");
 /// Its zones layer, zone editing and events panel (a second script, created by the first).
 const ZONES_JS: &str = include_str!("dashboard/zones.js");
+/// Its tag layer on a canvas (a third script, created by the first).
+const MAP_JS: &str = include_str!("dashboard/map.js");
 /// Its style sheet.
 const APP_CSS: &str = include_str!("dashboard/app.css");
 
@@ -37,6 +39,7 @@ pub fn router() -> OpenApiRouter<ApiContext> {
         .routes(routes!(index))
         .routes(routes!(script))
         .routes(routes!(zones_script))
+        .routes(routes!(map_script))
         .routes(routes!(style))
 }
 
@@ -106,6 +109,21 @@ pub(super) async fn zones_script() -> Response {
     asset("text/javascript; charset=utf-8", ZONES_JS)
 }
 
+/// The dashboard's map script: the tag layer, drawn on a canvas.
+#[utoipa::path(
+    get,
+    path = "/dashboard/map.js",
+    operation_id = "dashboard_map_script",
+    tag = "dashboard",
+    responses(
+        (status = 200, description = "The script", body = String,
+            content_type = "text/javascript; charset=utf-8"),
+    )
+)]
+pub(super) async fn map_script() -> Response {
+    asset("text/javascript; charset=utf-8", MAP_JS)
+}
+
 /// The dashboard's style sheet.
 #[utoipa::path(
     get,
@@ -125,14 +143,15 @@ pub(super) async fn style() -> Response {
 mod tests {
     use super::*;
 
-    /// The page loads only its own three assets, from the paths served here, and nothing from
+    /// The page loads only its own four assets, from the paths served here, and nothing from
     /// another host (the dashboard must work on a closed network).
     #[test]
     fn the_page_refers_only_to_its_own_assets() {
         assert!(INDEX_HTML.contains("src=\"/dashboard/app.js\""));
         assert!(INDEX_HTML.contains("src=\"/dashboard/zones.js\""));
+        assert!(INDEX_HTML.contains("src=\"/dashboard/map.js\""));
         assert!(INDEX_HTML.contains("href=\"/dashboard/app.css\""));
-        for text in [INDEX_HTML, APP_JS, ZONES_JS, APP_CSS] {
+        for text in [INDEX_HTML, APP_JS, ZONES_JS, MAP_JS, APP_CSS] {
             for remote in ["http://", "https://", "//cdn", "@import"] {
                 let hits: Vec<_> = text
                     .match_indices(remote)

@@ -44,8 +44,19 @@ function main() {
   const ANCHOR_NLOS_SHARE = 0.3;
   // A gateway not heard from for this long is "stale".
   const GATEWAY_STALE_S = 15;
+  // Estimates kept per tag for its trail; drawn: the last TRAIL_SHORT, or all with
+  // "long trails" on.
   const TRAIL_POINTS = 40;
+  const TRAIL_SHORT = 6;
   const MAX_BACKOFF_MS = 15000;
+  // The badge says "behind" when even the freshest estimate of the last second is this much
+  // older (on the browser's clock, less the smallest age seen: clocks may disagree) than the
+  // freshest ones usually are; "dropping" for this long after the server said it dropped
+  // messages for the page.
+  const BEHIND_S = 2;
+  const DROPPING_MS = 30000;
+  // Rows of the virtualised tag list, CSS pixels (a tap target: at least 32).
+  const ROW_H = 34;
 
   // ---------------------------------------------------------------------------------------
   // State
@@ -61,7 +72,12 @@ function main() {
     follow: false,
     conn: "connecting",
     lagged: 0,
+    laggedAtMs: -Infinity,
+    // How far behind the page is (s): see BEHIND_S.
+    behindS: 0,
     mode: "live",
+    // The map and the list show the tags that pass these ("" = any).
+    filter: { status: "", kind: "", group: "" },
     // What the token may do, from the API's `X-Belfry-Access` header: "read", "admin",
     // "open" (no tokens configured), or null before the first answer.
     access: null,
@@ -69,9 +85,28 @@ function main() {
   // The zones layer and the events panel (zones.js), created before the first render.
   let zones = null;
   const view = { cx: 0, cy: 0, k: 40, w: 0, h: 0, userMoved: false };
+  // Playback: `tags` the played-back ids, `tracks` id -> stored rows, `recs` one record per
+  // played-back tag at the cursor (what the map, the list and the detail show); `tag` and
+  // `rows` are the first tag's (one-tag playback as before).
   const history = {
-    tag: null, rows: [], t0: 0, t1: 0, cur: 0, playing: false, speed: 5, from: 0, to: 0,
+    tag: null, tags: [], tracks: new Map(), recs: [], rows: [], t0: 0, t1: 0, cur: 0,
+    playing: false, speed: 5, from: 0, to: 0,
   };
+  // Figures for the browser benchmark and the console (`belfry.perf`): nothing depends on them.
+  const perf = {
+    msgs: 0, estimates: 0, older: 0, frames: 0, draws: 0, drawMs: 0,
+    frameStamps: new Float64Array(4096), frameN: 0,
+    // Age of each estimate (browser clock minus its `t`) when a frame first drew it.
+    lag: new Float64Array(1 << 16), lagN: 0,
+    clicks: [], longTaskMs: 0, since: performance.now(),
+  };
+  // Set whenever what the canvas shows changed; the next frame draws, the others do nothing.
+  let dirty = true;
+  // Tags whose marker is gliding to its latest estimate.
+  const animating = new Set();
+  // The live records that pass the filter, sorted by id; rebuilt when `filterDirty`.
+  let visible = [];
+  let filterDirty = true;
   let world = { xmin: 0, ymin: 0, xmax: 10, ymax: 10 };
 
   const $ = (id) => document.getElementById(id);
@@ -218,10 +253,15 @@ function main() {
       const newer = !rec.est || s.t > rec.est.t;
       if (newer) {
         rec.est = { tag: s.id, t: s.t, x: s.x, y: s.y, z: s.z, cov: null, ranges: [], status: s.status };
+        rec.ellipse = null;
         moveTag(rec, s.x, s.y, false);
       }
-      if (newer || s.t === rec.est.t || s.status === "lost") rec.status = s.status;
+      if (newer || s.t === rec.est.t || s.status === "lost") setStatus(rec, s.status);
     }
+    filterDirty = true;
+    dirty = true;
+    renderFilterOptions();
+    renderSummary();
     // Full estimates (covariance, ranges) for a first picture; the stream brings the rest.
     const few = list.filter((s) => !state.tags.get(s.id).est.cov).slice(0, 50);
     await Promise.all(few.map(async (s) => {
@@ -328,16 +368,7 @@ function main() {
       run("tags", loadTags());
       zones.streamOpened();
     };
-    sock.onmessage = (m) => {
-      let msg;
-      try { msg = JSON.parse(m.data); } catch (_) { return; }
-      if (msg.type) {
-        if (msg.type === "event") zones.onEvent(msg);
-        if (msg.type === "lagged") { state.lagged += msg.dropped || 0; zones.lagged(); }
-        return; // notices of other types: ignored, as the API asks
-      }
-      onEstimate(msg, true);
-    };
+    sock.onmessage = (m) => handleMessage(m.data);
     sock.onclose = () => {
       if (ws !== sock) return; // replaced on purpose
       ws = null;
@@ -349,25 +380,86 @@ function main() {
       reconnectTimer = setTimeout(() => { reconnectTimer = null; if (!asking) connectStream(); }, delay);
     };
   }
+  // One message of the stream: an estimate, an event or a notice.
+  function handleMessage(data) {
+    perf.msgs += 1;
+    let msg;
+    try { msg = JSON.parse(data); } catch (_) { return; }
+    if (msg.type) {
+      if (msg.type === "event") zones.onEvent(msg);
+      if (msg.type === "lagged") {
+        state.lagged += msg.dropped || 0;
+        state.laggedAtMs = Date.now();
+        zones.lagged();
+        updateBadge();
+      }
+      return; // notices of other types: ignored, as the API asks
+    }
+    onEstimate(msg, true);
+  }
   function stopStream() {
     if (reconnectTimer) { clearTimeout(reconnectTimer); reconnectTimer = null; }
     if (ws) { const s = ws; ws = null; s.close(); }
   }
   function setConn(c) {
     state.conn = c;
+    updateBadge();
+  }
+  // The badge says what the map shows: "playback" during playback; else the stream's state,
+  // "dropping" while the server drops messages for the page, "behind" when what arrives is
+  // late (BEHIND_S).
+  function updateBadge() {
     const el = $("conn-status");
-    el.dataset.state = c;
-    el.textContent = state.lagged ? `${c} (${state.lagged} dropped)` : c;
+    let st = state.conn;
+    let text = state.conn;
+    if (state.mode === "history") {
+      st = "playback";
+      text = "playback";
+    } else if (state.conn === "live") {
+      if (Date.now() - state.laggedAtMs < DROPPING_MS) {
+        st = "dropping";
+        text = `dropping (${state.lagged} dropped)`;
+      } else if (state.behindS > BEHIND_S) {
+        st = "behind";
+        text = `behind ${fmt(state.behindS, 1)} s`;
+      } else if (state.lagged) {
+        text = `live (${state.lagged} dropped)`;
+      }
+    }
+    if (el.dataset.state !== st) el.dataset.state = st;
+    if (el.textContent !== text) el.textContent = text;
+  }
+
+  // Lateness: per second of the browser's clock the smallest age (now - t) of the estimates
+  // received; the page is behind by how much that exceeds the smallest seen in the last
+  // 5 minutes (the clocks of the gateways and of the browser need not agree).
+  const lateness = { windowStart: 0, windowMin: Infinity, mins: [] };
+  function noteAge(ageS, nowMs) {
+    if (nowMs - lateness.windowStart >= 1000) {
+      if (Number.isFinite(lateness.windowMin)) {
+        lateness.mins.push(lateness.windowMin);
+        if (lateness.mins.length > 300) lateness.mins.shift();
+        const base = Math.min(...lateness.mins);
+        state.behindS = Math.max(0, lateness.windowMin - base);
+        updateBadge();
+      }
+      lateness.windowStart = nowMs;
+      lateness.windowMin = Infinity;
+    }
+    if (ageS < lateness.windowMin) lateness.windowMin = ageS;
   }
 
   function tagRecord(id) {
     let rec = state.tags.get(id);
     if (!rec) {
       rec = {
-        id, est: null, status: "ok", receivedMs: 0, interval: 500,
-        from: null, to: null, animStart: 0, animDur: 0, shown: null, trail: [], el: null,
+        id, est: null, status: "ok", receivedMs: 0, interval: 500, ellipse: null,
+        from: null, to: null, animStart: 0, animDur: 0, shown: null, trail: [], drawnT: null,
+        // What the last frame drew (map.js): screen pixels, marker or cluster, its label.
+        px: 0, py: 0, drawnAs: null, labelShown: false,
       };
       state.tags.set(id, rec);
+      filterDirty = true;
     }
     return rec;
   }
@@ -383,19 +475,34 @@ function main() {
   function onEstimate(msg, live) {
     if (live && !state.tags.has(msg.tag)) loadTagsSoon();
     const rec = tagRecord(msg.tag);
-    if (rec.est && rec.est.cov && msg.t < rec.est.t) return; // older than what we show
+    // Never an older position over a newer one, whatever the message carries: estimates of a
+    // tag are compared by their time `t`. The same `t` again is taken only when it brings
+    // what the one shown lacks (the covariance and ranges a summary of GET /api/v1/tags has
+    // not).
+    if (rec.est && (msg.t < rec.est.t || (msg.t === rec.est.t && (rec.est.cov || !msg.cov)))) {
+      perf.older += 1;
+      return;
+    }
+    perf.estimates += 1;
     const now = performance.now();
+    if (live) noteAge(Date.now() / 1000 - msg.t, Date.now());
     if (rec.receivedMs) rec.interval = now - rec.receivedMs;
     rec.receivedMs = now;
     rec.est = msg;
-    rec.status = msg.status;
+    rec.ellipse = ellipse95(msg.cov);
+    setStatus(rec, msg.status);
     moveTag(rec, msg.x, msg.y, true);
     // Live: heard now. A first picture (the REST position at load): heard at the estimate's
     // time, on the browser's clock as far as the two clocks agree.
     const heardMs = live ? Date.now() : Math.min(Date.now(), msg.t * 1000);
     for (const r of msg.ranges || []) noteRange(r, heardMs);
-    renderTagListSoon();
     if (state.selected === msg.tag) renderDetailSoon();
+  }
+  function setStatus(rec, status) {
+    if (rec.status === status) return;
+    rec.status = status;
+    if (state.filter.status) filterDirty = true;
+    dirty = true;
   }
 
   // Moving from where the marker is now to the new estimate over about the time between
@@ -406,14 +513,17 @@ function main() {
       rec.shown = { x, y };
       rec.from = { x, y };
       rec.animDur = 0;
+      animating.delete(rec);
     } else {
       rec.from = { x: rec.shown.x, y: rec.shown.y };
       rec.animDur = Math.min(1000, Math.max(100, rec.interval));
+      animating.add(rec);
     }
     rec.to = { x, y };
     rec.animStart = now;
     rec.trail.push({ x, y });
     if (rec.trail.length > TRAIL_POINTS) rec.trail.shift();
+    dirty = true;
   }
 
   // Anchor health from the stream: when a range report last named the anchor (browser
@@ -541,6 +651,8 @@ function main() {
     if (zones) zones.render();
     renderAnchors();
     renderScaleBar();
+    // The canvas is drawn in the same transform: redraw it in the next frame.
+    dirty = true;
   }
 
   function niceStep(targetM) {
@@ -587,8 +699,6 @@ function main() {
       svgEl("title", {}, m).textContent = anchorTitle(a, h);
       svgEl("text", { class: "anchor-label", x: x + 9, y: y - 6 }, layer).textContent = a.id;
     }
-    // The list says what the map shows.
-    renderAnchorList();
   }
   function anchorTitle(a, h) {
     const heard = h.ago === null ? "not heard yet" : `last heard ${fmt(h.ago, 0)} s ago`;
@@ -596,94 +706,79 @@ function main() {
       `replaced ${Math.round(h.nlos * 100)} %, gated ${Math.round(h.gated * 100)} % of recent ranges`;
   }
 
-  // Per frame: tag markers (interpolated), ellipses, trails and links.
-  function renderDynamic(now) {
-    const tagsLayer = $("layer-tags");
-    const trailsLayer = $("layer-trails");
-    const linksLayer = $("layer-links");
-    linksLayer.replaceChildren();
-    const live = state.mode === "live";
-    const allLinks = $("toggle-links").checked;
-    if (live) {
-      for (const rec of state.tags.values()) {
-        if (!rec.to) continue;
-        const f = rec.animDur > 0 ? Math.min(1, (now - rec.animStart) / rec.animDur) : 1;
-        rec.shown = { x: rec.from.x + (rec.to.x - rec.from.x) * f, y: rec.from.y + (rec.to.y - rec.from.y) * f };
-        drawTag(rec, rec.est, rec.shown, rec.trail, tagsLayer, trailsLayer);
-        if (allLinks || state.selected === rec.id) drawLinks(rec.id, rec.est, rec.shown, linksLayer);
-      }
-      if (state.follow && state.selected && state.tags.get(state.selected)) {
-        const s = state.tags.get(state.selected).shown;
-        if (s && (Math.abs(s.x - view.cx) > 1e-6 || Math.abs(s.y - view.cy) > 1e-6)) {
-          view.cx = s.x; view.cy = s.y;
-          renderStatic();
-        }
-      }
-    } else {
-      drawHistory(tagsLayer, trailsLayer, linksLayer);
-    }
-  }
+  // ---------------------------------------------------------------------------------------
+  // The tag layer (map.js draws it on the canvas)
 
-  function tagElements(rec, tagsLayer, trailsLayer) {
-    if (rec.el) return rec.el;
-    const g = svgEl("g", { class: "tag", "data-tag": rec.id }, tagsLayer);
-    const ellipse = svgEl("ellipse", { class: "tag-ellipse", "data-tag": rec.id }, g);
-    const marker = svgEl("circle", { class: "tag-marker", "data-tag": rec.id, r: 7 }, g);
-    const title = svgEl("title", {}, marker);
-    const label = svgEl("text", { class: "tag-label" }, g);
-    label.textContent = rec.id;
-    const trail = svgEl("polyline", { class: "tag-trail", "data-tag": rec.id }, trailsLayer);
-    marker.addEventListener("click", () => select(rec.id, true));
-    rec.el = { g, ellipse, marker, title, label, trail };
-    return rec.el;
-  }
-
-  function drawTag(rec, est, shown, trail, tagsLayer, trailsLayer) {
-    const el = tagElements(rec, tagsLayer, trailsLayer);
-    const x = sx(shown.x);
-    const y = sy(shown.y);
-    // The history marker shows the stored row's status; a live one the latest word, which
-    // may be the server's "lost" for a tag that fell silent.
-    const status = rec === histRec ? est.status : rec.status;
-    el.marker.setAttribute("cx", x);
-    el.marker.setAttribute("cy", y);
-    el.marker.setAttribute("class", `tag-marker status-${status}${state.selected === rec.id ? " selected" : ""}`);
-    // Metres, for people in the console and for the tests: where the marker is drawn now,
-    // and the estimate it is moving to.
-    el.marker.dataset.xM = shown.x;
-    el.marker.dataset.yM = shown.y;
-    el.marker.dataset.targetXM = est ? est.x : shown.x;
-    el.marker.dataset.targetYM = est ? est.y : shown.y;
-    el.marker.dataset.t = est ? est.t : "";
-    el.marker.dataset.status = status;
-    // The registry's name and colour when the tag has them (GET /api/v1/tags), else the id.
+  // Whether a live record passes the filter of the map and the list.
+  function passes(rec) {
+    const f = state.filter;
     const info = rec.info || {};
-    const label = info.name || rec.id;
-    if (el.label.textContent !== label) el.label.textContent = label;
-    // The fill stays the status's (a lost tag must look lost); a registry colour rings it.
-    el.marker.style.stroke = info.colour || "";
-    el.marker.style.strokeWidth = info.colour ? "3" : "";
-    el.title.textContent = `${info.name ? `${info.name} (${rec.id})` : rec.id}${info.kind ? `, ${info.kind}` : ""}: ${status}, ${fmt(shown.x)}, ${fmt(shown.y)} m`;
-    el.label.setAttribute("x", x + 10);
-    el.label.setAttribute("y", y + 4);
-    const e = ellipse95(est && est.cov);
-    if (e) {
-      showSvg(el.ellipse, true);
-      el.ellipse.setAttribute("cx", x);
-      el.ellipse.setAttribute("cy", y);
-      el.ellipse.setAttribute("rx", Math.max(e.a * view.k, 0.5));
-      el.ellipse.setAttribute("ry", Math.max(e.b * view.k, 0.5));
-      // Screen y points down: a counter-clockwise angle in metres is clockwise on screen.
-      el.ellipse.setAttribute("transform", `rotate(${(-e.angle * 180) / Math.PI} ${x} ${y})`);
-      el.ellipse.dataset.aM = e.a;
-      el.ellipse.dataset.bM = e.b;
-      el.ellipse.dataset.angleRad = e.angle;
-    } else {
-      showSvg(el.ellipse, false);
+    if (f.status && rec.status !== f.status) return false;
+    if (f.kind && (info.kind || "") !== (f.kind === "-" ? "" : f.kind)) return false;
+    if (f.group && (info.group || "") !== (f.group === "-" ? "" : f.group)) return false;
+    return true;
+  }
+  function visibleLive() {
+    if (filterDirty) {
+      filterDirty = false;
+      visible = [...state.tags.values()].filter((r) => r.to && passes(r));
+      visible.sort((p, q) => (p.id < q.id ? -1 : p.id > q.id ? 1 : 0));
+      listDirty = true;
     }
-    const pts = trail.map((p) => `${sx(p.x)},${sy(p.y)}`);
-    pts.push(`${x},${y}`);
-    el.trail.setAttribute("points", pts.join(" "));
+    return visible;
+  }
+  // What the map, the list and the detail show now: live records, or those of the playback.
+  const shownRecs = () => (state.mode === "live" ? visibleLive() : history.recs);
+  function shownRec(id) {
+    if (state.mode === "live") return state.tags.get(id) || null;
+    return history.recs.find((r) => r.id === id) || null;
+  }
+
+  function drawNow() {
+    const t0 = performance.now();
+    const recs = shownRecs();
+    const allLinks = $("toggle-links").checked;
+    tagMap.draw(recs, {
+      selected: state.selected,
+      linksFor: (rec) => allLinks || state.selected === rec.id,
+      trailPoints: $("toggle-trails").checked ? TRAIL_POINTS : TRAIL_SHORT,
+      anchors: state.anchors,
+    });
+    perf.draws += 1;
+    perf.drawMs += performance.now() - t0;
+    if (state.mode !== "live") return;
+    // The age of each estimate when it is first drawn (the benchmark's "behind the stream").
+    const wall = Date.now() / 1000;
+    for (const rec of recs) {
+      if (rec.est && rec.drawnT !== rec.est.t) {
+        rec.drawnT = rec.est.t;
+        perf.lag[perf.lagN % perf.lag.length] = wall - rec.est.t;
+        perf.lagN += 1;
+      }
+    }
+  }
+
+  // What the last frame drew, in CSS pixels of the page and metres (for the browser tests
+  // and the console): markers by tag (`id@history` in playback), clusters, labels, links.
+  function drawn() {
+    const r = $("map-canvas").getBoundingClientRect();
+    const out = { markers: {}, clusters: [], labels: {}, links: tagMap.last.links.slice(), frame: tagMap.last.frame, k: tagMap.last.k };
+    for (const rec of tagMap.last.markers) {
+      const key = rec.history ? `${rec.id}@history` : rec.id;
+      const est = rec.drawnEst;
+      out.markers[key] = {
+        c: [r.left + rec.px, r.top + rec.py], px: rec.px, py: rec.py, x: rec.drawnX, y: rec.drawnY,
+        tx: est ? est.x : rec.drawnX, ty: est ? est.y : rec.drawnY,
+        t: est ? est.t : null, rowT: rec.history && est ? est.t : null,
+        status: rec.drawnStatus, fill: rec.drawnFill, shape: rec.drawnShape,
+        painted: tagMap.pixel(rec.px, rec.py),
+        ellipse: rec.drawnEllipse ? { a: rec.drawnEllipse.a, b: rec.drawnEllipse.b, angle: rec.drawnEllipse.angle, rx: rec.ellipseRx } : null,
+        trail: rec.drawnTrail || 0,
+      };
+      out.labels[key] = { shown: rec.labelShown, text: rec.labelText, rect: [rec.lx, rec.ly, rec.lw, rec.lh] };
+    }
+    for (const c of tagMap.last.clusters) out.clusters.push({ c: [r.left + c.px, r.top + c.py], n: c.n, worst: c.worst, ids: c.ids });
+    return out;
   }
 
   // Whether the tracker believes a used range was NLOS (`nlos_probability`, reported by the
@@ -692,67 +787,96 @@ function main() {
     return r.fate === "used" && typeof r.nlos_probability === "number" && r.nlos_probability >= 0.5;
   }
 
-  function drawLinks(tagId, est, shown, layer) {
-    if (!est || !est.ranges) return;
-    for (const r of est.ranges) {
-      const a = state.anchors.get(r.anchor);
-      if (!a) continue;
-      const likely = nlosLikely(r);
-      const attrs = {
-        class: `link fate-${r.fate}${likely ? " nlos-likely" : ""}`, "data-tag": tagId, "data-anchor": r.anchor, "data-fate": r.fate,
-        x1: sx(a.x), y1: sy(a.y), x2: sx(shown.x), y2: sy(shown.y),
-      };
-      if (typeof r.nlos_probability === "number") attrs["data-nlos-probability"] = String(r.nlos_probability);
-      const line = svgEl("line", attrs, layer);
-      let what = { used: "used", replaced_nlos: "replaced (NLOS suspected, ETOA)", gated: "rejected by the gate" }[r.fate] || r.fate;
-      if (likely) what = "used as NLOS (its expected excess taken off)";
-      const p = typeof r.nlos_probability === "number" ? `, NLOS probability ${r.nlos_probability.toFixed(2)}` : "";
-      svgEl("title", {}, line).textContent =
-        `${tagId} - ${r.anchor}: measured ${fmt(r.measured_m)} m, used ${fmt(r.used_m)} m, ${what}${p}`;
-    }
-  }
-
   // ---------------------------------------------------------------------------------------
   // Side panel
 
-  let tagListPending = false;
-  function renderTagListSoon() {
-    if (tagListPending) return;
-    tagListPending = true;
-    setTimeout(() => { tagListPending = false; renderTagList(); }, 250);
+  // The tag list is virtualised: only the rows in or near the panel's visible part are in
+  // the page (a few dozen of thousands), positioned in a list as tall as all of them; the
+  // panel is the one scroll area. The rows are refreshed every second and when the list
+  // changes (a search, a filter, new tags, the selection, playback), never per estimate.
+  let listDirty = true;
+  let listIds = [];
+  let listTotal = 0;
+  function listSource() {
+    return state.mode === "live" ? visibleLive() : history.recs;
+  }
+  function rebuildList() {
+    const q = $("tag-search").value.trim().toLowerCase();
+    const src = listSource();
+    listTotal = state.mode === "live" ? state.tags.size : history.recs.length;
+    listIds = [];
+    for (const rec of src) {
+      const nm = (rec.info && rec.info.name) || "";
+      if (q && !rec.id.toLowerCase().includes(q) && !nm.toLowerCase().includes(q)) continue;
+      listIds.push(rec.id);
+    }
+    const filtered = q || (state.mode === "live" && (state.filter.status || state.filter.kind || state.filter.group));
+    $("tag-count").textContent = filtered ? `${listIds.length} of ${listTotal}` : `${listTotal}`;
+    $("tag-list").style.height = `${listIds.length * ROW_H}px`;
   }
   function renderTagList() {
-    const q = $("tag-search").value.trim().toLowerCase();
-    const ul = $("tag-list");
-    ul.replaceChildren();
-    const ids = [...state.tags.keys()].sort();
-    let shown = 0;
-    for (const id of ids) {
-      const rec = state.tags.get(id);
-      const nm = (rec.info && rec.info.name) || "";
-      if (q && !id.toLowerCase().includes(q) && !nm.toLowerCase().includes(q)) continue;
-      const li = document.createElement("li");
-      li.dataset.tag = id;
-      if (state.selected === id) li.classList.add("selected");
-      const name = document.createElement("span");
-      name.className = "name";
-      name.textContent = nm ? `${nm} (${id})` : id;
-      if (rec.info && rec.info.colour) name.style.borderLeft = `4px solid ${rec.info.colour}`;
-      const badge = document.createElement("span");
-      badge.className = `badge status-${rec.status}`;
-      badge.dataset.status = rec.status;
-      badge.textContent = rec.status.replace("_", " ");
-      const info = document.createElement("span");
-      info.className = "info";
-      info.textContent = rec.est ? `${ago(rec.est.t)} · ${fmt(rec.est.x, 1)}, ${fmt(rec.est.y, 1)} m` : "";
-      li.append(name, badge, info);
-      li.addEventListener("click", () => select(id, true));
-      ul.appendChild(li);
-      shown += 1;
-    }
-    $("tag-count").textContent = q ? `${shown} of ${ids.length}` : `${ids.length}`;
+    rebuildList();
+    listDirty = false;
+    renderListWindow();
     renderHistoryTags();
   }
+  function renderListWindow() {
+    const ul = $("tag-list");
+    const panel = $("panel");
+    const pr = panel.getBoundingClientRect();
+    const ur = ul.getBoundingClientRect();
+    // Rows from the panel's top edge to its bottom edge, plus a margin each side.
+    const top = Math.max(0, pr.top - ur.top);
+    const height = pr.height || window.innerHeight;
+    const first = Math.max(0, Math.floor(top / ROW_H) - 5);
+    const last = Math.min(listIds.length, Math.ceil((top + height) / ROW_H) + 5);
+    const n = Math.max(0, last - first);
+    while (ul.children.length > n) ul.lastChild.remove();
+    while (ul.children.length < n) ul.appendChild(listRow());
+    for (let i = 0; i < n; i++) fillRow(ul.children[i], first + i);
+  }
+  function listRow() {
+    const li = document.createElement("li");
+    const name = document.createElement("span");
+    name.className = "name";
+    const badge = document.createElement("span");
+    const info = document.createElement("span");
+    info.className = "info";
+    li.append(name, badge, info);
+    return li;
+  }
+  const setText = (el, text) => { if (el.textContent !== text) el.textContent = text; };
+  function fillRow(li, i) {
+    const id = listIds[i];
+    const rec = shownRec(id);
+    if (!rec) return;
+    const est = rec.est;
+    const status = (rec.history ? est && est.status : rec.status) || "ok";
+    if (li.dataset.tag !== id) li.dataset.tag = id;
+    li.style.top = `${i * ROW_H}px`;
+    li.classList.toggle("selected", state.selected === id);
+    const [name, badge, info] = li.children;
+    const nm = rec.info && rec.info.name;
+    setText(name, nm ? `${nm} (${id})` : id);
+    name.style.borderLeft = rec.info && rec.info.colour ? `4px solid ${rec.info.colour}` : "";
+    const cls = `badge status-${status}`;
+    if (badge.className !== cls) badge.className = cls;
+    badge.dataset.status = status;
+    setText(badge, status.replace("_", " "));
+    const when = rec.history ? `at ${timeOfDay(est.t)}` : ago(est.t);
+    setText(info, est ? `${when} · ${fmt(rec.history ? rec.shown.x : est.x, 1)}, ${fmt(rec.history ? rec.shown.y : est.y, 1)} m` : "");
+  }
+  $("tag-list").addEventListener("click", (e) => {
+    const li = e.target.closest && e.target.closest("li[data-tag]");
+    if (li) select(li.dataset.tag, true, e.timeStamp);
+  });
+  let scrollPending = false;
+  $("panel").addEventListener("scroll", () => {
+    if (scrollPending) return;
+    scrollPending = true;
+    requestAnimationFrame(() => { scrollPending = false; renderListWindow(); });
+  }, { passive: true });
+
   function ago(t) {
     const s = Math.max(0, nowS() - t);
     if (s < 90) return `${s.toFixed(0)} s ago`;
@@ -760,15 +884,105 @@ function main() {
     return `${(s / 3600).toFixed(1)} h ago`;
   }
 
-  function select(id, follow) {
+  // The status summary of the header: how many tags of each status, over every tag (live:
+  // as GET /api/v1/tags and the stream say) or every played-back tag at the cursor.
+  const STATUSES = ["ok", "dead_reckoning", "degraded", "lost"];
+  const STATUS_SHORT = { ok: "ok", dead_reckoning: "DR", degraded: "degraded", lost: "lost" };
+  function renderSummary() {
+    const counts = { ok: 0, dead_reckoning: 0, degraded: 0, lost: 0 };
+    let n = 0;
+    if (state.mode === "live") {
+      for (const rec of state.tags.values()) if (rec.est) { counts[rec.status] = (counts[rec.status] || 0) + 1; n += 1; }
+    } else {
+      for (const rec of history.recs) if (rec.est) { counts[rec.est.status] = (counts[rec.est.status] || 0) + 1; n += 1; }
+    }
+    const el = $("summary");
+    el.dataset.total = n;
+    setText($("summary-total"), `${n} tags`);
+    for (const s of STATUSES) {
+      const b = el.querySelector(`[data-status="${s}"]`);
+      b.dataset.count = counts[s];
+      b.hidden = counts[s] === 0 && s !== "ok" && s !== "lost";
+      setText(b, `${counts[s]} ${STATUS_SHORT[s]}`);
+      b.classList.toggle("active", state.filter.status === s);
+    }
+  }
+
+  // The clock of the header: the time of what the map shows (now, or the playback's
+  // cursor) in the browser's time zone, named.
+  const clockFmt = new Intl.DateTimeFormat(undefined, { hour: "2-digit", minute: "2-digit", second: "2-digit", hourCycle: "h23", timeZoneName: "short" });
+  const dayFmt = new Intl.DateTimeFormat(undefined, { hour: "2-digit", minute: "2-digit", second: "2-digit", hourCycle: "h23" });
+  const timeZone = Intl.DateTimeFormat().resolvedOptions().timeZone || "";
+  const timeOfDay = (t) => dayFmt.format(new Date(t * 1000));
+  let clockShown = "";
+  function renderClock() {
+    const t = state.mode === "live" ? nowS() : history.cur;
+    const text = clockFmt.format(new Date(t * 1000));
+    if (`${text}|${state.mode}` === clockShown) return;
+    clockShown = `${text}|${state.mode}`;
+    const el = $("clock");
+    el.dataset.t = String(Math.floor(t));
+    el.dataset.tz = timeZone;
+    el.dataset.mode = state.mode;
+    el.textContent = text;
+    el.title = `${state.mode === "live" ? "Now" : "Playback time"}, time zone ${timeZone}`;
+  }
+
+  // Filters: the kinds and groups of the registry (GET /api/v1/tags), "-" for none.
+  function renderFilterOptions() {
+    const kinds = new Set();
+    const groups = new Set();
+    for (const rec of state.tags.values()) {
+      const info = rec.info || {};
+      kinds.add(info.kind || "-");
+      groups.add(info.group || "-");
+    }
+    for (const [id, set, none] of [["filter-kind", kinds, "no kind"], ["filter-group", groups, "no group"]]) {
+      const sel = $(id);
+      const want = ["", ...[...set].sort()];
+      const have = [...sel.options].map((o) => o.value);
+      if (want.join("\n") === have.join("\n")) continue;
+      const cur = sel.value;
+      sel.replaceChildren();
+      for (const v of want) {
+        const o = document.createElement("option");
+        o.value = v;
+        o.textContent = v === "" ? (id === "filter-kind" ? "any kind" : "any group") : v === "-" ? none : v;
+        sel.appendChild(o);
+      }
+      sel.value = want.includes(cur) ? cur : "";
+    }
+  }
+  function setFilter(key, value) {
+    state.filter[key] = value;
+    const sel = $(`filter-${key}`);
+    if (sel.value !== value) sel.value = value;
+    filterDirty = true;
+    dirty = true;
+    renderTagList();
+    renderSummary();
+  }
+  for (const key of ["status", "kind", "group"]) {
+    $(`filter-${key}`).addEventListener("change", (e) => setFilter(key, e.target.value));
+  }
+  $("summary").addEventListener("click", (e) => {
+    const b = e.target.closest && e.target.closest("[data-status]");
+    if (b) setFilter("status", state.filter.status === b.dataset.status ? "" : b.dataset.status);
+  });
+
+  // `stamp`: the event's time (performance.now() clock), to time the answer (belfry.perf).
+  function select(id, follow, stamp) {
     state.selected = id;
     state.follow = follow;
     if (follow) view.userMoved = true;
     $("tag-detail").hidden = !id;
-    renderTagList();
+    renderListWindow();
     renderDetail();
+    dirty = true;
     if (id && $("history-tag").value !== id) $("history-tag").value = id;
+    if (typeof stamp === "number") pendingClick = stamp;
   }
+  let pendingClick = null;
 
   let detailPending = false;
   function renderDetailSoon() {
@@ -776,29 +990,51 @@ function main() {
     detailPending = true;
     setTimeout(() => { detailPending = false; renderDetail(); }, 250);
   }
+  // The detail of the selected tag: what the map shows of it, live or played back.
   function renderDetail() {
-    const rec = state.selected && state.tags.get(state.selected);
-    if (!rec || !rec.est) return;
+    const sec = $("tag-detail");
+    const rec = state.selected && shownRec(state.selected);
+    sec.dataset.source = state.mode === "live" ? "live" : "playback";
+    if (!state.selected) return;
+    const dl = $("detail-fields");
+    const tbody = $("detail-ranges").querySelector("tbody");
+    const live = state.tags.get(state.selected);
+    const info = (live && live.info) || {};
+    $("detail-id").textContent = info.name ? `${info.name} (${state.selected})` : state.selected;
+    if (!rec || !rec.est) {
+      sec.dataset.t = "";
+      dl.replaceChildren();
+      tbody.replaceChildren();
+      const dt = document.createElement("dt");
+      dt.textContent = "shown";
+      const dd = document.createElement("dd");
+      dd.textContent = state.mode === "live" ? "no position yet" : "not in this playback";
+      dl.append(dt, dd);
+      return;
+    }
     const est = rec.est;
-    $("detail-id").textContent = rec.info && rec.info.name ? `${rec.info.name} (${rec.id})` : rec.id;
+    sec.dataset.t = String(est.t);
+    // Played back: the position interpolated to the cursor (as drawn), the rest the row's.
+    const pos = rec.history ? { x: rec.shown.x, y: rec.shown.y, z: est.z } : est;
     const e = ellipse95(est.cov);
     const fields = [
+      ["shown", rec.history ? `playback at ${timeOfDay(history.cur)}` : "live"],
       ["status", est.status],
       ["time", new Date(est.t * 1000).toLocaleTimeString()],
-      ["position", `${fmt(est.x)}, ${fmt(est.y)}, ${fmt(est.z)} m`],
+      ["position", `${fmt(pos.x)}, ${fmt(pos.y)}, ${fmt(pos.z)} m`],
       ["95 % ellipse", e ? `${fmt(e.a)} × ${fmt(e.b)} m` : "–"],
-      ["scale factor", est.scale_factor === undefined ? "–" : fmt(est.scale_factor, 3)],
+      ["scale factor", est.scale_factor === undefined || est.scale_factor === null ? "–" : fmt(est.scale_factor, 3)],
     ];
-    const dl = $("detail-fields");
+    if (info.kind || info.group) fields.push(["kind, group", `${info.kind || "–"}, ${info.group || "–"}`]);
     dl.replaceChildren();
     for (const [k, v] of fields) {
       const dt = document.createElement("dt");
       dt.textContent = k;
       const dd = document.createElement("dd");
+      dd.dataset.field = k;
       dd.textContent = v;
       dl.append(dt, dd);
     }
-    const tbody = $("detail-ranges").querySelector("tbody");
     tbody.replaceChildren();
     for (const r of est.ranges || []) {
       const tr = document.createElement("tr");
@@ -818,7 +1054,8 @@ function main() {
   function renderAnchorsSoon() {
     if (anchorsPending) return;
     anchorsPending = true;
-    setTimeout(() => { anchorsPending = false; renderAnchors(); }, 500);
+    // The list says what the map shows.
+    setTimeout(() => { anchorsPending = false; renderAnchors(); renderAnchorList(); }, 500);
   }
   function renderAnchorList() {
     const ul = $("anchor-list");
@@ -880,20 +1117,30 @@ function main() {
   }
   const fromLocalInput = (s) => new Date(s).getTime() / 1000;
 
+  // The playback's tag choice: all tags, the tags the list shows, or one tag.
   function renderHistoryTags() {
     const sel = $("history-tag");
-    const have = [...sel.options].map((o) => o.value);
     const ids = [...state.tags.keys()].sort();
-    if (have.join(",") === ids.join(",")) return;
+    const want = ["*", "=", ...ids];
+    const have = [...sel.options].map((o) => o.value);
+    if (have.join("\n") === want.join("\n")) return;
     const cur = sel.value;
     sel.replaceChildren();
-    for (const id of ids) {
+    for (const id of want) {
       const o = document.createElement("option");
       o.value = id;
-      o.textContent = id;
+      const rec = state.tags.get(id);
+      o.textContent = id === "*" ? "all tags" : id === "=" ? "the tags listed" : rec && rec.info && rec.info.name ? `${rec.info.name} (${id})` : id;
       sel.appendChild(o);
     }
-    if (ids.includes(cur)) sel.value = cur;
+    sel.value = want.includes(cur) ? cur : ids[0] || "*";
+  }
+  // The ids picked in the form.
+  function pickedTags() {
+    const v = $("history-tag").value;
+    if (v === "*") return [...state.tags.keys()].sort();
+    if (v === "=") return state.mode === "live" ? listIds.slice() : history.tags.slice();
+    return v ? [v] : [];
   }
 
   // Every page of the track (the `X-Belfry-Next` cursor), as JSON rows or CSV text.
@@ -920,27 +1167,55 @@ function main() {
     return format === "csv" ? csv : rows;
   }
 
-  async function loadHistory(tag, from, to) {
-    if (!tag) throw new Error("pick a tag");
+  // The tracks of several tags, at most 4 requests at a time; `each(tag, result)` as they come.
+  async function fetchTracks(tags, from, to, format, each) {
+    const out = new Map();
+    let next = 0;
+    let done = 0;
+    async function worker() {
+      while (next < tags.length) {
+        const tag = tags[next++];
+        out.set(tag, await fetchTrack(tag, from, to, format));
+        done += 1;
+        if (each) each(done, tags.length);
+      }
+    }
+    await Promise.all([0, 1, 2, 3].map(worker));
+    return out;
+  }
+
+  // `tags`: one id or a list. Returns the first tag's rows (one-tag playback as before).
+  async function loadHistory(tags, from, to) {
+    const list = (Array.isArray(tags) ? tags : [tags]).filter(Boolean);
+    if (!list.length) throw new Error("pick a tag");
     if (!(from < to)) throw new Error("the range must start before it ends");
     showStatus("loading…");
-    const rows = await fetchTrack(tag, from, to, "json");
-    Object.assign(history, { tag, rows, from, to, playing: false });
-    if (!rows.length) {
-      showStatus(`no stored positions of ${tag} in that range`);
+    const tracks = await fetchTracks(list, from, to, "json",
+      (n, all) => { if (all > 1) showStatus(`loading… ${n} of ${all} tags`); });
+    const withRows = list.filter((t) => tracks.get(t).length);
+    Object.assign(history, { tag: list[0], tags: withRows, tracks, rows: tracks.get(list[0]) || [], from, to, playing: false });
+    const rows = history.rows;
+    if (!withRows.length) {
+      showStatus(`no stored positions of ${list.length > 1 ? `${list.length} tags` : list[0]} in that range`);
       return rows;
     }
-    history.t0 = rows[0].t;
-    history.t1 = rows[rows.length - 1].t;
+    // The slider covers the whole range of what was loaded: first row to last of any tag.
+    history.t0 = Math.min(...withRows.map((t) => tracks.get(t)[0].t));
+    history.t1 = Math.max(...withRows.map((t) => { const r = tracks.get(t); return r[r.length - 1].t; }));
     history.cur = history.t0;
+    history.recs = withRows.map((id) => ({
+      id, history: true, rows: tracks.get(id), idx: -1, est: null, ellipse: null, shown: null, trail: [],
+      info: (state.tags.get(id) || {}).info, px: 0, py: 0, drawnAs: null, labelShown: false,
+    }));
     const sc = $("history-scrubber");
     sc.min = 0;
     sc.max = Math.max(history.t1 - history.t0, 1e-3);
     sc.value = 0;
     $("history-controls").hidden = false;
     setMode("history");
-    showStatus(`${rows.length} positions of ${tag}`);
-    updateHistoryTime();
+    const n = withRows.reduce((k, t) => k + tracks.get(t).length, 0);
+    showStatus(withRows.length > 1 ? `${n} positions of ${withRows.length} tags` : `${n} positions of ${withRows[0]}`);
+    seek(history.t0);
     return rows;
   }
 
@@ -948,17 +1223,26 @@ function main() {
     state.mode = mode;
     const el = $("mode-label");
     el.dataset.mode = mode;
-    el.textContent = mode === "history" ? `history: ${history.tag}` : "";
+    el.textContent = mode === "history" ? `playback: ${history.tags.length > 3 ? `${history.tags.length} tags` : history.tags.join(", ")}` : "";
     el.hidden = mode !== "history";
-    // Live markers are hidden while playing back, the played-back one while live.
-    for (const rec of state.tags.values()) if (rec.el) { showSvg(rec.el.g, mode === "live"); showSvg(rec.el.trail, mode === "live"); }
-    if (histEl) { showSvg(histEl.g, mode !== "live"); showSvg(histEl.trail, mode !== "live"); }
-    if (mode === "live") { history.playing = false; $("history-controls").hidden = true; $("history-play").textContent = "play"; }
+    document.body.dataset.mode = mode;
+    if (mode === "live") {
+      history.playing = false;
+      history.recs = [];
+      $("history-controls").hidden = true;
+      $("history-play").textContent = "play";
+    }
+    // The badge, the list, the detail, the summary and the clock say what the map shows.
+    updateBadge();
+    renderTagList();
+    renderDetail();
+    renderSummary();
+    renderClock();
+    dirty = true;
   }
 
   // The row at or before t (binary search) and the position interpolated to t.
-  function historyAt(t) {
-    const rows = history.rows;
+  function historyAt(rows, t) {
     let lo = 0;
     let hi = rows.length - 1;
     if (t <= rows[0].t) return { row: rows[0], idx: 0, x: rows[0].x, y: rows[0].y };
@@ -973,54 +1257,81 @@ function main() {
     return { row: a, idx: lo, x: a.x + (b.x - a.x) * f, y: a.y + (b.y - a.y) * f };
   }
 
-  const histRec = { id: "", el: null, status: "ok" };
-  let histEl = null;
-  function drawHistory(tagsLayer, trailsLayer, linksLayer) {
-    if (!history.rows.length) return;
-    if (!histEl || histRec.id !== history.tag) {
-      if (histEl) { histEl.g.remove(); histEl.trail.remove(); }
-      histRec.id = history.tag;
-      histRec.el = null;
-      histEl = tagElements(histRec, tagsLayer, trailsLayer);
-      histEl.g.classList.add("history-tag");
-      histEl.trail.classList.add("history-trail");
-      histEl.g.dataset.history = "true";
+  // The played-back records at the cursor: a tag is shown from its first stored row on.
+  function updateHistoryRecs() {
+    const t = history.cur;
+    for (const rec of history.recs) {
+      const rows = rec.rows;
+      if (t < rows[0].t) { rec.shown = null; rec.est = null; rec.idx = -1; continue; }
+      const at = historyAt(rows, t);
+      if (at.idx !== rec.idx) {
+        rec.idx = at.idx;
+        rec.est = Object.assign({ tag: rec.id }, at.row);
+        rec.ellipse = ellipse95(at.row.cov);
+      }
+      rec.shown = { x: at.x, y: at.y };
+      // The last 20 s of stored positions behind the marker.
+      let i = at.idx;
+      while (i > 0 && rows[i - 1].t >= t - 20) i -= 1;
+      rec.trail = rows.slice(i, at.idx + 1);
     }
-    const at = historyAt(history.cur);
-    const trail = [];
-    // The last 20 s of stored positions behind the marker.
-    for (let i = at.idx; i >= 0 && history.rows[i].t >= history.cur - 20; i--) trail.unshift(history.rows[i]);
-    const est = Object.assign({ tag: history.tag }, at.row);
-    drawTag(histRec, est, { x: at.x, y: at.y }, trail, tagsLayer, trailsLayer);
-    histEl.marker.dataset.rowT = at.row.t;
-    drawLinks(history.tag, est, { x: at.x, y: at.y }, linksLayer);
-    if (state.follow) {
-      view.cx = at.x; view.cy = at.y;
-      renderStatic();
-    }
+    dirty = true;
   }
 
   function seek(t) {
     history.cur = Math.min(history.t1, Math.max(history.t0, t));
     $("history-scrubber").value = history.cur - history.t0;
+    updateHistoryRecs();
     updateHistoryTime();
+    renderClock();
+    if (state.follow && state.selected) {
+      const rec = shownRec(state.selected);
+      if (rec && rec.shown) { view.cx = rec.shown.x; view.cy = rec.shown.y; renderStatic(); }
+    }
   }
+  // The panel follows the cursor, a few times a second (not every frame).
+  let historyPanelMs = 0;
   function updateHistoryTime() {
-    if (!history.rows.length) return;
-    const at = historyAt(history.cur);
-    $("history-time").textContent = `${new Date(history.cur * 1000).toLocaleString()} · ` +
-      `${fmt(at.x)}, ${fmt(at.y)} m · ${at.row.status} · ${at.idx + 1}/${history.rows.length}`;
+    if (!history.rows.length && !history.recs.length) return;
+    const first = history.recs.find((r) => r.id === history.tag) || history.recs[0];
+    const at = first && first.est ? historyAt(first.rows, history.cur) : null;
+    $("history-time").textContent = `${new Date(history.cur * 1000).toLocaleString()}` +
+      (at && history.recs.length === 1 ? ` · ${fmt(at.x)}, ${fmt(at.y)} m · ${at.row.status} · ${at.idx + 1}/${first.rows.length}` : "") +
+      (history.recs.length > 1 ? ` · ${history.recs.filter((r) => r.est).length} of ${history.recs.length} tags shown` : "");
+    const now = performance.now();
+    if (!history.playing || now - historyPanelMs > 250) {
+      historyPanelMs = now;
+      renderDetail();
+      renderListWindow();
+      renderSummary();
+    }
   }
 
+  // The stored positions of the period as CSV: of the played-back tags when there is a
+  // playback, else of those picked in the form. One tag: the track endpoint's CSV as it is;
+  // several: its lines, each prefixed with the tag's id, under one header `tag,t,x,...`.
   async function exportCsv(download = true) {
-    const tag = history.tag || $("history-tag").value;
-    const from = history.rows.length ? history.from : fromLocalInput($("history-from").value);
-    const to = history.rows.length ? history.to : fromLocalInput($("history-to").value);
-    const text = await fetchTrack(tag, from, to, "csv");
+    const tags = history.tags.length ? history.tags : pickedTags();
+    const from = history.tags.length ? history.from : fromLocalInput($("history-from").value);
+    const to = history.tags.length ? history.to : fromLocalInput($("history-to").value);
+    if (!tags.length) throw new Error("pick a tag");
+    const texts = await fetchTracks(tags, from, to, "csv");
+    let text;
+    if (tags.length === 1) {
+      text = texts.get(tags[0]);
+    } else {
+      const parts = [];
+      for (const tag of tags) {
+        const lines = texts.get(tag).split("\n");
+        if (!parts.length) parts.push(`tag,${lines[0]}`);
+        for (const l of lines.slice(1)) if (l) parts.push(`${tag},${l}`);
+      }
+      text = `${parts.join("\n")}\n`;
+    }
     if (download) {
       const a = document.createElement("a");
       a.href = URL.createObjectURL(new Blob([text], { type: "text/csv" }));
-      a.download = `${tag}-${Math.floor(from)}-${Math.floor(to)}.csv`;
+      a.download = `${tags.length === 1 ? tags[0] : "tags"}-${Math.floor(from)}-${Math.floor(to)}.csv`;
       document.body.appendChild(a);
       a.click();
       setTimeout(() => { URL.revokeObjectURL(a.href); a.remove(); }, 1000);
@@ -1030,11 +1341,10 @@ function main() {
 
   $("history-form").addEventListener("submit", (e) => {
     e.preventDefault();
-    const tag = $("history-tag").value;
-    run("history", loadHistory(tag, fromLocalInput($("history-from").value), fromLocalInput($("history-to").value)));
+    run("history", loadHistory(pickedTags(), fromLocalInput($("history-from").value), fromLocalInput($("history-to").value)));
   });
   $("history-play").addEventListener("click", () => {
-    if (!history.rows.length) return;
+    if (!history.recs.length) return;
     if (history.cur >= history.t1) seek(history.t0);
     history.playing = !history.playing;
     $("history-play").textContent = history.playing ? "pause" : "play";
@@ -1045,34 +1355,88 @@ function main() {
   $("history-live").addEventListener("click", () => setMode("live"));
 
   // ---------------------------------------------------------------------------------------
-  // Interaction: zoom with the wheel, pan by dragging, follow by clicking a tag.
+  // Interaction: zoom with the wheel, pan by dragging, select (and follow) a tag by clicking
+  // or tapping it (within map.js's HIT_R: a 32 px target), zoom into a cluster by tapping it.
 
   const map = $("map");
-  map.addEventListener("wheel", (e) => {
-    e.preventDefault();
+  const mapPoint = (e) => {
     const r = map.getBoundingClientRect();
-    const before = toWorld(e.clientX - r.left, e.clientY - r.top);
-    view.k *= Math.exp(-e.deltaY * 0.0015);
-    const after = toWorld(e.clientX - r.left, e.clientY - r.top);
+    return { px: e.clientX - r.left, py: e.clientY - r.top };
+  };
+  function zoomAt(px, py, factor) {
+    const before = toWorld(px, py);
+    view.k *= factor;
+    const after = toWorld(px, py);
     if (!state.follow) { view.cx += before.x - after.x; view.cy += before.y - after.y; }
     view.userMoved = true;
     renderStatic();
+  }
+  map.addEventListener("wheel", (e) => {
+    e.preventDefault();
+    const p = mapPoint(e);
+    zoomAt(p.px, p.py, Math.exp(-e.deltaY * 0.0015));
   }, { passive: false });
   let drag = null;
+  let press = null;
   map.addEventListener("pointerdown", (e) => {
-    if (e.target.classList && e.target.classList.contains("tag-marker")) return;
+    if (e.button !== 0) return;
+    const p = mapPoint(e);
+    if (!document.body.classList.contains("zone-drawing")) {
+      const h = tagMap.hit(p.px, p.py);
+      if (h) {
+        // Not a zone click (zones.js looks for this) and not the start of a drag.
+        e.belfryHit = true;
+        press = { h, x: e.clientX, y: e.clientY };
+        map.setPointerCapture(e.pointerId);
+        return;
+      }
+    }
     drag = { x: e.clientX, y: e.clientY, cx: view.cx, cy: view.cy };
     map.setPointerCapture(e.pointerId);
   });
+  let hoverPending = false;
   map.addEventListener("pointermove", (e) => {
-    if (!drag) return;
+    if (!drag) {
+      // The tooltip of what is under the pointer (the canvas has no elements to carry one).
+      if (hoverPending || e.pointerType === "touch") return;
+      hoverPending = true;
+      const p = mapPoint(e);
+      requestAnimationFrame(() => { hoverPending = false; hover(p.px, p.py); });
+      return;
+    }
     view.cx = drag.cx - (e.clientX - drag.x) / view.k;
     view.cy = drag.cy + (e.clientY - drag.y) / view.k;
     view.userMoved = true;
     state.follow = false;
     renderStatic();
   });
-  map.addEventListener("pointerup", () => { drag = null; });
+  map.addEventListener("pointerup", (e) => {
+    drag = null;
+    const was = press;
+    press = null;
+    if (!was) return;
+    e.belfryHit = true;
+    if (Math.hypot(e.clientX - was.x, e.clientY - was.y) > 6) return;
+    if (was.h.tag) { select(was.h.tag, true, e.timeStamp); return; }
+    const p = mapPoint(e);
+    state.follow = false;
+    zoomAt(p.px, p.py, 2);
+  });
+  function hover(px, py) {
+    const h = tagMap.hit(px, py);
+    let text = "";
+    if (h && h.tag) {
+      const rec = shownRec(h.tag);
+      const info = (rec && rec.info) || {};
+      const status = rec && (rec.history ? rec.est && rec.est.status : rec.status);
+      text = `${info.name ? `${info.name} (${h.tag})` : h.tag}${info.kind ? `, ${info.kind}` : ""}${info.group ? `, ${info.group}` : ""}` +
+        (rec && rec.shown ? `: ${status}, ${fmt(rec.shown.x)}, ${fmt(rec.shown.y)} m` : "");
+    } else if (h && h.cluster) {
+      text = `${h.cluster.n} tags (tap to zoom in)`;
+    }
+    const wrap = $("map-wrap");
+    if (wrap.title !== text) wrap.title = text;
+  }
   $("fit-view").addEventListener("click", () => { state.follow = false; view.userMoved = false; fitView(); renderStatic(); });
   $("unfollow").addEventListener("click", () => { state.follow = false; select(null, false); });
   $("tag-search").addEventListener("input", renderTagList);
@@ -1080,13 +1444,15 @@ function main() {
     if (e.target.checked) run("geometry", loadGeometry());
     else renderStatic();
   });
+  $("toggle-links").addEventListener("change", () => { dirty = true; });
+  $("toggle-trails").addEventListener("change", () => { dirty = true; });
 
   // The side panel: collapsed by default on narrow screens.
   const narrow = window.matchMedia("(max-width: 900px)");
   function setPanel(open) {
     document.body.classList.toggle("panel-collapsed", !open);
     $("panel-toggle").setAttribute("aria-expanded", String(open));
-    requestAnimationFrame(() => { if (!view.userMoved) fitView(); renderStatic(); });
+    requestAnimationFrame(() => { if (!view.userMoved) fitView(); renderStatic(); renderListWindow(); });
   }
   $("panel-toggle").addEventListener("click", () => setPanel(document.body.classList.contains("panel-collapsed")));
   narrow.addEventListener("change", (e) => setPanel(!e.matches));
@@ -1096,16 +1462,82 @@ function main() {
   // ---------------------------------------------------------------------------------------
   // The loop and the start
 
+  // Per frame: the gliding markers step on, and the canvas is drawn if anything changed.
+  // A frame where nothing moved costs nothing; one where a few tags moved steps only those
+  // (the drawing itself is batched: one path per colour and shape, map.js).
   let lastFrame = performance.now();
   function frame(now) {
     const dt = (now - lastFrame) / 1000;
     lastFrame = now;
+    perf.frameStamps[perf.frameN % perf.frameStamps.length] = now;
+    perf.frameN += 1;
     if (state.mode === "history" && history.playing) {
       seek(history.cur + dt * history.speed);
       if (history.cur >= history.t1) { history.playing = false; $("history-play").textContent = "play"; }
     }
-    renderDynamic(now);
+    if (state.mode === "live") {
+      for (const rec of animating) {
+        const f = rec.animDur > 0 ? Math.min(1, (now - rec.animStart) / rec.animDur) : 1;
+        rec.shown.x = rec.from.x + (rec.to.x - rec.from.x) * f;
+        rec.shown.y = rec.from.y + (rec.to.y - rec.from.y) * f;
+        if (f >= 1) animating.delete(rec);
+        dirty = true;
+      }
+      if (state.follow && state.selected && state.tags.get(state.selected)) {
+        const s = state.tags.get(state.selected).shown;
+        if (s && (Math.abs(s.x - view.cx) > 1e-6 || Math.abs(s.y - view.cy) > 1e-6)) {
+          view.cx = s.x; view.cy = s.y;
+          renderStatic();
+        }
+      }
+    }
+    if (listDirty) renderTagList();
+    if (dirty) {
+      dirty = false;
+      drawNow();
+    }
+    if (pendingClick !== null) {
+      // Answered: the detail and the list were updated at the click, the map just now.
+      perf.clicks.push(performance.now() - pendingClick);
+      if (perf.clicks.length > 1000) perf.clicks.shift();
+      pendingClick = null;
+    }
     requestAnimationFrame(frame);
+  }
+
+  // Long tasks (> 50 ms on the main thread), for the benchmark.
+  try {
+    new PerformanceObserver((list) => { for (const e of list.getEntries()) perf.longTaskMs += e.duration; })
+      .observe({ type: "longtask", buffered: false });
+  } catch (_) { /* not supported: the figure stays 0 */ }
+
+  function quantile(sorted, q) {
+    if (!sorted.length) return null;
+    return sorted[Math.min(sorted.length - 1, Math.floor(q * (sorted.length - 1)))];
+  }
+  // The benchmark's figures since the last reset (frames per second over the last `windowS`).
+  function perfSummary(windowS = 5) {
+    const now = performance.now();
+    const stamps = [];
+    const n = Math.min(perf.frameN, perf.frameStamps.length);
+    for (let i = 0; i < n; i++) stamps.push(perf.frameStamps[i]);
+    const recent = stamps.filter((s) => s >= now - windowS * 1000 && s >= perf.since);
+    const lagN = Math.min(perf.lagN, perf.lag.length);
+    const lags = Array.from(perf.lag.subarray(0, lagN)).sort((a, b) => a - b);
+    const clicks = perf.clicks.slice().sort((a, b) => a - b);
+    const span = Math.min(windowS, (now - perf.since) / 1000);
+    return {
+      fps: span > 0 ? recent.length / span : 0,
+      msgs: perf.msgs, estimates: perf.estimates, older: perf.older, dropped: state.lagged,
+      draws: perf.draws, draw_ms_mean: perf.draws ? perf.drawMs / perf.draws : 0,
+      lag_p50_s: quantile(lags, 0.5), lag_p95_s: quantile(lags, 0.95), lag_n: lagN,
+      click_ms: clicks, click_p50_ms: quantile(clicks, 0.5), click_max_ms: clicks.length ? clicks[clicks.length - 1] : null,
+      long_task_share: perf.longTaskMs / Math.max(1, now - perf.since),
+      tags: state.tags.size, badge: $("conn-status").dataset.state, behind_s: state.behindS,
+    };
+  }
+  function perfReset() {
+    Object.assign(perf, { msgs: 0, estimates: 0, older: 0, draws: 0, drawMs: 0, lagN: 0, clicks: [], longTaskMs: 0, since: performance.now() });
   }
 
   let timers = [];
@@ -1127,7 +1559,15 @@ function main() {
     timers.push(setInterval(() => { if (!asking) run("zones", zones.loadZones()); }, 15000));
     // The server's view of who is lost (by its clock) and tags the stream has not named.
     timers.push(setInterval(() => { if (!asking) run("tags", loadTags()); }, 10000));
-    timers.push(setInterval(() => { renderAnchors(); renderTagList(); }, 2000));
+    timers.push(setInterval(() => { renderAnchors(); renderAnchorList(); }, 2000));
+    // The list's rows ("3 s ago"), the header's summary and clock, the badge.
+    timers.push(setInterval(() => {
+      if (state.mode === "live") filterDirty = filterDirty || Boolean(state.filter.status);
+      listDirty = true;
+      renderSummary();
+      renderClock();
+      updateBadge();
+    }, 1000));
   }
 
   function init() {
@@ -1138,6 +1578,8 @@ function main() {
     setPanel(!narrow.matches);
     fitView();
     renderStatic();
+    renderSummary();
+    renderClock();
     requestAnimationFrame(frame);
     start();
   }
@@ -1146,10 +1588,16 @@ function main() {
     $, svgEl, api, apiJson, errorText, run, showStatus, state, sx, sy, toWorld, nowS, AuthError,
     tagName: (id) => { const rec = state.tags.get(id); return (rec && rec.info && rec.info.name) || id; },
   });
+  const tagMap = window.belfryMap({ sx, sy, view });
 
   window.belfry = {
     state, view, history, world: () => world, toScreen: (x, y) => [sx(x), sy(y)], toWorld,
-    ellipse95, anchorHealth, loadHistory, seek, exportCsv, toLocalInput, select, zones,
+    ellipse95, anchorHealth, loadHistory, seek, exportCsv, toLocalInput, select, zones, drawn,
+    // The stream's message handler, for the tests (an older message must not move a marker).
+    onMessage: handleMessage,
+    redraw: () => { dirty = true; },
+    setFilter,
+    perf: { summary: perfSummary, reset: perfReset, raw: perf },
   };
 
   init();

@@ -547,7 +547,8 @@ window.belfryZones = function belfryZones(page) {
   // the element pressed on left the page before the release (app.js captures the pointer,
   // so the release always comes to the map).
   map.addEventListener("pointerdown", (e) => {
-    if (e.button !== 0) { down = null; return; }
+    // A press on a tag or a cluster of the canvas (app.js) is not one on a zone.
+    if (e.button !== 0 || e.belfryHit) { down = null; return; }
     const z = e.target.closest && e.target.closest("[data-zone]");
     down = { x: e.clientX, y: e.clientY, zone: z ? z.dataset.zone : null };
   });
