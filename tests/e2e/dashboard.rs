@@ -241,7 +241,12 @@ impl Browser {
     }
 
     /// Polls `f` until it returns `Some`, or panics after `secs` naming `what`.
-    pub(crate) fn wait<T>(&self, what: &str, secs: u64, mut f: impl FnMut(&Browser) -> Option<T>) -> T {
+    pub(crate) fn wait<T>(
+        &self,
+        what: &str,
+        secs: u64,
+        mut f: impl FnMut(&Browser) -> Option<T>,
+    ) -> T {
         let deadline = Instant::now() + Duration::from_secs(secs);
         loop {
             if let Some(v) = f(self) {
@@ -1186,6 +1191,29 @@ fn the_dashboard_shows_live_tags_link_fates_and_history_in_a_real_browser() {
         lines.iter().filter(|l| l.starts_with("N1,")).count(),
         n1_rows.len()
     );
+    // The presence heat map of the period: each stored row counts the time to the tag's
+    // next row (at most 5 s) in its cell; N1 stood still, so its cell holds most of its time.
+    let capped = |rows: &[Value]| -> f64 {
+        rows.windows(2)
+            .map(|w| (w[1]["t"].as_f64().unwrap() - w[0]["t"].as_f64().unwrap()).min(5.0))
+            .sum()
+    };
+    let want_total = capped(&rows) + capped(&n1_rows) + capped(&h1_rows);
+    b.click("#toggle-presence");
+    let p = b.wait("the presence heat map", 10, |b| {
+        let p = b.js(
+            "return document.querySelector('.presence-image') && belfry.presenceAt(arguments[0], arguments[1]);",
+            json!([n1_rows[0]["x"], n1_rows[0]["y"]]),
+        );
+        p.is_object().then_some(p)
+    });
+    assert!(
+        (p["total"].as_f64().unwrap() - want_total).abs() < 1e-6,
+        "{p} against {want_total} s"
+    );
+    assert!(p["s"].as_f64().unwrap() >= 0.5 * capped(&n1_rows), "{p}");
+    assert!(p["s"].as_f64().unwrap() <= capped(&n1_rows) + 1e-6, "{p}");
+    b.click("#toggle-presence");
     b.click("#history-live");
 
     no_page_errors(&b);

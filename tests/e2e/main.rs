@@ -3,6 +3,7 @@
 
 mod common;
 mod dashboard;
+mod dashboard_bench;
 mod demo;
 mod durability;
 mod gateway;

@@ -344,6 +344,92 @@ function main() {
   }
 
   // ---------------------------------------------------------------------------------------
+  // Presence: where the tags of a period spent their time, from their stored positions.
+  // Each stored row counts the time until the tag's next row (at most PRESENCE_GAP_S: a
+  // silent tag is not assumed to have stayed put) in the cell of the row's position; cells
+  // of a step chosen for at most about 10,000 over the facility. Shown as an image under the
+  // grid, from clear (no time) through light to dark purple (the 95th percentile of the
+  // non-empty cells and more; one long stay would wash out the rest).
+  const PRESENCE_GAP_S = 5;
+  let presence = null;
+  function presenceGrid(tracks) {
+    const w = world.xmax - world.xmin;
+    const h = world.ymax - world.ymin;
+    const step = Math.max(0.1, Math.ceil(Math.sqrt((w * h) / 10000) * 20) / 20);
+    const nx = Math.ceil(w / step);
+    const ny = Math.ceil(h / step);
+    const cells = new Float64Array(nx * ny);
+    let total = 0;
+    for (const rows of tracks) {
+      for (let i = 0; i + 1 < rows.length; i++) {
+        const dt = Math.min(PRESENCE_GAP_S, rows[i + 1].t - rows[i].t);
+        const ix = Math.floor((rows[i].x - world.xmin) / step);
+        const iy = Math.floor((rows[i].y - world.ymin) / step);
+        if (ix < 0 || iy < 0 || ix >= nx || iy >= ny || !(dt > 0)) continue;
+        cells[iy * nx + ix] += dt;
+        total += dt;
+      }
+    }
+    const vals = Array.from(cells).filter((v) => v > 0).sort((a, b) => a - b);
+    const hi = vals.length ? Math.max(vals[Math.floor(0.95 * (vals.length - 1))], 1e-3) : 1;
+    const canvas = document.createElement("canvas");
+    canvas.width = nx;
+    canvas.height = ny;
+    const ctx = canvas.getContext("2d");
+    const img = ctx.createImageData(nx, ny);
+    for (let j = 0; j < ny; j++) {
+      for (let i = 0; i < nx; i++) {
+        const v = cells[j * nx + i];
+        if (!(v > 0)) continue;
+        const [r, g, b, a] = presenceColour(v / hi);
+        const o = ((ny - 1 - j) * nx + i) * 4;
+        img.data[o] = r; img.data[o + 1] = g; img.data[o + 2] = b; img.data[o + 3] = a;
+      }
+    }
+    ctx.putImageData(img, 0, 0);
+    const sc = $("presence-scale").getContext("2d");
+    for (let x = 0; x < 180; x++) {
+      const [r, g, b, a] = presenceColour(x / 179);
+      sc.clearRect(x, 0, 1, 10);
+      sc.fillStyle = `rgba(${r},${g},${b},${a / 255})`;
+      sc.fillRect(x, 0, 1, 10);
+    }
+    $("presence-cell").textContent = `${fmt(step)} m cell`;
+    $("presence-hi").textContent = `≥ ${fmt(hi, 1)} s`;
+    return { xmin: world.xmin, ymin: world.ymin, step, nx, ny, cells, total, hi, url: canvas.toDataURL("image/png") };
+  }
+  function presenceColour(f) {
+    const x = Math.min(1, Math.max(0, f));
+    return [Math.round(230 - 140 * x), Math.round(200 - 180 * x), Math.round(250 - 100 * x), Math.round(90 + 150 * x)];
+  }
+  async function loadPresence() {
+    let tracks;
+    if (history.tags.length) {
+      tracks = history.tags.map((t) => history.tracks.get(t));
+    } else {
+      const tags = pickedTags();
+      if (!tags.length) throw new Error("pick a tag");
+      showStatus("loading the period…");
+      const m = await fetchTracks(tags, fromLocalInput($("history-from").value), fromLocalInput($("history-to").value), "json");
+      tracks = [...m.values()];
+    }
+    presence = presenceGrid(tracks);
+    showStatus(`presence: ${fmt(presence.total, 0)} s of ${tracks.length} tags`);
+    renderStatic();
+  }
+  $("toggle-presence").addEventListener("change", (e) => {
+    if (e.target.checked) run("presence", loadPresence());
+    else { presence = null; renderStatic(); }
+  });
+  // The cell of (x, y) and its time, for the tests.
+  function presenceAt(x, y) {
+    if (!presence) return null;
+    const ix = Math.floor((x - presence.xmin) / presence.step);
+    const iy = Math.floor((y - presence.ymin) / presence.step);
+    return { s: presence.cells[iy * presence.nx + ix], total: presence.total, step: presence.step };
+  }
+
+  // ---------------------------------------------------------------------------------------
   // Live stream
 
   let ws = null;
@@ -647,6 +733,20 @@ function main() {
         width: g.nx * g.step * view.k, height: g.ny * g.step * view.k, preserveAspectRatio: "none",
       }, geoLayer);
     }
+    const presLayer = $("layer-presence");
+    presLayer.replaceChildren();
+    const showPres = Boolean($("toggle-presence").checked && presence);
+    if ($("presence-legend").hidden === showPres) {
+      $("presence-legend").hidden = !showPres;
+      if (!view.userMoved) fitView();
+    }
+    if (showPres) {
+      const g = presence;
+      svgEl("image", {
+        class: "presence-image", href: g.url, x: sx(g.xmin), y: sy(g.ymin + g.ny * g.step),
+        width: g.nx * g.step * view.k, height: g.ny * g.step * view.k, preserveAspectRatio: "none",
+      }, presLayer);
+    }
     renderGrid();
     if (zones) zones.render();
     renderAnchors();
@@ -863,8 +963,10 @@ function main() {
     if (badge.className !== cls) badge.className = cls;
     badge.dataset.status = status;
     setText(badge, status.replace("_", " "));
+    if (!est) { setText(info, rec.history ? "not yet" : ""); return; }
     const when = rec.history ? `at ${timeOfDay(est.t)}` : ago(est.t);
-    setText(info, est ? `${when} · ${fmt(rec.history ? rec.shown.x : est.x, 1)}, ${fmt(rec.history ? rec.shown.y : est.y, 1)} m` : "");
+    const pos = rec.history ? rec.shown : est;
+    setText(info, `${when} · ${fmt(pos.x, 1)}, ${fmt(pos.y, 1)} m`);
   }
   $("tag-list").addEventListener("click", (e) => {
     const li = e.target.closest && e.target.closest("li[data-tag]");
@@ -1008,7 +1110,7 @@ function main() {
       const dt = document.createElement("dt");
       dt.textContent = "shown";
       const dd = document.createElement("dd");
-      dd.textContent = state.mode === "live" ? "no position yet" : "not in this playback";
+      dd.textContent = state.mode === "live" ? "no position yet" : rec ? "no stored position yet at this time" : "not in this playback";
       dl.append(dt, dd);
       return;
     }
@@ -1596,7 +1698,7 @@ function main() {
     // The stream's message handler, for the tests (an older message must not move a marker).
     onMessage: handleMessage,
     redraw: () => { dirty = true; },
-    setFilter,
+    setFilter, presenceAt,
     perf: { summary: perfSummary, reset: perfReset, raw: perf },
   };
 
