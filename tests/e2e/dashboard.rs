@@ -1274,6 +1274,30 @@ fn the_dashboard_shows_live_tags_link_fates_and_history_in_a_real_browser() {
             assert!(id.as_str().unwrap().starts_with('C'), "{id} clustered: {c}");
         }
     }
+    // No label is drawn over a cluster's disc (labels' rects and the discs: canvas pixels).
+    for (id, l) in snap["labels"].as_object().unwrap() {
+        if l["shown"] != true {
+            continue;
+        }
+        let r: Vec<f64> = l["rect"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        for c in snap["clusters"].as_array().unwrap() {
+            let (cx, cy, cr) = (
+                c["px"].as_f64().unwrap(),
+                c["py"].as_f64().unwrap(),
+                c["r"].as_f64().unwrap(),
+            );
+            let apart = r[0] >= cx + cr
+                || cx - cr >= r[0] + r[2]
+                || r[1] >= cy + cr
+                || cy - cr >= r[1] + r[3];
+            assert!(apart, "{id}'s label {r:?} over the cluster {c}");
+        }
+    }
     let c = snap["clusters"][0]["c"].clone();
     let k0 = b.js("return belfry.view.k;", json!([])).as_f64().unwrap();
     b.click_at(

@@ -10,7 +10,8 @@
 //! measurement while a row of the tag list is clicked every 2 s (real input events through
 //! WebDriver). Read from the page (`belfry.perf`): frames per second (animation frames the
 //! page ran), the age of each estimate when a frame first drew it (browser clock minus its
-//! `t`: the server's latency plus the page's), messages the server dropped for the page
+//! `t`: the server's latency plus the page's), split into its age when the page handled its
+//! message and the time from there to the frame (the page's own part), messages the server dropped for the page
 //! (`lagged` notices), the time from a click's event to the end of the frame that drew the
 //! selection, the share of the time in long tasks, the badge. Medians over the runs.
 
@@ -188,6 +189,9 @@ fn dashboard_benchmark() {
         let report = json!({
             "load": load, "runs": runs.len(), "seconds": seconds,
             "fps": m("fps"), "lag_p50_s": m("lag_p50_s"), "lag_p95_s": m("lag_p95_s"),
+            "recv_age_p50_s": m("recv_age_p50_s"), "recv_age_p95_s": m("recv_age_p95_s"),
+            "page_lag_p50_s": m("page_lag_p50_s"), "page_lag_p95_s": m("page_lag_p95_s"),
+            "msgs": m("msgs"),
             "dropped": m("dropped"), "click_p50_ms": m("click_p50_ms"), "click_max_ms": m("click_max_ms"),
             "long_task_share": m("long_task_share"), "draw_ms_mean": m("draw_ms_mean"),
             "estimates": m("estimates"), "older": m("older"),

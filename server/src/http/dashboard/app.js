@@ -96,8 +96,11 @@ function main() {
   const perf = {
     msgs: 0, estimates: 0, older: 0, frames: 0, draws: 0, drawMs: 0,
     frameStamps: new Float64Array(4096), frameN: 0,
-    // Age of each estimate (browser clock minus its `t`) when a frame first drew it.
-    lag: new Float64Array(1 << 16), lagN: 0,
+    // Age of each estimate (browser clock minus its `t`) when a frame first drew it; its age
+    // when the page handled its message; the time from that to the frame (the page's part).
+    lag: new Float64Array(1 << 18), lagN: 0,
+    recvAge: new Float64Array(1 << 18), recvN: 0,
+    pageLag: new Float64Array(1 << 18), pageN: 0,
     clicks: [], longTaskMs: 0, since: performance.now(),
   };
   // Set whenever what the canvas shows changed; the next frame draws, the others do nothing.
@@ -571,7 +574,12 @@ function main() {
     }
     perf.estimates += 1;
     const now = performance.now();
-    if (live) noteAge(Date.now() / 1000 - msg.t, Date.now());
+    if (live) {
+      const age = Date.now() / 1000 - msg.t;
+      noteAge(age, Date.now());
+      perf.recvAge[perf.recvN % perf.recvAge.length] = age;
+      perf.recvN += 1;
+    }
     if (rec.receivedMs) rec.interval = now - rec.receivedMs;
     rec.receivedMs = now;
     rec.est = msg;
@@ -849,11 +857,14 @@ function main() {
     if (state.mode !== "live") return;
     // The age of each estimate when it is first drawn (the benchmark's "behind the stream").
     const wall = Date.now() / 1000;
+    const mono = performance.now();
     for (const rec of recs) {
       if (rec.est && rec.drawnT !== rec.est.t) {
         rec.drawnT = rec.est.t;
         perf.lag[perf.lagN % perf.lag.length] = wall - rec.est.t;
         perf.lagN += 1;
+        perf.pageLag[perf.pageN % perf.pageLag.length] = (mono - rec.receivedMs) / 1000;
+        perf.pageN += 1;
       }
     }
   }
@@ -877,7 +888,9 @@ function main() {
       };
       out.labels[key] = { shown: rec.labelShown, text: rec.labelText, rect: [rec.lx, rec.ly, rec.lw, rec.lh] };
     }
-    for (const c of tagMap.last.clusters) out.clusters.push({ c: [r.left + c.px, r.top + c.py], n: c.n, worst: c.worst, ids: c.ids });
+    for (const c of tagMap.last.clusters) {
+      out.clusters.push({ c: [r.left + c.px, r.top + c.py], px: c.px, py: c.py, r: c.r, n: c.n, worst: c.worst, ids: c.ids });
+    }
     return out;
   }
 
@@ -1624,8 +1637,11 @@ function main() {
     const n = Math.min(perf.frameN, perf.frameStamps.length);
     for (let i = 0; i < n; i++) stamps.push(perf.frameStamps[i]);
     const recent = stamps.filter((s) => s >= now - windowS * 1000 && s >= perf.since);
+    const sorted = (arr, n) => Array.from(arr.subarray(0, Math.min(n, arr.length))).sort((a, b) => a - b);
     const lagN = Math.min(perf.lagN, perf.lag.length);
-    const lags = Array.from(perf.lag.subarray(0, lagN)).sort((a, b) => a - b);
+    const lags = sorted(perf.lag, perf.lagN);
+    const recv = sorted(perf.recvAge, perf.recvN);
+    const page = sorted(perf.pageLag, perf.pageN);
     const clicks = perf.clicks.slice().sort((a, b) => a - b);
     const span = Math.min(windowS, (now - perf.since) / 1000);
     return {
@@ -1633,13 +1649,18 @@ function main() {
       msgs: perf.msgs, estimates: perf.estimates, older: perf.older, dropped: state.lagged,
       draws: perf.draws, draw_ms_mean: perf.draws ? perf.drawMs / perf.draws : 0,
       lag_p50_s: quantile(lags, 0.5), lag_p95_s: quantile(lags, 0.95), lag_n: lagN,
+      recv_age_p50_s: quantile(recv, 0.5), recv_age_p95_s: quantile(recv, 0.95),
+      page_lag_p50_s: quantile(page, 0.5), page_lag_p95_s: quantile(page, 0.95),
       click_ms: clicks, click_p50_ms: quantile(clicks, 0.5), click_max_ms: clicks.length ? clicks[clicks.length - 1] : null,
       long_task_share: perf.longTaskMs / Math.max(1, now - perf.since),
       tags: state.tags.size, badge: $("conn-status").dataset.state, behind_s: state.behindS,
     };
   }
   function perfReset() {
-    Object.assign(perf, { msgs: 0, estimates: 0, older: 0, draws: 0, drawMs: 0, lagN: 0, clicks: [], longTaskMs: 0, since: performance.now() });
+    Object.assign(perf, {
+      msgs: 0, estimates: 0, older: 0, draws: 0, drawMs: 0, lagN: 0, recvN: 0, pageN: 0, clicks: [], longTaskMs: 0,
+      since: performance.now(),
+    });
   }
 
   let timers = [];

@@ -315,7 +315,10 @@ window.belfryMap = function belfryMap(page) {
     ctx.textAlign = "left";
     ctx.textBaseline = "alphabetic";
     const grid = new Map();
+    // The selected tag's label first; then the clusters' discs, which no label covers; then
+    // the other labels by id.
     const order = selRec && selRec.drawnAs === "marker" ? [selRec] : [];
+    for (const c of clusters) order.push({ cluster: c });
     for (const rec of singles) if (rec !== selRec) order.push(rec);
     let shownN = 0;
     let hiddenN = 0;
@@ -323,6 +326,19 @@ window.belfryMap = function belfryMap(page) {
     ctx.strokeStyle = "#ffffff";
     ctx.lineJoin = "round";
     for (const rec of order) {
+      if (rec.cluster) {
+        const c = rec.cluster;
+        const box = { lx: c.px - c.r, ly: c.py - c.r, lw: 2 * c.r, lh: 2 * c.r };
+        for (let i = Math.floor(box.lx / LABEL_CELL); i <= Math.floor((box.lx + box.lw) / LABEL_CELL); i++) {
+          for (let j = Math.floor(box.ly / LABEL_CELL); j <= Math.floor((box.ly + box.lh) / LABEL_CELL); j++) {
+            const k = i * 65536 + j;
+            let cell = grid.get(k);
+            if (!cell) { cell = []; grid.set(k, cell); }
+            cell.push(box);
+          }
+        }
+        continue;
+      }
       const text = (rec.info && rec.info.name) || rec.id;
       const lw = labelWidth(rec, text);
       const x0 = rec.px + LABEL_DX;
