@@ -1250,6 +1250,17 @@ fn the_dashboard_shows_live_tags_link_fates_and_history_in_a_real_browser() {
     let errors = b.js("return window.__belfryErrors;", json!([]));
     assert_eq!(errors, json!([]), "the page reported errors");
 
+    // The server telling the page it dropped messages for it: the badge says so.
+    b.js(
+        "belfry.onMessage(JSON.stringify({ type: 'lagged', dropped: 5 }));",
+        json!([]),
+    );
+    let badge = b.js(
+        "const e = document.getElementById('conn-status'); return [e.dataset.state, e.textContent];",
+        json!([]),
+    );
+    assert_eq!(badge, json!(["dropping", "dropping (5 dropped)"]));
+
     // 8b. A crowd of 200 more tags: clustered when zoomed out, a cluster tapped zooms in; the
     // tag list is virtualised (only the rows near the panel's visible part are in the page).
     let crowd = 200;
