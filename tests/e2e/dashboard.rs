@@ -1382,6 +1382,25 @@ fn the_dashboard_shows_live_tags_link_fates_and_history_in_a_real_browser() {
     assert_eq!(layout["scrollers"], json!(["panel"]), "{layout}");
     tablet.screenshot(&repo_root().join("target/test-artifacts/dashboard-tablet.png"));
     no_page_errors(&tablet);
+    drop(tablet);
+
+    // 10. A tablet in landscape (1180 x 820): the panel beside the map, the same checks.
+    let tablet = Browser::start(1180, 820);
+    tablet.goto(&format!("{}/?token={READ}", server.base()));
+    tablet.wait("the open panel beside the map", 15, |b| {
+        let v = b.js(
+            "return !document.body.classList.contains('panel-collapsed') && document.querySelectorAll('.anchor-marker').length === 4
+               && document.querySelectorAll('#tag-list li').length > 0;",
+            json!([]),
+        );
+        v.as_bool().filter(|v| *v)
+    });
+    let layout = tablet.js(TABLET_JS, json!([]));
+    assert!(layout["map_share"].as_f64().unwrap() >= 0.7, "{layout}");
+    assert_eq!(layout["small"], json!([]), "controls under 32 px: {layout}");
+    assert_eq!(layout["scrollers"], json!(["panel"]), "{layout}");
+    tablet.screenshot(&repo_root().join("target/test-artifacts/dashboard-tablet-landscape.png"));
+    no_page_errors(&tablet);
     server.stop();
 }
 
@@ -1799,7 +1818,7 @@ fn zones_are_drawn_edited_and_their_events_listed_live_in_a_real_browser() {
         "PUT",
         &server.url("/api/v1/tags/R1/info"),
         ADMIN,
-        Some(json!({"name": "Forklift 3"})),
+        Some(json!({"name": "Forklift 3", "kind": "forklift"})),
     );
     assert_eq!(code, 201, "{body}");
     let api_zones = http_get(&server.url("/api/v1/zones")).unwrap();
@@ -1933,6 +1952,16 @@ fn zones_are_drawn_edited_and_their_events_listed_live_in_a_real_browser() {
         (v["label"] == r1_name.as_str()).then_some(v)
     });
     assert_eq!(shown["item"], format!("{r1_name} (R1)"), "{shown}");
+    // Its registry kind gives its marker's shape (a forklift: a square), named in the legend.
+    let shape = b.wait("R1 drawn as a forklift", 10, |b| {
+        let v = b.js(
+            "const m = belfry.drawn().markers.R1; const k = document.querySelector('#kinds-legend svg[data-kind=forklift]');
+             return m && k ? [m.shape, k.dataset.shape] : null;",
+            json!([]),
+        );
+        v.is_array().then_some(v)
+    });
+    assert_eq!(shape, json!(["square", "square"]));
     for r in z["events"].as_array().unwrap() {
         let t = r["t"].as_f64().unwrap();
         if let Some(zone) = r["zone"].as_str() {

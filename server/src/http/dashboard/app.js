@@ -1052,6 +1052,7 @@ function main() {
       kinds.add(info.kind || "-");
       groups.add(info.group || "-");
     }
+    renderKindsLegend(kinds);
     for (const [id, set, none] of [["filter-kind", kinds, "no kind"], ["filter-group", groups, "no group"]]) {
       const sel = $(id);
       const want = ["", ...[...set].sort()];
@@ -1067,6 +1068,30 @@ function main() {
       }
       sel.value = want.includes(cur) ? cur : "";
     }
+  }
+  // The legend's shapes of the kinds present (map.js picks them).
+  const SHAPE_POINTS = {
+    square: "2,2 10,2 10,10 2,10", diamond: "6,0 12,6 6,12 0,6", triangle: "6,0 12,11 0,11",
+    hexagon: "12,6 9,11.2 3,11.2 0,6 3,0.8 9,0.8",
+  };
+  function renderKindsLegend(kinds) {
+    const el = $("kinds-legend");
+    const list = [...kinds].filter((k) => k !== "-").sort();
+    const key = list.join("\n");
+    if (el.dataset.kinds === key) return;
+    el.dataset.kinds = key;
+    el.replaceChildren();
+    el.hidden = !list.length;
+    if (!list.length) return;
+    el.append("kinds:");
+    for (const k of list) {
+      const shape = tagMap.shapeOf(k);
+      const svg = svgEl("svg", { width: 12, height: 12, "data-kind": k, "data-shape": shape });
+      if (shape === "circle") svgEl("circle", { cx: 6, cy: 6, r: 5, class: "kind-shape" }, svg);
+      else svgEl("polygon", { points: SHAPE_POINTS[shape], class: "kind-shape" }, svg);
+      el.append(svg, ` ${k} `);
+    }
+    if (!view.userMoved) fitView();
   }
   function setFilter(key, value) {
     state.filter[key] = value;

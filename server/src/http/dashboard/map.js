@@ -57,6 +57,8 @@ window.belfryMap = function belfryMap(page) {
   const last = { markers: [], clusters: [], links: [], labelsShown: 0, labelsHidden: 0, frame: 0 };
   let dpr = 1;
 
+  const clusterR = (n) => Math.min(24, 11 + 2.5 * Math.log2(n));
+
   function shapeOf(kind) {
     if (!kind) return "circle";
     const k = String(kind).toLowerCase();
@@ -150,7 +152,8 @@ window.belfryMap = function belfryMap(page) {
         if (!c) { c = []; cells.set(key, c); }
         c.push(rec);
       }
-      for (const c of cells.values()) {
+      const made = [];
+      for (const [key, c] of cells) {
         if (c.length < CLUSTER_MIN) { for (const r of c) singles.push(r); continue; }
         let x = 0;
         let y = 0;
@@ -161,7 +164,27 @@ window.belfryMap = function belfryMap(page) {
           const st = r.history ? r.est && r.est.status : r.status;
           if ((SEVERITY[st] || 0) > SEVERITY[worst]) worst = st;
         }
-        clusters.push({ px: x / c.length, py: y / c.length, n: c.length, worst, ids: c.map((r) => r.id) });
+        made.push({ key, px: x / c.length, py: y / c.length, n: c.length, worst, ids: c.map((r) => r.id) });
+      }
+      // A crowd across a cell's edge makes two clusters whose discs overlap: the smaller is
+      // merged into a larger neighbour it overlaps (one pass, largest first).
+      made.sort((p, q) => q.n - p.n);
+      const kept = new Map();
+      for (const c of made) {
+        let into = null;
+        for (let di = -1; di <= 1 && !into; di++) {
+          for (let dj = -1; dj <= 1 && !into; dj++) {
+            const o = kept.get(c.key + di * 65536 + dj);
+            if (o && Math.hypot(o.px - c.px, o.py - c.py) < clusterR(o.n) + clusterR(c.n)) into = o;
+          }
+        }
+        if (!into) { kept.set(c.key, c); clusters.push(c); continue; }
+        const n = into.n + c.n;
+        into.px = (into.px * into.n + c.px * c.n) / n;
+        into.py = (into.py * into.n + c.py * c.n) / n;
+        into.n = n;
+        for (const id of c.ids) into.ids.push(id);
+        if (SEVERITY[c.worst] > SEVERITY[into.worst]) into.worst = c.worst;
       }
       if (selRec) singles.push(selRec);
       singles.sort((p, q) => (p.id < q.id ? -1 : p.id > q.id ? 1 : 0));
@@ -298,7 +321,7 @@ window.belfryMap = function belfryMap(page) {
     ctx.textAlign = "center";
     ctx.textBaseline = "middle";
     for (const c of clusters) {
-      c.r = Math.min(24, 11 + 2.5 * Math.log2(c.n));
+      c.r = clusterR(c.n);
       ctx.beginPath();
       ctx.arc(c.px, c.py, c.r, 0, 2 * Math.PI);
       ctx.fillStyle = c.worst === "ok" ? "rgba(31,111,235,0.85)" : STATUS_FILL[c.worst];
