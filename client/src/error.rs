@@ -24,7 +24,17 @@ pub enum Error {
     /// 400: the server refused the input.
     #[error("bad request: {0}")]
     BadRequest(String),
-    /// Any other non-success status.
+    /// Another 4xx: the server understood the request and refused it (409 a conflict with
+    /// its state, 413 too large, 415 an unsupported type, 422 well-formed but invalid, e.g.
+    /// a geometry asked for on an anchor). The request, not the server, is at fault.
+    #[error("refused ({status}): {message}")]
+    Refused {
+        /// The HTTP status code.
+        status: u16,
+        /// The server's error message.
+        message: String,
+    },
+    /// A 5xx (the server failed), or a status outside 4xx and 5xx.
     #[error("server error {status}: {message}")]
     Server {
         /// The HTTP status code.
@@ -50,6 +60,7 @@ impl Error {
             401 => Error::Unauthorized(message),
             403 => Error::Forbidden(message),
             404 => Error::NotFound(message),
+            402 | 405..=499 => Error::Refused { status, message },
             _ => Error::Server { status, message },
         }
     }

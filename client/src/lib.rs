@@ -484,7 +484,7 @@ impl Client {
     ///
     /// # Errors
     ///
-    /// [`Error::Server`] with status 422 and the reason when a field breaks its rule (e.g. a
+    /// [`Error::Refused`] with status 422 and the reason when a field breaks its rule (e.g. a
     /// colour that is not `#rrggbb`; [`TagInfo::validate`] checks the same before sending),
     /// [`Error::Forbidden`] with a read token, [`Error::BadRequest`] for an invalid id, or
     /// any other [`Error`].
@@ -577,7 +577,7 @@ impl Client {
     ///
     /// # Errors
     ///
-    /// [`Error::Server`] with status 422 naming every refused row (by index from 0, and
+    /// [`Error::Refused`] with status 422 naming every refused row (by index from 0, and
     /// tag) when any row breaks a rule; nothing is stored then. [`Error::Forbidden`] with a
     /// read token, or any other [`Error`].
     ///
@@ -716,7 +716,7 @@ impl Client {
     /// # Errors
     ///
     /// [`Error::BadRequest`] for an invalid point, range error or dims;
-    /// [`Error::Server`] with status 422 where the layout cannot be analysed (e.g. the point
+    /// [`Error::Refused`] with status 422 where the layout cannot be analysed (e.g. the point
     /// is at an anchor); or any other [`Error`].
     ///
     /// # Examples

@@ -125,7 +125,7 @@ enum Command {
         /// The point, `X,Y,Z` metres.
         #[arg(long, allow_hyphen_values = true)]
         at: Option<Point3>,
-        /// Worst-case range error, metres (default: the largest of the anchors').
+        /// Worst-case range error of every anchor, metres (default: each anchor's own).
         #[arg(long)]
         range_error: Option<f64>,
         /// Estimated coordinates at the point, 2 or 3 (default: tracking.dims; --at only).
@@ -542,7 +542,20 @@ async fn run(cli: Cli) -> Result<(), Failure> {
                 writeln!(out, "max position error  {:.3} m", g.max_position_error_m)?;
                 writeln!(out, "gdop                {:.3}", g.gdop)?;
                 writeln!(out, "crlb rms            {:.3} m", g.crlb_rms_m)?;
-                writeln!(out, "range error         {:.3} m", g.range_error_m)?;
+                writeln!(
+                    out,
+                    "range error         {:.3} m (largest)",
+                    g.range_error_m
+                )?;
+                for a in &g.anchor_errors {
+                    writeln!(
+                        out,
+                        "  {:<16} range error {:.3} m, sigma {:.3} m",
+                        a.anchor.as_str(),
+                        a.range_error_m,
+                        a.sigma_m
+                    )?;
+                }
             }
         }
         Command::Zones { command } => {

@@ -32,7 +32,7 @@ impl Client {
     ///
     /// # Errors
     ///
-    /// [`Error::Server`] with status 422 and the reason for a polygon that is not simple or
+    /// [`Error::Refused`] with status 422 and the reason for a polygon that is not simple or
     /// too small, [`Error::BadRequest`] for an invalid id or an `id` other than `id`,
     /// [`Error::Forbidden`] with a read token, or any other [`Error`].
     ///

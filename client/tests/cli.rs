@@ -850,8 +850,17 @@ fn plan_grid_matches_the_point_geometry_and_hand_derived_values() {
     // At an anchor the point endpoint refuses (422) what the grid leaves empty.
     assert!(matches!(
         rt.block_on(c.geometry_at(0.0, 0.0, 0.0)),
-        Err(Error::Server { status: 422, .. })
+        Err(Error::Refused { status: 422, .. })
     ));
+    // The CLI says which anchor (css-floor's A1 is at the origin), as the user's mistake.
+    let out = belfry(&url, Some(READ), &["plan", "--at", "0,0,0"]);
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("position of anchor A1") && err.starts_with("belfry: refused (422): "),
+        "{err}"
+    );
+    assert!(!err.contains("server error"), "{err}");
     // The server's defaults (bounds: the anchors' box plus 1 m, step 0.5).
     let default = json_of(&belfry(&url, Some(READ), &["plan", "--json"]));
     assert_eq!(

@@ -19,7 +19,7 @@ use crate::Dims;
 
 pub mod plan;
 
-pub use plan::{Grid, PlanError, Planner};
+pub use plan::{Grid, PlanError, Planner, range_sigma_m};
 
 /// A tag closer to an anchor than this has no defined line of sight to it, metres.
 const MIN_RANGE_M: f64 = 1e-9;
@@ -241,6 +241,53 @@ pub fn analyze(
     })
 }
 
+/// The worst-case position error, to first order, when range k is wrong by at most its own
+/// `errors_m[k]`, metres: `sqrt(n) / s_min(B)` with `B = diag(1 / e_k) A`, the line-of-sight
+/// matrix whitened by the errors.
+///
+/// It is the bound of the estimator that weights each range by `1 / e_k^2` (as the tracker
+/// weights ranges by their variance): its error is `dR = B+ diag(1/e) d rho`, and
+/// `|diag(1/e) d rho| <= sqrt(n)` when every `|d rho_k| <= e_k`. With every `e_k = e` it is
+/// the bound of [`analyze`], `e sqrt(n) / s_min(A)`. Unlike the largest error applied to
+/// every anchor, one coarse anchor (CSS) among precise ones (UWB, ultrasonic) loosens the
+/// bound only where the precise ones cannot fix the position by themselves.
+///
+/// # Errors
+/// As [`line_of_sight_matrix`], [`GeometryError::LengthMismatch`],
+/// [`GeometryError::InvalidArgument`] for an error that is not positive and finite, and
+/// [`GeometryError::Singular`] when `s_min(A)` is below 1e-9.
+pub fn max_position_error_m(
+    anchors: &[Vector3<f64>],
+    at: Vector3<f64>,
+    dims: Dims,
+    errors_m: &[f64],
+) -> Result<f64, GeometryError> {
+    if errors_m.len() != anchors.len() {
+        return Err(GeometryError::LengthMismatch {
+            anchors: anchors.len(),
+            sigmas: errors_m.len(),
+        });
+    }
+    for &e in errors_m {
+        check_scalar("errors_m", e, true)?;
+    }
+    let mut b = line_of_sight_matrix(anchors, at, dims)?;
+    // The singularity of the layout itself, with the same tolerance as [`analyze`]'s.
+    singular_values(&b)?;
+    for (k, mut row) in b.row_iter_mut().enumerate() {
+        row /= errors_m[k];
+    }
+    let s_min = b
+        .singular_values()
+        .iter()
+        .copied()
+        .fold(f64::INFINITY, f64::min);
+    if !(s_min.is_finite() && s_min > 0.0) {
+        return Err(GeometryError::Singular { s_min });
+    }
+    Ok((anchors.len() as f64).sqrt() / s_min)
+}
+
 /// The Cramer-Rao bound `(A^T W A)^-1` with W = diag(1 / sigma_k^2), for independent range
 /// noise of a different standard deviation per anchor, m^2 (rows x, y (, z)).
 ///
@@ -361,6 +408,42 @@ mod tests {
         // A^T W A = diag(1 + 1, 1/4), trace of the inverse 1/2 + 4.
         let rms = crlb_rms_m(&shifted, v(1.0, 1.0, 0.0), TWO, &[1.0, 2.0, 1.0]).unwrap();
         assert_relative_eq!(rms, 4.5f64.sqrt(), epsilon = 1e-12);
+    }
+
+    /// The per-anchor bound by hand, on the layout of `unequal_axes_by_hand` (rows (1,0),
+    /// (0,1), (-1,0) at the origin): errors (1, 2, 1) give B^T B = diag(1 + 1, 1/4), s_min
+    /// 1/2, bound sqrt3 / (1/2) = 2 sqrt3; errors (0.1, 0.1, 10), one coarse anchor, give
+    /// B^T B = diag(100 + 0.01, 100), s_min 10, bound sqrt3 / 10, where the largest error
+    /// applied to all (10 sqrt3 / 1) would say 17.3 m. Equal errors are `analyze`'s bound.
+    #[test]
+    fn per_anchor_bound_by_hand() {
+        let anchors = [v(3.0, 0.0, 0.0), v(0.0, 4.0, 0.0), v(-5.0, 0.0, 0.0)];
+        let at = v(0.0, 0.0, 0.0);
+        let b = max_position_error_m(&anchors, at, TWO, &[1.0, 2.0, 1.0]).unwrap();
+        assert_relative_eq!(b, 2.0 * 3f64.sqrt(), epsilon = 1e-12);
+        let b = max_position_error_m(&anchors, at, TWO, &[0.1, 0.1, 10.0]).unwrap();
+        assert_relative_eq!(b, 3f64.sqrt() / 10.0, epsilon = 1e-12);
+        let uniform = max_position_error_m(&anchors, at, TWO, &[0.3; 3]).unwrap();
+        let g = analyze(&anchors, at, TWO, 0.3, 0.0).unwrap();
+        assert_relative_eq!(uniform, g.max_position_error_m, epsilon = 1e-12);
+        assert_eq!(
+            max_position_error_m(&anchors, at, TWO, &[0.1; 2]),
+            Err(GeometryError::LengthMismatch {
+                anchors: 3,
+                sigmas: 2
+            })
+        );
+        assert!(matches!(
+            max_position_error_m(&anchors, at, TWO, &[0.1, 0.0, 0.1]),
+            Err(GeometryError::InvalidArgument {
+                name: "errors_m",
+                ..
+            })
+        ));
+        assert_eq!(
+            max_position_error_m(&anchors, v(3.0, 0.0, 0.0), TWO, &[0.1; 3]),
+            Err(GeometryError::TagAtAnchor { index: 0 })
+        );
     }
 
     /// Tag at the centre of a cube's eight corners, 3-D: rows (+-1, +-1, +-1)/sqrt3,
@@ -493,6 +576,16 @@ mod tests {
                     prop_assert!(s >= lo * (1.0 - 1e-9) && s <= hi * (1.0 + 1e-9), "{lo} <= {s} <= {hi}");
                 }
             }
+            // Per-anchor errors: the first-order error of the estimator weighting range k by
+            // 1/e_k^2 stays within the per-anchor bound.
+            let errors: Vec<f64> = (0..n).map(|k| e * (1.0 + 9.0 * unit[(k + 3) % 8].abs())).collect();
+            let bound = max_position_error_m(&anchors, at, dims, &errors).unwrap();
+            let w: Vec<f64> = errors.iter().map(|e| e.powi(-2)).collect();
+            let d_rho_k = nalgebra::DVector::from_iterator(n, (0..n).map(|k| unit[k] * errors[k]));
+            let wa = nalgebra::DMatrix::from_fn(n, d, |i, j| a[(i, j)] * w[i]);
+            let info = a.transpose() * &wa;
+            let dr_w = info.cholesky().unwrap().solve(&(wa.transpose() * &d_rho_k));
+            prop_assert!(dr_w.norm() <= bound * (1.0 + 1e-9), "{} > {bound}", dr_w.norm());
             // Solving for real: perturbed ranges, started from the truth.
             let ranges: Vec<f64> = anchors.iter().zip(d_rho.iter()).map(|(p, dr)| (p - at).norm() + dr).collect();
             let fit = nlls(&anchors, &ranges, None, at, dims).unwrap();

@@ -3,6 +3,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::AnchorId;
+
 /// One number of a query parameter's comma-separated text form (`at`, `bounds`), as a
 /// regular expression without anchors (ECMA-262 and Rust's `regex` read it alike): a decimal
 /// with an optional sign and fraction (as Rust's `{}` prints any finite `f64` below 1e308),
@@ -38,7 +40,7 @@ pub struct GeometryQuery {
         )
     )]
     pub at: String,
-    /// Worst-case range error, metres (> 0); default: the largest of the anchors'.
+    /// Worst-case range error of every anchor, metres (> 0); default: each anchor's own.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     #[cfg_attr(feature = "openapi", param(exclusive_minimum = 0))]
     pub range_error: Option<f64>,
@@ -55,7 +57,8 @@ pub struct GeometryQuery {
 pub struct GeometryPoint {
     /// Singular values of the line-of-sight matrix, descending.
     pub singular_values: Vec<f64>,
-    /// Worst-case position error for the range error, metres.
+    /// Worst-case position error, to first order, when every range is wrong by at most its
+    /// anchor's own range error (`anchor_errors`), metres.
     pub max_position_error_m: f64,
     /// Lower end of the position sensitivity interval; `null` at the facility origin, where
     /// the relative position error is undefined.
@@ -64,7 +67,8 @@ pub struct GeometryPoint {
     pub sensitivity_max: Option<f64>,
     /// Geometric dilution of precision.
     pub gdop: f64,
-    /// Root trace of the Cramer-Rao bound with each anchor's configured range variance, metres.
+    /// Root trace of the Cramer-Rao bound with each anchor's own range noise
+    /// (`anchor_errors[].sigma_m`), metres.
     pub crlb_rms_m: f64,
     /// The Cramer-Rao bound itself (`dims` x `dims`), m^2.
     pub crlb_covariance_m2: Vec<Vec<f64>>,
@@ -75,8 +79,29 @@ pub struct GeometryPoint {
     pub dims: u64,
     /// Anchors in the layout.
     pub anchors: u64,
-    /// The range error the bound assumes, metres.
+    /// The largest range error the bound assumes, metres (the `range_error` asked for, which
+    /// then applies to every anchor).
     pub range_error_m: f64,
+    /// What the figures assume of each anchor, in the layout's order; left out by older
+    /// servers.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub anchor_errors: Vec<AnchorError>,
+}
+
+/// What the geometry figures assume of one anchor's ranges.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct AnchorError {
+    /// The anchor.
+    pub anchor: AnchorId,
+    /// Its worst-case range error in the bound, metres: its `range_error_m`, else one
+    /// ultrasonic wavelength (ultrasonic) or three standard deviations (CSS, UWB); or the
+    /// `range_error` asked for.
+    pub range_error_m: f64,
+    /// Its range noise's standard deviation in the Cramer-Rao bound, metres: the square root
+    /// of its `range_variance`, else a third of its range error (ultrasonic) or the root of
+    /// `tracking.range_variance` (CSS, UWB).
+    pub sigma_m: f64,
 }
 
 /// The query string of `GET /api/v1/geometry/grid`.
@@ -103,7 +128,7 @@ pub struct GridQuery {
         )
     )]
     pub bounds: Option<String>,
-    /// Worst-case range error, metres (> 0); default: the largest of the anchors'.
+    /// Worst-case range error of every anchor, metres (> 0); default: each anchor's own.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     #[cfg_attr(feature = "openapi", param(exclusive_minimum = 0))]
     pub range_error: Option<f64>,
@@ -127,7 +152,8 @@ pub struct GeometryGrid {
     pub ny: u64,
     /// Height of the plane, metres.
     pub z: f64,
-    /// The range error assumed, metres.
+    /// The largest range error assumed, metres (each anchor's own is in `GeometryPoint`'s
+    /// `anchor_errors`).
     pub range_error_m: f64,
     /// Worst-case position error per cell, metres; `null` where the geometry is singular.
     pub max_position_error_m: Vec<Option<f64>>,

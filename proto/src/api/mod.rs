@@ -47,7 +47,8 @@ pub use event::{
 };
 pub use floorplan::{BOUNDS_HEADER, FLOORPLAN_SOURCE_HEADER, FloorplanGetQuery, FloorplanQuery};
 pub use geometry::{
-    BOUNDS_PATTERN, GeometryGrid, GeometryPoint, GeometryQuery, GridQuery, POINT_PATTERN,
+    AnchorError, BOUNDS_PATTERN, GeometryGrid, GeometryPoint, GeometryQuery, GridQuery,
+    POINT_PATTERN,
 };
 pub use registry::{
     ImportSummary, MAX_IMPORT_ROWS, MAX_TAG_METADATA_BYTES, MAX_TAG_NAME_CHARS, MAX_TAG_WORD_CHARS,

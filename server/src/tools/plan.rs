@@ -29,9 +29,8 @@ pub struct PlanArgs {
     /// Analyse this tag position, metres; without it, a grid over the floor.
     #[arg(long, value_name = "X,Y,Z", allow_hyphen_values = true)]
     pub at: Option<Point3>,
-    /// Worst-case error of every range, metres; default: the largest configured
-    /// `range_error_m` of the anchors (each anchor's own, or its technology's default), so the
-    /// bound holds for every anchor.
+    /// Worst-case error of every range, metres, applied to every anchor; default: each
+    /// anchor's own (its `range_error_m`, or its technology's default).
     #[arg(long, value_name = "M", value_parser = parse_positive)]
     pub range_error: Option<f64>,
     /// Estimated coordinates (2: x, y at a known height; 3: x, y, z); default the facility's
@@ -103,7 +102,7 @@ fn point(setup: &Planner, at: [f64; 3], json: bool, mut out: impl Write) -> anyh
         };
         writeln!(
             out,
-            "{where_}: {}-D, {} anchors, range error {} m",
+            "{where_}: {}-D, {} anchors, largest range error {} m",
             r.dims, r.anchors, r.range_error_m
         )?;
         writeln!(out, "singular values:      {}", list(&r.singular_values))?;
@@ -423,6 +422,9 @@ mod tests {
         // Singular: 3-D in the anchors' plane.
         let e = run_args(&["--anchors", f, "--at", "1,1,0", "--dims", "3"]).unwrap_err();
         assert!(format!("{e:#}").contains("singular"), "{e:#}");
+        // On an anchor: named by its id (A2 is the second, index 1).
+        let e = run_args(&["--anchors", f, "--at", "2,0,0"]).unwrap_err();
+        assert!(format!("{e:#}").contains("anchor A2"), "{e:#}");
         assert!(run_args(&["--anchors", f, "--at", "1,1"]).is_err());
         assert!(run_args(&["--anchors", f, "--json"]).is_err());
     }

@@ -251,12 +251,15 @@ function main() {
     renderStatic();
   }
 
+  // The heat map's colours are absolute: the same error is the same colour on any layout
+  // and floor. A log scale from GEO_LO_M (green) through 1 m (yellow) to GEO_HI_M (red).
+  const GEO_LO_M = 0.1;
+  const GEO_HI_M = 10;
+  function geoFraction(v) {
+    return Math.log(v / GEO_LO_M) / Math.log(GEO_HI_M / GEO_LO_M);
+  }
+
   function geometryImage(grid) {
-    const vals = grid.max_position_error_m.filter((v) => v !== null && Number.isFinite(v)).sort((a, b) => a - b);
-    const lo = vals.length ? vals[0] : 0;
-    // The 95th percentile as the top of the scale: the bound explodes near singular points
-    // (on an anchor, on the line between two) and would wash out the rest of the floor.
-    const hi = vals.length ? Math.max(vals[Math.floor(0.95 * (vals.length - 1))], lo + 1e-6) : 1;
     const canvas = document.createElement("canvas");
     canvas.width = grid.nx;
     canvas.height = grid.ny;
@@ -268,13 +271,13 @@ function main() {
         // Row j is y = ymin + j*step: image rows run top (ymax) to bottom.
         const o = ((grid.ny - 1 - j) * grid.nx + i) * 4;
         if (v === null || !Number.isFinite(v)) { img.data[o + 3] = 0; continue; }
-        const [r, g, bl] = colourScale((v - lo) / (hi - lo));
+        const [r, g, bl] = colourScale(geoFraction(v));
         img.data[o] = r; img.data[o + 1] = g; img.data[o + 2] = bl; img.data[o + 3] = 255;
       }
     }
     ctx.putImageData(img, 0, 0);
-    drawScale(lo, hi);
-    return { grid, url: canvas.toDataURL("image/png"), lo, hi };
+    drawScale(GEO_LO_M, GEO_HI_M);
+    return { grid, url: canvas.toDataURL("image/png"), lo: GEO_LO_M, hi: GEO_HI_M };
   }
 
   // Green (small error) -> yellow -> red (large), clamped.
@@ -299,8 +302,9 @@ function main() {
       ctx.fillStyle = `rgb(${r},${g},${b})`;
       ctx.fillRect(x, 0, 1, c.height);
     }
-    $("geometry-lo").textContent = `${fmt(lo)} m`;
-    $("geometry-hi").textContent = `≥ ${fmt(hi)} m`;
+    $("geometry-lo").textContent = `≤ ${lo} m`;
+    $("geometry-mid").textContent = `${Math.sqrt(lo * hi)} m`;
+    $("geometry-hi").textContent = `≥ ${hi} m`;
   }
 
   // ---------------------------------------------------------------------------------------
