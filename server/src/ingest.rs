@@ -400,23 +400,47 @@ impl Ingest {
     }
 }
 
-/// Rate limit for drop logs: one line per reason per second.
+/// Rate limit for drop logs: at most one line per reason per second, which says how many
+/// drops of that reason it stands for (`dropped`, since the previous line of the reason), so
+/// that a flood of bad datagrams cannot flood the log and no drop goes unmentioned.
 #[derive(Default)]
 struct LogLimiter {
-    last: HashMap<&'static str, Instant>,
+    /// Per reason: when its last line was logged, and the drops since then not logged.
+    last: HashMap<&'static str, (Instant, u64)>,
 }
 
 impl LogLimiter {
-    fn allow(&mut self, reason: &'static str) -> bool {
-        let now = Instant::now();
-        match self.last.get(reason) {
-            Some(t) if now.duration_since(*t) < Duration::from_secs(1) => false,
-            _ => {
-                self.last.insert(reason, now);
-                true
+    /// `Some(n)`: log a line standing for `n` drops (this one included); `None`: counted
+    /// towards the next line.
+    fn allow(&mut self, reason: &'static str, now: Instant) -> Option<u64> {
+        match self.last.get_mut(reason) {
+            Some((t, held)) if now.duration_since(*t) < Duration::from_secs(1) => {
+                *held += 1;
+                None
+            }
+            Some((t, held)) => {
+                let n = *held + 1;
+                (*t, *held) = (now, 0);
+                Some(n)
+            }
+            None => {
+                self.last.insert(reason, (now, 0));
+                Some(1)
             }
         }
     }
+}
+
+/// Whether a drop is routine on a working link (debug) rather than a sign of a
+/// misconfigured gateway, another program on the port or an attack (warn): a resent
+/// datagram (`duplicate`, its ack was lost), one too old for the receive window, or one of
+/// a gateway's previous session (it restarted). Each is counted in
+/// `belfry_datagrams_dropped_total` either way.
+fn routine_drop(reason: &DropReason) -> bool {
+    matches!(
+        reason,
+        DropReason::Duplicate | DropReason::OutOfWindow | DropReason::StaleSession
+    )
 }
 
 /// What ingest needs beyond the socket: the journal in front of every ack, the store queue
@@ -592,8 +616,10 @@ pub async fn run(
             Err(reason) => {
                 let label = reason.label();
                 metrics::counter!(DATAGRAMS_DROPPED_TOTAL, REASON => label).increment(1);
-                if limiter.allow(label) {
-                    tracing::warn!(%peer, reason = label, error = %reason, "datagram dropped");
+                if routine_drop(&reason) {
+                    tracing::debug!(%peer, reason = label, error = %reason, "datagram dropped");
+                } else if let Some(dropped) = limiter.allow(label, received) {
+                    tracing::warn!(%peer, reason = label, dropped, error = %reason, "datagram dropped");
                 }
             }
         }
@@ -660,6 +686,28 @@ mod tests {
 
     const KEY_HEX: &str = "00112233445566778899aabbccddeeff";
     const NOW: f64 = 1_700_000_000.0;
+
+    /// One line per reason per second, each saying how many drops it stands for; reasons
+    /// are limited apart. The instants are given, not read from the clock.
+    #[test]
+    fn drop_logs_are_limited_and_count_what_they_held_back() {
+        let mut l = LogLimiter::default();
+        let t0 = Instant::now();
+        let at = |ms| t0 + Duration::from_millis(ms);
+        assert_eq!(l.allow("bad_mac", at(0)), Some(1));
+        assert_eq!(l.allow("bad_mac", at(10)), None);
+        assert_eq!(l.allow("truncated", at(20)), Some(1), "another reason");
+        assert_eq!(l.allow("bad_mac", at(999)), None);
+        // The line after a second stands for itself and the two held back.
+        assert_eq!(l.allow("bad_mac", at(1_000)), Some(3));
+        assert_eq!(l.allow("bad_mac", at(2_500)), Some(1));
+        // Routine drops of a working link are not warnings.
+        assert!(routine_drop(&DropReason::Duplicate));
+        assert!(routine_drop(&DropReason::StaleSession));
+        assert!(!routine_drop(&DropReason::UnknownGateway(
+            "G9".parse().unwrap()
+        )));
+    }
 
     fn key() -> GatewayKey {
         GatewayKey::from_hex(KEY_HEX).unwrap()

@@ -6,6 +6,7 @@ mod dashboard;
 mod demo;
 mod durability;
 mod gateway;
+mod logs;
 mod mqtt;
 mod overload;
 mod registry;

@@ -47,7 +47,14 @@ pub struct DemoArgs {
     /// Stop after this many seconds (default: run until Ctrl-C).
     #[arg(long, value_name = "S")]
     pub duration: Option<f64>,
+    /// Hours of positions and frames to keep (`storage.retention_days`): a demo left running
+    /// for days should not fill the disk. 0 keeps everything.
+    #[arg(long, value_name = "H", default_value_t = DEFAULT_RETENTION_HOURS)]
+    pub retention_hours: f64,
 }
+
+/// The history `belfryd demo` keeps unless told otherwise, hours.
+pub const DEFAULT_RETENTION_HOURS: f64 = 1.0;
 
 fn random_hex(bytes: usize) -> anyhow::Result<String> {
     let mut buf = vec![0_u8; bytes];
@@ -70,6 +77,12 @@ pub fn demo_facility(
     // Loopback and an ephemeral port: only the in-process gateway sends here.
     facility.server.udp_listen = "127.0.0.1:0".into();
     facility.storage.path = args.db.display().to_string();
+    anyhow::ensure!(
+        args.retention_hours.is_finite() && args.retention_hours >= 0.0,
+        "--retention-hours must be a non-negative number (0 keeps everything)"
+    );
+    facility.storage.retention_days =
+        (args.retention_hours > 0.0).then_some(args.retention_hours / 24.0);
     let gateway = scenario
         .simulation
         .as_ref()
@@ -242,6 +255,7 @@ mod tests {
             scenario: None,
             speed: 1.0,
             duration: None,
+            retention_hours: DEFAULT_RETENTION_HOURS,
         }
     }
 
@@ -258,6 +272,19 @@ mod tests {
         assert_eq!(a.gateways[0].key_hex.len(), 64);
         assert!(a.server.udp_listen.starts_with("127.0.0.1:"));
         assert_eq!(a.storage.path, "x.db");
+        // One hour of history by default (1/24 day), none kept forever unless asked.
+        assert_eq!(a.storage.retention_days, Some(1.0 / 24.0));
+        let keep_all = DemoArgs {
+            retention_hours: 0.0,
+            ..args()
+        };
+        let (all, _) = demo_facility(WAREHOUSE, &keep_all).unwrap();
+        assert_eq!(all.facility.storage.retention_days, None);
+        let bad = DemoArgs {
+            retention_hours: -1.0,
+            ..args()
+        };
+        assert!(demo_facility(WAREHOUSE, &bad).is_err());
         // The warehouse promise of the issue: at least 50 tags.
         assert!(sa.simulation.as_ref().unwrap().tags.len() >= 50);
         // The embedded floor plan is a valid SVG for the scenario's hall.
