@@ -35,7 +35,7 @@ if ! "$venv/bin/schemathesis" --version 2>/dev/null | grep -qF "$version"; then
 fi
 
 if [ -z "${BELFRYD:-}" ]; then
-  cargo build -q -p belfry-server --bin belfryd
+  cargo build -p belfry-server --bin belfryd
   BELFRYD=$target_dir/debug/belfryd
 fi
 

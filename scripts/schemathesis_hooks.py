@@ -9,7 +9,8 @@ every operation. Negative cases are left alone: they are meant to be refused.
 
 The rules (docs/api.md has them for people):
 - PUT /api/v1/anchors/{id}: the body's `id` is the path's.
-- GET /api/v1/tags/{id}/track: `from <= to` (`from` defaults to 0).
+- GET /api/v1/tags/{id}/track: `from <= to` (`from` defaults to 0); times in any of the
+  `Time` forms (`-15m`, RFC 3339, ...), compared as the server resolves them.
 - GET /api/v1/geometry/grid: `bounds` ordered (`xmin <= xmax`, `ymin <= ymax`); at most
   40,000 grid points.
 - PUT /api/v1/floorplan: `bounds` with `xmin < xmax` and `ymin < ymax`; the body is an
@@ -26,6 +27,8 @@ Where a case cannot be made to obey a rule (an image's content, the layout of th
 """
 
 import json
+import re
+import time
 
 import schemathesis
 
@@ -103,9 +106,60 @@ def _ordered(text, strict):
 SQUARE = [[0.0, 0.0], [4.0, 0.0], [4.0, 3.0], [0.0, 3.0]]
 
 
+def _days_from_civil(y, m, d):
+    """Days from 1970-01-01 (H. Hinnant's algorithm, as belfry_proto::time)."""
+    y -= m <= 2
+    era = y // 400
+    yoe = y - era * 400
+    doy = (153 * (m + (-3 if m > 2 else 9)) + 2) // 5 + d - 1
+    doe = yoe * 365 + yoe // 4 - yoe // 100 + doy
+    return era * 146097 + doe - 719468
+
+
+_CALENDAR = re.compile(
+    r"(\d{4})-(\d{2})-(\d{2})"
+    r"(?:T(\d{2}):(\d{2}):(\d{2})(\.\d+)?(?:Z|([+-])(\d{2}):(\d{2})))?"
+)
+_SPAN = re.compile(r"-(\d*\.?\d*)([smhdw])")
+_UNITS = {"s": 1, "m": 60, "h": 3600, "d": 86400, "w": 604800}
+
+
+def _time(value, now):
+    """A time parameter (the `Time` schema: Unix seconds, RFC 3339, a date, now, today,
+    yesterday, -15m) as Unix seconds against `now`, as the server resolves it; None when it
+    is none of these (the server refuses it anyway)."""
+    number = _number(value)
+    if number is not None or not isinstance(value, str):
+        return number
+    text = value.strip(" ")
+    if text == "now":
+        return now
+    if text in ("today", "yesterday"):
+        return (now // 86400 - (text == "yesterday")) * 86400
+    m = _SPAN.fullmatch(text)
+    if m:
+        try:
+            return now - float(m.group(1)) * _UNITS[m.group(2)]
+        except ValueError:
+            return None
+    m = _CALENDAR.fullmatch(text)
+    if m:
+        y, mo, d = (int(g) for g in m.group(1, 2, 3))
+        t = _days_from_civil(y, mo, d) * 86400
+        if m.group(4):
+            t += int(m.group(4)) * 3600 + int(m.group(5)) * 60 + int(m.group(6))
+            t += float(m.group(7)) if m.group(7) else 0.0
+            if m.group(8):
+                offset = int(m.group(9)) * 3600 + int(m.group(10)) * 60
+                t -= offset if m.group(8) == "+" else -offset
+        return float(t)
+    return None
+
+
 def _ordered_from_to(q):
     """A query with `from <= to` (`from` defaulting to 0), by swapping."""
-    lo, hi = _number(q.get("from")), _number(q.get("to"))
+    now = time.time()
+    lo, hi = _time(q.get("from"), now), _time(q.get("to"), now)
     if hi is not None:
         if lo is not None:
             if lo > hi:
@@ -131,7 +185,8 @@ def before_call(context, case, kwargs):
         case.query = _ordered_from_to(case.query or {})
     elif label == "GET /api/v1/reports/zone-time":
         q = dict(case.query or {})
-        lo, hi = _number(q.get("from")), _number(q.get("to"))
+        now = time.time()
+        lo, hi = _time(q.get("from"), now), _time(q.get("to"), now)
         if lo is not None and hi is not None and lo > hi:
             q["from"], q["to"] = q["to"], q["from"]
         elif lo is not None and hi is None:

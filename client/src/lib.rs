@@ -90,6 +90,7 @@ use belfry_proto::api::{
     HealthBody, ImportSummary, NEXT_HEADER, PositionResponse, RegistryEntry, RegistryRow, TagInfo,
     TagSummary, TrackPage, TrackQuery, TrackRow,
 };
+use belfry_proto::time::When;
 use futures_util::Stream;
 use reqwest::{Method, RequestBuilder, Response, StatusCode};
 use serde::de::DeserializeOwned;
@@ -381,8 +382,8 @@ impl Client {
         after: Option<f64>,
     ) -> Result<TrackPage, Error> {
         let query = TrackQuery {
-            from,
-            to,
+            from: from.map(When::At),
+            to: to.map(When::At),
             limit,
             after,
             format: None,

@@ -60,8 +60,28 @@ struct Cli {
     /// Machine-readable JSON output.
     #[arg(long, global = true)]
     json: bool,
+    /// Print times in UTC (`...Z`) instead of local time with its offset.
+    #[arg(long, global = true)]
+    utc: bool,
     #[command(subcommand)]
     command: Command,
+}
+
+/// How times are printed for people (`--utc` or local), set once at start.
+static TIME_STYLE: std::sync::OnceLock<belfry_client::when::TimeStyle> = std::sync::OnceLock::new();
+
+/// The time of day of `t`, `HH:MM:SS.mmm` (local or `--utc`), for `watch --table`'s
+/// narrow `T` column.
+fn show_clock(t: f64) -> String {
+    let full = show_time(t);
+    full.get(11..23).map_or(full.clone(), str::to_owned)
+}
+
+/// `t` (Unix seconds) as people read it: RFC 3339 with milliseconds, local or `--utc`.
+pub(crate) fn show_time(t: f64) -> String {
+    TIME_STYLE
+        .get_or_init(belfry_client::when::TimeStyle::utc)
+        .format(t)
 }
 
 const EXIT_CODES: &str = "Exit codes: 0 ok, 1 other error, 2 usage, 3 server unreachable, \
@@ -250,6 +270,11 @@ fn main() -> ExitCode {
             return ExitCode::from(if e.use_stderr() { 2 } else { 0 });
         }
     };
+    let _ = TIME_STYLE.set(if cli.utc {
+        belfry_client::when::TimeStyle::utc()
+    } else {
+        belfry_client::when::TimeStyle::local()
+    });
     let rt = match tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -342,7 +367,8 @@ async fn run(cli: Cli) -> Result<(), Failure> {
                 };
                 writeln!(
                     out,
-                    "{tag} t={t:.3} x={x:.3} y={y:.3} z={z:.3} status={status}"
+                    "{tag} t={} x={x:.3} y={y:.3} z={z:.3} status={status}",
+                    show_time(t)
                 )?;
             }
         }
@@ -417,8 +443,13 @@ async fn run(cli: Cli) -> Result<(), Failure> {
                 } else {
                     writeln!(
                         out,
-                        "{} t={:.3} x={:.3} y={:.3} z={:.3} status={}",
-                        est.tag, est.t, est.x, est.y, est.z, est.status
+                        "{} t={} x={:.3} y={:.3} z={:.3} status={}",
+                        est.tag,
+                        show_time(est.t),
+                        est.x,
+                        est.y,
+                        est.z,
+                        est.status
                     )?;
                 }
                 out.flush()?;
@@ -578,7 +609,7 @@ async fn run(cli: Cli) -> Result<(), Failure> {
             } else {
                 writeln!(
                     out,
-                    "{:<16} {:>17} {:>9} {:>9} {:>9} {:>9} {:>9} {:>10}",
+                    "{:<16} {:<29} {:>9} {:>9} {:>9} {:>9} {:>9} {:>10}",
                     "ID",
                     "LAST SEEN",
                     "DATAGRAMS",
@@ -589,12 +620,10 @@ async fn run(cli: Cli) -> Result<(), Failure> {
                     "FR REFUSED"
                 )?;
                 for g in &gws {
-                    let seen = g
-                        .last_seen_t
-                        .map_or_else(|| "never".to_owned(), |t| format!("{t:.3}"));
+                    let seen = g.last_seen_t.map_or_else(|| "never".to_owned(), show_time);
                     writeln!(
                         out,
-                        "{:<16} {:>17} {:>9} {:>9} {:>9} {:>9} {:>9} {:>10}",
+                        "{:<16} {:<29} {:>9} {:>9} {:>9} {:>9} {:>9} {:>10}",
                         g.id.as_str(),
                         seen,
                         g.datagrams,
@@ -670,9 +699,9 @@ impl WatchTable {
         )];
         for (e, n) in self.rows.values() {
             lines.push(format!(
-                "{:<12} {:>14.3} {:>8.3} {:>8.3} {:>7.3} {:<14} {:>6}",
+                "{:<12} {:>14} {:>8.3} {:>8.3} {:>7.3} {:<14} {:>6}",
                 e.tag.as_str(),
-                e.t,
+                show_clock(e.t),
                 e.x,
                 e.y,
                 e.z,

@@ -97,7 +97,7 @@ pub(crate) fn write_tags_table(tags: &[TagSummary], out: &mut impl Write) -> std
     };
     writeln!(
         out,
-        "{:<16} {}{:>17} {:>28} STATUS",
+        "{:<16} {}{:<29} {:>28} STATUS",
         "ID",
         registry("NAME", "KIND"),
         "LAST SEEN",
@@ -106,13 +106,13 @@ pub(crate) fn write_tags_table(tags: &[TagSummary], out: &mut impl Write) -> std
     for t in tags {
         writeln!(
             out,
-            "{:<16} {}{:>17.3} {:>28} {}",
+            "{:<16} {}{:<29} {:>28} {}",
             t.id.as_str(),
             registry(
                 t.name.as_deref().unwrap_or("-"),
                 t.kind.as_deref().unwrap_or("-")
             ),
-            t.t,
+            crate::show_time(t.t),
             format!("({:.3}, {:.3}, {:.3})", t.x, t.y, t.z),
             t.status
         )?;
@@ -287,7 +287,7 @@ fn write_entry(e: &RegistryEntry, out: &mut impl Write) -> std::io::Result<()> {
             writeln!(out, "{field:<9} {v}")?;
         }
     }
-    writeln!(out, "updated   {:.3}", e.updated_t)?;
+    writeln!(out, "updated   {}", crate::show_time(e.updated_t))?;
     for (k, v) in &e.metadata {
         match v {
             serde_json::Value::String(s) => writeln!(out, "metadata.{k} {s}")?,
@@ -318,13 +318,16 @@ mod tests {
     #[test]
     fn the_tag_table_is_unchanged_without_names_and_gains_name_and_kind_with_them() {
         // Exactly the table from before the registry (its format strings, copied).
+        // Times as RFC 3339 (tests run without a style set: UTC). By hand: 1797155190.715 is
+        // 137,609.285 s before 2026-12-15T00:00Z (1,797,292,800), i.e. 2026-12-13 plus
+        // 35,190.715 s = 09:46:30.715.
         let before = format!(
-            "{:<16} {:>17} {:>28} STATUS\n{:<16} {:>17.3} {:>28} {}\n",
+            "{:<16} {:<29} {:>28} STATUS\n{:<16} {:<29} {:>28} {}\n",
             "ID",
             "LAST SEEN",
             "POSITION (m)",
             "R1",
-            1797155190.7147055,
+            "2026-12-13T09:46:30.715Z",
             "(7.200, 5.900, 0.000)",
             "ok"
         );
@@ -336,10 +339,10 @@ mod tests {
                 summary("P1", Some(long), None),
                 summary("R1", None, None),
             ]),
-            "ID               NAME                     KIND          LAST SEEN                 POSITION (m) STATUS\n\
-             F3               Forklift 3               robot    1797155190.715        (7.200, 5.900, 0.000) ok\n\
-             P1               A very long name for a … -        1797155190.715        (7.200, 5.900, 0.000) ok\n\
-             R1               -                        -        1797155190.715        (7.200, 5.900, 0.000) ok\n"
+            "ID               NAME                     KIND  LAST SEEN                                     POSITION (m) STATUS\n\
+             F3               Forklift 3               robot 2026-12-13T09:46:30.715Z             (7.200, 5.900, 0.000) ok\n\
+             P1               A very long name for a … -     2026-12-13T09:46:30.715Z             (7.200, 5.900, 0.000) ok\n\
+             R1               -                        -     2026-12-13T09:46:30.715Z             (7.200, 5.900, 0.000) ok\n"
         );
     }
 }

@@ -5,46 +5,19 @@
 //!
 //! Parsing and printing are the `time` crate's; this module only decides the accepted forms.
 
-use time::format_description::well_known::Rfc3339;
+use belfry_proto::time::When;
 use time::macros::format_description;
-use time::{Date, OffsetDateTime, UtcOffset};
+use time::{OffsetDateTime, UtcOffset};
 
-/// `text` as Unix seconds, relative forms counted back from `now_s`.
+/// `text` as Unix seconds, relative forms counted back from `now_s`: the forms of
+/// [`belfry_proto::time::When`], the same rule as the server's query parameters.
 ///
 /// # Errors
 /// A message naming the accepted forms.
 pub fn parse_when(text: &str, now_s: f64) -> Result<f64, String> {
-    let t = text.trim();
-    if t.eq_ignore_ascii_case("now") {
-        return Ok(now_s);
-    }
-    if let Some(span) = t.strip_prefix('-')
-        && let Some(unit) = span.chars().last().filter(char::is_ascii_alphabetic)
-    {
-        let n: f64 = span[..span.len() - 1].parse().map_err(|_| bad(text))?;
-        let scale = match unit {
-            's' => 1.0,
-            'm' => 60.0,
-            'h' => 3_600.0,
-            'd' => 86_400.0,
-            'w' => 604_800.0,
-            _ => return Err(bad(text)),
-        };
-        if !n.is_finite() || n < 0.0 {
-            return Err(bad(text));
-        }
-        return Ok(now_s - n * scale);
-    }
-    if let Ok(v) = t.parse::<f64>() {
-        return if v.is_finite() { Ok(v) } else { Err(bad(text)) };
-    }
-    if let Ok(dt) = OffsetDateTime::parse(t, &Rfc3339) {
-        return Ok(unix_s(dt));
-    }
-    if let Ok(d) = Date::parse(t, format_description!("[year]-[month]-[day]")) {
-        return Ok(unix_s(d.midnight().assume_utc()));
-    }
-    Err(bad(text))
+    When::parse(text)
+        .map(|w| w.resolve(now_s))
+        .map_err(|e| e.to_string())
 }
 
 /// [`parse_when`] against the clock, for clap's `value_parser`.
@@ -53,18 +26,6 @@ pub fn parse_when(text: &str, now_s: f64) -> Result<f64, String> {
 /// As [`parse_when`].
 pub fn parse_when_now(text: &str) -> Result<f64, String> {
     parse_when(text, belfry_proto::time::now_unix_s())
-}
-
-fn unix_s(dt: OffsetDateTime) -> f64 {
-    // Seconds and the fraction apart: the nanoseconds as one f64 would round the fraction.
-    dt.unix_timestamp() as f64 + f64::from(dt.nanosecond()) / 1e9
-}
-
-fn bad(text: &str) -> String {
-    format!(
-        "{text:?} is not a time: give Unix seconds, RFC 3339 (2026-12-15T20:00:00Z), a date \
-         (2026-12-15, UTC), `now`, or a span before now (-90s, -15m, -2h, -1d, -1w)"
-    )
 }
 
 /// Unix seconds as RFC 3339 UTC with milliseconds (`2026-12-15T20:00:00.000Z`); a time out
@@ -82,6 +43,55 @@ pub fn format_when(t: f64) -> String {
     dt.to_offset(UtcOffset::UTC)
         .format(&fmt)
         .unwrap_or_else(|_| format!("{t}"))
+}
+
+/// How the CLI prints a time for people: RFC 3339 with milliseconds, in local time with
+/// its offset (the default; the offset of each instant, so daylight saving time is right
+/// on both sides of a change) or in UTC (`--utc`). Either text parses back as a time
+/// (`--from`).
+#[derive(Debug, Clone)]
+pub struct TimeStyle {
+    /// `None`: UTC, printed with `Z`.
+    zone: Option<jiff::tz::TimeZone>,
+}
+
+impl TimeStyle {
+    /// UTC (`2026-12-15T20:00:00.000Z`).
+    #[must_use]
+    pub fn utc() -> TimeStyle {
+        TimeStyle { zone: None }
+    }
+
+    /// The system's time zone (`TZ`, else `/etc/localtime`; UTC when neither is known).
+    #[must_use]
+    pub fn local() -> TimeStyle {
+        TimeStyle {
+            zone: Some(jiff::tz::TimeZone::try_system().unwrap_or(jiff::tz::TimeZone::UTC)),
+        }
+    }
+
+    /// A given time zone (for tests, or a site's zone).
+    #[must_use]
+    pub fn zone(zone: jiff::tz::TimeZone) -> TimeStyle {
+        TimeStyle { zone: Some(zone) }
+    }
+
+    /// `t` (Unix seconds) in this style; a time out of the calendar's range as the number.
+    #[must_use]
+    pub fn format(&self, t: f64) -> String {
+        let Some(zone) = &self.zone else {
+            return format_when(t);
+        };
+        // Rounded to the millisecond first, as [`format_when`] does.
+        let ms = (t * 1e3).round();
+        #[allow(clippy::cast_possible_truncation)]
+        let Ok(ts) = jiff::Timestamp::from_millisecond(ms as i64) else {
+            return format!("{t}");
+        };
+        ts.to_zoned(zone.clone())
+            .strftime("%Y-%m-%dT%H:%M:%S%.3f%:z")
+            .to_string()
+    }
 }
 
 #[cfg(test)]
@@ -112,20 +122,23 @@ mod tests {
         assert_eq!(format_when(want), "2026-12-15T20:00:00.000Z");
         assert_eq!(format_when(want + 0.25), "2026-12-15T20:00:00.250Z");
         assert_eq!(parse_when(&format_when(want + 0.25), 0.0), Ok(want + 0.25));
+        assert_eq!(parse_when("yesterday", want), Ok(want - 44.0 * 3_600.0));
+        // Local time with each instant's own offset: Central European time (as POSIX TZ, no
+        // zone database needed) is +01:00 in December,
+        // +02:00 in summer (2026-07-01T12:00:00Z is 1,782,907,200: 181 days after 2026-01-01
+        // plus 12 h), and the text parses back to the instant.
+        let berlin =
+            TimeStyle::zone(jiff::tz::TimeZone::posix("CET-1CEST,M3.5.0,M10.5.0/3").unwrap());
+        assert_eq!(berlin.format(want + 0.25), "2026-12-15T21:00:00.250+01:00");
+        let summer = 1_767_225_600.0 + 181.0 * 86_400.0 + 12.0 * 3_600.0;
+        assert_eq!(berlin.format(summer), "2026-07-01T14:00:00.000+02:00");
+        assert_eq!(parse_when(&berlin.format(summer), 0.0), Ok(summer));
+        assert_eq!(TimeStyle::utc().format(want), "2026-12-15T20:00:00.000Z");
     }
 
     #[test]
     fn other_text_is_refused_with_the_forms() {
-        for bad in [
-            "yesterday",
-            "-15x",
-            "--3m",
-            "2026-13-01",
-            "NaN",
-            "inf",
-            "-m",
-            "",
-        ] {
+        for bad in ["-15x", "--3m", "2026-13-01", "NaN", "inf", "-m", ""] {
             let e = parse_when(bad, 0.0).unwrap_err();
             assert!(e.contains("RFC 3339"), "{bad}: {e}");
         }

@@ -5,11 +5,12 @@ use std::io::Write;
 use std::path::PathBuf;
 
 use belfry_client::Client;
-use belfry_client::when::{format_when, parse_when_now};
+use belfry_client::when::parse_when_now;
 use belfry_proto::api::{
     EventKind, EventQuery, MAX_EVENT_LIMIT, ZoneBody, ZoneTimeBy, ZoneTimeQuery,
     polygon_signed_area_m2,
 };
+use belfry_proto::time::When;
 use clap::{Args, Subcommand, ValueEnum};
 
 use crate::Failure;
@@ -286,8 +287,8 @@ pub async fn events(
         )));
     }
     let mut query = EventQuery {
-        from: args.from,
-        to: args.to,
+        from: args.from.map(When::At),
+        to: args.to.map(When::At),
         tag: args.tag,
         zone: args.zone,
         kind: args.kind,
@@ -297,8 +298,8 @@ pub async fn events(
     if !json {
         writeln!(
             out,
-            "{:<24} {:<12} {:<12} {:<16} {:>8} {:>8} {:>10}",
-            "TIME (UTC)", "KIND", "TAG", "ZONE / GATEWAY", "X", "Y", "DURATION S"
+            "{:<29} {:<12} {:<12} {:<16} {:>8} {:>8} {:>10}",
+            "TIME", "KIND", "TAG", "ZONE / GATEWAY", "X", "Y", "DURATION S"
         )?;
     }
     loop {
@@ -319,8 +320,8 @@ pub async fn events(
                 .unwrap_or_else(|| "-".to_owned());
             writeln!(
                 out,
-                "{:<24} {:<12} {:<12} {:<16} {:>8} {:>8} {:>10}",
-                format_when(e.t),
+                "{:<29} {:<12} {:<12} {:<16} {:>8} {:>8} {:>10}",
+                crate::show_time(e.t),
                 e.kind.as_str(),
                 e.tag.as_ref().map_or("-", |t| t.as_str()),
                 place,
@@ -351,8 +352,8 @@ pub async fn report(
         csv,
     } = command;
     let query = ZoneTimeQuery {
-        from,
-        to,
+        from: from.map(When::At),
+        to: to.map(When::At),
         tag,
         zone,
         by: Some(by.into()),
@@ -367,7 +368,12 @@ pub async fn report(
         writeln!(out, "{}", serde_json::to_string(&r)?)?;
         return Ok(());
     }
-    writeln!(out, "from {} to {}", format_when(r.from), format_when(r.to))?;
+    writeln!(
+        out,
+        "from {} to {}",
+        crate::show_time(r.from),
+        crate::show_time(r.to)
+    )?;
     let extra = match r.by {
         ZoneTimeBy::Zone => "TAGS",
         ZoneTimeBy::Tag => "ZONES",

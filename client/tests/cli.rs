@@ -7,6 +7,7 @@ use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 use belfry_client::{Client, Error};
+use belfry_proto::api::PositionResponse;
 use belfry_testkit::{
     ADMIN, KEY_HEX, READ, Server, css_floor_config, css_floor_frames, datagrams, send_paced,
     temp_dir,
@@ -262,6 +263,41 @@ fn cli_commands_match_the_api_of_a_real_server() {
     );
     let human = ok_stdout(&belfry(&url, Some(READ), &["position", "R1"]));
     assert!(human.starts_with("R1 t="), "{human}");
+    // Readable times: --utc as RFC 3339 with Z, else local time with its offset (here a
+    // zone given as POSIX TZ: UTC+05:30 all year); each parses back to the estimate's t
+    // to the millisecond.
+    let t_of = |text: &str| -> String {
+        text.split(' ')
+            .find_map(|w| w.strip_prefix("t="))
+            .expect("t=")
+            .to_owned()
+    };
+    let utc = t_of(&ok_stdout(&belfry(
+        &url,
+        Some(READ),
+        &["--utc", "position", "R1"],
+    )));
+    assert!(utc.ends_with('Z') && utc.contains('T'), "{utc}");
+    let local = {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_belfry"));
+        cmd.args(["position", "R1"])
+            .env("BELFRY_URL", &url)
+            .env("BELFRY_TOKEN", READ)
+            .env("TZ", "IST-5:30");
+        t_of(&ok_stdout(&cmd.output().unwrap()))
+    };
+    assert!(local.ends_with("+05:30"), "{local}");
+    let PositionResponse::Estimate(e) = &pos else {
+        panic!("a live estimate: {pos:?}")
+    };
+    for text in [&utc, &local] {
+        let back = belfry_client::when::parse_when(text, 0.0).unwrap();
+        assert!(
+            (back - e.t).abs() <= 0.000_5 + 1e-6,
+            "{text} is not {}",
+            e.t
+        );
+    }
 
     // track, all pages (small pages to exercise paging), three formats
     let jsonl = ok_stdout(&belfry(

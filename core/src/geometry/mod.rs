@@ -274,18 +274,21 @@ pub fn max_position_error_m(
     let mut b = line_of_sight_matrix(anchors, at, dims)?;
     // The singularity of the layout itself, with the same tolerance as [`analyze`]'s.
     singular_values(&b)?;
+    // Rows scaled by e_min / e_k (at most 1, so nothing overflows however small an error
+    // is: 1 / 5e-324 would), then s_min(B) = s_min(B') / e_min.
+    let e_min = errors_m.iter().copied().fold(f64::INFINITY, f64::min);
     for (k, mut row) in b.row_iter_mut().enumerate() {
-        row /= errors_m[k];
+        row *= e_min / errors_m[k];
     }
     let s_min = b
         .singular_values()
         .iter()
         .copied()
         .fold(f64::INFINITY, f64::min);
-    if !(s_min.is_finite() && s_min > 0.0) {
+    if !(s_min.is_finite() && s_min >= SINGULAR_TOL) {
         return Err(GeometryError::Singular { s_min });
     }
-    Ok((anchors.len() as f64).sqrt() / s_min)
+    Ok((anchors.len() as f64).sqrt() * e_min / s_min)
 }
 
 /// The Cramer-Rao bound `(A^T W A)^-1` with W = diag(1 / sigma_k^2), for independent range
@@ -426,6 +429,15 @@ mod tests {
         let uniform = max_position_error_m(&anchors, at, TWO, &[0.3; 3]).unwrap();
         let g = analyze(&anchors, at, TWO, 0.3, 0.0).unwrap();
         assert_relative_eq!(uniform, g.max_position_error_m, epsilon = 1e-12);
+        // The smallest error there is (Schemathesis sent 5e-324): no overflow, no NaN.
+        let tiny = max_position_error_m(&anchors, at, TWO, &[5e-324; 3]).unwrap();
+        assert!(tiny.is_finite() && tiny > 0.0 && tiny < 1e-300, "{tiny}");
+        // Errors a billion times apart: the coarse ranges carry nothing next to the fine
+        // one, which alone cannot fix x and y.
+        assert!(matches!(
+            max_position_error_m(&anchors, at, TWO, &[5e-324, 1.0, 1e300]),
+            Err(GeometryError::Singular { .. })
+        ));
         assert_eq!(
             max_position_error_m(&anchors, at, TWO, &[0.1; 2]),
             Err(GeometryError::LengthMismatch {

@@ -14,6 +14,7 @@ use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
 
+use crate::time::When;
 use crate::{AnchorId, GatewayId, TagId, ZoneId};
 
 /// What happened.
@@ -165,12 +166,13 @@ pub const DEFAULT_EVENT_LIMIT: u32 = 1_000;
 #[cfg_attr(feature = "openapi", derive(utoipa::IntoParams))]
 #[cfg_attr(feature = "openapi", into_params(parameter_in = Query))]
 pub struct EventQuery {
-    /// Start, Unix seconds, inclusive, a finite number not above `to`; default 0.
+    /// Start, inclusive, a time (`Time`: Unix seconds, RFC 3339, a date, `now`, `today`,
+    /// `yesterday` or `-15m`) not after `to`; default: the beginning.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub from: Option<f64>,
-    /// End, Unix seconds, inclusive, a finite number not below `from`; default: no end.
+    pub from: Option<When>,
+    /// End, inclusive, a time not before `from`; default: no end.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub to: Option<f64>,
+    pub to: Option<When>,
     /// One tag's events only.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     #[cfg_attr(feature = "openapi", param(value_type = Option<TagId>))]

@@ -8,6 +8,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::time::When;
 use crate::{TagId, ZoneId};
 
 /// How the rows of a time-in-zone report are grouped.
@@ -42,12 +43,13 @@ pub enum ReportFormat {
 #[cfg_attr(feature = "openapi", derive(utoipa::IntoParams))]
 #[cfg_attr(feature = "openapi", into_params(parameter_in = Query))]
 pub struct ZoneTimeQuery {
-    /// The period's start, Unix seconds, finite and below `to`; default `to` minus 24 h.
+    /// The period's start, a time (`Time`: Unix seconds, RFC 3339, a date, `now`, `today`,
+    /// `yesterday` or `-15m`) not after `to`; default `to` minus 24 h.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub from: Option<f64>,
-    /// The period's end, Unix seconds, finite; default now.
+    pub from: Option<When>,
+    /// The period's end, a time; default now.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub to: Option<f64>,
+    pub to: Option<When>,
     /// One tag only.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     #[cfg_attr(feature = "openapi", param(value_type = Option<TagId>))]

@@ -5,6 +5,7 @@ use serde::{Deserialize, Serialize};
 
 use super::{Estimate, Status, TrackRow};
 use crate::TagId;
+use crate::time::When;
 
 /// One row of the tag list (`GET /api/v1/tags`): a tag's latest position, and what the tag
 /// registry says about it (`name`, `kind`, `group`, `colour`: each left out when absent, so a
@@ -109,13 +110,13 @@ pub const NEXT_HEADER: &str = "x-belfry-next";
 #[cfg_attr(feature = "openapi", derive(utoipa::IntoParams))]
 #[cfg_attr(feature = "openapi", into_params(parameter_in = Query))]
 pub struct TrackQuery {
-    /// Start, Unix seconds, inclusive, a finite number not above `to`; default 0 (the
-    /// beginning).
+    /// Start, inclusive, a time (`Time`: Unix seconds, RFC 3339, a date, `now`, `today`,
+    /// `yesterday` or `-15m`) not after `to`; default: the beginning.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub from: Option<f64>,
-    /// End, Unix seconds, inclusive, a finite number not below `from`; default: no end.
+    pub from: Option<When>,
+    /// End, inclusive, a time not before `from`; default: no end.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub to: Option<f64>,
+    pub to: Option<When>,
     /// Rows per page, 1..=10000; default 1000.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     #[cfg_attr(feature = "openapi", param(minimum = 1, maximum = 10000))]

@@ -150,15 +150,23 @@ fn the_track_csv_header_names_the_columns() {
 #[test]
 fn track_query_names_and_formats() {
     let q = TrackQuery {
-        from: Some(1.5),
+        from: Some(1.5.into()),
         limit: Some(100),
         format: Some(TrackFormat::Csv.as_str().into()),
         ..TrackQuery::default()
     };
     assert_eq!(
         serde_json::to_value(&q).unwrap(),
-        json!({"from": 1.5, "limit": 100, "format": "csv"})
+        json!({"from": "1.5", "limit": 100, "format": "csv"})
     );
+    // As a query string, and back: a time is its text.
+    let text = serde_urlencoded::to_string(&q).unwrap();
+    assert_eq!(text, "from=1.5&limit=100&format=csv");
+    let back: TrackQuery = serde_urlencoded::from_str("from=-15m&to=2026-12-15T20:00:00Z").unwrap();
+    assert_eq!(back.from, Some(crate::time::When::Ago(900.0)));
+    assert_eq!(back.to, Some(crate::time::When::At(1_797_364_800.0)));
+    let e = serde_urlencoded::from_str::<TrackQuery>("from=soon").unwrap_err();
+    assert!(e.to_string().contains("is not a time"), "{e}");
     for f in [TrackFormat::Json, TrackFormat::Csv, TrackFormat::Geojson] {
         assert_eq!(serde_json::to_value(f).unwrap(), json!(f.as_str()));
     }

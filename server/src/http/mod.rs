@@ -33,6 +33,7 @@ use utoipa_axum::router::OpenApiRouter;
 
 pub mod anchors;
 pub mod dashboard;
+mod docs;
 pub mod floorplan;
 pub mod geometry;
 pub mod openapi;
@@ -166,7 +167,8 @@ pub fn json_error(status: StatusCode, message: &str) -> Response {
 pub fn routes() -> (OpenApiRouter<ApiContext>, OpenApiRouter<ApiContext>) {
     let public = system::router()
         .merge(openapi::router())
-        .merge(dashboard::router());
+        .merge(dashboard::router())
+        .merge(docs::router());
     let api = tags::router()
         .merge(registry::router())
         .merge(anchors::router())
@@ -586,6 +588,7 @@ mod redaction_tests {
 #[cfg(test)]
 mod form_tests {
     use belfry_proto::api::{BOUNDS_PATTERN, POINT_PATTERN};
+    use belfry_proto::time::{WHEN_PATTERN, When};
     use belfry_proto::{Bounds, Point3};
     use proptest::prelude::*;
 
@@ -634,6 +637,72 @@ mod form_tests {
             prop_assert!(point.parse::<Point3>().is_ok(), "{point:?}");
             prop_assert!(has_form(&bounds, BOUNDS_PATTERN));
             prop_assert!(Bounds::parse_unordered(&bounds).is_ok(), "{bounds:?}");
+        }
+
+        /// A time parameter's pattern and `When::parse` are the same language: every text
+        /// of the pattern parses (to a finite time), and a text near the forms (made of
+        /// their characters) parses exactly when the pattern matches it.
+        #[test]
+        fn the_time_pattern_is_what_parses(
+            good in proptest::string::string_regex(&WHEN_PATTERN[1..WHEN_PATTERN.len() - 1]).unwrap(),
+            near in proptest::string::string_regex("[-+ .0-9eEsmhdwTZ:now]{0,30}").unwrap(),
+            date in proptest::string::string_regex("(19|20|21|22)[0-9]{2}-[0-1][0-9]-[0-3][0-9](T[0-2][0-9]:[0-6][0-9]:[0-6][0-9](\\.[0-9]{0,10})?(Z|[+-][0-2][0-9]:[0-6][0-9]))?").unwrap(),
+        ) {
+            let re = regex::Regex::new(WHEN_PATTERN).unwrap();
+            let parsed = When::parse(&good);
+            prop_assert!(parsed.is_ok(), "{good:?}");
+            prop_assert!(parsed.unwrap().resolve(1.8e9).is_finite(), "{good:?}");
+            for text in [&near, &date] {
+                prop_assert_eq!(re.is_match(text), When::parse(text).is_ok(), "{:?}", text);
+            }
+        }
+    }
+
+    /// The edges of the time forms, each on the same side for the pattern and the parser.
+    #[test]
+    fn the_time_pattern_and_parser_agree_on_the_edges() {
+        let re = regex::Regex::new(WHEN_PATTERN).unwrap();
+        for text in [
+            "now",
+            " now ",
+            "Now",
+            "today",
+            "yesterday",
+            "-15m",
+            "-1.5h",
+            "-.5d",
+            "-1.d",
+            "-m",
+            "-1e3m",
+            "1e400",
+            "1e99",
+            "-0",
+            "+.5",
+            "1.",
+            ".",
+            "2026-12-15",
+            "2026-02-29",
+            "2028-02-29",
+            "2000-02-29",
+            "2100-02-29",
+            "1969-12-31",
+            "1970-01-01",
+            "2199-12-31",
+            "2200-01-01",
+            "2026-12-15T20:00:00Z",
+            "2026-12-15T20:00:00.123456789+01:00",
+            "2026-12-15T20:00:00.1234567890Z",
+            "2026-12-15T23:59:60Z",
+            "2026-12-15T20:00:00",
+            "2026-12-15T20:00:00+23:59",
+            "2026-12-15T20:00:00+24:00",
+            "2026-04-31",
+            "2026-06-30",
+            "2026-12-15T20:00:00z",
+            "2026-12-15 20:00:00Z",
+            "",
+        ] {
+            assert_eq!(re.is_match(text), When::parse(text).is_ok(), "{text:?}");
         }
     }
 }

@@ -49,12 +49,20 @@ pub const QUERY_TOKEN: &str = "token";
     info(
         title = "Belfry HTTP API",
         description = "The REST and WebSocket API of belfryd, the Belfry indoor localization \
-            server. Times are Unix seconds, lengths metres. With tokens configured (`[auth]`), \
+            server. Times in bodies are Unix seconds; time parameters (`from`, `to`) also take RFC \
+            3339, a date, `now`, `today`, `yesterday` or a span before now (`-15m`), see the \
+            `Time` schema. Lengths are metres. With tokens configured (`[auth]`), \
             every `/api` call needs `Authorization: Bearer <token>` (the WebSocket may pass \
             `?token=` instead); read-only tokens may only `GET`. Errors are \
             `{\"error\": \"...\"}` with a fitting status. See docs/api.md."
     ),
+    servers(
+        (url = "/", description = "This server: the paths are relative to the address the \
+            document was fetched from (a reverse proxy's, if any)")
+    ),
     components(schemas(
+        belfry_proto::time::When,
+        belfry_proto::api::AnchorError,
         TagSummary,
         Estimate,
         PositionResponse,
@@ -464,6 +472,23 @@ mod tests {
             .clone()
     }
 
+    /// The document says where the API is: one `servers` entry, relative, so that it holds
+    /// behind a proxy and on any port; and the docs page at `/docs` is documented like
+    /// every route.
+    #[test]
+    fn the_document_has_servers_and_the_docs_page() {
+        let doc = document();
+        assert_eq!(doc["servers"][0]["url"], "/", "{}", doc["servers"]);
+        for path in [
+            "/docs",
+            "/docs/init.js",
+            "/docs/swagger-ui-bundle.js",
+            "/docs/swagger-ui.css",
+        ] {
+            assert!(doc["paths"][path]["get"].is_object(), "{path}");
+        }
+    }
+
     /// What the server enforces is stated in the document (issue 13: Schemathesis found the
     /// document allowing what the server refuses), so that a client, or a generated one, can
     /// know it; `scripts/schemathesis.sh` checks the whole API against the document, this
@@ -487,6 +512,22 @@ mod tests {
         assert_eq!(param_schema(&put_plan, "bounds")["pattern"], BOUNDS_PATTERN);
 
         let track = operation(&doc, "get", "/api/v1/tags/{id}/track");
+        // Every time parameter is a `Time`: a string of the very pattern `When::parse`
+        // accepts (the server's tests compare the two).
+        let time = &doc["components"]["schemas"]["Time"];
+        assert_eq!(time["type"], "string");
+        assert_eq!(time["pattern"], belfry_proto::time::WHEN_PATTERN);
+        for (op, name) in [
+            (&track, "from"),
+            (&track, "to"),
+            (&operation(&doc, "get", "/api/v1/events"), "from"),
+            (&operation(&doc, "get", "/api/v1/events"), "to"),
+            (&operation(&doc, "get", "/api/v1/reports/zone-time"), "from"),
+            (&operation(&doc, "get", "/api/v1/reports/zone-time"), "to"),
+        ] {
+            let s = serde_json::to_string(&param_schema(op, name)).unwrap();
+            assert!(s.contains("#/components/schemas/Time"), "{name}: {s}");
+        }
         assert_eq!(param_schema(&track, "limit")["minimum"], 1);
         assert_eq!(param_schema(&track, "limit")["maximum"], MAX_TRACK_LIMIT);
         let format = param_schema(&track, "format");

@@ -54,8 +54,9 @@ async fn zone_time_report(
     Query(q): Query<ZoneTimeQuery>,
 ) -> Result<Response, ApiError> {
     let now = now_unix_s();
-    let to = q.to.unwrap_or(now);
-    let from = q.from.unwrap_or(to - DEFAULT_PERIOD_S);
+    // `now` is also the reading every relative time of the request is resolved with.
+    let to = q.to.map_or(now, |w| w.resolve(now));
+    let from = q.from.map_or(to - DEFAULT_PERIOD_S, |w| w.resolve(now));
     if !from.is_finite() || !to.is_finite() || from > to {
         return Err(ApiError::BadRequest(
             "`from` and `to` must be finite with from <= to".into(),

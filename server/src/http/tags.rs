@@ -196,8 +196,10 @@ async fn track(
     Query(q): Query<TrackQuery>,
 ) -> Result<Response, ApiError> {
     check_id(&id)?;
-    let from = q.from.unwrap_or(0.0);
-    let to = q.to.unwrap_or(f64::MAX);
+    // One clock reading for every relative time of the request.
+    let now = belfry_proto::time::now_unix_s();
+    let from = q.from.map_or(0.0, |w| w.resolve(now));
+    let to = q.to.map_or(f64::MAX, |w| w.resolve(now));
     if !from.is_finite() || !to.is_finite() || from > to {
         return Err(ApiError::BadRequest(
             "`from` and `to` must be finite with from <= to".into(),

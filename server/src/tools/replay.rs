@@ -35,11 +35,12 @@ pub struct ReplayArgs {
     /// Re-process frames stored by a server with `storage.store_frames = true`.
     #[arg(long)]
     pub db: Option<PathBuf>,
-    /// With --db: from this Unix time (inclusive).
-    #[arg(long, requires = "db")]
+    /// With --db: from this time (inclusive): Unix seconds, RFC 3339, a date, `now`,
+    /// `today`, `yesterday` or a span before now (`-2h`).
+    #[arg(long, requires = "db", value_name = "TIME", allow_hyphen_values = true, value_parser = parse_time)]
     pub from: Option<f64>,
-    /// With --db: to this Unix time (inclusive).
-    #[arg(long, requires = "db")]
+    /// With --db: to this time (inclusive), in the forms of --from.
+    #[arg(long, requires = "db", value_name = "TIME", allow_hyphen_values = true, value_parser = parse_time)]
     pub to: Option<f64>,
     /// Ground truth CSV (`t,x,y,z[,tag]`): print an accuracy summary to stderr.
     #[arg(long)]
@@ -52,6 +53,13 @@ pub struct ReplayArgs {
     /// Do not write estimates (only the summary): for benchmarks of the tracker alone.
     #[arg(long)]
     pub quiet: bool,
+}
+
+/// A time flag in the forms of `belfry_proto::time::When`, resolved against the clock now.
+fn parse_time(text: &str) -> Result<f64, String> {
+    belfry_proto::time::When::parse(text)
+        .map(|w| w.resolve(belfry_proto::time::now_unix_s()))
+        .map_err(|e| e.to_string())
 }
 
 /// What a replay did.
