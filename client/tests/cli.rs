@@ -54,6 +54,12 @@ fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
+/// `watch --table`'s `T`: the time of day `HH:MM:SS.mmm` of `t` in local time (the CLI's
+/// default style, in the time zone this process and its children share).
+fn clock(t: f64) -> String {
+    belfry_client::when::TimeStyle::local().format(t)[11..23].to_owned()
+}
+
 /// Polls `cond` every 50 ms until it holds; panics naming `what` after 30 s.
 fn wait_for(what: &str, mut cond: impl FnMut() -> bool) {
     let deadline = Instant::now() + Duration::from_secs(30);
@@ -229,7 +235,7 @@ fn cli_commands_match_the_api_of_a_real_server() {
         last,
         [
             "R1",
-            &format!("{:.3}", all[5].t),
+            &clock(all[5].t),
             &format!("{:.3}", all[5].x),
             &format!("{:.3}", all[5].y),
             &format!("{:.3}", all[5].z),
@@ -752,7 +758,8 @@ fn watch_table_redraws_in_place_on_a_terminal() {
     send_paced(&sock, &server.udp, &datagrams(&second, 2, KEY_HEX), KEY_HEX);
     let n = settle(&rt, &c, "R1");
     let latest = rt.block_on(c.tags()).unwrap().remove(0);
-    let want_row = format!("{:.3}", latest.t);
+    // The T column: the time of day, in the zone the CLI (a child of this test) sees too.
+    let want_row = clock(latest.t);
     wait_for("the latest estimate on the screen", || {
         screen()
             .iter()
