@@ -7,6 +7,7 @@ use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 use belfry_client::{Client, Error};
+use belfry_proto::api::PositionResponse;
 use belfry_testkit::{
     ADMIN, KEY_HEX, READ, Server, css_floor_config, css_floor_frames, datagrams, send_paced,
     temp_dir,
@@ -51,6 +52,12 @@ fn json_of(o: &Output) -> Value {
 
 fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// `watch --table`'s `T`: the time of day `HH:MM:SS.mmm` of `t` in local time (the CLI's
+/// default style, in the time zone this process and its children share).
+fn clock(t: f64) -> String {
+    belfry_client::when::TimeStyle::local().format(t)[11..23].to_owned()
 }
 
 /// Polls `cond` every 50 ms until it holds; panics naming `what` after 30 s.
@@ -228,7 +235,7 @@ fn cli_commands_match_the_api_of_a_real_server() {
         last,
         [
             "R1",
-            &format!("{:.3}", all[5].t),
+            &clock(all[5].t),
             &format!("{:.3}", all[5].x),
             &format!("{:.3}", all[5].y),
             &format!("{:.3}", all[5].z),
@@ -262,6 +269,41 @@ fn cli_commands_match_the_api_of_a_real_server() {
     );
     let human = ok_stdout(&belfry(&url, Some(READ), &["position", "R1"]));
     assert!(human.starts_with("R1 t="), "{human}");
+    // Readable times: --utc as RFC 3339 with Z, else local time with its offset (here a
+    // zone given as POSIX TZ: UTC+05:30 all year); each parses back to the estimate's t
+    // to the millisecond.
+    let t_of = |text: &str| -> String {
+        text.split(' ')
+            .find_map(|w| w.strip_prefix("t="))
+            .expect("t=")
+            .to_owned()
+    };
+    let utc = t_of(&ok_stdout(&belfry(
+        &url,
+        Some(READ),
+        &["--utc", "position", "R1"],
+    )));
+    assert!(utc.ends_with('Z') && utc.contains('T'), "{utc}");
+    let local = {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_belfry"));
+        cmd.args(["position", "R1"])
+            .env("BELFRY_URL", &url)
+            .env("BELFRY_TOKEN", READ)
+            .env("TZ", "IST-5:30");
+        t_of(&ok_stdout(&cmd.output().unwrap()))
+    };
+    assert!(local.ends_with("+05:30"), "{local}");
+    let PositionResponse::Estimate(e) = &pos else {
+        panic!("a live estimate: {pos:?}")
+    };
+    for text in [&utc, &local] {
+        let back = belfry_client::when::parse_when(text, 0.0).unwrap();
+        assert!(
+            (back - e.t).abs() <= 0.000_5 + 1e-6,
+            "{text} is not {}",
+            e.t
+        );
+    }
 
     // track, all pages (small pages to exercise paging), three formats
     let jsonl = ok_stdout(&belfry(
@@ -716,7 +758,8 @@ fn watch_table_redraws_in_place_on_a_terminal() {
     send_paced(&sock, &server.udp, &datagrams(&second, 2, KEY_HEX), KEY_HEX);
     let n = settle(&rt, &c, "R1");
     let latest = rt.block_on(c.tags()).unwrap().remove(0);
-    let want_row = format!("{:.3}", latest.t);
+    // The T column: the time of day, in the zone the CLI (a child of this test) sees too.
+    let want_row = clock(latest.t);
     wait_for("the latest estimate on the screen", || {
         screen()
             .iter()
@@ -850,8 +893,17 @@ fn plan_grid_matches_the_point_geometry_and_hand_derived_values() {
     // At an anchor the point endpoint refuses (422) what the grid leaves empty.
     assert!(matches!(
         rt.block_on(c.geometry_at(0.0, 0.0, 0.0)),
-        Err(Error::Server { status: 422, .. })
+        Err(Error::Refused { status: 422, .. })
     ));
+    // The CLI says which anchor (css-floor's A1 is at the origin), as the user's mistake.
+    let out = belfry(&url, Some(READ), &["plan", "--at", "0,0,0"]);
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("position of anchor A1") && err.starts_with("belfry: refused (422): "),
+        "{err}"
+    );
+    assert!(!err.contains("server error"), "{err}");
     // The server's defaults (bounds: the anchors' box plus 1 m, step 0.5).
     let default = json_of(&belfry(&url, Some(READ), &["plan", "--json"]));
     assert_eq!(

@@ -7,6 +7,7 @@ mod dashboard_bench;
 mod demo;
 mod durability;
 mod gateway;
+mod logs;
 mod mqtt;
 mod overload;
 mod registry;
