@@ -8,8 +8,7 @@
 //! A strict Content-Security-Policy keeps the page to its own origin, so it works on a
 //! closed network and an injected script from elsewhere cannot run.
 
-use axum::http::{HeaderValue, header};
-use axum::response::{IntoResponse, Response};
+use axum::response::Response;
 
 use utoipa_axum::router::OpenApiRouter;
 
@@ -44,21 +43,9 @@ pub fn router() -> OpenApiRouter<ApiContext> {
 }
 
 fn asset(content_type: &'static str, body: &'static str) -> Response {
-    let mut resp = body.into_response();
-    let h = resp.headers_mut();
-    h.insert(header::CONTENT_TYPE, HeaderValue::from_static(content_type));
     // The assets change with the binary: revalidate rather than run an old script against
     // a new API.
-    h.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-cache"));
-    h.insert(
-        header::CONTENT_SECURITY_POLICY,
-        HeaderValue::from_static(CSP),
-    );
-    h.insert(
-        header::X_CONTENT_TYPE_OPTIONS,
-        HeaderValue::from_static("nosniff"),
-    );
-    resp
+    super::static_asset(content_type, body, "no-cache", CSP)
 }
 
 /// The dashboard.

@@ -8,8 +8,7 @@
 //! beside them. The page and its initialiser (`index.html`, `init.js`) are ours. To update:
 //! `npm pack swagger-ui-dist@VERSION` and copy the same files.
 
-use axum::http::{HeaderValue, header};
-use axum::response::{IntoResponse, Response};
+use axum::response::Response;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
@@ -40,19 +39,7 @@ pub fn router() -> OpenApiRouter<ApiContext> {
 }
 
 fn asset(content_type: &'static str, body: &'static str, cache: &'static str) -> Response {
-    let mut resp = body.into_response();
-    let h = resp.headers_mut();
-    h.insert(header::CONTENT_TYPE, HeaderValue::from_static(content_type));
-    h.insert(header::CACHE_CONTROL, HeaderValue::from_static(cache));
-    h.insert(
-        header::CONTENT_SECURITY_POLICY,
-        HeaderValue::from_static(CSP),
-    );
-    h.insert(
-        header::X_CONTENT_TYPE_OPTIONS,
-        HeaderValue::from_static("nosniff"),
-    );
-    resp
+    super::static_asset(content_type, body, cache, CSP)
 }
 
 /// The API documentation.

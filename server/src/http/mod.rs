@@ -31,6 +31,30 @@ use crate::pipeline::Pipeline;
 use crate::store::{Store, StoreHealth};
 use utoipa_axum::router::OpenApiRouter;
 
+/// A static asset embedded in the binary (the dashboard's, the docs page's): its content
+/// type, cache policy and content security policy, and `nosniff`.
+fn static_asset(
+    content_type: &'static str,
+    body: &'static str,
+    cache: &'static str,
+    csp: &'static str,
+) -> Response {
+    use axum::http::HeaderValue;
+    let mut resp = body.into_response();
+    let h = resp.headers_mut();
+    h.insert(header::CONTENT_TYPE, HeaderValue::from_static(content_type));
+    h.insert(header::CACHE_CONTROL, HeaderValue::from_static(cache));
+    h.insert(
+        header::CONTENT_SECURITY_POLICY,
+        HeaderValue::from_static(csp),
+    );
+    h.insert(
+        header::X_CONTENT_TYPE_OPTIONS,
+        HeaderValue::from_static("nosniff"),
+    );
+    resp
+}
+
 pub mod anchors;
 pub mod dashboard;
 mod docs;
