@@ -66,8 +66,25 @@ impl Tracker {
             return false;
         }
         let p = fit.position;
-        // Start with the initial variance, but never tighter than the ranges' own noise.
-        let variance = t.initial_variance.max(profile.max_range_variance_m2);
+        // Start from the fix's own covariance (the CRLB of its geometry at the fix, scaled up
+        // by a residual beyond the noise), never tighter than the largest range variance (a
+        // snapshot cannot tell an NLOS range) and never looser than the initial variance:
+        // the first estimate of a track then says what the fix knows, not 100 m^2.
+        let sigmas: Vec<f64> = open
+            .ranges
+            .iter()
+            .map(|&(i, _)| profile.links[i].variance_m2.sqrt())
+            .collect();
+        let scale = (fit.rms_residual_m / sigma.max(1e-9)).powi(2).max(1.0);
+        let d = dims.count();
+        #[allow(clippy::cast_precision_loss)]
+        let fix_variance = crate::geometry::crlb_covariance(&anchors, p, dims, &sigmas)
+            .ok()
+            .map(|c| (0..d).map(|k| c[k][k]).sum::<f64>() / d as f64 * scale)
+            .filter(|v| v.is_finite());
+        let variance = fix_variance
+            .map_or(t.initial_variance, |v| v.min(t.initial_variance))
+            .max(profile.max_range_variance_m2);
         self.filter = Some(AnyEkf::new(t, p, variance));
         for prev in &mut self.previous {
             *prev = None;

@@ -973,3 +973,24 @@ fn the_registry_kind_selects_the_profile() {
     assert_eq!(profile(&blind), "default");
     assert_eq!(heading(&blind), None);
 }
+
+/// A track started by a snapshot fix reports what the fix knows, not the initial state: four
+/// exact ranges at the square's centre fix the position with the CRLB `sigma^2 / 2` per axis
+/// (`sum_j h_j h_j^T = 2 I`), which the start floors at the largest range variance, so the
+/// first estimate carries `sigma^2` = 0.25 m^2 on each axis, not `initial_variance` (100).
+#[test]
+fn a_snapshot_start_reports_the_fix_not_the_initial_variance() {
+    let f = facility(
+        "[tracking]\ninit = \"snapshot\"\ninitial_variance = 100.0\nrange_variance = 0.25\n\
+         scale_correction = false\n",
+    );
+    let truth = Vector3::new(4.5, 4.5, 0.0);
+    let out = run(&mut tracker(&f), epoch_frames(T0, &true_ranges(truth)));
+    assert_eq!(out.len(), 1);
+    let e = &out[0];
+    assert!(e.snapshot);
+    assert!((e.position() - truth).norm() < 1e-6);
+    assert_relative_eq!(e.cov[0], 0.25, epsilon = 1e-12);
+    assert_relative_eq!(e.cov[3], 0.25, epsilon = 1e-12);
+    assert_relative_eq!(e.cov[1], 0.0, epsilon = 1e-12);
+}
