@@ -209,6 +209,29 @@ impl Browser {
         self.cmd("DELETE", "/actions", None);
     }
 
+    /// A mouse drag: press at `from` (viewport CSS pixels), move by `by` in four steps,
+    /// release there.
+    fn drag(&self, from: (i64, i64), by: (i64, i64)) {
+        let mut actions = vec![
+            json!({"type": "pointerMove", "x": from.0, "y": from.1, "origin": "viewport", "duration": 0}),
+            json!({"type": "pointerDown", "button": 0}),
+        ];
+        for k in 1..=4 {
+            actions.push(json!({"type": "pointerMove", "x": from.0 + by.0 * k / 4,
+                "y": from.1 + by.1 * k / 4, "origin": "viewport", "duration": 0}));
+        }
+        actions.push(json!({"type": "pointerUp", "button": 0}));
+        self.cmd(
+            "POST",
+            "/actions",
+            Some(json!({"actions": [{
+                "type": "pointer", "id": "mouse", "parameters": {"pointerType": "mouse"},
+                "actions": actions,
+            }]})),
+        );
+        self.cmd("DELETE", "/actions", None);
+    }
+
     /// Presses and releases one key (a WebDriver key code such as `\u{E00C}`, Escape).
     fn press_key(&self, key: &str) {
         self.cmd(
@@ -1623,6 +1646,46 @@ out.zonesUnderTags = document.getElementById('layer-zones').closest('svg').id ==
 return out;
 "#;
 
+/// The shape editor's handles: each corner's (`i`, its centre in viewport pixels, its place
+/// in metres) and each edge middle's, the element at a corner's pixel, and how many zone
+/// editing controls (fields, **edit shape**, handles) can be seen.
+const HANDLES_JS: &str = r#"
+const centre = (el) => { const r = el.getBoundingClientRect(); return [r.left + r.width / 2, r.top + r.height / 2]; };
+const seen = (el) => el.getClientRects().length > 0;
+const out = {
+  corners: [...document.querySelectorAll('#layer-draft .zone-handle')].map((el) => ({ i: +el.dataset.i, c: centre(el), m: [+el.dataset.xM, +el.dataset.yM] })),
+  mids: [...document.querySelectorAll('#layer-draft .zone-mid')].map((el) => ({ edge: +el.dataset.edge, c: centre(el) })),
+  controls: [...document.querySelectorAll('#zone-props, #zone-props input, #zone-shape, .zone-handle, .zone-mid')].filter(seen).length,
+};
+out.corners.sort((a, b) => a.i - b.i);
+out.mids.sort((a, b) => a.edge - b.edge);
+return out;
+"#;
+
+/// The element at a viewport pixel: its class and `data-i`.
+const AT_JS: &str = r#"
+const e = document.elementFromPoint(arguments[0], arguments[1]);
+return e ? { class: e.getAttribute('class'), i: e.dataset ? e.dataset.i : null } : null;
+"#;
+
+/// A viewport pixel (whole pixels, as a mouse has them) of a handle's centre.
+fn px_of(c: &Value) -> (i64, i64) {
+    (
+        c[0].as_f64().unwrap().round() as i64,
+        c[1].as_f64().unwrap().round() as i64,
+    )
+}
+
+/// A zone's polygon as pairs.
+fn polygon_of(z: &Value) -> Vec<(f64, f64)> {
+    z["polygon"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| (p[0].as_f64().unwrap(), p[1].as_f64().unwrap()))
+        .collect()
+}
+
 /// A request with a JSON body (or none) and a token: the status, the JSON answer (null when
 /// there is none) and the `X-Belfry-Access` header.
 fn http(method: &str, url: &str, token: &str, body: Option<Value>) -> (u16, Value, Option<String>) {
@@ -2180,6 +2243,208 @@ fn zones_are_drawn_edited_and_their_events_listed_live_in_a_real_browser() {
     b.wait("the new name on the map", 10, |b| {
         (b.js(ZONES_JS, json!([]))["zones"][id.as_str()]["label"] == "Charging bay").then_some(())
     });
+
+    // 8. Colour, kind and dwell in the editor: the server stores exactly those, the rest as
+    // it was; the map fills the zone with the new colour.
+    let zone_url = server.url(&format!("/api/v1/zones/{id}"));
+    let get_zone = || {
+        let (code, z, _) = http("GET", &zone_url, READ, None);
+        assert_eq!(code, 200, "{z}");
+        z
+    };
+    let open_editor = |what: &str| {
+        b.click(&format!("#zone-list li[data-zone='{id}']"));
+        b.wait(what, 5, |b| {
+            (b.js(ZONES_JS, json!([]))["editor"] == true).then_some(())
+        });
+    };
+    open_editor("the zone's editor, for its fields");
+    let fields = b.js(
+        "return ['zone-colour', 'zone-kind', 'zone-dwell', 'zone-zmin', 'zone-zmax'].map((i) => document.getElementById(i).value);",
+        json!([]),
+    );
+    assert_eq!(fields, json!(["", "", "", "", ""]), "a drawn zone has none");
+    b.type_into("#zone-colour", "#12ab34");
+    b.type_into("#zone-kind", "charger");
+    b.type_into("#zone-dwell", "12.5");
+    assert_eq!(
+        b.js(
+            "return document.getElementById('zone-colour-pick').value;",
+            json!([])
+        ),
+        "#12ab34",
+        "the picker follows the text"
+    );
+    b.click("#zone-save");
+    let coloured = b.wait("the fields stored", 10, |_| {
+        let z = get_zone();
+        (z["kind"] == "charger").then_some(z)
+    });
+    let mut want_zone = renamed.clone();
+    want_zone["colour"] = json!("#12ab34");
+    want_zone["kind"] = json!("charger");
+    want_zone["dwell_s"] = json!(12.5);
+    assert_eq!(coloured, want_zone, "exactly the fields changed");
+    b.wait("the new colour on the map, the editor closed", 10, |b| {
+        let z = b.js(ZONES_JS, json!([]));
+        (z["zones"][id.as_str()]["fill"] == "#12ab34" && z["editor"] == false).then_some(())
+    });
+
+    // 9. Dragging a corner by a pixel offset moves it by that offset over the map's pixels
+    // per metre (from the rendered anchors, as in 5). The page adds the pointer's offset
+    // since the press (whole pixels at both ends) to the corner and rounds to the
+    // millimetre: 0.5 mm, plus float slack, is the tolerance, a small part of a pixel (so a
+    // drag that lost a pixel, or moved the map instead, fails).
+    let asnap = b.js(SNAPSHOT_JS, json!([]));
+    let (kx, ky, _, _) = transform_via(&asnap, FLOOR_A3);
+    let drag_tol = 0.0005 + 1e-6;
+    assert!(drag_tol < 0.1 / kx.min(ky), "{kx} {ky} px/m");
+    let before = polygon_of(&coloured);
+    open_editor("the zone's editor, for its shape");
+    b.click("#zone-shape");
+    let h = b.wait("a handle per corner and per edge", 5, |b| {
+        let h = b.js(HANDLES_JS, json!([]));
+        (h["corners"].as_array()?.len() == before.len()).then_some(h)
+    });
+    assert_eq!(h["mids"].as_array().unwrap().len(), before.len(), "{h}");
+    for (c, v) in h["corners"].as_array().unwrap().iter().zip(&before) {
+        let m = (c["m"][0].as_f64().unwrap(), c["m"][1].as_f64().unwrap());
+        assert_eq!(m, *v, "the handles are the stored corners: {h}");
+    }
+    let from = px_of(&h["corners"][0]["c"]);
+    assert_eq!(
+        b.js(AT_JS, json!([from.0, from.1])),
+        json!({"class": "zone-handle", "i": "0"}),
+        "corner 0's handle is under the pointer at {from:?}"
+    );
+    let by = (24_i64, -18_i64);
+    b.drag(from, by);
+    let want0 = (
+        before[0].0 + by.0 as f64 / kx,
+        before[0].1 - by.1 as f64 / ky,
+    );
+    b.wait("the corner moved in the page", 5, |b| {
+        let h = b.js(HANDLES_JS, json!([]));
+        let c = &h["corners"][0]["m"];
+        close((c[0].as_f64()?, c[1].as_f64()?), want0, drag_tol).then_some(())
+    });
+    b.click("#zone-save");
+    let dragged = b.wait("the moved corner stored", 10, |_| {
+        let z = get_zone();
+        (polygon_of(&z)[0] != before[0]).then_some(z)
+    });
+    let got = polygon_of(&dragged);
+    assert!(
+        close(got[0], want0, drag_tol),
+        "stored {:?}, want {want0:?} (tolerance {drag_tol} m, {kx} px/m)",
+        got[0]
+    );
+    assert_eq!(got[1..], before[1..], "the other corners stay");
+    let mut want_zone = coloured.clone();
+    want_zone["polygon"] = dragged["polygon"].clone();
+    assert_eq!(dragged, want_zone, "the fields stay");
+    b.wait("the shape editor closed", 10, |b| {
+        let h = b.js(HANDLES_JS, json!([]));
+        (h["corners"] == json!([]) && b.js(ZONES_JS, json!([]))["editor"] == false).then_some(())
+    });
+
+    // 10. A click on the middle of edge 0 adds a corner there (stored between corners 0 and
+    // 1, rounded to the millimetre); the dwell field emptied removes `dwell_s`.
+    open_editor("the zone's editor, to add a corner");
+    b.click("#zone-shape");
+    let h = b.wait("the handles again", 5, |b| {
+        let h = b.js(HANDLES_JS, json!([]));
+        (h["corners"].as_array()?.len() == got.len()).then_some(h)
+    });
+    let mid = px_of(&h["mids"][0]["c"]);
+    assert_eq!(
+        b.js(AT_JS, json!([mid.0, mid.1]))["class"],
+        "zone-mid",
+        "edge 0's middle is under the pointer at {mid:?}"
+    );
+    b.click_at(mid.0, mid.1, 1);
+    b.wait("a fifth corner in the page", 5, |b| {
+        (b.js(HANDLES_JS, json!([]))["corners"].as_array()?.len() == got.len() + 1).then_some(())
+    });
+    b.clear("#zone-dwell");
+    b.click("#zone-save");
+    let inserted = b.wait("the added corner stored", 10, |_| {
+        let z = get_zone();
+        (polygon_of(&z).len() == got.len() + 1).then_some(z)
+    });
+    let with_mid = polygon_of(&inserted);
+    let want_mid = ((got[0].0 + got[1].0) / 2.0, (got[0].1 + got[1].1) / 2.0);
+    assert!(
+        close(with_mid[1], want_mid, 0.0005 * 2f64.sqrt() + 1e-9),
+        "{with_mid:?}, the middle of {:?} and {:?}",
+        got[0],
+        got[1]
+    );
+    assert_eq!(with_mid[0], got[0]);
+    assert_eq!(with_mid[2..], got[1..]);
+    let mut want_zone = dragged.clone();
+    want_zone["polygon"] = inserted["polygon"].clone();
+    want_zone.as_object_mut().unwrap().remove("dwell_s");
+    assert_eq!(inserted, want_zone, "the dwell gone, the rest as it was");
+    b.wait("the editor closed again", 10, |b| {
+        (b.js(ZONES_JS, json!([]))["editor"] == false).then_some(())
+    });
+
+    // 11. A drag that makes the outline cross itself (corner 3 to below the middle of the
+    // edges 0 and 1): the server's 422, word for word, in the page, and the zone as stored
+    // before; then a double-click on a corner removes it in the page, and cancel keeps the
+    // stored zone.
+    let _ = b.console();
+    open_editor("the zone's editor, for a bow tie");
+    b.click("#zone-shape");
+    let h = b.wait("five corner handles", 5, |b| {
+        let h = b.js(HANDLES_JS, json!([]));
+        (h["corners"].as_array()?.len() == with_mid.len()).then_some(h)
+    });
+    let from = px_of(&h["corners"][3]["c"]);
+    assert_eq!(
+        b.js(AT_JS, json!([from.0, from.1]))["i"],
+        "3",
+        "corner 3 under the pointer at {from:?}"
+    );
+    let target = (with_mid[1].0, with_mid[1].1 - 1.5);
+    let by = (
+        ((target.0 - with_mid[3].0) * kx).round() as i64,
+        (-(target.1 - with_mid[3].1) * ky).round() as i64,
+    );
+    b.drag(from, by);
+    b.wait("corner 3 moved in the page", 5, |b| {
+        let c = &b.js(HANDLES_JS, json!([]))["corners"][3]["m"];
+        (c[1].as_f64()? < with_mid[1].1).then_some(())
+    });
+    b.click("#zone-save");
+    let shown = b.wait("the refusal shown", 10, |b| {
+        b.js(ZONES_JS, json!([]))["error"]
+            .as_str()
+            .map(str::to_owned)
+    });
+    let sent = b.js("return belfry.zones.state.draft.shape;", json!([]));
+    let mut tie = inserted.clone();
+    tie["polygon"] = sent;
+    let (code, body, _) = http("PUT", &zone_url, ADMIN, Some(tie));
+    assert_eq!(code, 422, "{body}");
+    assert_eq!(shown, body["error"].as_str().unwrap(), "the page's words");
+    assert_eq!(get_zone(), inserted, "a refused shape leaves the zone");
+    b.screenshot(&repo_root().join("target/test-artifacts/dashboard-zone-shape-refused.png"));
+    let _ = b.console();
+    let c0 = px_of(&b.js(HANDLES_JS, json!([]))["corners"][0]["c"]);
+    b.click_at(c0.0, c0.1, 2);
+    b.wait("a double-click removes a corner", 5, |b| {
+        (b.js(HANDLES_JS, json!([]))["corners"].as_array()?.len() == with_mid.len() - 1)
+            .then_some(())
+    });
+    b.click("#zone-cancel");
+    b.wait("the shape cancelled, the editor open", 5, |b| {
+        let h = b.js(HANDLES_JS, json!([]));
+        (h["corners"] == json!([]) && b.js(ZONES_JS, json!([]))["editor"] == true).then_some(())
+    });
+    b.click("#zone-cancel");
+    assert_eq!(get_zone(), inserted, "cancel leaves the zone");
     b.click(&format!("#zone-list li[data-zone='{id}']"));
     b.click("#zone-delete");
     b.click("#zone-confirm-yes");
@@ -2197,6 +2462,21 @@ fn zones_are_drawn_edited_and_their_events_listed_live_in_a_real_browser() {
         (z["zones"].get(id.as_str()).is_none() && z["list"].get(id.as_str()).is_none())
             .then_some(())
     });
+    no_page_errors(&b);
+
+    // 12. A read token, a zone selected: no fields, no edit shape, no handles.
+    b.goto(&format!("{}/?token={READ}", server.base()));
+    b.wait("the zones for a read token", 20, |b| {
+        let z = b.js(ZONES_JS, json!([]));
+        (z["ready"] == true && z["access"] == "read" && z["list"]["dock"].is_object()).then_some(())
+    });
+    b.click("#zone-list li[data-zone='dock']");
+    let z = b.wait("the dock selected", 5, |b| {
+        let z = b.js(ZONES_JS, json!([]));
+        (z["zones"]["dock"]["selected"] == true).then_some(z)
+    });
+    assert_eq!(z["editable"], false, "{z}");
+    assert_eq!(b.js(HANDLES_JS, json!([]))["controls"], 0);
     no_page_errors(&b);
     server.stop();
 }

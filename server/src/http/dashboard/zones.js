@@ -1,8 +1,9 @@
 // Belfry dashboard: zones and their events. Hand-written, no dependencies, no build step.
 //
 // This script owns the zones layer of the map (filled polygons with their names and how many
-// tags are inside), zone editing for a token that may change things (drawing a new zone,
-// renaming and deleting one), and the events panel (newest first, filled from
+// tags are inside), zone editing for a token that may change things (drawing a new zone;
+// renaming one, changing its colour, kind, dwell and heights, moving, adding and removing its
+// corners; deleting one), and the events panel (newest first, filled from
 // `GET /api/v1/events` and then live from the WebSocket). `app.js` owns the page, the token,
 // the map's transform and the stream; it creates this part once with `belfryZones(page)`
 // and calls it: `render()` when the map changes, `onEvent(msg)` for every
@@ -30,6 +31,14 @@ window.belfryZones = function belfryZones(page) {
   const CLICK_SLOP_PX = 4;
   // A click this close to the last vertex adds none (the second click of a double-click).
   const SAME_VERTEX_PX = 3;
+  // Editing a zone's shape: the handles' radii (CSS pixels; app.css makes them larger on a
+  // touch screen), a press held this long on a corner without moving removes it, as does a
+  // second press on it within DOUBLE_PRESS_MS; a zone keeps at least MIN_CORNERS.
+  const HANDLE_R = 7;
+  const MID_R = 5;
+  const LONG_PRESS_MS = 600;
+  const DOUBLE_PRESS_MS = 400;
+  const MIN_CORNERS = 3;
   // Fill colours of zones without their own `colour`, chosen by a hash of the id so that a
   // zone keeps its colour from load to load.
   const PALETTE = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#17becf"];
@@ -53,7 +62,8 @@ window.belfryZones = function belfryZones(page) {
     fetches: 0, // event fetches completed (for the tests)
     canEdit: false,
     // The zone being drawn: {vertices: [[x, y], ...] metres, hover: [x, y] | null,
-    // phase: "drawing" | "naming"}; or being edited: {edit: id}.
+    // phase: "drawing" | "naming"}; or being edited: {edit: id, shape: [[x, y], ...] metres
+    // while its corners are edited, else null}.
     draft: null,
     confirmDelete: false,
   };
@@ -288,6 +298,7 @@ window.belfryZones = function belfryZones(page) {
     const layer = $("layer-draft");
     layer.replaceChildren();
     const d = zs.draft;
+    if (d && d.shape) { renderShape(layer, d.shape); return; }
     if (!d || !d.vertices) return;
     const poly = d.vertices.slice();
     if (d.phase === "drawing" && d.hover) poly.push(d.hover);
@@ -295,6 +306,22 @@ window.belfryZones = function belfryZones(page) {
     for (const [x, y] of d.vertices) {
       svgEl("circle", { class: "zone-vertex", cx: sx(x), cy: sy(y), r: 4, "data-x-m": x, "data-y-m": y }, layer);
     }
+  }
+
+  // The outline being edited, a dot in the middle of each edge (`data-edge`: the edge from
+  // corner i to the next) and a handle on each corner (`data-i`, its place in metres).
+  function renderShape(layer, poly) {
+    svgEl("polygon", { class: "zone-draft", points: pts(poly) }, layer);
+    for (let i = 0; i < poly.length; i++) {
+      const [x0, y0] = poly[i];
+      const [x1, y1] = poly[(i + 1) % poly.length];
+      svgEl("circle", {
+        class: "zone-mid", cx: (sx(x0) + sx(x1)) / 2, cy: (sy(y0) + sy(y1)) / 2, r: MID_R, "data-edge": i,
+      }, layer);
+    }
+    poly.forEach(([x, y], i) => {
+      svgEl("circle", { class: "zone-handle", cx: sx(x), cy: sy(y), r: HANDLE_R, "data-i": i, "data-x-m": x, "data-y-m": y }, layer);
+    });
   }
 
   function renderList() {
@@ -390,8 +417,9 @@ window.belfryZones = function belfryZones(page) {
     zs.confirmDelete = false;
     if (zs.draft && zs.draft.edit) zs.draft = null;
     if (id && zs.canEdit && !(zs.draft && zs.draft.vertices)) {
-      zs.draft = { edit: id };
+      zs.draft = { edit: id, shape: null };
       $("zone-name").value = zs.zones.get(id).name;
+      fillProps(zs.zones.get(id));
     }
     showEditor();
     render();
@@ -408,6 +436,7 @@ window.belfryZones = function belfryZones(page) {
     $("zone-new").blur();
     $("zone-name").value = "";
     $("zone-id").value = "";
+    fillProps(null);
     showEditor();
     render();
     renderList();
@@ -420,6 +449,74 @@ window.belfryZones = function belfryZones(page) {
     showEditor();
     render();
     renderList();
+  }
+
+  // Editing the selected zone's corners: a copy of its outline, saved with the rest.
+  function startShape() {
+    const d = zs.draft;
+    if (!zs.canEdit || !d || !d.edit || d.shape) return;
+    state.follow = false; // the map stays put under the pointer
+    d.shape = zs.zones.get(d.edit).polygon.map((p) => p.slice());
+    showEditor();
+    renderDraft();
+  }
+
+  function cancelShape() {
+    const d = zs.draft;
+    endDrag(null);
+    if (d) d.shape = null;
+    showEditor();
+    renderDraft();
+  }
+
+  function removeCorner(i) {
+    const d = zs.draft;
+    if (!d || !d.shape) return;
+    if (d.shape.length <= MIN_CORNERS) { setError(`a zone keeps at least ${MIN_CORNERS} corners`); return; }
+    d.shape.splice(i, 1);
+    showEditor();
+    renderDraft();
+  }
+
+  // The colour, kind, dwell and height fields: those of zone `z` (none for a new one).
+  function fillProps(z) {
+    $("zone-colour").value = (z && z.colour) || "";
+    $("zone-kind").value = (z && z.kind) || "";
+    const num = (v) => (typeof v === "number" ? String(v) : "");
+    $("zone-dwell").value = num(z && z.dwell_s);
+    $("zone-zmin").value = num(z && z.z_min_m);
+    $("zone-zmax").value = num(z && z.z_max_m);
+    syncPicker(z);
+  }
+
+  // The picker shows the text's colour (#rgb, #rgba, #rrggbb, #rrggbbaa without the alpha),
+  // or the zone's palette colour while the text is empty.
+  function syncPicker(z) {
+    const t = $("zone-colour").value.trim();
+    const long = /^#([0-9a-f]{6})(?:[0-9a-f]{2})?$/i.exec(t);
+    const short = /^#([0-9a-f])([0-9a-f])([0-9a-f])[0-9a-f]?$/i.exec(t);
+    let hex = long ? `#${long[1]}` : short ? `#${short[1]}${short[1]}${short[2]}${short[2]}${short[3]}${short[3]}` : null;
+    if (!hex && !t) {
+      const zone = z || (zs.draft && zs.draft.edit && zs.zones.get(zs.draft.edit));
+      hex = zone ? zoneColour(zone) : PALETTE[0];
+    }
+    if (hex) $("zone-colour-pick").value = hex.toLowerCase();
+  }
+
+  // The fields as the zone's keys: undefined (so not sent) when empty; the server checks the
+  // values (a number field that is no number at all is the page's own error).
+  function readProps() {
+    const colour = $("zone-colour").value.trim();
+    const kind = $("zone-kind").value;
+    const out = { colour: colour || undefined, kind: kind === "" ? undefined : kind };
+    for (const [el, key] of [["zone-dwell", "dwell_s"], ["zone-zmin", "z_min_m"], ["zone-zmax", "z_max_m"]]) {
+      const t = $(el).value.trim();
+      if (t === "") { out[key] = undefined; continue; }
+      const v = Number(t);
+      if (!Number.isFinite(v)) throw new RefusedError(`${key}: ${JSON.stringify(t)} is not a number`);
+      out[key] = v;
+    }
+    return out;
   }
 
   function finishDrawing() {
@@ -445,20 +542,26 @@ window.belfryZones = function belfryZones(page) {
     setError("");
     if (box.hidden) return;
     const drawing = Boolean(d.vertices);
+    const shaping = Boolean(d.shape);
     const n = drawing ? d.vertices.length : 0;
     $("zone-editor-title").textContent = drawing ? "New zone" : `Zone ${d.edit}`;
-    $("zone-help").textContent = !drawing ? "Rename or delete the zone." :
+    $("zone-help").textContent = shaping ?
+      `${d.shape.length} corners. Drag one to move it; double-click or long-press one to remove it; ` +
+        "click or drag the dot in the middle of an edge to add one. Save, or cancel the shape." :
+      !drawing ? "Change the zone and save, edit its shape, or delete it." :
       d.phase === "drawing" ?
         `Click the map to add corners (${n} so far); double-click or finish to close it, Esc cancels.` :
         `${n} corners. Name it and save; Esc cancels.`;
     $("zone-id-row").hidden = !drawing;
+    $("zone-props").hidden = drawing && d.phase === "drawing";
+    $("zone-shape").hidden = drawing || shaping;
     $("zone-finish").hidden = !drawing || d.phase !== "drawing";
     $("zone-finish").disabled = n < 3;
     $("zone-undo").hidden = !drawing;
     $("zone-undo").disabled = n === 0;
     $("zone-save").disabled = drawing && n < 3;
-    $("zone-delete").hidden = drawing;
-    $("zone-confirm").hidden = drawing || !zs.confirmDelete;
+    $("zone-delete").hidden = drawing || shaping;
+    $("zone-confirm").hidden = drawing || shaping || !zs.confirmDelete;
     if (!drawing && zs.confirmDelete) $("zone-confirm-name").textContent = zs.zones.get(d.edit).name;
   }
 
@@ -494,10 +597,14 @@ window.belfryZones = function belfryZones(page) {
           return;
         }
         const id = given || idFromName(name);
-        const z = await putZone(id, { name, polygon: d.vertices });
+        const z = await putZone(id, Object.assign({ name, polygon: d.vertices }, readProps()));
         zs.zones.set(z.id, z);
       } else {
-        const z = await putZone(d.edit, Object.assign({}, zs.zones.get(d.edit), { name }));
+        // The zone as the API gave it, with the fields (an empty one: the key left out) and
+        // the edited corners.
+        const body = Object.assign({}, zs.zones.get(d.edit), { name }, readProps());
+        if (d.shape) body.polygon = d.shape;
+        const z = await putZone(d.edit, body);
         zs.zones.set(z.id, z);
       }
       stopEditing();
@@ -568,7 +675,7 @@ window.belfryZones = function belfryZones(page) {
       renderDraft();
       return;
     }
-    if (d && d.vertices) return;
+    if (d && (d.vertices || d.shape)) return;
     if (was.zone) select(was.zone === zs.selected ? null : was.zone);
     else if (zs.selected) select(null);
   });
@@ -588,11 +695,85 @@ window.belfryZones = function belfryZones(page) {
   map.addEventListener("pointerleave", () => {
     if (zs.draft && zs.draft.hover) { zs.draft.hover = null; renderDraft(); }
   });
+
+  // The corners of a zone being edited: a press on a handle is not the map's (no pan, no
+  // click on a zone); the map captures the pointer, so the drag goes on wherever it goes and
+  // however often the handles are drawn again. The corner moves by the pointer's offset
+  // since the press, in metres of the map's transform, rounded to the millimetre.
+  const mm = (v) => Math.round(v * 1000) / 1000;
+  let vdrag = null; // {i, x0, y0, start: [x, y], moved, corner, pointerId, t, timer}
+  let lastPress = null; // {i, t}: the last press on a corner that did not move it
+  $("layer-draft").addEventListener("pointerdown", (e) => {
+    const d = zs.draft;
+    const el = e.target.closest && e.target.closest(".zone-handle, .zone-mid");
+    if (!el || !d || !d.shape || !zs.canEdit || e.button !== 0) return;
+    e.stopPropagation();
+    e.preventDefault();
+    endDrag(null);
+    const corner = el.classList.contains("zone-handle");
+    let i;
+    if (corner) {
+      i = Number(el.dataset.i);
+      if (lastPress && lastPress.i === i && e.timeStamp - lastPress.t <= DOUBLE_PRESS_MS) {
+        lastPress = null;
+        removeCorner(i);
+        return;
+      }
+    } else {
+      // A new corner in the middle of the edge, which this press may drag on.
+      const k = Number(el.dataset.edge);
+      const [x0, y0] = d.shape[k];
+      const [x1, y1] = d.shape[(k + 1) % d.shape.length];
+      i = k + 1;
+      d.shape.splice(i, 0, [mm((x0 + x1) / 2), mm((y0 + y1) / 2)]);
+      lastPress = null;
+      showEditor();
+    }
+    vdrag = { i, x0: e.clientX, y0: e.clientY, start: d.shape[i].slice(), moved: false, corner, pointerId: e.pointerId, t: e.timeStamp };
+    map.setPointerCapture(e.pointerId);
+    if (corner) {
+      vdrag.timer = setTimeout(() => {
+        if (!vdrag || vdrag.moved) return;
+        const k = vdrag.i;
+        vdrag = null;
+        lastPress = null;
+        removeCorner(k);
+      }, LONG_PRESS_MS);
+    }
+    renderDraft();
+  });
+  map.addEventListener("pointermove", (e) => {
+    const d = zs.draft;
+    if (!vdrag || e.pointerId !== vdrag.pointerId || !d || !d.shape) return;
+    const dx = e.clientX - vdrag.x0;
+    const dy = e.clientY - vdrag.y0;
+    if (!vdrag.moved && Math.hypot(dx, dy) <= CLICK_SLOP_PX) return;
+    vdrag.moved = true;
+    const a = toWorld(0, 0);
+    const b = toWorld(dx, dy);
+    d.shape[vdrag.i] = [mm(vdrag.start[0] + b.x - a.x), mm(vdrag.start[1] + b.y - a.y)];
+    renderDraft();
+  });
+  // The end of a press: one that did not move a corner may be the first of a double-click.
+  function endDrag(e) {
+    if (!vdrag) return;
+    clearTimeout(vdrag.timer);
+    lastPress = e && !vdrag.moved && vdrag.corner ? { i: vdrag.i, t: vdrag.t } : null;
+    vdrag = null;
+    renderDraft();
+  }
+  map.addEventListener("pointerup", (e) => { if (vdrag && e.pointerId === vdrag.pointerId) endDrag(e); });
+  map.addEventListener("pointercancel", (e) => { if (vdrag && e.pointerId === vdrag.pointerId) endDrag(null); });
+  // A long press on a handle is the corner's removal, not the browser's menu.
+  $("layer-draft").addEventListener("contextmenu", (e) => {
+    if (e.target.closest && e.target.closest(".zone-handle, .zone-mid")) e.preventDefault();
+  });
+
   document.addEventListener("keydown", (e) => {
     const d = zs.draft;
     if (!d) return;
     const typing = e.target && (e.target.tagName === "INPUT" || e.target.tagName === "SELECT");
-    if (e.key === "Escape") { e.preventDefault(); stopEditing(); return; }
+    if (e.key === "Escape") { e.preventDefault(); if (d.shape) cancelShape(); else stopEditing(); return; }
     if (!d.vertices || typing) return;
     if (e.key === "Enter") { e.preventDefault(); finishDrawing(); }
     if (e.key === "Backspace" && d.phase === "drawing") { e.preventDefault(); d.vertices.pop(); showEditor(); renderDraft(); }
@@ -608,7 +789,10 @@ window.belfryZones = function belfryZones(page) {
     showEditor();
     renderDraft();
   });
-  $("zone-cancel").addEventListener("click", stopEditing);
+  $("zone-cancel").addEventListener("click", () => { if (zs.draft && zs.draft.shape) cancelShape(); else stopEditing(); });
+  $("zone-shape").addEventListener("click", startShape);
+  $("zone-colour-pick").addEventListener("input", () => { $("zone-colour").value = $("zone-colour-pick").value; });
+  $("zone-colour").addEventListener("input", () => syncPicker(null));
   $("zone-form").addEventListener("submit", (e) => { e.preventDefault(); run("zone", save()); });
   $("zone-delete").addEventListener("click", () => { zs.confirmDelete = true; showEditor(); });
   $("zone-confirm-no").addEventListener("click", () => { zs.confirmDelete = false; showEditor(); });
