@@ -209,9 +209,9 @@ impl Browser {
         self.cmd("DELETE", "/actions", None);
     }
 
-    /// A mouse drag: press at `from` (viewport CSS pixels), move by `by` in four steps,
-    /// release there.
-    fn drag(&self, from: (i64, i64), by: (i64, i64)) {
+    /// A drag by `pointer` (`mouse` or `touch`): press at `from` (viewport CSS pixels),
+    /// move by `by` in four steps, release there.
+    fn drag(&self, pointer: &str, from: (i64, i64), by: (i64, i64)) {
         let mut actions = vec![
             json!({"type": "pointerMove", "x": from.0, "y": from.1, "origin": "viewport", "duration": 0}),
             json!({"type": "pointerDown", "button": 0}),
@@ -225,7 +225,7 @@ impl Browser {
             "POST",
             "/actions",
             Some(json!({"actions": [{
-                "type": "pointer", "id": "mouse", "parameters": {"pointerType": "mouse"},
+                "type": "pointer", "id": pointer, "parameters": {"pointerType": pointer},
                 "actions": actions,
             }]})),
         );
@@ -2318,7 +2318,7 @@ fn zones_are_drawn_edited_and_their_events_listed_live_in_a_real_browser() {
         "corner 0's handle is under the pointer at {from:?}"
     );
     let by = (24_i64, -18_i64);
-    b.drag(from, by);
+    b.drag("mouse", from, by);
     let want0 = (
         before[0].0 + by.0 as f64 / kx,
         before[0].1 - by.1 as f64 / ky,
@@ -2390,8 +2390,8 @@ fn zones_are_drawn_edited_and_their_events_listed_live_in_a_real_browser() {
         (b.js(ZONES_JS, json!([]))["editor"] == false).then_some(())
     });
 
-    // 11. A drag that makes the outline cross itself (corner 3 to below the middle of the
-    // edges 0 and 1): the server's 422, word for word, in the page, and the zone as stored
+    // 11. A drag, by touch, that makes the outline cross itself (corner 3 to below the middle
+    // of the edges 0 and 1): the server's 422, word for word, in the page, and the zone as stored
     // before; then a double-click on a corner removes it in the page, and cancel keeps the
     // stored zone.
     let _ = b.console();
@@ -2412,7 +2412,8 @@ fn zones_are_drawn_edited_and_their_events_listed_live_in_a_real_browser() {
         ((target.0 - with_mid[3].0) * kx).round() as i64,
         (-(target.1 - with_mid[3].1) * ky).round() as i64,
     );
-    b.drag(from, by);
+    // By touch: the handles take pointer events of any kind.
+    b.drag("touch", from, by);
     b.wait("corner 3 moved in the page", 5, |b| {
         let c = &b.js(HANDLES_JS, json!([]))["corners"][3]["m"];
         (c[1].as_f64()? < with_mid[1].1).then_some(())
