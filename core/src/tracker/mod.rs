@@ -17,7 +17,7 @@
 //! after that, and `lost` after `lost_after_s`. A degraded tag is re-acquired from a snapshot
 //! fix of its raw ranges as soon as they agree with each other again.
 
-use std::collections::{HashMap, VecDeque};
+use std::collections::VecDeque;
 use std::sync::Arc;
 
 use belfry_proto::api::{Estimate, Fate, RangeReport, Status};
@@ -29,11 +29,14 @@ use crate::filter::{Ekf, EpochInput, EpochRange, EpochSummary, RangeOutcome};
 use crate::ranging;
 use crate::{Dims, Vector3};
 
+mod bias;
 mod layout;
+mod set;
 mod sight;
 mod snapshot;
 
 pub use layout::Layout;
+pub use set::TrackerSet;
 pub use snapshot::{SnapshotError, TrackerSetSnapshot};
 
 /// Most ranges one epoch holds; more anchors than this in one epoch are counted and ignored.
@@ -740,172 +743,6 @@ impl Tracker {
             snapshot: false,
             ranges,
         }
-    }
-}
-
-/// How far the bias floor may exceed the filter's own covariance where the epoch's links
-/// leave a direction unbounded ([`Tracker::bias_floor`]).
-const FLOOR_BOUND_FACTOR: f64 = 25.0;
-
-impl Tracker {
-    /// What range biases the filter cannot average away (`tracking.range_bias_m`) leave of
-    /// the geometry of this epoch's used ranges at `p`: `(sum_j H_j^T H_j / s_j^2 + C^-1)^-1`
-    /// over the position coordinates, `s_j^2 = b^2 + gamma_j sigma_ej^2` (an NLOS link's
-    /// excess is such a bias as well), `C` the filter's own position covariance; `None` when
-    /// off or when the ranges do not fix a position.
-    ///
-    /// The filter's own information `C^-1` bounds it: where this epoch's links say nothing
-    /// about a direction (a robot under a row of anchors, all of them straight ahead or
-    /// behind), their biases cannot move the estimate along it either, which the motion model
-    /// holds; the floor is then at most `C` there, not the unbounded inverse of a singular
-    /// geometry (it once reported 10^9 m^2 across an anchor row).
-    fn bias_floor(
-        &self,
-        p: &Vector3<f64>,
-        c: &nalgebra::Matrix3<f64>,
-        ranges: &[RangeReport],
-    ) -> Option<nalgebra::Matrix3<f64>> {
-        let t = self.settings();
-        let b2 = t.range_bias_m * t.range_bias_m;
-        if b2 <= 0.0 {
-            return None;
-        }
-        let d = t.dims().count();
-        let mut j = nalgebra::Matrix3::<f64>::zeros();
-        for r in ranges.iter().filter(|r| r.fate == Fate::Used) {
-            let Some(i) = self.layout.anchor_index(r.anchor.as_str()) else {
-                continue;
-            };
-            let diff = p - self.layout.anchors[i].position;
-            let n = diff.norm();
-            if n < 1e-9 {
-                continue;
-            }
-            let mut h = diff / n;
-            if d == 2 {
-                h.z = 0.0;
-            }
-            // A link believed NLOS carries its excess as a bias too: behind a rack the same
-            // unknown excess repeats epoch after epoch.
-            let g = r.nlos_probability.unwrap_or(0.0);
-            let var_e = self.layout.profiles[self.profile].links[i].excess.1;
-            j += h * h.transpose() / (b2 + g * var_e);
-        }
-        if d == 2 {
-            let mut j2 = j.fixed_view::<2, 2>(0, 0).into_owned();
-            if let Some(ci) = c.fixed_view::<2, 2>(0, 0).into_owned().try_inverse()
-                && ci.iter().all(|v| v.is_finite())
-            {
-                j2 += ci / FLOOR_BOUND_FACTOR;
-            }
-            let inv = j2
-                .try_inverse()
-                .filter(|m| m.iter().all(|v| v.is_finite()))?;
-            let mut out = nalgebra::Matrix3::zeros();
-            out.fixed_view_mut::<2, 2>(0, 0).copy_from(&inv);
-            Some(out)
-        } else {
-            if let Some(ci) = c.try_inverse()
-                && ci.iter().all(|v| v.is_finite())
-            {
-                j += ci / FLOOR_BOUND_FACTOR;
-            }
-            j.try_inverse().filter(|m| m.iter().all(|v| v.is_finite()))
-        }
-    }
-}
-
-/// Trackers of many tags against one layout: what `belfryd replay` and each server pipeline
-/// worker own.
-#[derive(Debug)]
-pub struct TrackerSet {
-    layout: Arc<Layout>,
-    trackers: HashMap<TagId, Tracker>,
-    /// The tags' registry kinds, for profiles matched by kind.
-    kinds: Arc<HashMap<TagId, String>>,
-}
-
-impl TrackerSet {
-    /// An empty set against `layout`.
-    #[must_use]
-    pub fn new(layout: Arc<Layout>) -> Self {
-        Self {
-            layout,
-            trackers: HashMap::new(),
-            kinds: Arc::new(HashMap::new()),
-        }
-    }
-
-    /// Sets the tags' registry kinds (every entry with a kind; a tag not in `kinds` has
-    /// none): new trackers take their profile from them, running ones re-match theirs
-    /// ([`Tracker::set_kind`]).
-    pub fn set_kinds(&mut self, kinds: Arc<HashMap<TagId, String>>) {
-        for (tag, tr) in &mut self.trackers {
-            tr.set_kind(kinds.get(tag).map(String::as_str));
-        }
-        self.kinds = kinds;
-    }
-
-    /// Routes a frame to its tag's tracker (creating it on first sight).
-    pub fn push(&mut self, frame: Frame, out: &mut Vec<Estimate>) {
-        if let Some(tr) = self.trackers.get_mut(frame.tag.as_str()) {
-            tr.push(frame, out);
-        } else {
-            let tag = frame.tag.clone();
-            let kind = self.kinds.get(&tag).map(String::as_str);
-            let mut tr = Tracker::with_kind(tag.clone(), Arc::clone(&self.layout), kind);
-            tr.push(frame, out);
-            self.trackers.insert(tag, tr);
-        }
-    }
-
-    /// [`Tracker::advance_to`] for every tag.
-    pub fn advance_to(&mut self, t: f64, out: &mut Vec<Estimate>) {
-        for tr in self.trackers.values_mut() {
-            tr.advance_to(t, out);
-        }
-    }
-
-    /// [`Tracker::flush`] for every tag, in tag order (deterministic output).
-    pub fn flush(&mut self, out: &mut Vec<Estimate>) {
-        let mut tags: Vec<&TagId> = self.trackers.keys().collect();
-        tags.sort();
-        let tags: Vec<TagId> = tags.into_iter().cloned().collect();
-        for tag in tags {
-            if let Some(tr) = self.trackers.get_mut(&tag) {
-                tr.flush(out);
-            }
-        }
-    }
-
-    /// [`Tracker::flush`] for one tag (the server calls it when the tag has fallen silent).
-    pub fn flush_tag(&mut self, tag: &str, out: &mut Vec<Estimate>) {
-        if let Some(tr) = self.trackers.get_mut(tag) {
-            tr.flush(out);
-        }
-    }
-
-    /// Replaces the layout of every tracker.
-    pub fn set_layout(&mut self, layout: Arc<Layout>) {
-        for tr in self.trackers.values_mut() {
-            tr.set_layout(Arc::clone(&layout));
-        }
-        self.layout = layout;
-    }
-
-    /// The trackers.
-    pub fn trackers(&self) -> impl Iterator<Item = &Tracker> {
-        self.trackers.values()
-    }
-
-    /// The sum of every tracker's counters.
-    #[must_use]
-    pub fn stats(&self) -> TrackerStats {
-        let mut s = TrackerStats::default();
-        for tr in self.trackers.values() {
-            s.add(&tr.stats);
-        }
-        s
     }
 }
 
